@@ -1,0 +1,351 @@
+"""The fixed-step integrator of the full drive (numba, cached).
+
+One call, :func:`advance`, integrates ``n_steps`` steps of ``dt`` seconds. Per step:
+
+1. angle events (valve closing starts, decision latches) inside the step, with the exact
+   fraction of the step at which the shaft crosses the angle;
+2. poppet travel (constant acceleration over ``t_s``);
+3. mechanics, symplectic Euler (velocity first, then position);
+4. pressures, backward Euler: each bank's chambers and its cylinder chamber form a star
+   (every chamber couples only to its manifold), solved by Newton with the chambers
+   eliminated analytically, so one iteration costs O(N_c) (docs/model.md, "Integration");
+5. accumulator oil, passive valve openings and hold releases, energy accounting.
+
+The state lives in arrays owned by :class:`plant_emulator.model.Plant`; this module only
+knows their layout (the index constants below).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from . import physics
+
+_jit = nb.njit(cache=True, fastmath=False, nogil=True)
+
+orifice_flow = _jit(physics.orifice_flow)
+orifice_dflow = _jit(physics.orifice_dflow)
+friction_force = _jit(physics.friction_force)
+end_stop_force = _jit(physics.end_stop_force)
+accumulator_pressure = _jit(physics.accumulator_pressure)
+poppet_position = _jit(physics.poppet_position)
+
+# --- mechanical / cylinder state: float64[6]; pressures are gauge (Pa), as in the paper
+X, V, PP, PR, VOP, VOR = range(6)
+
+# --- chamber float state: float64[2, N, 3]
+CP, LS, HS = range(3)  # pressure (Pa), LPV progress, HPV progress (0 closed .. 1 open)
+
+# --- chamber int state: int8[2, N, 10]
+LDIR, HDIR, LHOLD, HHOLD, PARM, MARM, PACT, MACT, PPEND, MPEND = range(10)
+N_INT = 10
+
+# --- packed parameters: float64[N_PAR]
+(
+    P_M, P_K, P_AP, P_AR, P_BC, P_FC, P_FS, P_VS, P_GAM, P_VP0, P_VR0, P_STROKE, P_KSTOP,
+    P_CSTOP, P_VAP, P_VAR, P_KAP, P_PAP0, P_PAR0, P_KV, P_PATM, P_OMEGA, P_VDP, P_VDR,
+    P_KF, P_TS, P_PL, P_CRACK, P_DPL2, P_PMIN, P_A_LATCH_M, P_A_LATCH_P, P_A_LP, P_A_HP,
+    P_A_HM, P_THETA0, P_KFL,
+) = range(37)
+N_PAR = 37
+
+# --- accumulators (integrated quantities): float64[N_ACC]
+(
+    A_VOL_P, A_VOL_R,          # oil delivered by the piston / rod bank into the cylinder side (m^3)
+    A_SHAFT,                   # shaft work into the fluid (J)
+    A_HYD_P, A_HYD_R,          # hydraulic work of the banks into the cylinder lines (J)
+    A_VALVE,                   # dissipation in the DDM valves (J)
+    A_FRIC,                    # friction dissipation (J)
+    A_PISTON,                  # work of the pressures on the piston (J)
+    A_ACCL,                    # dissipation in the accumulator lines (J)
+    A_STROKES_P, A_STROKES_M,  # strokes started (pump, motor), both banks
+    A_MISSED,                  # decision latches with nothing latched (idled)
+    A_LATCHES,                 # decision latches
+) = range(13)
+N_ACC = 13
+
+# --- trace of one chamber per step: float64[n, N_TR]
+TR_T, TR_ANGLE, TR_P, TR_XL, TR_XH, TR_QH, TR_QL, TR_PMAN = range(8)
+N_TR = 8
+
+TWO_PI = 2.0 * math.pi
+
+
+@_jit
+def _inv_beta(p: float, tab: np.ndarray, u0: float, du: float) -> float:
+    """1/beta (1/Pa) by linear interpolation in sqrt(p) of a precomputed table."""
+    u = (math.sqrt(p) - u0) / du
+    if u <= 0.0:
+        return tab[0]
+    n = tab.shape[0] - 1
+    if u >= n:
+        return tab[n]
+    i = int(u)
+    f = u - i
+    return tab[i] * (1.0 - f) + tab[i + 1] * f
+
+
+@_jit
+def _crossing(a_start: float, a_end: float, event: float) -> float:
+    """Fraction of the step (in [0, 1]) at which the unwrapped local angle, going from
+    ``a_start`` to ``a_end``, passes ``event`` (mod 2 pi); -1 if it does not.
+
+    Counting with floor() on unwrapped angles computed from the integer step index makes
+    every crossing fall in exactly one step, also when it sits on a step boundary.
+    """
+    q0 = math.floor((a_start - event) / TWO_PI)
+    q1 = math.floor((a_end - event) / TWO_PI)
+    if q1 > q0:
+        return (q1 * TWO_PI + event - a_start) / (a_end - a_start)
+    return -1.0
+
+
+@_jit
+def _start(chf, chi, b, i, which, direction, frac, dt, ts):
+    """Start poppet travel of valve ``which`` (LS/HS) at step fraction ``frac``."""
+    d = LDIR if which == LS else HDIR
+    chi[b, i, d] = direction
+    # pre-compensate the part of the step before the event; the regular update adds a full step
+    chf[b, i, which] -= direction * frac * dt / ts
+
+
+@_jit
+def _angle_events(chf, chi, acc, P, theta_prev, theta, dt, n):
+    ts = P[P_TS]
+    for b in range(2):
+        for i in range(n):
+            a0 = theta_prev + TWO_PI * i / n
+            a1 = theta + TWO_PI * i / n
+            # motor latch (also the start of the motoring LPV closure)
+            f = _crossing(a0, a1, P[P_A_LATCH_M])
+            if f >= 0.0:
+                acc[A_LATCHES] += 0.5  # one latch per chamber slot: pump + motor = 1 decision
+                arm = chi[b, i, MPEND]
+                chi[b, i, MPEND] = 0
+                chi[b, i, MARM] = arm
+                if not arm and not chi[b, i, PACT]:
+                    chi[b, i, LHOLD] = 0  # no stale hold may seal an idle chamber
+                if arm:
+                    chi[b, i, MACT] = 1
+                    chi[b, i, MARM] = 0
+                    acc[A_STROKES_M] += 1.0
+                    if chi[b, i, LDIR] > 0:
+                        _start(chf, chi, b, i, LS, -1, f, dt, ts)
+                    chi[b, i, LHOLD] = 1
+            # pump latch (the chamber opposite the motor slot)
+            f = _crossing(a0, a1, P[P_A_LATCH_P])
+            if f >= 0.0:
+                acc[A_LATCHES] += 0.5
+                arm = chi[b, i, PPEND]
+                chi[b, i, PPEND] = 0
+                chi[b, i, PARM] = arm
+                if not arm and not chi[b, i, MACT]:
+                    chi[b, i, LHOLD] = 0
+                if arm and chi[b, i, LDIR] < 0:
+                    # motor -> pump: keep the LPV closed through BDC (paper Sec. 2.1)
+                    chi[b, i, LHOLD] = 1
+            # pumping LPV closure
+            f = _crossing(a0, a1, P[P_A_LP])
+            if f >= 0.0 and chi[b, i, PARM]:
+                chi[b, i, PARM] = 0
+                chi[b, i, PACT] = 1
+                acc[A_STROKES_P] += 1.0
+                if chi[b, i, LDIR] > 0:
+                    _start(chf, chi, b, i, LS, -1, f, dt, ts)
+                chi[b, i, LHOLD] = 1
+            # pumping HPV closure, unless a motor stroke follows (pump -> motor)
+            f = _crossing(a0, a1, P[P_A_HP])
+            if f >= 0.0 and chi[b, i, PACT]:
+                chi[b, i, PACT] = 0
+                if not chi[b, i, MACT] and chi[b, i, HDIR] > 0:
+                    _start(chf, chi, b, i, HS, -1, f, dt, ts)
+                    chi[b, i, HHOLD] = 1
+            # motoring HPV closure
+            f = _crossing(a0, a1, P[P_A_HM])
+            if f >= 0.0 and chi[b, i, MACT]:
+                chi[b, i, MACT] = 0
+                if chi[b, i, HDIR] > 0:
+                    _start(chf, chi, b, i, HS, -1, f, dt, ts)
+                chi[b, i, HHOLD] = 1
+
+
+@_jit
+def advance(mech, chf, chi, acc, P, beta_ch, beta_cyl, tab_u0, tab_du, step0, n_steps, dt,
+            trace, trace_bank, trace_chamber):
+    """Integrate ``n_steps`` steps of ``dt`` (s) from global step index ``step0``.
+
+    Arrays are updated in place. ``trace`` (float64[n_steps, N_TR] or empty) receives one
+    chamber's pressure, valve openings and flows per step. Returns the new step index.
+    """
+    n = chf.shape[1]
+    omega = P[P_OMEGA]
+    dtheta = omega * dt
+    ts = P[P_TS]
+    ds = dt / ts
+    kf = P[P_KF]
+    dpl2 = P[P_DPL2]
+    pl = P[P_PL]
+    pmin = P[P_PMIN]
+    crack = P[P_CRACK]
+    patm = P[P_PATM]
+    kfl = P[P_KFL]
+    vd = np.empty(2)
+    vd[0] = P[P_VDP]
+    vd[1] = P[P_VDR]
+    # scratch per bank
+    cap = np.empty(n)
+    vdot = np.empty(n)
+    p_old = np.empty(n)
+    gh = np.empty(n)
+    gl = np.empty(n)
+    rr = np.empty(n)
+    ss = np.empty(n)
+    cos_off = np.empty(n)
+    sin_off = np.empty(n)
+    for i in range(n):
+        cos_off[i] = math.cos(TWO_PI * i / n)
+        sin_off[i] = math.sin(TWO_PI * i / n)
+    step = step0
+    for it_step in range(n_steps):
+        theta_prev = P[P_THETA0] + dtheta * step
+        step += 1
+        theta = P[P_THETA0] + dtheta * step
+        # 1. angle events
+        _angle_events(chf, chi, acc, P, theta_prev, theta, dt, n)
+        # 2. poppet travel
+        for b in range(2):
+            for i in range(n):
+                for w in range(2):
+                    k = LS if w == 0 else HS
+                    d = LDIR if w == 0 else HDIR
+                    s = chf[b, i, k] + chi[b, i, d] * ds
+                    chf[b, i, k] = min(1.0, max(0.0, s))
+        # 3. mechanics
+        x = mech[X]
+        v = mech[V]
+        f_p = mech[PP] * P[P_AP] - mech[PR] * P[P_AR]
+        f_fric = friction_force(v, P[P_BC], P[P_FC], P[P_FS], P[P_VS], P[P_GAM])
+        f = f_p - P[P_K] * x - f_fric + end_stop_force(x, v, P[P_STROKE], P[P_KSTOP],
+                                                        P[P_CSTOP])
+        v = v + dt * f / P[P_M]
+        x = x + dt * v
+        mech[V] = v
+        mech[X] = x
+        acc[A_FRIC] += dt * f_fric * v
+        acc[A_PISTON] += dt * f_p * v
+        # 4. pressures, one bank at a time
+        ct = math.cos(theta)
+        st = math.sin(theta)
+        for b in range(2):
+            if b == 0:
+                man = PP
+                vman = P[P_VP0] + P[P_AP] * x
+                qpiston = -P[P_AP] * v     # dV/dt of the chamber, negated
+                vo = VOP
+                vacc = P[P_VAP]
+                ppre = P[P_PAP0]
+            else:
+                man = PR
+                vman = P[P_VR0] - P[P_AR] * x
+                qpiston = P[P_AR] * v
+                vo = VOR
+                vacc = P[P_VAR]
+                ppre = P[P_PAR0]
+            pm_old = mech[man]
+            cman = vman * _inv_beta(pm_old + patm, beta_cyl, tab_u0, tab_du)
+            pacc = accumulator_pressure(mech[vo], vacc, ppre, P[P_KAP], patm)
+            for i in range(n):
+                # local angle theta_i = theta + 2 pi i / n, via the angle-sum identities
+                c = ct * cos_off[i] - st * sin_off[i]
+                s_ = st * cos_off[i] + ct * sin_off[i]
+                vol = 0.5 * vd[b] * (1.0 - c) + vd[b]
+                vdot[i] = 0.5 * vd[b] * omega * s_
+                p_old[i] = chf[b, i, CP]
+                cap[i] = vol * _inv_beta(p_old[i] + patm, beta_ch, tab_u0, tab_du)
+                gh[i] = poppet_position(chf[b, i, HS]) / kf
+                gl[i] = poppet_position(chf[b, i, LS]) / kfl
+            pm = pm_old
+            for newton in range(8):
+                sum_q = 0.0
+                sum_gr = 0.0
+                sum_gs = 0.0
+                worst = 0.0
+                for i in range(n):
+                    pc = chf[b, i, CP]
+                    qh = 0.0
+                    dh = 0.0
+                    if gh[i] > 0.0:
+                        qh = orifice_flow(gh[i], pm - pc, dpl2)
+                        dh = orifice_dflow(gh[i], pm - pc, dpl2)
+                    ql = 0.0
+                    dl = 0.0
+                    if gl[i] > 0.0:
+                        ql = orifice_flow(gl[i], pc - pl, dpl2)
+                        dl = orifice_dflow(gl[i], pc - pl, dpl2)
+                    den = cap[i] + dt * (dh + dl)
+                    rr[i] = (dt * (qh - ql - vdot[i]) - cap[i] * (pc - p_old[i])) / den
+                    ss[i] = dt * dh / den
+                    sum_q += qh
+                    sum_gr += dh * rr[i]
+                    sum_gs += dh * (1.0 - ss[i])
+                # accumulator line (oil into the accumulator), empty accumulator cannot give oil
+                qa = 0.0
+                da = 0.0
+                if mech[vo] > 0.0 or pm > pacc:
+                    qa = orifice_flow(P[P_KV], pm - pacc, dpl2)
+                    da = orifice_dflow(P[P_KV], pm - pacc, dpl2)
+                num = dt * (-sum_q + sum_gr - qa + qpiston) - cman * (pm - pm_old)
+                dpm = num / (cman + dt * (sum_gs + da))
+                pm = max(pm + dpm, pmin)
+                worst = abs(dpm)
+                for i in range(n):
+                    dpc = rr[i] + ss[i] * dpm
+                    chf[b, i, CP] = max(chf[b, i, CP] + dpc, pmin)
+                    if abs(dpc) > worst:
+                        worst = abs(dpc)
+                if worst < 1.0:
+                    break
+            mech[man] = pm
+            # 5. final flows with the converged pressures; accounting; passive valves
+            qbank = 0.0
+            for i in range(n):
+                pc = chf[b, i, CP]
+                qh = orifice_flow(gh[i], pm - pc, dpl2) if gh[i] > 0.0 else 0.0
+                ql = orifice_flow(gl[i], pc - pl, dpl2) if gl[i] > 0.0 else 0.0
+                qbank -= qh
+                acc[A_SHAFT] -= dt * pc * vdot[i]
+                acc[A_VALVE] += dt * (qh * (pm - pc) + ql * (pc - pl))
+                if trace.shape[0] > 0 and b == trace_bank and i == trace_chamber:
+                    r = trace[it_step]
+                    r[TR_T] = step * dt
+                    r[TR_ANGLE] = (theta + TWO_PI * i / n) % TWO_PI
+                    r[TR_P] = pc
+                    r[TR_XL] = poppet_position(chf[b, i, LS])
+                    r[TR_XH] = poppet_position(chf[b, i, HS])
+                    r[TR_QH] = qh
+                    r[TR_QL] = ql
+                    r[TR_PMAN] = pm
+                # passive openings and hold releases (act from the next step on)
+                if chi[b, i, HDIR] < 0:
+                    if chi[b, i, HHOLD]:
+                        if chf[b, i, HS] <= 0.0 and pc < pm:
+                            chi[b, i, HHOLD] = 0
+                    elif pc > pm + crack:
+                        chi[b, i, HDIR] = 1
+                        chi[b, i, LHOLD] = 0
+                if chi[b, i, LDIR] < 0 and not chi[b, i, LHOLD] and pc < pl - crack:
+                    chi[b, i, LDIR] = 1
+            if b == 0:
+                acc[A_VOL_P] += dt * qbank
+                acc[A_HYD_P] += dt * qbank * pm
+            else:
+                acc[A_VOL_R] += dt * qbank
+                acc[A_HYD_R] += dt * qbank * pm
+            if mech[vo] > 0.0 or pm > pacc:
+                qa = orifice_flow(P[P_KV], pm - pacc, dpl2)
+                mech[vo] = max(mech[vo] + dt * qa, 0.0)
+                acc[A_ACCL] += dt * qa * (pm - pacc)
+    return step

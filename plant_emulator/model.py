@@ -1,0 +1,266 @@
+"""The rig in software: the non-linear drive model as a steppable object.
+
+:class:`Plant` owns the state arrays and advances them with the numba kernel
+(:mod:`plant_emulator.kernel`). Its whole input is one mode decision per chamber
+(:data:`PUMP`, :data:`IDLE`, :data:`MOTOR`), latched when that chamber passes its decision
+angle; a chamber with no decision latched idles. Time advances in whole sample periods
+(one shaft advance of 2 pi / N_c) or in steps.
+
+Sample ``k`` is the instant ``k * T_s``. At that instant, in each bank, the chamber
+``motor_slot(k)`` is at the decision angle phi_m and ``pump_slot(k)`` at phi_m - pi; a
+decision for sample ``k`` must be set before :meth:`Plant.advance_samples` crosses it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ddhcd_rt.params import Params
+
+from . import kernel as K
+from .physics import bulk_modulus
+
+PUMP, IDLE, MOTOR = 1, 0, -1
+MODE_NAMES = {PUMP: "pump", IDLE: "idle", MOTOR: "motor"}
+BANK_PISTON, BANK_ROD = 0, 1
+
+_TABLE_N = 4096
+_TABLE_PMAX_PA = 1.0e8
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """What the rig measures at a sample instant (SI units, gauge pressures)."""
+
+    sample: int
+    time_s: float
+    shaft_angle_rad: float
+    shaft_speed_rad_s: float
+    position_m: float
+    velocity_m_s: float          # not measured by the rig; for logs and estimator checks
+    pressure_piston_pa: float
+    pressure_rod_pa: float
+    pressure_acc_piston_pa: float
+    pressure_acc_rod_pa: float
+
+
+def beta_table(params: Params, beta_f: float) -> tuple[np.ndarray, float, float]:
+    """Table of 1/beta(p) on a grid uniform in sqrt(p_abs), from the cavitation pressure
+    to 1000 bar absolute.
+
+    Returns ``(table, u0, du)`` with ``u = sqrt(p_abs)``; the kernel interpolates linearly.
+    """
+    o = params.oil
+    u0 = math.sqrt(params.ddm.cavitation_pressure_abs_pa)
+    u1 = math.sqrt(_TABLE_PMAX_PA)
+    u = np.linspace(u0, u1, _TABLE_N)
+    beta = bulk_modulus(u * u, beta_f, o.air_fraction, o.air_reference_pressure_pa,
+                        o.air_polytropic_exponent)
+    return 1.0 / beta, u0, (u1 - u0) / (_TABLE_N - 1)
+
+
+def pack_params(params: Params) -> np.ndarray:
+    """The kernel's parameter vector (see the P_* indices in :mod:`kernel`)."""
+    c, a, o, d = params.cylinder, params.accumulator, params.oil, params.ddm
+    P = np.zeros(K.N_PAR)
+    lead = d.valve_lead_rad
+    phi_m = d.decision_angle_rad
+    two_pi = 2 * math.pi
+    vals = {
+        K.P_M: c.mass_kg, K.P_K: c.spring_n_per_m, K.P_AP: c.area_piston_m2,
+        K.P_AR: c.area_rod_m2, K.P_BC: c.viscous_friction_ns_per_m,
+        K.P_FC: c.coulomb_friction_n, K.P_FS: c.stribeck_friction_n,
+        K.P_VS: c.stribeck_velocity_m_per_s, K.P_GAM: c.friction_slope_s_per_m,
+        K.P_VP0: c.dead_volume_piston_m3, K.P_VR0: c.dead_volume_rod_m3,
+        K.P_STROKE: c.stroke_m, K.P_KSTOP: c.end_stop_stiffness_n_per_m,
+        K.P_CSTOP: c.end_stop_damping_ns_per_m,
+        K.P_VAP: a.volume_piston_m3, K.P_VAR: a.volume_rod_m3, K.P_KAP: a.gas_exponent,
+        K.P_PAP0: a.precharge_piston_pa, K.P_PAR0: a.precharge_rod_pa,
+        K.P_KV: a.line_coefficient_m3_per_s_sqrt_pa, K.P_PATM: o.atmospheric_pressure_pa,
+        K.P_OMEGA: d.omega_rad_s, K.P_VDP: d.displacement_piston_bank_m3,
+        K.P_VDR: d.displacement_rod_bank_m3, K.P_KF: d.valve_flow_coefficient_sqrt_pa_s_per_m3,
+        K.P_TS: d.valve_time_s, K.P_PL: d.low_pressure_pa, K.P_CRACK: d.crack_pressure_pa,
+        K.P_DPL2: d.laminar_pressure_pa ** 2,
+        K.P_PMIN: d.cavitation_pressure_abs_pa - o.atmospheric_pressure_pa,
+        K.P_KFL: d.lpv_flow_coefficient_sqrt_pa_s_per_m3,
+        K.P_A_LATCH_M: phi_m,
+        K.P_A_LATCH_P: (phi_m - math.pi) % two_pi,
+        K.P_A_LP: (math.radians(d.angle_lpv_pump_deg) - lead) % two_pi,
+        K.P_A_HP: (math.radians(d.angle_hpv_pump_deg) - lead) % two_pi,
+        K.P_A_HM: (math.radians(d.angle_hpv_motor_deg) - lead) % two_pi,
+        # chamber 0 sits at the decision angle at t = 0: sample instants are step boundaries
+        K.P_THETA0: phi_m,
+    }
+    for k, v in vals.items():
+        P[k] = v
+    return P
+
+
+def equilibrium_piston_pressure(params: Params, x: float, p_rod: float) -> float:
+    """Piston pressure (Pa) that holds the load at rest at ``x`` (m) against ``p_rod``."""
+    c = params.cylinder
+    return (c.spring_n_per_m * x + p_rod * c.area_rod_m2) / c.area_piston_m2
+
+
+def accumulator_oil_at(p: float, v_acc: float, p_pre: float, kappa: float, p_atm: float
+                       ) -> float:
+    """Oil volume (m^3) in an adiabatic accumulator in equilibrium with gauge pressure ``p``."""
+    if p <= p_pre:
+        return 0.0
+    return v_acc * (1.0 - ((p_pre + p_atm) / (p + p_atm)) ** (1.0 / kappa))
+
+
+class Plant:
+    """The full drive: cylinder, accumulators and two DDM banks of N_c chambers.
+
+    ``params.simulation.step_s`` is rounded so that a whole number of steps fills a
+    sample period (:attr:`dt`, :attr:`steps_per_sample`).
+    """
+
+    def __init__(self, params: Params, *, step_s: float | None = None) -> None:
+        self.params = params
+        d = params.ddm
+        self.n = d.chambers_per_bank
+        self.sample_period_s = d.sample_period_s
+        target = step_s if step_s is not None else params.simulation.step_s
+        self.steps_per_sample = max(1, round(self.sample_period_s / target))
+        self.dt = self.sample_period_s / self.steps_per_sample
+        self.P = pack_params(params)
+        self._tab_ch, self._u0, self._du = beta_table(params, d.bulk_modulus_max_pa)
+        self._tab_cyl, _, _ = beta_table(params, params.cylinder.bulk_modulus_max_pa)
+        self.mech = np.zeros(6)
+        self.chf = np.zeros((2, self.n, 3))
+        self.chi = np.zeros((2, self.n, K.N_INT), dtype=np.int8)
+        self.acc = np.zeros(K.N_ACC)
+        self.step = 0
+        self._empty_trace = np.zeros((0, K.N_TR))
+        self.reset()
+
+    # -- state ------------------------------------------------------------------------
+    def reset(self, position_m: float | None = None, rod_pressure_pa: float | None = None
+              ) -> None:
+        """Put the drive at rest: all chambers idle at p_L, LPVs open, HPVs closed."""
+        p = self.params
+        x = p.simulation.initial_position_m if position_m is None else position_m
+        pr = p.simulation.initial_rod_pressure_pa if rod_pressure_pa is None else rod_pressure_pa
+        pp = equilibrium_piston_pressure(p, x, pr)
+        a = p.accumulator
+        patm = p.oil.atmospheric_pressure_pa
+        self.mech[:] = [x, 0.0, pp, pr,
+                        accumulator_oil_at(pp, a.volume_piston_m3, a.precharge_piston_pa,
+                                           a.gas_exponent, patm),
+                        accumulator_oil_at(pr, a.volume_rod_m3, a.precharge_rod_pa,
+                                           a.gas_exponent, patm)]
+        self.chf[:, :, K.CP] = p.ddm.low_pressure_pa
+        self.chf[:, :, K.LS] = 1.0
+        self.chf[:, :, K.HS] = 0.0
+        self.chi[:] = 0
+        self.chi[:, :, K.LDIR] = 1
+        self.chi[:, :, K.HDIR] = -1
+        self.acc[:] = 0.0
+        self.step = 0
+
+    @property
+    def sample(self) -> int:
+        """Index of the current sample instant (the last one reached)."""
+        return self.step // self.steps_per_sample
+
+    @property
+    def time_s(self) -> float:
+        return self.step * self.dt
+
+    @property
+    def shaft_angle_rad(self) -> float:
+        """Shaft angle theta in [0, 2 pi) (chamber 1's local angle, Eq. 7)."""
+        return (self.P[K.P_THETA0] + self.P[K.P_OMEGA] * self.time_s) % (2 * math.pi)
+
+    def motor_slot(self, k: int) -> int:
+        """0-based index of the chamber at the decision angle phi_m at sample ``k``."""
+        return (-k) % self.n
+
+    def pump_slot(self, k: int) -> int:
+        """0-based index of the chamber at phi_m - pi at sample ``k`` (the pump slot)."""
+        return (-k - self.n // 2) % self.n
+
+    # -- input --------------------------------------------------------------------------
+    def set_decision(self, bank: int, chamber: int, mode: int) -> None:
+        """Latch-request ``mode`` for ``chamber`` (0-based) of ``bank``; consumed at its
+        next decision angle of that mode (pump: phi_m - pi, motor: phi_m)."""
+        if mode == PUMP:
+            self.chi[bank, chamber, K.PPEND] = 1
+            self.chi[bank, chamber, K.MPEND] = 0
+        elif mode == MOTOR:
+            self.chi[bank, chamber, K.MPEND] = 1
+            self.chi[bank, chamber, K.PPEND] = 0
+        elif mode == IDLE:
+            self.chi[bank, chamber, K.MPEND] = 0
+            self.chi[bank, chamber, K.PPEND] = 0
+        else:
+            raise ValueError(f"mode must be PUMP (1), IDLE (0) or MOTOR (-1), got {mode!r}")
+
+    def apply_sample_decisions(self, k: int, piston: int, rod: int) -> None:
+        """Set one bank-level decision per bank for sample ``k`` (u-bar in {-1, 0, 1}):
+        +1 pumps the pump-slot chamber, -1 motors the motor-slot chamber, 0 idles both.
+
+        Call it before the plant reaches sample ``k`` (in the HIL timing: at sample k-1);
+        a decision set after its latch instant has passed waits a whole revolution.
+        """
+        for bank, u in ((BANK_PISTON, piston), (BANK_ROD, rod)):
+            if u == PUMP:
+                self.set_decision(bank, self.pump_slot(k), PUMP)
+            elif u == MOTOR:
+                self.set_decision(bank, self.motor_slot(k), MOTOR)
+            else:
+                self.set_decision(bank, self.pump_slot(k), IDLE)
+                self.set_decision(bank, self.motor_slot(k), IDLE)
+
+    # -- time ---------------------------------------------------------------------------
+    def advance_steps(self, n_steps: int, trace: np.ndarray | None = None,
+                      trace_bank: int = 0, trace_chamber: int = 0) -> None:
+        """Integrate ``n_steps`` fixed steps."""
+        tr = self._empty_trace if trace is None else trace
+        self.step = K.advance(self.mech, self.chf, self.chi, self.acc, self.P, self._tab_ch,
+                              self._tab_cyl, self._u0, self._du, self.step, n_steps, self.dt,
+                              tr, trace_bank, trace_chamber)
+
+    def advance_samples(self, n: int = 1) -> None:
+        """Advance to the sample instant ``n`` samples ahead."""
+        self.advance_steps(n * self.steps_per_sample)
+
+    # -- output -------------------------------------------------------------------------
+    def measure(self) -> Measurement:
+        a = self.params.accumulator
+        from .physics import accumulator_pressure
+        return Measurement(
+            sample=self.sample, time_s=self.time_s, shaft_angle_rad=self.shaft_angle_rad,
+            shaft_speed_rad_s=self.params.ddm.omega_rad_s,
+            position_m=float(self.mech[K.X]), velocity_m_s=float(self.mech[K.V]),
+            pressure_piston_pa=float(self.mech[K.PP]), pressure_rod_pa=float(self.mech[K.PR]),
+            pressure_acc_piston_pa=float(accumulator_pressure(
+                self.mech[K.VOP], a.volume_piston_m3, a.precharge_piston_pa, a.gas_exponent,
+                self.params.oil.atmospheric_pressure_pa)),
+            pressure_acc_rod_pa=float(accumulator_pressure(
+                self.mech[K.VOR], a.volume_rod_m3, a.precharge_rod_pa, a.gas_exponent,
+                self.params.oil.atmospheric_pressure_pa)),
+        )
+
+    def totals(self) -> dict[str, float]:
+        """Integrated volumes (m^3) and energies (J) since the last reset."""
+        a = self.acc
+        return {
+            "volume_piston_bank_m3": float(a[K.A_VOL_P]),
+            "volume_rod_bank_m3": float(a[K.A_VOL_R]),
+            "shaft_energy_j": float(a[K.A_SHAFT]),
+            "hydraulic_energy_j": float(a[K.A_HYD_P] + a[K.A_HYD_R]),
+            "hydraulic_energy_piston_j": float(a[K.A_HYD_P]),
+            "hydraulic_energy_rod_j": float(a[K.A_HYD_R]),
+            "valve_loss_j": float(a[K.A_VALVE]),
+            "friction_loss_j": float(a[K.A_FRIC]),
+            "piston_work_j": float(a[K.A_PISTON]),
+            "accumulator_line_loss_j": float(a[K.A_ACCL]),
+            "pump_strokes": float(a[K.A_STROKES_P]),
+            "motor_strokes": float(a[K.A_STROKES_M]),
+        }

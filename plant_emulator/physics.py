@@ -1,0 +1,104 @@
+"""Elemental laws of the drive (paper Eqs. 1-10 with the corrections of docs/model.md).
+
+Each function is written with plain arithmetic and numpy ufuncs so that the same source
+serves two integrators: the numba fixed-step kernel (``model.py`` compiles these with
+``numba.njit``) and the scipy reference solver (``reference.py`` calls them on numpy
+arrays). Units are SI. Pressures are gauge (Pa) everywhere except where a gas law needs them
+absolute: :func:`bulk_modulus` takes an absolute pressure.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def orifice_flow(g: float, dp: float, dp_lam2: float) -> float:
+    """Regularised orifice flow (m^3/s) in the direction of ``dp`` (Pa).
+
+    Eq. 10, ``Q = g sqrt|dp| sgn(dp)`` with ``g = x/k_f`` (m^3/(s sqrt(Pa))), made smooth
+    at ``dp = 0``: ``Q = g dp / (dp^2 + dp_lam^2)^(1/4)``. It tends to the square-root law
+    for ``|dp| >> dp_lam`` and is linear (laminar) for ``|dp| << dp_lam``, with slope
+    ``g / sqrt(dp_lam)``. ``dp_lam2`` is ``dp_lam**2`` (Pa^2).
+    """
+    return g * dp / np.sqrt(np.sqrt(dp * dp + dp_lam2))
+
+
+def orifice_dflow(g: float, dp: float, dp_lam2: float) -> float:
+    """d(orifice_flow)/d(dp) in m^3/(s Pa); always >= 0."""
+    r = np.sqrt(np.sqrt(dp * dp + dp_lam2))
+    return g * (0.5 * dp * dp + dp_lam2) / (r * r * r * r * r)
+
+
+def bulk_modulus(p: float, beta_f: float, eps: float, p0: float, kappa: float) -> float:
+    """Effective bulk modulus (Pa) of oil with entrained air at ABSOLUTE pressure ``p``.
+
+    The Andersen & Hansen (2003) form cited in shared/notes/model-notes.md::
+
+        beta = [(1-eps) e^{(p0-p)/bF} + eps (p0/p)^{1/k}]
+               / [((1-eps)/bF) e^{(p0-p)/bF} + eps/(k p0) (p0/p)^{(k+1)/k}]
+
+    ``eps`` is the free-air volume fraction at ``p0``, ``kappa`` the air's polytropic
+    exponent, ``beta_f`` the pure-oil modulus (beta_max of the tables). Checked in the tests:
+    it tends to ``beta_f`` at high pressure and to ``kappa p`` (the gas) as p -> 0.
+    """
+    e = np.exp((p0 - p) / beta_f)
+    r = p0 / p
+    num = (1.0 - eps) * e + eps * r ** (1.0 / kappa)
+    den = (1.0 - eps) / beta_f * e + eps / (kappa * p0) * r ** ((kappa + 1.0) / kappa)
+    return num / den
+
+
+def friction_force(v: float, b_c: float, f_c: float, f_s: float, v_s: float,
+                   gamma: float) -> float:
+    """Friction (N) opposing velocity ``v`` (m/s); Eq. 2 with its typo corrected.
+
+    ``B_c v + (F_c + (F_s - F_c) e^{-|v/v_s|}) tanh(gamma v)``: the Stribeck excess decays
+    with speed, the Coulomb level does not (the paper prints the exponential outside).
+    """
+    return b_c * v + (f_c + (f_s - f_c) * np.exp(-np.abs(v / v_s))) * np.tanh(gamma * v)
+
+
+def end_stop_force(x: float, v: float, stroke: float, k: float, c: float) -> float:
+    """Contact force (N) of the two end stops: a stiff damped contact, push only.
+
+    Below 0 or above ``stroke`` the stop acts as a spring ``k`` (N/m) with damper ``c``
+    (N s/m); the force is clipped so that it never pulls the piston back into the stop.
+    """
+    lo = np.minimum(x, 0.0)
+    hi = np.maximum(x - stroke, 0.0)
+    f_lo = np.maximum(-k * lo - c * v, 0.0) * (lo < 0.0)
+    f_hi = np.minimum(-k * hi - c * v, 0.0) * (hi > 0.0)
+    return f_lo + f_hi
+
+
+def accumulator_pressure(v_oil: float, v_acc: float, p_pre: float, kappa: float,
+                         p_atm: float) -> float:
+    """Gauge pressure (Pa) of an adiabatic accumulator holding ``v_oil`` (m^3) of oil.
+
+    Eq. 5 corrected, on absolute pressures: ``p + p_atm = (p_pre + p_atm)
+    (V_A / (V_A - V_oil))^kappa``; an empty accumulator (``v_oil <= 0``) sits at its
+    pre-charge ``p_pre`` (gauge).
+    """
+    vo = np.maximum(v_oil, 0.0)
+    return (p_pre + p_atm) * (v_acc / (v_acc - vo)) ** kappa - p_atm
+
+
+def chamber_volume(theta: float, v_d: float) -> float:
+    """DDM chamber volume (m^3) at local angle ``theta`` (rad), Eq. 8 with V_0 = V_d."""
+    return 0.5 * v_d * (1.0 - np.cos(theta)) + v_d
+
+
+def chamber_volume_rate(theta: float, v_d: float, omega: float) -> float:
+    """dV/dt (m^3/s) of a chamber at local angle ``theta`` and shaft speed ``omega``."""
+    return 0.5 * v_d * omega * np.sin(theta)
+
+
+def poppet_position(s: float) -> float:
+    """Normalised poppet opening (0 closed, 1 open) from travel progress ``s`` in [0, 1].
+
+    Constant acceleration over the first half of the travel and constant deceleration over
+    the second (the paper's Fig. 3): ``2 s^2`` then ``1 - 2 (1-s)^2``.
+    """
+    m = np.minimum(s, 0.5)
+    n = np.maximum(s - 0.5, 0.0)
+    return 2.0 * m * m + 2.0 * n - 2.0 * n * n
