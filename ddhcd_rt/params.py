@@ -25,6 +25,7 @@ __all__ = [
     "ConfigError",
     "Cylinder",
     "Accumulator",
+    "Relief",
     "Oil",
     "DDM",
     "Simulation",
@@ -91,6 +92,14 @@ class Accumulator:
     precharge_piston_pa: float = _pos()
     precharge_rod_pa: float = _pos()
     line_coefficient_m3_per_s_sqrt_pa: float = _pos()
+
+
+@dataclass(frozen=True)
+class Relief:
+    """Pressure-relief valve on each cylinder line (not in the paper; every rig has one)."""
+
+    pressure_pa: float = _pos()
+    conductance_m3_per_s_pa: float = _pos()
 
 
 @dataclass(frozen=True)
@@ -196,6 +205,7 @@ class Params:
 
     cylinder: Cylinder
     accumulator: Accumulator
+    relief: Relief
     oil: Oil
     ddm: DDM
     simulation: Simulation
@@ -206,8 +216,8 @@ class Params:
         """Nested plain dict, TOML-shaped."""
         return dataclasses.asdict(self)
 
-    def fingerprint(self, sections: tuple[str, ...] = ("cylinder", "accumulator", "oil", "ddm",
-                                                       "control")) -> str:
+    def fingerprint(self, sections: tuple[str, ...] = ("cylinder", "accumulator", "relief", "oil",
+                                                       "ddm", "control")) -> str:
         """SHA-256 (hex, 16 chars) over the physical and design sections.
 
         The simulation and reference sections are left out: a gain set stays valid when
@@ -238,6 +248,7 @@ class Params:
 _SECTIONS: dict[str, type] = {
     "cylinder": Cylinder,
     "accumulator": Accumulator,
+    "relief": Relief,
     "oil": Oil,
     "ddm": DDM,
     "simulation": Simulation,
@@ -259,9 +270,8 @@ def _coerce(section: str, f: dataclasses.Field[Any], value: Any) -> Any:
     elif typ is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{key}: expected an integer, got {type(value).__name__} {value!r}")
-    elif typ is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {type(value).__name__} {value!r}")
+    elif typ is str and not isinstance(value, str):
+        raise ConfigError(f"{key}: expected a string, got {type(value).__name__} {value!r}")
     check = f.metadata.get("check")
     if check == "positive" and not value > 0:
         raise ConfigError(f"{key}: must be positive, got {value!r}")

@@ -48,9 +48,9 @@ N_INT = 10
     P_M, P_K, P_AP, P_AR, P_BC, P_FC, P_FS, P_VS, P_GAM, P_VP0, P_VR0, P_STROKE, P_KSTOP,
     P_CSTOP, P_VAP, P_VAR, P_KAP, P_PAP0, P_PAR0, P_KV, P_PATM, P_OMEGA, P_VDP, P_VDR,
     P_KF, P_TS, P_PL, P_CRACK, P_DPL2, P_PMIN, P_A_LATCH_M, P_A_LATCH_P, P_A_LP, P_A_HP,
-    P_A_HM, P_THETA0, P_KFL,
-) = range(37)
-N_PAR = 37
+    P_A_HM, P_THETA0, P_KFL, P_PREL, P_GREL,
+) = range(39)
+N_PAR = 39
 
 # --- accumulators (integrated quantities): float64[N_ACC]
 (
@@ -64,8 +64,9 @@ N_PAR = 37
     A_STROKES_P, A_STROKES_M,  # strokes started (pump, motor), both banks
     A_MISSED,                  # decision latches with nothing latched (idled)
     A_LATCHES,                 # decision latches
-) = range(13)
-N_ACC = 13
+    A_RELIEF,                  # oil through the relief valves (m^3)
+) = range(14)
+N_ACC = 14
 
 # --- trace of one chamber per step: float64[n, N_TR]
 TR_T, TR_ANGLE, TR_P, TR_XL, TR_XH, TR_QH, TR_QL, TR_PMAN = range(8)
@@ -268,7 +269,7 @@ def advance(mech, chf, chi, acc, P, beta_ch, beta_cyl, tab_u0, tab_du, step0, n_
                 gh[i] = poppet_position(chf[b, i, HS]) / kf
                 gl[i] = poppet_position(chf[b, i, LS]) / kfl
             pm = pm_old
-            for newton in range(8):
+            for _newton in range(8):
                 sum_q = 0.0
                 sum_gr = 0.0
                 sum_gs = 0.0
@@ -297,8 +298,14 @@ def advance(mech, chf, chi, acc, P, beta_ch, beta_cyl, tab_u0, tab_du, step0, n_
                 if mech[vo] > 0.0 or pm > pacc:
                     qa = orifice_flow(P[P_KV], pm - pacc, dpl2)
                     da = orifice_dflow(P[P_KV], pm - pacc, dpl2)
-                num = dt * (-sum_q + sum_gr - qa + qpiston) - cman * (pm - pm_old)
-                dpm = num / (cman + dt * (sum_gs + da))
+                # relief valve to tank, linear above its cracking pressure
+                qrel = 0.0
+                drel = 0.0
+                if pm > P[P_PREL]:
+                    drel = P[P_GREL]
+                    qrel = drel * (pm - P[P_PREL])
+                num = dt * (-sum_q + sum_gr - qa - qrel + qpiston) - cman * (pm - pm_old)
+                dpm = num / (cman + dt * (sum_gs + da + drel))
                 pm = max(pm + dpm, pmin)
                 worst = abs(dpm)
                 for i in range(n):
@@ -338,6 +345,8 @@ def advance(mech, chf, chi, acc, P, beta_ch, beta_cyl, tab_u0, tab_du, step0, n_
                         chi[b, i, LHOLD] = 0
                 if chi[b, i, LDIR] < 0 and not chi[b, i, LHOLD] and pc < pl - crack:
                     chi[b, i, LDIR] = 1
+            if pm > P[P_PREL]:
+                acc[A_RELIEF] += dt * P[P_GREL] * (pm - P[P_PREL])
             if b == 0:
                 acc[A_VOL_P] += dt * qbank
                 acc[A_HYD_P] += dt * qbank * pm

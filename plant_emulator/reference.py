@@ -68,7 +68,8 @@ class ReferenceSolver:
         o = self.params.oil
         patm = P[K.P_PATM]
         x, v, pp, pr, vop, vor = y[:6]
-        pc = y[6:6 + 2 * n].reshape(2, n)
+        # trial points of the solver may dip below the cavitation floor; the laws see it
+        pc = np.maximum(y[6:6 + 2 * n].reshape(2, n), P[K.P_PMIN])
         xl, xh = self._valves(t)
         theta = P[K.P_THETA0] + P[K.P_OMEGA] * t + 2 * math.pi * np.arange(n) / n
         vd = np.array([P[K.P_VDP], P[K.P_VDR]])[:, None]
@@ -94,11 +95,12 @@ class ReferenceSolver:
                 (K.PP, vop, P[K.P_VAP], P[K.P_PAP0], P[K.P_VP0] + P[K.P_AP] * x, -P[K.P_AP] * v),
                 (K.PR, vor, P[K.P_VAR], P[K.P_PAR0], P[K.P_VR0] - P[K.P_AR] * x, P[K.P_AR] * v))):
             pacc = accumulator_pressure(vo, vacc, ppre, P[K.P_KAP], patm)
-            pmb = y[man]
+            pmb = max(y[man], P[K.P_PMIN])
             qa = orifice_flow(P[K.P_KV], pmb - pacc, dpl2) if (vo > 0.0 or pmb > pacc) else 0.0
             beta_m = bulk_modulus(pmb + patm, bc, o.air_fraction, o.air_reference_pressure_pa,
                                   o.air_polytropic_exponent)
-            out[man] = beta_m / vman * (qbank[b] - qa + qpist)
+            qrel = max(pmb - P[K.P_PREL], 0.0) * P[K.P_GREL]
+            out[man] = beta_m / vman * (qbank[b] - qa - qrel + qpist)
             out[K.VOP + b] = qa
         out[6:6 + 2 * n] = dpc.ravel()
         q = 6 + 2 * n
@@ -114,7 +116,7 @@ class ReferenceSolver:
         o = self.params.oil
         patm = P[K.P_PATM]
         x, v = y[K.X], y[K.V]
-        pc = y[6:6 + 2 * n].reshape(2, n)
+        pc = np.maximum(y[6:6 + 2 * n].reshape(2, n), P[K.P_PMIN])
         xl, xh = self._valves(t)
         theta = P[K.P_THETA0] + P[K.P_OMEGA] * t + 2 * math.pi * np.arange(n) / n
         vd = np.array([P[K.P_VDP], P[K.P_VDR]])[:, None]
@@ -149,14 +151,15 @@ class ReferenceSolver:
                 (K.PR, y[K.VOR], P[K.P_VAR], P[K.P_PAR0], P[K.P_VR0] - P[K.P_AR] * x,
                  P[K.P_AR]))):
             pacc = accumulator_pressure(vo, vacc, ppre, P[K.P_KAP], patm)
-            pmb = y[man]
+            pmb = max(y[man], P[K.P_PMIN])
             ga = orifice_dflow(P[K.P_KV], pmb - pacc, dpl2) if (vo > 0.0 or pmb > pacc) else 0.0
             km = bulk_modulus(pmb + patm, bc, o.air_fraction, o.air_reference_pressure_pa,
                               o.air_polytropic_exponent) / vman
             rows = 6 + b * n + np.arange(n)
             J[rows, man] = kc[b] * gh[b]
             J[man, rows] = km * gh[b]
-            J[man, man] = -km * (gh[b].sum() + ga)
+            grel = P[K.P_GREL] if pmb > P[K.P_PREL] else 0.0
+            J[man, man] = -km * (gh[b].sum() + ga + grel)
             J[man, K.V] = km * apist
             J[K.VOP + b, man] = ga
             J[q + b, rows] = gh[b]

@@ -1,0 +1,89 @@
+"""``plant-emulator``: the DDM test rig in software.
+
+Subcommands: ``openloop`` (run the rig with fixed decisions), ``bench`` (speed and
+accuracy of the plant core).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from ddhcd_rt.params import ConfigError, load_params
+
+
+def _add_config(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="FILE", help="TOML file overriding any subset of the "
+                                                    "default parameters")
+
+
+def _print(data: dict[str, Any], as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(data, indent=2, sort_keys=True))
+        return
+    for k, v in data.items():
+        print(f"{k:34s} {v:.6g}" if isinstance(v, float) else f"{k:34s} {v}")
+
+
+def cmd_openloop(args: argparse.Namespace) -> int:
+    from .openloop import run_openloop, stroke_sequence_trace
+
+    params = load_params(args.config)
+    if not 0.0 <= args.fraction <= 1.0:
+        raise SystemExit("plant-emulator: --fraction must lie in [0, 1]")
+    if args.duration <= 0:
+        raise SystemExit("plant-emulator: --duration must be positive")
+    res = run_openloop(params, args.piston, args.rod, args.fraction, args.duration)
+    _print(res.summary(), args.json)
+    if args.plot:
+        from .plots import plot_openloop
+
+        plot_openloop(args.plot, stroke_sequence_trace(params), res, params)
+        print(f"plot written to {args.plot}", file=sys.stderr)
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from .openloop import bench
+
+    params = load_params(args.config)
+    _print(bench(params, model_seconds=args.seconds, reference_seconds=args.reference_seconds),
+           args.json)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="plant-emulator", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    o = sub.add_parser("openloop", help="run the rig open loop with fixed decisions")
+    o.add_argument("--piston", choices=("pump", "idle", "motor"), default="pump")
+    o.add_argument("--rod", choices=("pump", "idle", "motor"), default="motor")
+    o.add_argument("--fraction", type=float, default=0.5,
+                   help="fraction of the decisions in that mode, evenly spread (0..1)")
+    o.add_argument("--duration", type=float, default=0.5, help="model seconds")
+    o.add_argument("--json", action="store_true", help="print one JSON object")
+    o.add_argument("--plot", metavar="FILE.png", help="Figure-4-style plot (needs matplotlib)")
+    _add_config(o)
+    o.set_defaults(func=cmd_openloop)
+    b = sub.add_parser("bench", help="plant speed and accuracy against the reference solver")
+    b.add_argument("--seconds", type=float, default=3.0, help="model seconds for the rate")
+    b.add_argument("--reference-seconds", type=float, default=0.2)
+    b.add_argument("--json", action="store_true")
+    _add_config(b)
+    b.set_defaults(func=cmd_bench)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"plant-emulator: bad config: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
