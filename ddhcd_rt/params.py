@@ -178,6 +178,9 @@ class Simulation:
 class Control:
     """Control design inputs (Eqs. 19-34) and the pressure reference."""
 
+    fir_timing: str = field(metadata={"check": "choice", "choices": ("rig", "paper")})
+    model_accumulators: bool = _any()
+    accumulator_line_dp_pa: float = _pos()
     rod_pressure_reference_pa: float = _pos()
     linearisation_pressure_pa: float = _pos()
     position_max_m: float = _pos()
@@ -259,8 +262,8 @@ _SECTIONS: dict[str, type] = {
 
 def _coerce(section: str, f: dataclasses.Field[Any], value: Any) -> Any:
     key = f"{section}.{f.name}"
-    typ = f.type if isinstance(f.type, type) else {"float": float, "int": int, "str": str}[
-        str(f.type)]
+    typ = f.type if isinstance(f.type, type) else {"float": float, "int": int, "str": str,
+                                                    "bool": bool}[str(f.type)]
     if typ is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{key}: expected a number, got {type(value).__name__} {value!r}")
@@ -279,6 +282,9 @@ def _coerce(section: str, f: dataclasses.Field[Any], value: Any) -> Any:
         raise ConfigError(f"{key}: must be >= 0, got {value!r}")
     if check == "angle" and not 0.0 <= value < 360.0:
         raise ConfigError(f"{key}: angle must lie in [0, 360) degrees, got {value!r}")
+    if check == "choice" and value not in f.metadata["choices"]:
+        raise ConfigError(f"{key}: must be one of {', '.join(f.metadata['choices'])}, "
+                          f"got {value!r}")
     if check == "fraction" and not 0.0 <= value < 1.0:
         raise ConfigError(f"{key}: must lie in [0, 1), got {value!r}")
     return value

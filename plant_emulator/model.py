@@ -19,12 +19,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from ddhcd_rt.params import Params
+from ddhcd_rt.timing import IDLE, MODE_NAMES, MOTOR, PUMP, motor_slot, pump_slot
 
 from . import kernel as K
 from .physics import bulk_modulus
 
-PUMP, IDLE, MOTOR = 1, 0, -1
-MODE_NAMES = {PUMP: "pump", IDLE: "idle", MOTOR: "motor"}
+__all__ = ["PUMP", "IDLE", "MOTOR", "MODE_NAMES", "Plant", "Measurement"]
 BANK_PISTON, BANK_ROD = 0, 1
 
 _TABLE_N = 4096
@@ -180,11 +180,11 @@ class Plant:
 
     def motor_slot(self, k: int) -> int:
         """0-based index of the chamber at the decision angle phi_m at sample ``k``."""
-        return (-k) % self.n
+        return motor_slot(k, self.n)
 
     def pump_slot(self, k: int) -> int:
         """0-based index of the chamber at phi_m - pi at sample ``k`` (the pump slot)."""
-        return (-k - self.n // 2) % self.n
+        return pump_slot(k, self.n)
 
     # -- input --------------------------------------------------------------------------
     def set_decision(self, bank: int, chamber: int, mode: int) -> None:

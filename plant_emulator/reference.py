@@ -236,21 +236,34 @@ class ReferenceSolver:
             if hit.size == 0:
                 return
             for rule, b, i in hit:
-                if rule == 0:
-                    self.chi[b, i, K.HHOLD] = 0
-                elif rule == 1:
-                    self._set_valve(t, b, i, 1, +1)
-                    self.chi[b, i, K.LHOLD] = 0
-                else:
-                    self._set_valve(t, b, i, 0, +1)
+                self._fire(t, int(rule), int(b), int(i))
+
+    def _fire(self, t: float, rule: int, b: int, i: int) -> None:
+        """Apply pressure rule ``rule`` (0: HPV hold release, 1: HPV passive opening,
+        2: LPV passive opening) to chamber i of bank b at time t."""
+        if rule == 0:
+            self.chi[b, i, K.HHOLD] = 0
+        elif rule == 1:
+            self._set_valve(t, b, i, 1, +1)
+            self.chi[b, i, K.LHOLD] = 0
+        else:
+            self._set_valve(t, b, i, 0, +1)
 
     def _next_valve_end(self, t: float) -> float:
         ts = self.P[K.P_TS]
         s = self._s(t)
-        moving = ((self.dir > 0) & (s < 1.0)) | ((self.dir < 0) & (s > 0.0))
+        remaining = np.where(self.dir > 0, 1.0 - s, s) * ts
+        # a travel within a picosecond of its end has ended: snap it, so that no segment
+        # of zero length is ever asked for
+        done = (remaining > 0.0) & (remaining < 1e-12)
+        if done.any():
+            end = np.where(self.dir > 0, 1.0, 0.0)
+            self.s0 = np.where(done, end, self.s0)
+            self.t0 = np.where(done, t, self.t0)
+            remaining = np.where(done, 0.0, remaining)
+        moving = remaining > 0.0
         if not moving.any():
             return math.inf
-        remaining = np.where(self.dir > 0, 1.0 - s, s) * ts
         return t + float(remaining[moving].min())
 
     # -- run ----------------------------------------------------------------------------
@@ -318,15 +331,13 @@ class ReferenceSolver:
             if sol.status == 1 and sol.t_events[0].size:
                 t = float(sol.t_events[0][0])
                 y = sol.y_events[0][0].copy()
-                # nudge across the root so that the rule sees its condition met
-                for rule, b, i in np.argwhere(self._margins(t, y) >= -1e-3):
-                    if rule == 0:
-                        self.chi[b, i, K.HHOLD] = 0
-                    elif rule == 1:
-                        self._set_valve(t, b, i, 1, +1)
-                        self.chi[b, i, K.LHOLD] = 0
-                    else:
-                        self._set_valve(t, b, i, 0, +1)
+                # the root is located to the solver's tolerance: fire the rule whose margin
+                # crossed (the largest), and any other within a mPa of its own root
+                g = self._margins(t, y)
+                fire = {tuple(np.unravel_index(int(np.argmax(g)), g.shape))}
+                fire |= {tuple(ix) for ix in np.argwhere(g >= -1e-3)}
+                for rule, b, i in sorted(fire):
+                    self._fire(t, int(rule), int(b), int(i))
             else:
                 t = t_next
                 y = sol.y[:, -1].copy()

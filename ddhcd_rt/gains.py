@@ -1,0 +1,165 @@
+"""Gain files: schema, identity and the runtime's strict validation.
+
+A gain file is JSON written by ``ddhcd design``. The runtime accepts it only if the schema
+and version are known, every array has the right shape and only finite numbers, the
+fingerprint matches the runtime's own parameters, the sample period matches, and the
+closed loop of the design model with these gains is stable. Each refusal raises
+:class:`GainError` with a message that says which check failed.
+
+numpy only: the real-time process imports this, never python-control.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+GAIN_SCHEMA = "ddhcd.gains"
+GAIN_VERSION = 1
+
+
+C_MEAS = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 0, 1.0]])  # y = [p_p, p_r, x]
+
+
+class GainError(ValueError):
+    """A gain set is refused; the message names the reason."""
+
+
+def _canonical(doc: dict[str, Any]) -> bytes:
+    body = {k: v for k, v in doc.items() if k not in ("id", "design_time_s")}
+    return json.dumps(body, sort_keys=True, separators=(",", ":")).encode()
+
+
+def gain_set_id(doc: dict[str, Any]) -> str:
+    """Content id of a gain set (12 hex chars of SHA-256 over its canonical JSON)."""
+    return hashlib.sha256(_canonical(doc)).hexdigest()[:12]
+
+
+@dataclass(frozen=True)
+class GainSet:
+    """A validated gain set, as numpy arrays."""
+
+    id: str
+    kind: str            # "full" or "reduced"
+    timing: str
+    p: int               # FIR delay states per bank
+    n_p: int             # plant states: 4, or 6 with the accumulator pressures
+    K_s: np.ndarray      # 2 x n_s, u = -K_s x_s
+    L: np.ndarray        # n_p x 3 observer gain, current-estimate form
+    Ap: np.ndarray       # 4 x 4 normalised cylinder model
+    Bp: np.ndarray       # 4 x 2 (input: bank flows, m^3/s)
+    taps_p: np.ndarray   # FIR taps, m^3/s per unit decision
+    taps_r: np.ndarray
+    norm: np.ndarray     # [p_hat, p_hat, v_hat, x_hat (, p_hat, p_hat)]
+    ts: float
+    spectral_radius: float
+    doc: dict[str, Any]
+
+    @property
+    def n_states(self) -> int:
+        return self.K_s.shape[1]
+
+
+def _array(doc: dict[str, Any], path: str, shape: tuple[int | None, ...]) -> np.ndarray:
+    cur: Any = doc
+    for part in path.split("."):
+        if not isinstance(cur, dict) or part not in cur:
+            raise GainError(f"missing key {path!r}")
+        cur = cur[part]
+    try:
+        a = np.asarray(cur, dtype=float)
+    except (TypeError, ValueError):
+        raise GainError(f"{path}: not a numeric array") from None
+    if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape,
+                                                                              strict=True)):
+        raise GainError(f"{path}: wrong shape {a.shape}, expected "
+                        f"{tuple('n' if s is None else s for s in shape)}")
+    if not np.all(np.isfinite(a)):
+        raise GainError(f"{path}: contains a non-finite number (NaN or inf)")
+    return a
+
+
+def validate(doc: Any, fingerprint: str, sample_period_s: float) -> GainSet:
+    """Check a gain document against the runtime's parameters; return the gain set."""
+    if not isinstance(doc, dict):
+        raise GainError("not a JSON object")
+    if doc.get("schema") != GAIN_SCHEMA:
+        raise GainError(f"unknown schema {doc.get('schema')!r} (expected {GAIN_SCHEMA!r})")
+    if doc.get("version") != GAIN_VERSION:
+        raise GainError(f"unknown version {doc.get('version')!r} (expected {GAIN_VERSION})")
+    for key in ("fingerprint", "model", "normalisation", "gains", "design", "id"):
+        if key not in doc:
+            raise GainError(f"missing key {key!r}")
+    if doc["fingerprint"] != fingerprint:
+        raise GainError(f"fingerprint {doc['fingerprint']!r} is for other parameters "
+                        f"(this controller: {fingerprint!r})")
+    if gain_set_id(doc) != doc["id"]:
+        raise GainError("id does not match the content (the file was edited or corrupted)")
+    model = doc["model"]
+    kind, timing = model.get("kind"), model.get("timing")
+    if kind not in ("full", "reduced"):
+        raise GainError(f"model.kind {kind!r} unknown")
+    p = model.get("p")
+    if not isinstance(p, int) or isinstance(p, bool) or p < 0:
+        raise GainError(f"model.p must be a non-negative integer, got {p!r}")
+    n_p = model.get("plant_states")
+    if n_p not in (4, 6):
+        raise GainError(f"model.plant_states must be 4 or 6, got {n_p!r}")
+    n_t = n_p + 2 * p + 2 if kind == "full" else n_p
+    n_s = n_t + 2
+    K_s = _array(doc, "gains.K_s", (2, n_s))
+    L = _array(doc, "gains.L", (n_p, 3))
+    A = _array(doc, "design.A", (n_t, n_t))
+    B = _array(doc, "design.B", (n_t, 2))
+    C = _array(doc, "design.C", (2, n_t))
+    Ap = _array(doc, "design.Ap", (n_p, n_p))
+    Bp = _array(doc, "design.Bp", (n_p, 2))
+    taps_p = _array(doc, "design.taps_piston_m3s", (p + 1,))
+    taps_r = _array(doc, "design.taps_rod_m3s", (p + 1,))
+    ts = doc["design"].get("Ts")
+    if not isinstance(ts, int | float) or not math.isclose(ts, sample_period_s, rel_tol=1e-9):
+        raise GainError(f"design.Ts {ts!r} does not match the sample period "
+                        f"{sample_period_s!r} s")
+    nd = doc["normalisation"]
+    try:
+        norm = np.array([nd["pressure_pa"], nd["pressure_pa"], nd["velocity_m_s"],
+                         nd["position_m"]] + [nd["pressure_pa"]] * (n_p - 4), dtype=float)
+    except (KeyError, TypeError, ValueError):
+        raise GainError("normalisation: needs pressure_pa, velocity_m_s, position_m") from None
+    if not np.all(np.isfinite(norm)) or not np.all(norm > 0):
+        raise GainError("normalisation: values must be positive and finite")
+    As = np.block([[A, np.zeros((n_t, 2))], [-C, np.eye(2)]])
+    Bs = np.vstack([B, np.zeros((2, 2))])
+    rho = float(np.abs(np.linalg.eigvals(As - Bs @ K_s)).max())
+    if not rho < 1.0:
+        raise GainError(f"unstable: the closed loop of the design model has spectral radius "
+                        f"{rho:.6f} >= 1")
+    Cm = np.hstack([C_MEAS, np.zeros((3, n_p - 4))])
+    rho_obs = float(np.abs(np.linalg.eigvals(Ap - L @ Cm @ Ap)).max())
+    if not rho_obs < 1.0:
+        raise GainError(f"unstable observer: spectral radius {rho_obs:.6f} >= 1")
+    return GainSet(doc["id"], kind, timing, p, n_p, K_s, L, Ap, Bp, taps_p, taps_r, norm,
+                   float(ts), rho, doc)
+
+
+def load(path: str | Path, fingerprint: str, sample_period_s: float) -> GainSet:
+    """Read and validate a gain file."""
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise GainError(f"{path}: cannot read: {exc.strerror}") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise GainError(f"{path}: not valid JSON: {exc}") from None
+    return validate(doc, fingerprint, sample_period_s)
+
+
+def dump(doc: dict[str, Any], path: str | Path) -> None:
+    Path(path).write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")

@@ -1,0 +1,88 @@
+"""Position references r(t) (m) and the constant rod-pressure reference (Sec. 5).
+
+Named references: ``sine`` (the default, paper-like: mean + amplitude sin(2 pi f t)),
+``trapezoid`` (ramps between mean - amplitude and mean + amplitude, each ramp and each
+hold a quarter period), ``step`` (mean, then mean + amplitude from 0.5 s), ``hold`` (the
+mean); or a CSV file with columns ``t_s,position_m`` (linear interpolation, held after
+its end).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from .params import ConfigError, Params
+
+NAMES = ("sine", "trapezoid", "step", "hold")
+
+Reference = Callable[[float], float]
+
+
+def _trapezoid(mean: float, amp: float, f: float) -> Reference:
+    period = 1.0 / f
+
+    def r(t: float) -> float:
+        ph = (t / period) % 1.0
+        if ph < 0.25:
+            return mean - amp + 2 * amp * (ph / 0.25)
+        if ph < 0.5:
+            return mean + amp
+        if ph < 0.75:
+            return mean + amp - 2 * amp * ((ph - 0.5) / 0.25)
+        return mean - amp
+
+    return r
+
+
+def position_reference(params: Params, name: str | None = None) -> Reference:
+    """The position reference by name or CSV path (``None``: the configured one)."""
+    rc = params.reference
+    name = name or rc.name
+    mean, amp, f = rc.mean_position_m, rc.amplitude_m, rc.frequency_hz
+    stroke = params.cylinder.stroke_m
+    if name == "sine":
+        ref: Reference = lambda t: mean + amp * math.sin(2 * math.pi * f * t)  # noqa: E731
+        lo, hi = mean - amp, mean + amp
+    elif name == "trapezoid":
+        ref, lo, hi = _trapezoid(mean, amp, f), mean - amp, mean + amp
+    elif name == "step":
+        ref = lambda t: mean if t < 0.5 else mean + amp  # noqa: E731
+        lo, hi = mean, mean + amp
+    elif name == "hold":
+        ref, lo, hi = (lambda t: mean), mean, mean  # noqa: E731
+    else:
+        ref, lo, hi = _csv_reference(Path(name))
+    if lo < 0 or hi > stroke:
+        raise ConfigError(f"reference {name!r}: spans [{lo:.4f}, {hi:.4f}] m, outside the "
+                          f"stroke [0, {stroke}] m")
+    return ref
+
+
+def _csv_reference(path: Path) -> tuple[Reference, float, float]:
+    if path.suffix.lower() != ".csv":
+        raise ConfigError(f"reference {str(path)!r}: not one of {', '.join(NAMES)} nor a "
+                          ".csv file")
+    try:
+        with path.open(newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as exc:
+        raise ConfigError(f"reference {str(path)!r}: cannot read: {exc.strerror}") from None
+    try:
+        t = np.array([float(r["t_s"]) for r in rows])
+        x = np.array([float(r["position_m"]) for r in rows])
+    except (KeyError, ValueError, TypeError):
+        raise ConfigError(f"reference {str(path)!r}: needs numeric columns t_s,position_m"
+                          ) from None
+    if t.size < 2 or np.any(np.diff(t) <= 0) or not np.all(np.isfinite(x)):
+        raise ConfigError(f"reference {str(path)!r}: needs >= 2 rows with increasing t_s "
+                          "and finite positions")
+    return (lambda tt: float(np.interp(tt, t, x))), float(x.min()), float(x.max())
+
+
+def is_periodic(params: Params, name: str | None = None) -> bool:
+    return (name or params.reference.name) in ("sine", "trapezoid")
