@@ -1,31 +1,25 @@
-"""``ddhcd``: the controller's command line.
+"""``ddhcd``: design, simulate and (later) run the controller.
 
-Subcommands so far: ``config`` (validate and print the effective parameters).
+Each subcommand lives in its own module under ``ddhcd_rt/commands``; one whose optional
+dependency is missing fails alone, with a message, not the whole command.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import importlib
 import sys
 
-from .params import ConfigError, load_params
-
-
-def cmd_config(args: argparse.Namespace) -> int:
-    params = load_params(args.config)
-    out = params.to_dict()
-    out["fingerprint"] = params.fingerprint()
-    print(json.dumps(out, indent=2, sort_keys=True))
-    return 0
+from .commands import MODULES
+from .gains import GainError
+from .params import ConfigError
 
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="ddhcd", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
-    c = sub.add_parser("config", help="validate a config file and print the merged parameters")
-    c.add_argument("--config", metavar="FILE")
-    c.set_defaults(func=cmd_config)
+    for name in MODULES:
+        importlib.import_module(f".commands.{name}", __package__).add_subparser(sub)
     return ap
 
 
@@ -36,6 +30,13 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"ddhcd: bad config: {exc}", file=sys.stderr)
         return 2
+    except GainError as exc:
+        print(f"ddhcd: gain set refused: {exc}", file=sys.stderr)
+        return 3
+    except ModuleNotFoundError as exc:
+        print(f"ddhcd {args.cmd}: needs {exc.name}: pip install 'ddhcd[design]'",
+              file=sys.stderr)
+        return 4
 
 
 if __name__ == "__main__":

@@ -75,7 +75,12 @@ class DeltaSigma:
 
 
 class Controller:
-    """``step(sample) -> Decisions`` every T_s; swap-free (gain changes: a later issue)."""
+    """``step(sample) -> Decisions`` every T_s.
+
+    The augmented state lives in one vector ``xs`` laid out as the design model's
+    (Eq. 31): [x_p | ubar_p(k-1..k-p) | ubar_r(k-1..k-p) | v_p, v_r | x_i]; the decision
+    history is shifted in place, so a step allocates almost nothing.
+    """
 
     def __init__(self, gains: GainSet, n_chambers: int, reference, p_rod_ref_pa: float,
                  sample_period_s: float) -> None:
@@ -89,83 +94,110 @@ class Controller:
         self._K = gains.K_s
         self._norm = gains.norm
         self._C = np.hstack([C_MEAS, np.zeros((3, gains.n_p - 4))])
-        self._taps = np.vstack([gains.taps_p, gains.taps_r])  # 2 x (p+1)
+        n_p, p = gains.n_p, gains.p
+        self._sl_p = slice(n_p, n_p + p)
+        self._sl_r = slice(n_p + p, n_p + 2 * p)
+        self._i_v = n_p + 2 * p        # modulator integrators (full design)
+        self._tp0, self._tr0 = float(gains.taps_p[0]), float(gains.taps_r[0])
+        self._tp, self._tr = gains.taps_p[1:].copy(), gains.taps_r[1:].copy()
+        self._bp0, self._bp1 = gains.Bp[:, 0].copy(), gains.Bp[:, 1].copy()
         self.reset()
 
+    # -- state ------------------------------------------------------------------------
     def reset(self, sample: Sample | None = None) -> None:
-        """Start from rest at ``sample`` (or zeros): estimate = measurement, v = 0."""
-        p = self.g.p
-        self.hist = np.zeros((2, p + 1))      # ubar(k), ubar(k-1), ..., ubar(k-p)
+        """Start from rest at ``sample`` (or zeros): estimate = measurement, no history."""
+        g = self.g
+        n_hist = 2 * g.p + 2 if self.full else 0
+        self.xs = np.zeros(g.n_p + n_hist + 2)
+        self.hist_p = np.zeros(g.p)        # used by the reduced design for the flow model
+        self.hist_r = np.zeros(g.p)
         self.mod = (DeltaSigma(), DeltaSigma())
-        self.xi = np.zeros(2)
-        self.x_hat = np.zeros(self.g.n_p)
-        self.x_prior: np.ndarray | None = None
-        self.u = np.zeros(2)
+        self.ub = [IDLE, IDLE]             # ubar(k): the decisions latched at this sample
+        self.u = [0.0, 0.0]
         self.saturated = 0
+        self.x_hat = np.zeros(g.n_p)
+        self.x_prior: np.ndarray | None = None
         if sample is not None:
             x = [sample.pressure_piston_pa, sample.pressure_rod_pa, 0.0, sample.position_m]
             # at rest the accumulators sit at their line pressures
-            x += [sample.pressure_piston_pa, sample.pressure_rod_pa][: self.g.n_p - 4]
+            x += [sample.pressure_piston_pa, sample.pressure_rod_pa][: g.n_p - 4]
             self.x_hat = np.array(x) / self._norm
             self.x_prior = self.x_hat.copy()
-            self.xi = self.bumpless_integral(self.x_hat)
+            self.xs[: g.n_p] = self.x_hat
+            self.xs[-2:] = self.bumpless_integral()
 
-    def bumpless_integral(self, x_p: np.ndarray) -> np.ndarray:
-        """Integral states that make u = 0 at the state x_p (all other states at rest).
+    @property
+    def xi(self) -> np.ndarray:
+        """Integral states (normalised)."""
+        return self.xs[-2:]
+
+    def bumpless_integral(self) -> np.ndarray:
+        """Integral states that make u = 0 at the present state (everything else as is).
 
         The design model is linear in the absolute (normalised) states, so the LQR steers
         every state to zero; the integral states carry the operating point. Solving
-        -K_x x - K_i x_i = 0 for x_i starts (or re-starts) the loop without a bump.
+        -K_x x_t - K_i x_i = 0 for x_i starts (or re-starts) the loop without a bump.
         """
         n_t = self._K.shape[1] - 2
-        x_t = np.zeros(n_t)
-        n_p, p = self.g.n_p, self.g.p
-        x_t[:n_p] = x_p
+        return np.linalg.solve(self._K[:, n_t:], -self._K[:, :n_t] @ self.xs[:n_t])
+
+    def _history(self) -> tuple[np.ndarray, np.ndarray]:
         if self.full:
-            x_t[n_p + 2 * p:] = [self.mod[0].v, self.mod[1].v]
-            x_t[n_p:n_p + 2 * p] = np.concatenate([self.hist[0, 1:], self.hist[1, 1:]])
-        return np.linalg.solve(self._K[:, n_t:], -self._K[:, :n_t] @ x_t)
+            return self.xs[self._sl_p], self.xs[self._sl_r]
+        return self.hist_p, self.hist_r
 
-    def _flow(self) -> np.ndarray:
-        """Bank flows (m^3/s) during the interval that starts at the current sample."""
-        return (self._taps * self.hist).sum(axis=1)
+    # -- the law ----------------------------------------------------------------------
+    def step(self, s: Sample, x_true: np.ndarray | None = None) -> Decisions:
+        """Decisions for sample s.k + 1 from the measurement of sample s.k.
 
-    def step(self, s: Sample) -> Decisions:
-        y = np.array([s.pressure_piston_pa / self._norm[0], s.pressure_rod_pa / self._norm[1],
-                      s.position_m / self._norm[3]])
+        ``x_true`` (normalised plant state) replaces the estimate: the paper's full-state
+        case, for offline comparison only.
+        """
         if self.x_prior is None:
             self.reset(s)
-        # 1. estimate x_p(k|k)
-        xp = self.x_prior + self._L @ (y - self._C @ self.x_prior)
+        nm = self._norm
+        xpr = self.x_prior
+        # 1. estimate x_p(k|k): current-form Kalman update with y = [p_p, p_r, x]
+        innov = np.array([s.pressure_piston_pa / nm[0] - xpr[0],
+                          s.pressure_rod_pa / nm[1] - xpr[1],
+                          s.position_m / nm[3] - xpr[3]])
+        xp = xpr + self._L @ innov if x_true is None else np.asarray(x_true, dtype=float)
         self.x_hat = xp
-        # 2. LQR on the augmented state
-        t = s.k * self.ts
-        r = np.array([self.ref(t) / self._norm[3], self.p_rod_ref / self._norm[1]])
+        n_p = xp.shape[0]
+        xs = self.xs
+        xs[:n_p] = xp
         if self.full:
-            x_m = np.concatenate([self.hist[0, 1:], self.hist[1, 1:]])  # ubar(k-1..k-p)
-            # Eq. 27: x_d(k+1) = u(k) - n(k), n(k) = ubar(k) - x_d(k), which is the
-            # modulator's recursion: x_d(k) is its integrator v(k), the value ubar(k) was
-            # quantised from
-            x_d = np.array([self.mod[0].v, self.mod[1].v])
-            x_s = np.concatenate([xp, x_m, x_d, self.xi])
+            # Eq. 27: x_d(k+1) = u(k) - n(k) with n(k) = ubar(k) - x_d(k) is the modulator's
+            # own recursion, so x_d(k) is its integrator v(k)
+            xs[self._i_v] = self.mod[0].v
+            xs[self._i_v + 1] = self.mod[1].v
+        # 2. LQR on the augmented state, saturated to the displacement range
+        u_raw = -(self._K @ xs)
+        u0 = min(1.0, max(-1.0, float(u_raw[0])))
+        u1 = min(1.0, max(-1.0, float(u_raw[1])))
+        sat = u0 != u_raw[0] or u1 != u_raw[1]
+        # 3. integral action, with anti-windup: frozen while a fraction saturates
+        if sat:
+            self.saturated += 1
         else:
-            x_s = np.concatenate([xp, self.xi])
-        u_raw = -self._K @ x_s
-        u = np.clip(u_raw, -1.0, 1.0)
-        sat = np.any(u != u_raw)
-        self.saturated += int(sat)
-        # 3. integral action with anti-windup: no integration while the fraction saturates
-        #    in the direction the error would push it further
-        e = r - np.array([xp[3], xp[1]])
-        if not sat:
-            self.xi = self.xi + e
-        self.u = u
+            t = s.k * self.ts
+            xs[-2] += self.ref(t) / nm[3] - xp[3]
+            xs[-1] += self.p_rod_ref / nm[1] - xp[1]
+        self.u = [u0, u1]
         # 4. modulators: ubar(k+1) from u(k)
-        ub = (self.mod[0].step(u[0]), self.mod[1].step(u[1]))
-        # 5. predict x_p(k+1|k) with the flow of interval [k, k+1] (decisions up to k)
-        self.x_prior = self._Ap @ xp + self._Bp @ self._flow()
-        self.hist = np.roll(self.hist, 1, axis=1)
-        self.hist[:, 0] = ub
+        ub0, ub1 = self.mod[0].step(u0), self.mod[1].step(u1)
+        # 5. predict x_p(k+1|k) with the flow of the interval [k, k+1]
+        hp, hr = self._history()
+        qp = self._tp0 * self.ub[0] + float(self._tp @ hp)
+        qr = self._tr0 * self.ub[1] + float(self._tr @ hr)
+        self.x_prior = self._Ap @ xp + self._bp0 * qp + self._bp1 * qr
+        # 6. shift the decision history: ubar(k) becomes ubar(k-1) of the next sample
+        if hp.size:
+            hp[1:] = hp[:-1]
+            hp[0] = self.ub[0]
+            hr[1:] = hr[:-1]
+            hr[0] = self.ub[1]
+        self.ub = [ub0, ub1]
         k1 = s.k + 1
-        return Decisions(k1, decision_chamber(k1, self.n, ub[0]), ub[0],
-                         decision_chamber(k1, self.n, ub[1]), ub[1], float(u[0]), float(u[1]))
+        return Decisions(k1, decision_chamber(k1, self.n, ub0), ub0,
+                         decision_chamber(k1, self.n, ub1), ub1, u0, u1)

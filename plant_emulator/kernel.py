@@ -24,10 +24,18 @@ import numpy as np
 
 from . import physics
 
-_jit = nb.njit(cache=True, fastmath=False, nogil=True)
+_jit = nb.njit(cache=True, fastmath=True, nogil=True)
 
 orifice_flow = _jit(physics.orifice_flow)
 orifice_dflow = _jit(physics.orifice_dflow)
+
+
+@_jit
+def _orifice(g: float, dp: float, dp_lam2: float) -> tuple[float, float]:
+    """(flow, d flow / d dp) of :func:`physics.orifice_flow` with one pair of square roots
+    (the same formulas as physics.orifice_flow / orifice_dflow, checked by a test)."""
+    r = math.sqrt(math.sqrt(dp * dp + dp_lam2))
+    return g * dp / r, g * (0.5 * dp * dp + dp_lam2) / (r * r * r * r * r)
 friction_force = _jit(physics.friction_force)
 end_stop_force = _jit(physics.end_stop_force)
 accumulator_pressure = _jit(physics.accumulator_pressure)
@@ -73,6 +81,7 @@ TR_T, TR_ANGLE, TR_P, TR_XL, TR_XH, TR_QH, TR_QL, TR_PMAN = range(8)
 N_TR = 8
 
 TWO_PI = 2.0 * math.pi
+NEWTON_TOL_PA = 10.0  # pressure correction (Pa) below which a Newton solve has converged
 
 
 @_jit
@@ -90,21 +99,6 @@ def _inv_beta(p: float, tab: np.ndarray, u0: float, du: float) -> float:
 
 
 @_jit
-def _crossing(a_start: float, a_end: float, event: float) -> float:
-    """Fraction of the step (in [0, 1]) at which the unwrapped local angle, going from
-    ``a_start`` to ``a_end``, passes ``event`` (mod 2 pi); -1 if it does not.
-
-    Counting with floor() on unwrapped angles computed from the integer step index makes
-    every crossing fall in exactly one step, also when it sits on a step boundary.
-    """
-    q0 = math.floor((a_start - event) / TWO_PI)
-    q1 = math.floor((a_end - event) / TWO_PI)
-    if q1 > q0:
-        return (q1 * TWO_PI + event - a_start) / (a_end - a_start)
-    return -1.0
-
-
-@_jit
 def _start(chf, chi, b, i, which, direction, frac, dt, ts):
     """Start poppet travel of valve ``which`` (LS/HS) at step fraction ``frac``."""
     d = LDIR if which == LS else HDIR
@@ -114,68 +108,99 @@ def _start(chf, chi, b, i, which, direction, frac, dt, ts):
 
 
 @_jit
-def _angle_events(chf, chi, acc, P, theta_prev, theta, dt, n):
-    ts = P[P_TS]
-    for b in range(2):
+def _event(chf, chi, acc, b, i, kind, f, dt, ts):
+    """Apply angle event ``kind`` (one of the P_A_* indices) to chamber i of bank b at
+    fraction f of the step."""
+    if kind == P_A_LATCH_M:  # motor latch, also the start of the motoring LPV closure
+        acc[A_LATCHES] += 0.5  # one latch per slot: pump + motor = 1 decision
+        arm = chi[b, i, MPEND]
+        chi[b, i, MPEND] = 0
+        chi[b, i, MARM] = arm
+        if not arm and not chi[b, i, PACT]:
+            chi[b, i, LHOLD] = 0  # no stale hold may seal an idle chamber
+        if arm:
+            chi[b, i, MACT] = 1
+            chi[b, i, MARM] = 0
+            acc[A_STROKES_M] += 1.0
+            if chi[b, i, LDIR] > 0:
+                _start(chf, chi, b, i, LS, -1, f, dt, ts)
+            chi[b, i, LHOLD] = 1
+    elif kind == P_A_LATCH_P:  # pump latch (the chamber opposite the motor slot)
+        acc[A_LATCHES] += 0.5
+        arm = chi[b, i, PPEND]
+        chi[b, i, PPEND] = 0
+        chi[b, i, PARM] = arm
+        if not arm and not chi[b, i, MACT]:
+            chi[b, i, LHOLD] = 0
+        if arm and chi[b, i, LDIR] < 0:
+            # motor -> pump: keep the LPV closed through BDC (paper Sec. 2.1)
+            chi[b, i, LHOLD] = 1
+    elif kind == P_A_LP and chi[b, i, PARM]:  # pumping LPV closure
+        chi[b, i, PARM] = 0
+        chi[b, i, PACT] = 1
+        acc[A_STROKES_P] += 1.0
+        if chi[b, i, LDIR] > 0:
+            _start(chf, chi, b, i, LS, -1, f, dt, ts)
+        chi[b, i, LHOLD] = 1
+    elif kind == P_A_HP and chi[b, i, PACT]:  # pumping HPV closure, unless a motor stroke follows
+        chi[b, i, PACT] = 0
+        if not chi[b, i, MACT] and chi[b, i, HDIR] > 0:
+            _start(chf, chi, b, i, HS, -1, f, dt, ts)
+            chi[b, i, HHOLD] = 1
+    elif kind == P_A_HM and chi[b, i, MACT]:  # motoring HPV closure
+        chi[b, i, MACT] = 0
+        if chi[b, i, HDIR] > 0:
+            _start(chf, chi, b, i, HS, -1, f, dt, ts)
+        chi[b, i, HHOLD] = 1
+
+
+EVENT_KINDS = (P_A_LATCH_M, P_A_LATCH_P, P_A_LP, P_A_HP, P_A_HM)
+
+
+def event_schedule(P: np.ndarray, n: int) -> np.ndarray:
+    """All angle events of one revolution, sorted: float64[5n, 3] rows (shaft angle of the
+    first occurrence after theta0, in (theta0, theta0 + 2 pi]; chamber; kind). Chamber i
+    meets local angle e when the shaft is at e - 2 pi i / n; an event exactly at theta0 has
+    passed (it belongs to the revolution before t = 0)."""
+    rows = []
+    th0 = P[P_THETA0]
+    for order, kind in enumerate(EVENT_KINDS):
         for i in range(n):
-            a0 = theta_prev + TWO_PI * i / n
-            a1 = theta + TWO_PI * i / n
-            # motor latch (also the start of the motoring LPV closure)
-            f = _crossing(a0, a1, P[P_A_LATCH_M])
-            if f >= 0.0:
-                acc[A_LATCHES] += 0.5  # one latch per chamber slot: pump + motor = 1 decision
-                arm = chi[b, i, MPEND]
-                chi[b, i, MPEND] = 0
-                chi[b, i, MARM] = arm
-                if not arm and not chi[b, i, PACT]:
-                    chi[b, i, LHOLD] = 0  # no stale hold may seal an idle chamber
-                if arm:
-                    chi[b, i, MACT] = 1
-                    chi[b, i, MARM] = 0
-                    acc[A_STROKES_M] += 1.0
-                    if chi[b, i, LDIR] > 0:
-                        _start(chf, chi, b, i, LS, -1, f, dt, ts)
-                    chi[b, i, LHOLD] = 1
-            # pump latch (the chamber opposite the motor slot)
-            f = _crossing(a0, a1, P[P_A_LATCH_P])
-            if f >= 0.0:
-                acc[A_LATCHES] += 0.5
-                arm = chi[b, i, PPEND]
-                chi[b, i, PPEND] = 0
-                chi[b, i, PARM] = arm
-                if not arm and not chi[b, i, MACT]:
-                    chi[b, i, LHOLD] = 0
-                if arm and chi[b, i, LDIR] < 0:
-                    # motor -> pump: keep the LPV closed through BDC (paper Sec. 2.1)
-                    chi[b, i, LHOLD] = 1
-            # pumping LPV closure
-            f = _crossing(a0, a1, P[P_A_LP])
-            if f >= 0.0 and chi[b, i, PARM]:
-                chi[b, i, PARM] = 0
-                chi[b, i, PACT] = 1
-                acc[A_STROKES_P] += 1.0
-                if chi[b, i, LDIR] > 0:
-                    _start(chf, chi, b, i, LS, -1, f, dt, ts)
-                chi[b, i, LHOLD] = 1
-            # pumping HPV closure, unless a motor stroke follows (pump -> motor)
-            f = _crossing(a0, a1, P[P_A_HP])
-            if f >= 0.0 and chi[b, i, PACT]:
-                chi[b, i, PACT] = 0
-                if not chi[b, i, MACT] and chi[b, i, HDIR] > 0:
-                    _start(chf, chi, b, i, HS, -1, f, dt, ts)
-                    chi[b, i, HHOLD] = 1
-            # motoring HPV closure
-            f = _crossing(a0, a1, P[P_A_HM])
-            if f >= 0.0 and chi[b, i, MACT]:
-                chi[b, i, MACT] = 0
-                if chi[b, i, HDIR] > 0:
-                    _start(chf, chi, b, i, HS, -1, f, dt, ts)
-                chi[b, i, HHOLD] = 1
+            off = (P[kind] - TWO_PI * i / n - th0) % TWO_PI
+            if off < 1e-12:
+                off = TWO_PI
+            rows.append((off, order, i, kind))
+    rows.sort()
+    return np.array([(th0 + r[0], r[2], r[3]) for r in rows], dtype=np.float64)
 
 
 @_jit
-def advance(mech, chf, chi, acc, P, beta_ch, beta_cyl, tab_u0, tab_du, step0, n_steps, dt,
-            trace, trace_bank, trace_chamber):
+def _angle_events(chf, chi, acc, P, sched, ptr, theta_prev, theta, dt):
+    """Apply every scheduled event at a shaft angle in (theta_prev, theta]. ``ptr``
+    (int64[2]) holds the next row of ``sched`` and the revolutions done. Step angles come
+    from the integer step index, so one step's end is bitwise the next one's start and
+    every event falls in exactly one step."""
+    ts = P[P_TS]
+    m = sched.shape[0]
+    while True:
+        row = ptr[0]
+        at = sched[row, 0] + TWO_PI * ptr[1]
+        if at > theta:
+            return
+        f = min(1.0, max(0.0, (at - theta_prev) / (theta - theta_prev)))
+        i = int(sched[row, 1])
+        kind = int(sched[row, 2])
+        for b in range(2):
+            _event(chf, chi, acc, b, i, kind, f, dt, ts)
+        ptr[0] = row + 1
+        if ptr[0] == m:
+            ptr[0] = 0
+            ptr[1] += 1
+
+
+@_jit
+def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_du, step0,
+            n_steps, dt, trace, trace_bank, trace_chamber):
     """Integrate ``n_steps`` steps of ``dt`` (s) from global step index ``step0``.
 
     Arrays are updated in place. ``trace`` (float64[n_steps, N_TR] or empty) receives one
@@ -215,7 +240,7 @@ def advance(mech, chf, chi, acc, P, beta_ch, beta_cyl, tab_u0, tab_du, step0, n_
         step += 1
         theta = P[P_THETA0] + dtheta * step
         # 1. angle events
-        _angle_events(chf, chi, acc, P, theta_prev, theta, dt, n)
+        _angle_events(chf, chi, acc, P, sched, ptr, theta_prev, theta, dt)
         # 2. poppet travel
         for b in range(2):
             for i in range(n):
@@ -279,13 +304,11 @@ def advance(mech, chf, chi, acc, P, beta_ch, beta_cyl, tab_u0, tab_du, step0, n_
                     qh = 0.0
                     dh = 0.0
                     if gh[i] > 0.0:
-                        qh = orifice_flow(gh[i], pm - pc, dpl2)
-                        dh = orifice_dflow(gh[i], pm - pc, dpl2)
+                        qh, dh = _orifice(gh[i], pm - pc, dpl2)
                     ql = 0.0
                     dl = 0.0
                     if gl[i] > 0.0:
-                        ql = orifice_flow(gl[i], pc - pl, dpl2)
-                        dl = orifice_dflow(gl[i], pc - pl, dpl2)
+                        ql, dl = _orifice(gl[i], pc - pl, dpl2)
                     den = cap[i] + dt * (dh + dl)
                     rr[i] = (dt * (qh - ql - vdot[i]) - cap[i] * (pc - p_old[i])) / den
                     ss[i] = dt * dh / den
@@ -296,8 +319,7 @@ def advance(mech, chf, chi, acc, P, beta_ch, beta_cyl, tab_u0, tab_du, step0, n_
                 qa = 0.0
                 da = 0.0
                 if mech[vo] > 0.0 or pm > pacc:
-                    qa = orifice_flow(P[P_KV], pm - pacc, dpl2)
-                    da = orifice_dflow(P[P_KV], pm - pacc, dpl2)
+                    qa, da = _orifice(P[P_KV], pm - pacc, dpl2)
                 # relief valve to tank, linear above its cracking pressure
                 qrel = 0.0
                 drel = 0.0
@@ -313,7 +335,7 @@ def advance(mech, chf, chi, acc, P, beta_ch, beta_cyl, tab_u0, tab_du, step0, n_
                     chf[b, i, CP] = max(chf[b, i, CP] + dpc, pmin)
                     if abs(dpc) > worst:
                         worst = abs(dpc)
-                if worst < 1.0:
+                if worst < NEWTON_TOL_PA:
                     break
             mech[man] = pm
             # 5. final flows with the converged pressures; accounting; passive valves

@@ -136,6 +136,8 @@ class Plant:
         self.chf = np.zeros((2, self.n, 3))
         self.chi = np.zeros((2, self.n, K.N_INT), dtype=np.int8)
         self.acc = np.zeros(K.N_ACC)
+        self.sched = K.event_schedule(self.P, self.n)
+        self.ptr = np.zeros(2, dtype=np.int64)
         self.step = 0
         self._empty_trace = np.zeros((0, K.N_TR))
         self.reset()
@@ -162,6 +164,7 @@ class Plant:
         self.chi[:, :, K.LDIR] = 1
         self.chi[:, :, K.HDIR] = -1
         self.acc[:] = 0.0
+        self.ptr[:] = 0
         self.step = 0
 
     @property
@@ -223,9 +226,9 @@ class Plant:
                       trace_bank: int = 0, trace_chamber: int = 0) -> None:
         """Integrate ``n_steps`` fixed steps."""
         tr = self._empty_trace if trace is None else trace
-        self.step = K.advance(self.mech, self.chf, self.chi, self.acc, self.P, self._tab_ch,
-                              self._tab_cyl, self._u0, self._du, self.step, n_steps, self.dt,
-                              tr, trace_bank, trace_chamber)
+        self.step = K.advance(self.mech, self.chf, self.chi, self.acc, self.P, self.sched,
+                              self.ptr, self._tab_ch, self._tab_cyl, self._u0, self._du,
+                              self.step, n_steps, self.dt, tr, trace_bank, trace_chamber)
 
     def advance_samples(self, n: int = 1) -> None:
         """Advance to the sample instant ``n`` samples ahead."""

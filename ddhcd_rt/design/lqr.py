@@ -66,7 +66,11 @@ def design(params: Params, kind: str = "full", timing: str | None = None,
     model = build_model(params, kind, timing, accumulators)
     As, Bs = augment_integral(model.At, model.Bt, model.Ct)
     Q, R = weights(params, model)
-    K, S, _ = control.dlqr(As, Bs, Q, R)
+    try:
+        K, S, _ = control.dlqr(As, Bs, Q, R)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise DesignError(f"closed loop not stable: the Riccati equation (Eq. 34) has no "
+                          f"stabilising solution for these weights ({exc})") from None
     K = np.asarray(K)
     rho = float(np.abs(np.linalg.eigvals(As - Bs @ K)).max())
     if not rho < 1.0:

@@ -1,0 +1,22 @@
+"""Subcommands of ``ddhcd``: each module has ``add_subparser(subparsers)``."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+MODULES = ("config", "design", "simulate", "reproduce", "bench")
+
+
+def print_result(data: dict[str, Any], as_json: bool) -> None:
+    """JSON (sorted, indented) or an aligned key/value table."""
+    if as_json:
+        print(json.dumps(data, indent=2, sort_keys=True))
+        return
+    for k, v in data.items():
+        if isinstance(v, dict):
+            print(f"{k}:")
+            for kk, vv in v.items():
+                print(f"  {kk:32s} {vv:.6g}" if isinstance(vv, float) else f"  {kk:32s} {vv}")
+        else:
+            print(f"{k:34s} {v:.6g}" if isinstance(v, float) else f"{k:34s} {v}")
