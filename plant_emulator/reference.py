@@ -82,6 +82,9 @@ class ReferenceSolver:
         beta_c = bulk_modulus(pc + patm, self.params.ddm.bulk_modulus_max_pa, o.air_fraction,
                               o.air_reference_pressure_pa, o.air_polytropic_exponent)
         dpc = beta_c / vol * (qh - ql - vdot)
+        # a cavitating chamber holds the vapour pressure: it cannot fall below it (the
+        # kernel clamps its state the same way)
+        dpc = np.where((y[6:6 + 2 * n].reshape(2, n) <= P[K.P_PMIN]) & (dpc < 0.0), 0.0, dpc)
         f_p = pp * P[K.P_AP] - pr * P[K.P_AR]
         f = (f_p - P[K.P_K] * x - friction_force(v, P[K.P_BC], P[K.P_FC], P[K.P_FS],
                                                  P[K.P_VS], P[K.P_GAM])
