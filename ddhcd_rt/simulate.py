@@ -16,7 +16,7 @@ import numpy as np
 from plant_emulator import kernel as K
 from plant_emulator.model import Plant
 
-from .controller import Controller, Sample
+from .controller import Controller, Decisions, Sample
 from .gains import GainSet
 from .params import Params
 from .references import is_periodic, position_reference
@@ -32,6 +32,7 @@ class SimResult:
     records: np.ndarray                     # one row per sample, COLUMNS
     metrics: dict[str, float]
     totals: dict[str, float] = field(default_factory=dict)
+    decisions: np.ndarray | None = None     # ubar for sample k+1, per row k
 
     def col(self, name: str) -> np.ndarray:
         return self.records[:, COLUMNS.index(name)]
@@ -58,11 +59,22 @@ def true_state(plant: Plant, gains: GainSet) -> np.ndarray:
 
 
 def simulate(params: Params, gains: GainSet, reference: str | None = None,
-             duration_s: float = 10.0, full_state: bool = False, progress: bool = False
-             ) -> SimResult:
-    """Run the closed loop for ``duration_s`` and compute the metrics."""
+             duration_s: float = 10.0, full_state: bool = False, progress: bool = False,
+             start_sample: int = 0, wire: bool = False) -> SimResult:
+    """Run the closed loop for ``duration_s`` and compute the metrics.
+
+    ``start_sample``: the controller idles the drive until then and starts there
+    (bumpless), as the HIL node does after its first consistent samples. ``wire``: the
+    measurements pass through the CAN codec (quantised to the DBC's resolution) exactly as
+    the HIL controller receives them.
+    """
     plant = Plant(params)
     ctl = make_controller(params, gains, reference)
+    codec = None
+    if wire:
+        from .protocol import Codec
+
+        codec = Codec()
     n = int(round(duration_s / plant.sample_period_s))
     rec = np.empty((n, len(COLUMNS)))
     bar = None
@@ -72,15 +84,27 @@ def simulate(params: Params, gains: GainSet, reference: str | None = None,
         bar = tqdm(total=n, unit="sample", desc="simulate", leave=False)
     for k in range(n):
         m = plant.measure()
-        s = Sample(m.sample, m.pressure_piston_pa, m.pressure_rod_pa, m.position_m)
-        d = ctl.step(s, true_state(plant, gains) if full_state else None)
-        plant.set_decision(0, d.chamber_piston, d.mode_piston)
-        plant.set_decision(1, d.chamber_rod, d.mode_rod)
+        if codec is not None:
+            p = codec.decode(codec.pressure(k, m.pressure_piston_pa, m.pressure_rod_pa, 0))
+            x = codec.decode(codec.position(k, m.position_m, 0)).signals["Position"] * 1e-3
+            s = Sample(m.sample, p.signals["PressurePiston"] * 1e5,
+                       p.signals["PressureRod"] * 1e5, x)
+        else:
+            s = Sample(m.sample, m.pressure_piston_pa, m.pressure_rod_pa, m.position_m)
+        if k < start_sample:
+            plant.apply_sample_decisions(k + 1, 0, 0)
+            d = Decisions(k + 1, 0, 0, 0, 0, 0.0, 0.0)
+        else:
+            if k == start_sample:
+                ctl.reset(s)
+            d = ctl.step(s, true_state(plant, gains) if full_state else None)
+            plant.set_decision(0, d.chamber_piston, d.mode_piston)
+            plant.set_decision(1, d.chamber_rod, d.mode_rod)
         v0 = plant.acc[K.A_VOL_P], plant.acc[K.A_VOL_R]
         plant.advance_samples(1)
         q = ((plant.acc[K.A_VOL_P] - v0[0]) / plant.sample_period_s,
              (plant.acc[K.A_VOL_R] - v0[1]) / plant.sample_period_s)
-        rec[k] = (m.time_s, m.position_m, ctl.ref(m.time_s), m.velocity_m_s,
+        rec[k] = (m.time_s, s.position_m, ctl.ref(m.time_s), m.velocity_m_s,
                   ctl.x_hat[2] * gains.norm[2], m.pressure_piston_pa, m.pressure_rod_pa,
                   d.u_piston, d.u_rod, d.mode_piston, d.mode_rod, q[0], q[1])
         if bar is not None and k % 50 == 0:
@@ -89,6 +113,9 @@ def simulate(params: Params, gains: GainSet, reference: str | None = None,
         bar.close()
     res = SimResult(rec, {}, plant.totals())
     res.metrics = metrics(res, params, reference, ctl.saturated / max(n, 1))
+    e_run = (res.col("position_m") - res.col("reference_m"))[start_sample:]
+    res.metrics["rms_position_error_run_m"] = float(np.sqrt(np.mean(e_run ** 2)))
+    res.decisions = rec[:, [COLUMNS.index("ubar_piston"), COLUMNS.index("ubar_rod")]]
     return res
 
 

@@ -1,7 +1,7 @@
 """``plant-emulator``: the DDM test rig in software.
 
 Subcommands: ``openloop`` (run the rig with fixed decisions), ``bench`` (speed and
-accuracy of the plant core).
+accuracy of the plant core), ``run`` (the rig on a CAN bus).
 """
 
 from __future__ import annotations
@@ -54,6 +54,37 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    from ddhcd_rt.bus import open_bus
+    from ddhcd_rt.protocol import CTRL_TO_RIG
+
+    from .rig import RigNode
+
+    overrides = {"ddm": {"speed_rpm": args.speed_rpm}} if args.speed_rpm else None
+    params = load_params(args.config, overrides)
+    bus = open_bus(args.bus, receive_ids=CTRL_TO_RIG)
+    if args.rt_priority or args.cpu is not None:
+        from ddhcd_rt.rt import realtime_setup
+
+        print("plant-emulator: real-time: " + realtime_setup(args.rt_priority or None,
+                                                             args.cpu), file=sys.stderr)
+    try:
+        node = RigNode(params, bus, realtime=not args.lockstep, duration_s=args.duration,
+                       lockstep_timeout_s=args.lockstep_timeout)
+        summary = node.run()
+    finally:
+        bus.shutdown()
+    summary["bus"] = args.bus
+    text = json.dumps(summary, indent=2, sort_keys=True)
+    if args.summary:
+        from pathlib import Path
+
+        Path(args.summary).write_text(text + "\n")
+    else:
+        print(text)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="plant-emulator", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -73,6 +104,23 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true")
     _add_config(b)
     b.set_defaults(func=cmd_bench)
+    r = sub.add_parser("run", help="play the rig on a CAN bus")
+    r.add_argument("--bus", required=True, metavar="INTERFACE:CHANNEL",
+                   help="python-can interface and channel, e.g. socketcan:vcan0")
+    mode = r.add_mutually_exclusive_group()
+    mode.add_argument("--realtime", action="store_true", default=True,
+                      help="pace the shaft by the wall clock at absolute deadlines (default)")
+    mode.add_argument("--lockstep", action="store_true",
+                      help="advance one sample when its command arrives (or a timeout)")
+    r.add_argument("--lockstep-timeout", type=float, default=1.0, metavar="S")
+    r.add_argument("--speed-rpm", type=float, default=None)
+    r.add_argument("--duration", type=float, default=10.0, help="seconds of shaft time")
+    r.add_argument("--summary", metavar="FILE.json")
+    r.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="SCHED_FIFO priority (0: leave the scheduler alone)")
+    r.add_argument("--cpu", type=int, default=None, help="pin to this CPU")
+    _add_config(r)
+    r.set_defaults(func=cmd_run)
     return ap
 
 

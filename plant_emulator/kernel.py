@@ -155,19 +155,28 @@ def _event(chf, chi, acc, b, i, kind, f, dt, ts):
 
 
 EVENT_KINDS = (P_A_LATCH_M, P_A_LATCH_P, P_A_LP, P_A_HP, P_A_HM)
+LATCH_KINDS = (P_A_LATCH_M, P_A_LATCH_P)
+# Decision latches sit this far after their sample instant: a decision for sample k is
+# consumed in the interval [k, k+1], so it must be set before the plant advances from k.
+LATCH_EPS_RAD = 1e-9
 
 
 def event_schedule(P: np.ndarray, n: int) -> np.ndarray:
     """All angle events of one revolution, sorted: float64[5n, 3] rows (shaft angle of the
     first occurrence after theta0, in (theta0, theta0 + 2 pi]; chamber; kind). Chamber i
     meets local angle e when the shaft is at e - 2 pi i / n; an event exactly at theta0 has
-    passed (it belongs to the revolution before t = 0)."""
+    passed (it belongs to the revolution before t = 0), except the decision latches, which
+    sit LATCH_EPS_RAD after their sample instant."""
     rows = []
     th0 = P[P_THETA0]
     for order, kind in enumerate(EVENT_KINDS):
         for i in range(n):
             off = (P[kind] - TWO_PI * i / n - th0) % TWO_PI
-            if off < 1e-12:
+            if kind in LATCH_KINDS:
+                if off > TWO_PI - 1e-9:
+                    off -= TWO_PI
+                off += LATCH_EPS_RAD  # after its sample instant, never on the boundary
+            elif off < 1e-12:
                 off = TWO_PI
             rows.append((off, order, i, kind))
     rows.sort()

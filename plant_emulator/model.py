@@ -8,7 +8,7 @@ angle; a chamber with no decision latched idles. Time advances in whole sample p
 
 Sample ``k`` is the instant ``k * T_s``. At that instant, in each bank, the chamber
 ``motor_slot(k)`` is at the decision angle phi_m and ``pump_slot(k)`` at phi_m - pi; a
-decision for sample ``k`` must be set before :meth:`Plant.advance_samples` crosses it.
+decision for sample ``k`` must be set before the plant advances from sample ``k``.
 """
 
 from __future__ import annotations
@@ -209,8 +209,9 @@ class Plant:
         """Set one bank-level decision per bank for sample ``k`` (u-bar in {-1, 0, 1}):
         +1 pumps the pump-slot chamber, -1 motors the motor-slot chamber, 0 idles both.
 
-        Call it before the plant reaches sample ``k`` (in the HIL timing: at sample k-1);
-        a decision set after its latch instant has passed waits a whole revolution.
+        Call it before the plant advances from sample ``k`` (the latch sits just after the
+        sample instant); in the HIL timing it is computed at sample k-1. A decision set
+        after its latch has passed waits a whole revolution.
         """
         for bank, u in ((BANK_PISTON, piston), (BANK_ROD, rod)):
             if u == PUMP:

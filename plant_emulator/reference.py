@@ -289,7 +289,13 @@ class ReferenceSolver:
         for i in range(n):
             for kd in kinds:
                 phase = (P[kd] - P[K.P_THETA0] - 2 * math.pi * i / n) % (2 * math.pi)
-                q = 0 if phase > 1e-12 else 1  # a latch exactly at t = 0 has passed
+                if kd in K.LATCH_KINDS:
+                    if phase > 2 * math.pi - 1e-9:
+                        phase -= 2 * math.pi
+                    phase += K.LATCH_EPS_RAD  # as in the kernel: just after the sample
+                    q = 0
+                else:
+                    q = 0 if phase > 1e-12 else 1  # an event exactly at t = 0 has passed
                 while True:
                     te = (phase + 2 * math.pi * q) / omega
                     if te > duration_s:
@@ -298,7 +304,7 @@ class ReferenceSolver:
                     q += 1
         sched.sort()
         # at sample k the decisions for sample k+1 are set (the HIL timing: computed from
-        # the measurements of sample k, latched when the chambers reach sample k+1)
+        # the measurements of sample k, latched just after the chambers reach sample k+1)
         samples = [(k * ts_sample, -1, k, -1) for k in range(int(duration_s / ts_sample) + 1)]
         events = sorted(sched + samples)
         t = 0.0

@@ -1,0 +1,72 @@
+"""Buses the python-can way: ``INTERFACE:CHANNEL`` (``socketcan:vcan0``,
+``udp_multicast:239.255.10.20``, ``virtual:ddhcd``). Nothing else in ddhcd knows which."""
+
+from __future__ import annotations
+
+import os
+import random
+
+import can
+
+
+class BusSpecError(ValueError):
+    """A --bus argument that is not INTERFACE:CHANNEL."""
+
+
+def parse(spec: str) -> tuple[str, str]:
+    if ":" not in spec:
+        raise BusSpecError(f"--bus {spec!r}: expected INTERFACE:CHANNEL, e.g. socketcan:vcan0")
+    interface, channel = spec.split(":", 1)
+    if not interface or not channel:
+        raise BusSpecError(f"--bus {spec!r}: expected INTERFACE:CHANNEL, e.g. socketcan:vcan0")
+    return interface, channel
+
+
+def open_bus(spec: str, receive_ids: tuple[int, ...] | None = None) -> can.BusABC:
+    """Open a bus; on socketcan the kernel filters to ``receive_ids`` (standard ids) and
+    error frames are reported (python-can delivers them as is_error_frame messages)."""
+    interface, channel = parse(spec)
+    kw: dict = {}
+    filters = None
+    if receive_ids is not None:
+        filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in receive_ids]
+    if interface == "socketcan":
+        kw["receive_own_messages"] = False
+    if interface == "udp_multicast":
+        kw["fd"] = False
+    bus = can.Bus(interface=interface, channel=channel, can_filters=filters, **kw)
+    if interface == "socketcan":
+        _enable_error_frames(bus)
+    return bus
+
+
+def _enable_error_frames(bus: can.BusABC) -> None:
+    import socket
+
+    sock = getattr(bus, "socket", None)
+    if sock is None:
+        return
+    SOL_CAN_RAW = 101  # noqa: N806 - linux/can/raw.h
+    CAN_RAW_ERR_FILTER = 2  # noqa: N806
+    CAN_ERR_MASK = 0x1FFFFFFF  # noqa: N806
+    try:
+        sock.setsockopt(SOL_CAN_RAW, CAN_RAW_ERR_FILTER, CAN_ERR_MASK)
+    except (OSError, AttributeError):  # pragma: no cover - kernel without error frames
+        del socket
+
+
+def vcan_available(name: str = "vcan0") -> bool:
+    try:
+        with open(f"/sys/class/net/{name}/operstate") as fh:
+            return fh.read().strip() in ("up", "unknown")
+    except OSError:
+        return False
+
+
+def default_bus() -> tuple[str, str]:
+    """(spec, why): socketcan:vcan0 where it is up, else a private udp_multicast group."""
+    if vcan_available():
+        return "socketcan:vcan0", "vcan0 is up"
+    group = f"239.255.{random.randint(0, 255)}.{random.randint(1, 254)}"
+    return (f"udp_multicast:{group}",
+            f"no vcan0 on this machine (pid {os.getpid()}): udp multicast on loopback")

@@ -1,0 +1,264 @@
+"""The controller as a CAN node: frames in -> sample assembly and checks -> control law ->
+command frame out, once per sample (docs/protocol.md).
+
+States: INIT (opening the bus, loading gains) -> READY (bus up, gains valid, waiting for a
+consistent stream) -> RUN; HOLD (a sample missing, incomplete, out of order, or failing
+E2E: all idle, the load holds) back to RUN after ``resume_samples`` consistent samples,
+with a bumpless restart; FAULT (unrecoverable). Every state change has a reason, sent in
+the heartbeat and logged.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import signal
+import sys
+import time
+from typing import Any
+
+import can
+import numpy as np
+
+from . import protocol as proto
+from .controller import Controller, Sample
+from .protocol import Codec, E2EReceiver
+from .timing import IDLE, motor_slot
+
+
+class ControllerNode:
+    def __init__(self, controller: Controller, bus: can.BusABC, *, sample_period_s: float,
+                 n_chambers: int, duration_s: float | None = None,
+                 resume_samples: int = 3, timeout_samples: float = 2.0,
+                 end_after_silence_s: float | None = None, record: str | None = None,
+                 codec: Codec | None = None, log=print) -> None:
+        self.ctl = controller
+        self.bus = bus
+        self.ts = sample_period_s
+        self.n = n_chambers
+        self.duration = duration_s
+        self.resume_samples = resume_samples
+        self.timeout_s = timeout_samples * sample_period_s
+        self.end_after_silence = end_after_silence_s
+        self.codec = codec or Codec()
+        self.rx = E2EReceiver(self.codec, proto.RIG_TO_CTRL)
+        self.state = "INIT"
+        self.reason = "none"
+        self.transitions: list[tuple[int, str, str]] = []
+        self.log = log
+        self.logger = can.Logger(record) if record else None
+        self.parts: dict[int, dict[int, proto.Decoded]] = {}
+        self.k_last = -1           # last sample processed (full index)
+        self.k_tag_base = 0
+        self.good_run = 0
+        self.counter = {proto.VALVE_CMD: 0, proto.CTRL_STATUS: 0}
+        self.samples_run = 0
+        self.deadline_misses = 0
+        self.compute_us: list[float] = []
+        self.errors: list[float] = []         # position error per RUN sample (m)
+        self.pressure_errors: list[float] = []
+        self.positions: list[tuple[int, float]] = []
+        self.decisions: list[tuple[int, int, int]] = []
+        self.error_frames = 0
+        self.send_errors = 0
+        self._stop = False
+        self._last_rx = time.monotonic()
+        self._last_sample_t = None
+
+    # -- state ---------------------------------------------------------------------------
+    def _set(self, state: str, reason: str, k: int) -> None:
+        if state != self.state or reason != self.reason:
+            self.transitions.append((k, state, reason))
+            self.log(f"ddhcd: sample {k}: {self.state} -> {state} ({reason})")
+        self.state, self.reason = state, reason
+
+    def stop(self, *_: Any) -> None:
+        self._stop = True
+
+    # -- frames --------------------------------------------------------------------------
+    def _send(self, msg: can.Message) -> None:
+        msg.timestamp = time.time()
+        try:
+            self.bus.send(msg)
+        except can.CanError:
+            self.send_errors += 1
+            return
+        if self.logger:
+            self.logger.on_message_received(msg)
+
+    def _cmd(self, k: int, ch_p: int, m_p: int, ch_r: int, m_r: int, u_p: float, u_r: float
+             ) -> None:
+        c = self.counter[proto.VALVE_CMD]
+        self.counter[proto.VALVE_CMD] = (c + 1) & 0xF
+        self._send(self.codec.valve_cmd(k, ch_p, m_p, ch_r, m_r, u_p, u_r, c))
+
+    def _idle(self, k: int) -> None:
+        ch = motor_slot(k, self.n)
+        self._cmd(k, ch, IDLE, ch, IDLE, 0.0, 0.0)
+
+    def heartbeat(self) -> None:
+        c = self.counter[proto.CTRL_STATUS]
+        self.counter[proto.CTRL_STATUS] = (c + 1) & 0xF
+        gid = int(self.ctl.g.id[:2], 16)
+        self._send(self.codec.encode(proto.CTRL_STATUS, {
+            "State": proto.STATE[self.state], "Reason": proto.REASON[self.reason],
+            "Rejected": min(self.rx.total_rejected, 65535),
+            "DeadlineMisses": min(self.deadline_misses, 65535), "GainsId": gid}, c))
+
+    def _full_index(self, d: proto.Decoded) -> int:
+        """Full sample index of a frame: SHAFT carries 16 bits, the others 8."""
+        ref = self.k_last + 1
+        if "Sample" in d.signals:
+            tag, mod = int(d.signals["Sample"]), 0x10000
+        else:
+            tag, mod = int(d.signals["SampleLow"]), 0x100
+        return ref + ((tag - ref + mod // 2) % mod) - mod // 2
+
+    def on_frame(self, msg: can.Message) -> None:
+        if self.logger:
+            self.logger.on_message_received(msg)
+        if msg.is_error_frame:
+            self.error_frames += 1
+            return
+        d = self.rx.accept(msg)
+        if d is None:
+            if self.state == "RUN" and self.rx.last_error.split(":")[0] in (
+                    "bad_crc", "counter_skip", "counter_repeat", "decode_error"):
+                # the sample this frame belonged to can no longer be trusted
+                self.parts.clear()
+                self._hold("e2e_error")
+            return
+        self._last_rx = time.monotonic()
+        if d.frame_id not in proto.SAMPLE_FRAMES:
+            return
+        k = self._full_index(d)
+        if k <= self.k_last:
+            self.rx.reject("stale", f"{d.name} for sample {k}, already past {self.k_last}")
+            return
+        for older in [s for s in self.parts if s < k]:
+            # a newer sample began while an older one is incomplete: never decide on it
+            del self.parts[older]
+            self.rx.reject("wrong_sample", f"sample {older} incomplete when {k} began")
+            self._hold("incomplete_sample")
+        got = self.parts.setdefault(k, {})
+        if d.frame_id in got:
+            self.rx.reject("wrong_sample", f"second {d.name} for sample {k}")
+            return
+        got[d.frame_id] = d
+        if len(got) == len(proto.SAMPLE_FRAMES):
+            del self.parts[k]
+            self.on_sample(k, got)
+
+    def _hold(self, reason: str) -> None:
+        if self.state in ("RUN", "READY", "HOLD"):
+            self._set("HOLD" if self.state != "READY" else "READY", reason, self.k_last)
+        self.good_run = 0
+
+    def on_sample(self, k: int, f: dict[int, proto.Decoded]) -> None:
+        t_in = time.perf_counter()
+        consecutive = k == self.k_last + 1
+        self.k_last = k
+        self._last_sample_t = time.monotonic()
+        p = f[proto.PRESSURE].signals
+        x = f[proto.POSITION].signals["Position"] * 1e-3
+        s = Sample(k, p["PressurePiston"] * 1e5, p["PressureRod"] * 1e5, x)
+        self.positions.append((k, x))
+        if not consecutive:
+            self._hold("out_of_order")
+        if self.state == "RUN":
+            d = self.ctl.step(s)
+            self._cmd(d.k, d.chamber_piston, d.mode_piston, d.chamber_rod, d.mode_rod,
+                      d.u_piston, d.u_rod)
+            self.samples_run += 1
+            self.errors.append(x - self.ctl.ref(k * self.ts))
+            self.pressure_errors.append(s.pressure_rod_pa - self.ctl.p_rod_ref)
+            self.decisions.append((k + 1, d.mode_piston, d.mode_rod))
+        else:
+            self.good_run += 1
+            if self.good_run >= self.resume_samples:
+                self.ctl.reset(s)  # estimate from this sample, bumpless integral states
+                self._set("RUN", "none", k)
+                d = self.ctl.step(s)
+                self._cmd(d.k, d.chamber_piston, d.mode_piston, d.chamber_rod, d.mode_rod,
+                          d.u_piston, d.u_rod)
+                self.samples_run += 1
+                self.errors.append(x - self.ctl.ref(k * self.ts))
+                self.pressure_errors.append(s.pressure_rod_pa - self.ctl.p_rod_ref)
+                self.decisions.append((k + 1, d.mode_piston, d.mode_rod))
+            else:
+                self._idle(k + 1)
+        dt = (time.perf_counter() - t_in) * 1e6
+        self.compute_us.append(dt)
+        if dt > (self.ts - 0.3e-3) * 1e6:
+            self.deadline_misses += 1
+        if k % 50 == 0:
+            self.heartbeat()
+
+    # -- the loop ------------------------------------------------------------------------
+    def warm_up(self) -> None:
+        """Run the control law and the codec once on a made-up sample, then reset: the
+        first call of each pays for lazy initialisation (LAPACK, caches), which must not
+        land on the first real deadline."""
+        s = Sample(0, 40e5, 40e5, 0.1)
+        self.ctl.reset(s)
+        for k in range(3):
+            self.ctl.step(Sample(k, 40e5, 40e5, 0.1))
+        self.codec.decode(self.codec.valve_cmd(1, 0, IDLE, 0, IDLE, 0.0, 0.0, 0))
+        self.ctl.reset()
+
+    def run(self) -> dict[str, Any]:
+        signal.signal(signal.SIGTERM, self.stop)
+        self.warm_up()
+        self._set("READY", "waiting_for_stream", -1)
+        print("READY", flush=True)  # the loopback waits for this line, not for a sleep
+        gc.collect()
+        gc.disable()  # no collector pauses in the loop; reference cycles are not made here
+        t_start = time.monotonic()
+        try:
+            while not self._stop:
+                now = time.monotonic()
+                if self.duration is not None and now - t_start > self.duration:
+                    break
+                if (self.end_after_silence is not None and self.k_last >= 0
+                        and now - self._last_rx > self.end_after_silence):
+                    break
+                if (self.state == "RUN" and self._last_sample_t is not None
+                        and now - self._last_sample_t > self.timeout_s):
+                    self._hold("sample_timeout")
+                try:
+                    msg = self.bus.recv(timeout=self.timeout_s)
+                except can.CanError:
+                    self._hold("bus_error")
+                    time.sleep(self.ts)  # a bus that went down: poll, do not spin
+                    continue
+                if msg is not None:
+                    self.on_frame(msg)
+        finally:
+            gc.enable()
+            self._set(self.state, "shutdown", self.k_last)
+            if self.logger:
+                self.logger.stop()
+        return self.summary()
+
+    def summary(self) -> dict[str, Any]:
+        e = np.asarray(self.errors)
+        pe = np.asarray(self.pressure_errors)
+        cu = np.asarray(self.compute_us) if self.compute_us else np.array([math.nan])
+        return {
+            "node": "controller", "gains_id": self.ctl.g.id, "state": self.state,
+            "samples_run": self.samples_run, "last_sample": self.k_last,
+            "deadline_misses": self.deadline_misses,
+            "rejected_frames": dict(self.rx.rejected), "error_frames": self.error_frames,
+            "send_errors": self.send_errors,
+            "transitions": self.transitions[:200],
+            "rms_position_error_m": float(np.sqrt(np.mean(e ** 2))) if e.size else math.nan,
+            "max_position_error_m": float(np.abs(e).max()) if e.size else math.nan,
+            "max_pressure_error_bar": float(np.abs(pe).max() / 1e5) if pe.size else math.nan,
+            "compute_us": {"p50": float(np.percentile(cu, 50)),
+                           "p99": float(np.percentile(cu, 99)), "max": float(cu.max())},
+            "first_run_sample": next((k for k, s, _ in self.transitions if s == "RUN"), None),
+        }
+
+
+def log_stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)

@@ -1,0 +1,230 @@
+"""The wire protocol: frames from ``dbc/ddhcd.dbc`` (the single source of truth), strict
+encode/decode with cantools, AUTOSAR E2E profile 2 protection, and receive-side checks
+that sort every rejected frame into a class and count it.
+
+Physical units on the wire are the DBC's (bar, mm, deg, rpm); this module converts to
+and from SI (Pa, m, rad, rad/s) at its boundary.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import can
+import cantools
+from cantools.autosar.end_to_end import compute_profile2_crc
+
+__all__ = ["Codec", "FrameError", "E2EReceiver", "REJECT_CLASSES", "bus_load", "STATE",
+           "REASON", "RIG_STATE", "MODE_WIRE", "WIRE_MODE"]
+
+# ids (also in the DBC; checked by a test)
+VALVE_CMD, SHAFT, PRESSURE, POSITION, ACCUMULATOR = 0x080, 0x100, 0x101, 0x102, 0x110
+CTRL_STATUS, RIG_STATUS, GAIN_REQ, GAIN_RESP = 0x200, 0x201, 0x700, 0x708
+RIG_TO_CTRL = (SHAFT, PRESSURE, POSITION, ACCUMULATOR, RIG_STATUS)
+CTRL_TO_RIG = (VALVE_CMD, CTRL_STATUS)
+SAMPLE_FRAMES = (SHAFT, PRESSURE, POSITION)  # a sample is complete with these three
+
+STATE = {"INIT": 0, "READY": 1, "RUN": 2, "HOLD": 3, "FAULT": 4}
+REASON = {"none": 0, "waiting_for_stream": 1, "sample_timeout": 2, "incomplete_sample": 3,
+          "e2e_error": 4, "out_of_order": 5, "bus_error": 6, "shutdown": 7}
+RIG_STATE = {"INIT": 0, "RUN": 1, "NO_COMMANDS": 2}
+MODE_WIRE = {0: 0, 1: 1, -1: 2}   # IDLE, PUMP, MOTOR -> wire value
+WIRE_MODE = {v: k for k, v in MODE_WIRE.items()}
+
+REJECT_CLASSES = ("unknown_id", "bad_dlc", "bad_crc", "decode_error", "counter_repeat",
+                  "counter_skip", "wrong_sample", "stale", "not_for_us")
+
+
+class FrameError(ValueError):
+    """A received frame is rejected; ``kind`` is one of REJECT_CLASSES."""
+
+    def __init__(self, kind: str, detail: str) -> None:
+        super().__init__(f"{kind}: {detail}")
+        self.kind = kind
+
+
+def data_id(frame_id: int, counter: int) -> int:
+    """E2E profile 2 DataID list of a frame: DataID[c] = (frame id + 17 c) mod 256."""
+    return (frame_id + 17 * counter) & 0xFF
+
+
+def dbc_path() -> Path:
+    return Path(str(resources.files("ddhcd_rt").joinpath("data/ddhcd.dbc")))
+
+
+@dataclass(frozen=True)
+class Decoded:
+    frame_id: int
+    name: str
+    counter: int
+    signals: dict[str, Any]
+    timestamp: float
+
+
+class Codec:
+    """Strict encoder/decoder of the ddhcd frames, with E2E CRC."""
+
+    def __init__(self, path: str | Path | None = None) -> None:
+        self.db = cantools.database.load_file(str(path or dbc_path()), strict=True)
+        self._by_id = {m.frame_id: m for m in self.db.messages}
+        self.e2e_ids = {m.frame_id for m in self.db.messages
+                        if any(s.name == "E2E_CRC" for s in m.signals)}
+
+    def message(self, frame_id: int) -> cantools.database.Message:
+        return self._by_id[frame_id]
+
+    def encode(self, frame_id: int, signals: dict[str, Any], counter: int = 0) -> can.Message:
+        """Encode with strict range checks (cantools raises on an out-of-range value), then
+        fill the E2E counter and CRC."""
+        msg = self._by_id[frame_id]
+        sig = dict(signals)
+        if frame_id in self.e2e_ids:
+            sig["E2E_Counter"] = counter & 0xF
+            sig["E2E_CRC"] = 0
+        data = bytearray(msg.encode(sig, scaling=True, strict=True))
+        if frame_id in self.e2e_ids:
+            data[0] = compute_profile2_crc(bytes(data), data_id(frame_id, counter & 0xF))
+        return can.Message(arbitration_id=frame_id, data=bytes(data), is_extended_id=False,
+                           dlc=msg.length)
+
+    def decode(self, m: can.Message) -> Decoded:
+        """Decode and check one frame; raises FrameError with its class."""
+        if m.is_extended_id or m.is_error_frame or m.is_remote_frame:
+            raise FrameError("unknown_id", f"not a ddhcd data frame: {m}")
+        msg = self._by_id.get(m.arbitration_id)
+        if msg is None:
+            raise FrameError("unknown_id", f"id 0x{m.arbitration_id:03x}")
+        if len(m.data) != msg.length:
+            raise FrameError("bad_dlc", f"{msg.name}: {len(m.data)} bytes, expected "
+                                        f"{msg.length}")
+        data = bytes(m.data)
+        counter = data[1] & 0xF
+        if m.arbitration_id in self.e2e_ids:
+            crc = compute_profile2_crc(data, data_id(m.arbitration_id, counter))
+            if crc != data[0]:
+                raise FrameError("bad_crc", f"{msg.name}: crc 0x{data[0]:02x}, expected "
+                                            f"0x{crc:02x}")
+        try:
+            sig = msg.decode(data, decode_choices=False, scaling=True)
+        except Exception as exc:  # cantools raises several types on bad payloads
+            raise FrameError("decode_error", f"{msg.name}: {exc}") from None
+        for s in msg.signals:  # strict on receive too: a value outside the DBC range
+            v = sig[s.name]
+            if s.minimum is not None and s.maximum is not None and not (
+                    s.minimum - 1e-9 <= v <= s.maximum + 1e-9):
+                raise FrameError("decode_error", f"{msg.name}.{s.name} = {v} outside "
+                                                 f"[{s.minimum}, {s.maximum}]")
+        return Decoded(m.arbitration_id, msg.name, counter, sig, float(m.timestamp or 0.0))
+
+    # -- the frames in SI --------------------------------------------------------------
+    def valve_cmd(self, sample: int, chamber_p: int, mode_p: int, chamber_r: int, mode_r: int,
+                  u_p: float, u_r: float, counter: int) -> can.Message:
+        return self.encode(VALVE_CMD, {
+            "Sample": sample & 0xFFFF, "ChamberPiston": chamber_p, "ModePiston": MODE_WIRE[mode_p],
+            "ChamberRod": chamber_r, "ModeRod": MODE_WIRE[mode_r],
+            "FractionPiston": max(-1.0, min(1.0, u_p)), "FractionRod": max(-1.0, min(1.0, u_r))},
+            counter)
+
+    def shaft(self, sample: int, angle_rad: float, speed_rad_s: float, counter: int
+              ) -> can.Message:
+        deg = round(math.degrees(angle_rad) % 360.0, 2) % 360.0
+        return self.encode(SHAFT, {"Sample": sample & 0xFFFF, "ShaftAngle": min(deg, 359.99),
+                                   "ShaftSpeed": speed_rad_s * 30.0 / math.pi}, counter)
+
+    def pressure(self, sample: int, p_piston_pa: float, p_rod_pa: float, counter: int
+                 ) -> can.Message:
+        return self.encode(PRESSURE, {"SampleLow": sample & 0xFF,
+                                      "PressurePiston": _clip_bar(p_piston_pa),
+                                      "PressureRod": _clip_bar(p_rod_pa)}, counter)
+
+    def position(self, sample: int, x_m: float, counter: int) -> can.Message:
+        return self.encode(POSITION, {"SampleLow": sample & 0xFF,
+                                      "Position": min(310.0, max(-10.0, x_m * 1e3))}, counter)
+
+    def accumulator(self, sample: int, p_ap: float, p_ar: float, counter: int) -> can.Message:
+        return self.encode(ACCUMULATOR, {"SampleLow": sample & 0xFF,
+                                         "AccPressurePiston": _clip_bar(p_ap),
+                                         "AccPressureRod": _clip_bar(p_ar)}, counter)
+
+
+def _clip_bar(p_pa: float) -> float:
+    """Pa -> bar within the transducer range of the DBC (-1..600 bar)."""
+    return min(600.0, max(-1.0, p_pa / 1e5))
+
+
+class E2EReceiver:
+    """Receive side of E2E: decodes, checks each frame's counter sequence, and counts every
+    rejection by class. ``accept`` returns the decoded frame or None (rejected)."""
+
+    def __init__(self, codec: Codec, accept_ids: tuple[int, ...]) -> None:
+        self.codec = codec
+        self.accept_ids = set(accept_ids)
+        self.last_counter: dict[int, int] = {}
+        self.rejected: Counter[str] = Counter()
+        self.accepted = 0
+        self.last_error = ""
+
+    def accept(self, m: can.Message) -> Decoded | None:
+        try:
+            if m.arbitration_id not in self.accept_ids and not m.is_error_frame:
+                if m.arbitration_id in self.codec._by_id:
+                    raise FrameError("not_for_us", f"0x{m.arbitration_id:03x}")
+            d = self.codec.decode(m)
+            if d.frame_id not in self.accept_ids:
+                raise FrameError("not_for_us", d.name)
+            if d.frame_id in self.codec.e2e_ids:
+                last = self.last_counter.get(d.frame_id)
+                self.last_counter[d.frame_id] = d.counter
+                if last is not None and d.counter != (last + 1) & 0xF:
+                    kind = "counter_repeat" if d.counter == last else "counter_skip"
+                    raise FrameError(kind, f"{d.name}: counter {d.counter} after {last}")
+        except FrameError as exc:
+            if exc.kind != "not_for_us":
+                self.rejected[exc.kind] += 1
+                self.last_error = str(exc)
+            return None
+        self.accepted += 1
+        return d
+
+    def reject(self, kind: str, detail: str) -> None:
+        """Count a rejection found above the frame level (e.g. a wrong sample)."""
+        self.rejected[kind] += 1
+        self.last_error = f"{kind}: {detail}"
+
+    @property
+    def total_rejected(self) -> int:
+        return sum(self.rejected.values())
+
+
+def frame_bits_worst_case(dlc: int, extended: bool = False) -> int:
+    """Bits of a classic CAN data frame with worst-case bit stuffing.
+
+    Standard frame: SOF, 11-bit id, RTR, IDE, r0, DLC (4), data, CRC (15) = 34 + 8 dlc bits
+    are subject to stuffing (at most one stuff bit per 4 after the first), then CRC
+    delimiter, ACK slot and delimiter, EOF (7) and the interframe space (3) = 13 bits.
+    """
+    stuffed = (54 if extended else 34) + 8 * dlc
+    return stuffed + (stuffed - 1) // 4 + 13
+
+
+def bus_load(codec: Codec, bitrates: tuple[int, ...] = (500_000, 1_000_000)
+             ) -> dict[str, Any]:
+    """Bus load of the cyclic frames of the DBC (GenMsgCycleTime), worst-case stuffing."""
+    rows = []
+    bps = 0.0
+    for m in codec.db.messages:
+        cycle = m.cycle_time
+        if not cycle:
+            continue
+        bits = frame_bits_worst_case(m.length, m.is_extended_frame)
+        rate = bits * 1000.0 / cycle
+        bps += rate
+        rows.append({"frame": m.name, "id": f"0x{m.frame_id:03x}", "cycle_ms": cycle,
+                     "bits": bits, "bit_s": rate})
+    return {"frames": rows, "bits_per_second": bps,
+            "load": {str(b): bps / b for b in bitrates}}

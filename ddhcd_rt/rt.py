@@ -1,0 +1,41 @@
+"""Real-time settings of a loop process: SCHED_FIFO, locked memory, a pinned CPU.
+
+Each is taken when the process is permitted to (root, CAP_SYS_NICE, CAP_IPC_LOCK, or a
+systemd unit granting them) and reported in one line either way; nothing here is fatal.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+def realtime_setup(priority: int | None = 50, cpu: int | None = None,
+                   lock_memory: bool = True) -> str:
+    """Apply what is permitted; return a one-line description of what was obtained."""
+    got = []
+    if priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            got.append(f"SCHED_FIFO {priority}")
+        except (PermissionError, OSError) as exc:
+            got.append(f"no SCHED_FIFO ({exc.strerror or exc}): default scheduling")
+    if cpu is not None:
+        try:
+            if cpu < (os.cpu_count() or 1):
+                os.sched_setaffinity(0, {cpu})
+                got.append(f"pinned to CPU {cpu}")
+            else:
+                got.append(f"CPU {cpu} does not exist: not pinned")
+        except OSError as exc:
+            got.append(f"not pinned ({exc.strerror})")
+    if lock_memory:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+            got.append("memory locked")
+        else:
+            got.append(f"memory not locked ({os.strerror(ctypes.get_errno())})")
+    return ", ".join(got)

@@ -1,0 +1,235 @@
+"""The plant emulator as a CAN node: it plays the DDM test rig over the same frames.
+
+Per sample k (docs/protocol.md, "Timing"):
+
+1. at the sample instant (``--realtime``: the absolute deadline t0 + k T_s) publish
+   SHAFT, PRESSURE, POSITION for sample k (ACCUMULATOR every 5, RIG_STATUS every 50);
+2. latch the command for sample k, received before its deadline; a late, missing or bad
+   command idles both banks' slots and is counted;
+3. integrate the plant over [k, k+1];
+4. receive commands until the deadline of sample k+1 minus the valve margin
+   (``--lockstep``: until the command for k+1 arrives, or a timeout).
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import signal
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+import numpy as np
+
+from ddhcd_rt import protocol as proto
+from ddhcd_rt.params import Params
+from ddhcd_rt.protocol import Codec, E2EReceiver
+from ddhcd_rt.timing import IDLE, MOTOR, PUMP, motor_slot, pump_slot
+
+from .model import Plant
+
+
+@dataclass
+class RigStats:
+    samples: int = 0
+    commands_ok: int = 0
+    late: int = 0
+    missing: int = 0
+    bad: int = 0
+    lateness_us: list[float] = field(default_factory=list)
+    latency_us: list[float] = field(default_factory=list)
+    bad_reasons: Counter[str] = field(default_factory=Counter)
+    phase_us: list[tuple[float, float]] = field(default_factory=list)  # publish, step
+
+
+def _pct(xs: list[float]) -> dict[str, float]:
+    if not xs:
+        return {"p50": math.nan, "p99": math.nan, "max": math.nan, "n": 0}
+    a = np.asarray(xs)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+            "max": float(a.max()), "n": int(a.size)}
+
+
+SPIN_S = 0.3e-3  # the last part of a wait is spent spinning: time.sleep overshoots ~80 us
+
+
+def _wait_until(deadline: float) -> None:
+    """Sleep, then spin, until the monotonic clock reaches ``deadline`` (s)."""
+    rem = deadline - time.monotonic()
+    if rem > SPIN_S:
+        time.sleep(rem - SPIN_S)
+    while time.monotonic() < deadline:
+        pass
+
+
+class RigNode:
+    """One emulated rig on one bus."""
+
+    def __init__(self, params: Params, bus: can.BusABC, *, realtime: bool = True,
+                 duration_s: float = 10.0, margin_s: float = 0.3e-3,
+                 lockstep_timeout_s: float = 1.0, codec: Codec | None = None) -> None:
+        self.params = params
+        self.bus = bus
+        self.realtime = realtime
+        self.plant = Plant(params)
+        self.n = params.ddm.chambers_per_bank
+        self.ts = params.ddm.sample_period_s
+        self.n_samples = int(round(duration_s / self.ts))
+        self.margin = margin_s
+        self.lockstep_timeout = lockstep_timeout_s
+        self.codec = codec or Codec()
+        self.rx = E2EReceiver(self.codec, proto.CTRL_TO_RIG)
+        self.stats = RigStats()
+        self.pending: dict[int, proto.Decoded] = {}
+        self.counters = Counter()
+        self._stop = False
+        self._t_pub = 0.0
+        self._last_ok = -1
+
+    def stop(self, *_: Any) -> None:
+        self._stop = True
+
+    # -- frames ---------------------------------------------------------------------------
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except can.CanError as exc:  # a full queue or a bus going down: count, go on
+            self.counters[f"send_error:{type(exc).__name__}"] += 1
+
+    def _ctr(self, frame_id: int) -> int:
+        c = self.counters[frame_id]
+        self.counters[frame_id] = (c + 1) & 0xF
+        return c
+
+    def publish(self, k: int) -> None:
+        m = self.plant.measure()
+        c = self.codec
+        self._send(c.shaft(k, m.shaft_angle_rad, m.shaft_speed_rad_s, self._ctr(proto.SHAFT)))
+        self._send(c.pressure(k, m.pressure_piston_pa, m.pressure_rod_pa,
+                              self._ctr(proto.PRESSURE)))
+        self._send(c.position(k, m.position_m, self._ctr(proto.POSITION)))
+        self._t_pub = time.time()
+        if k % 5 == 0:
+            self._send(c.accumulator(k, m.pressure_acc_piston_pa, m.pressure_acc_rod_pa,
+                                     self._ctr(proto.ACCUMULATOR)))
+        if k % 50 == 0:
+            st = proto.RIG_STATE["RUN"] if k - self._last_ok < 50 else proto.RIG_STATE[
+                "NO_COMMANDS"]
+            s = self.stats
+            self._send(c.encode(proto.RIG_STATUS, {
+                "State": st, "LateCommands": min(s.late, 65535),
+                "MissingCommands": min(s.missing, 65535), "BadCommands": min(s.bad, 65535)},
+                self._ctr(proto.RIG_STATUS)))
+
+    def _on_frame(self, msg: can.Message, k_next: int) -> None:
+        d = self.rx.accept(msg)
+        if d is None or d.frame_id != proto.VALVE_CMD:
+            return
+        s = d.signals["Sample"]
+        # unwrap the 16-bit sample tag against the sample the rig expects
+        full = k_next + ((s - k_next + 0x8000) & 0xFFFF) - 0x8000
+        if full < k_next:
+            self.stats.late += 1
+            return
+        t_rx = msg.timestamp if msg.timestamp else time.time()
+        if full == k_next:
+            self.stats.latency_us.append((t_rx - self._t_pub) * 1e6)
+        self.pending[full] = d
+
+    def _latch(self, k: int) -> None:
+        """Apply the command for sample k, or idle, and count why."""
+        d = self.pending.pop(k, None)
+        for old in [s for s in self.pending if s < k]:
+            del self.pending[old]
+        if d is None:
+            if k > 0:
+                self.stats.missing += 1
+            return
+        sig = d.signals
+        ok = True
+        for bank, ch_key, mode_key in ((0, "ChamberPiston", "ModePiston"),
+                                       (1, "ChamberRod", "ModeRod")):
+            mode = proto.WIRE_MODE.get(int(sig[mode_key]))
+            ch = int(sig[ch_key])
+            want = pump_slot(k, self.n) if mode == PUMP else motor_slot(k, self.n)
+            if mode is None or ch != want:
+                ok = False
+                self.stats.bad_reasons["wrong_chamber" if mode is not None else "bad_mode"] += 1
+                continue
+            if mode in (PUMP, MOTOR):
+                self.plant.set_decision(bank, ch, mode)
+            else:
+                self.plant.set_decision(bank, motor_slot(k, self.n), IDLE)
+                self.plant.set_decision(bank, pump_slot(k, self.n), IDLE)
+        if ok:
+            self.stats.commands_ok += 1
+            self._last_ok = k
+        else:
+            self.stats.bad += 1
+
+    # -- the loop -------------------------------------------------------------------------
+    def run(self) -> dict[str, Any]:
+        signal.signal(signal.SIGTERM, self.stop)
+        self.plant.advance_samples(0)  # load the compiled kernel before the clock starts
+        gc.collect()
+        gc.disable()  # no collector pauses between deadlines
+        try:
+            return self._run()
+        finally:
+            gc.enable()
+
+    def _run(self) -> dict[str, Any]:
+        t0 = time.monotonic() + 0.05
+        k = 0
+        while k < self.n_samples and not self._stop:
+            if self.realtime:
+                deadline = t0 + k * self.ts
+                _wait_until(deadline)
+                self.stats.lateness_us.append((time.monotonic() - deadline) * 1e6)
+            ta = time.perf_counter()
+            self.publish(k)
+            tb = time.perf_counter()
+            self._latch(k)
+            self.plant.advance_samples(1)
+            tc = time.perf_counter()
+            self.stats.phase_us.append(((tb - ta) * 1e6, (tc - tb) * 1e6))
+            self.stats.samples += 1
+            k += 1
+            if self.realtime:
+                until = t0 + k * self.ts - self.margin
+                while True:
+                    rem = until - time.monotonic()
+                    if rem <= 0:
+                        break
+                    msg = self.bus.recv(timeout=rem)
+                    if msg is not None:
+                        self._on_frame(msg, k)
+            else:
+                until = time.monotonic() + self.lockstep_timeout
+                while k not in self.pending and not self._stop:
+                    rem = until - time.monotonic()
+                    if rem <= 0:
+                        break
+                    msg = self.bus.recv(timeout=rem)
+                    if msg is not None:
+                        self._on_frame(msg, k)
+        return self.summary()
+
+    def summary(self) -> dict[str, Any]:
+        s = self.stats
+        m = self.plant.measure()
+        return {
+            "node": "rig", "mode": "realtime" if self.realtime else "lockstep",
+            "samples": s.samples, "commands_ok": s.commands_ok, "late_commands": s.late,
+            "missing_commands": s.missing, "bad_commands": s.bad,
+            "bad_reasons": dict(s.bad_reasons),
+            "rejected_frames": dict(self.rx.rejected),
+            "lateness_us": _pct(s.lateness_us), "command_latency_us": _pct(s.latency_us),
+            "publish_us": _pct([p for p, _ in s.phase_us]),
+            "plant_step_us": _pct([q for _, q in s.phase_us]),
+            "send_errors": {k: v for k, v in self.counters.items() if isinstance(k, str)},
+            "final_position_m": m.position_m, "totals": self.plant.totals(),
+        }
