@@ -69,7 +69,8 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
         ctl_cmd = [sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", bus, "--gains",
                    str(gains), "--summary", str(tmp / "ctl.json"), "--end-after-silence",
                    "1.0" if not lockstep else "3.0", "--duration", str(duration_s + 30.0),
-                   *common, *ref, *rt_args(lockstep, cpu=1)]
+                   *common, *ref, *rt_args(lockstep, cpu=1),
+                   *(["--sample-timeout", "2.0"] if lockstep else [])]
         rig_cmd = [sys.executable, "-m", "plant_emulator.cli", "run", "--bus", bus,
                    "--lockstep" if lockstep else "--realtime", "--duration", str(duration_s),
                    "--summary", str(tmp / "rig.json"), *common, *rt_args(lockstep, cpu=0),

@@ -14,6 +14,7 @@ import gc
 import math
 import signal
 import sys
+import threading
 import time
 from typing import Any
 
@@ -62,6 +63,7 @@ class ControllerNode:
         self.error_frames = 0
         self.send_errors = 0
         self._stop = False
+        self.poison = False
         self._last_rx = time.monotonic()
         self._last_sample_t = None
 
@@ -120,18 +122,27 @@ class ControllerNode:
         if msg.is_error_frame:
             self.error_frames += 1
             return
+        before = self.rx.total_rejected
         d = self.rx.accept(msg)
         if d is None:
-            if self.state == "RUN" and self.rx.last_error.split(":")[0] in (
+            if self.rx.total_rejected > before and self.rx.last_error.split(":")[0] in (
                     "bad_crc", "counter_skip", "counter_repeat", "decode_error"):
-                # the sample this frame belonged to can no longer be trusted
-                self.parts.clear()
+                # the sample this frame belonged to can no longer be trusted: give it up
+                # now (idle for the next sample), or, if it had not begun, the next one seen
                 self._hold("e2e_error")
+                if self.parts:
+                    for s in sorted(self.parts):
+                        self._abandon(s)
+                else:
+                    self.poison = True
             return
         self._last_rx = time.monotonic()
         if d.frame_id not in proto.SAMPLE_FRAMES:
             return
         k = self._full_index(d)
+        if self.poison and k > self.k_last:
+            self.poison = False
+            self._abandon(k)
         if k <= self.k_last:
             self.rx.reject("stale", f"{d.name} for sample {k}, already past {self.k_last}")
             return
@@ -148,6 +159,12 @@ class ControllerNode:
         if len(got) == len(proto.SAMPLE_FRAMES):
             del self.parts[k]
             self.on_sample(k, got)
+
+    def _abandon(self, k: int) -> None:
+        """Sample k will not be decided on: idle the drive for sample k+1."""
+        self.parts.pop(k, None)
+        self.k_last = max(self.k_last, k)
+        self._idle(k + 1)
 
     def _hold(self, reason: str) -> None:
         if self.state in ("RUN", "READY", "HOLD"):
@@ -207,7 +224,8 @@ class ControllerNode:
         self.ctl.reset()
 
     def run(self) -> dict[str, Any]:
-        signal.signal(signal.SIGTERM, self.stop)
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, self.stop)
         self.warm_up()
         self._set("READY", "waiting_for_stream", -1)
         print("READY", flush=True)  # the loopback waits for this line, not for a sleep

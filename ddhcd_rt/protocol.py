@@ -171,9 +171,10 @@ class E2EReceiver:
 
     def accept(self, m: can.Message) -> Decoded | None:
         try:
-            if m.arbitration_id not in self.accept_ids and not m.is_error_frame:
-                if m.arbitration_id in self.codec._by_id:
-                    raise FrameError("not_for_us", f"0x{m.arbitration_id:03x}")
+            if (m.arbitration_id not in self.accept_ids and not m.is_error_frame
+                    and m.arbitration_id in self.codec._by_id):
+                # our own or the peer's outgoing ids, echoed by some buses: not an error
+                raise FrameError("not_for_us", f"0x{m.arbitration_id:03x}")
             d = self.codec.decode(m)
             if d.frame_id not in self.accept_ids:
                 raise FrameError("not_for_us", d.name)

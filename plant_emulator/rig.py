@@ -16,6 +16,7 @@ from __future__ import annotations
 import gc
 import math
 import signal
+import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -172,7 +173,8 @@ class RigNode:
 
     # -- the loop -------------------------------------------------------------------------
     def run(self) -> dict[str, Any]:
-        signal.signal(signal.SIGTERM, self.stop)
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, self.stop)
         self.plant.advance_samples(0)  # load the compiled kernel before the clock starts
         gc.collect()
         gc.disable()  # no collector pauses between deadlines

@@ -31,6 +31,8 @@ def run(args: argparse.Namespace) -> int:
         node = ControllerNode(ctl, bus, sample_period_s=params.ddm.sample_period_s,
                               n_chambers=params.ddm.chambers_per_bank,
                               duration_s=args.duration, end_after_silence_s=args.end_after_silence,
+                              timeout_samples=(args.sample_timeout / params.ddm.sample_period_s
+                                               if args.sample_timeout else 2.0),
                               record=args.record, log=log_stderr)
         summary = node.run()
     finally:
@@ -56,6 +58,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--end-after-silence", type=float, default=None, metavar="S",
                    help="stop when no frame came for S seconds after the stream began")
     p.add_argument("--summary", metavar="FILE.json", help="write the summary here")
+    p.add_argument("--sample-timeout", type=float, default=None, metavar="S",
+                   help="HOLD when no complete sample came for S seconds (default: two "
+                        "sample periods; a lock-step rig needs longer)")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="SCHED_FIFO priority of the loop (0: leave the scheduler alone)")
     p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")

@@ -1,0 +1,154 @@
+"""Hardware in the loop without hardware: the controller node and the rig node over
+python-can's ``virtual`` bus in one process, and as two processes over ``udp_multicast``."""
+
+from __future__ import annotations
+
+import threading
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+from ddhcd_rt import protocol as P
+from ddhcd_rt.bus import open_bus
+from ddhcd_rt.gains import load
+from ddhcd_rt.loopback import default_gains_path, loopback
+from ddhcd_rt.node import ControllerNode
+from ddhcd_rt.simulate import make_controller, simulate
+from plant_emulator.rig import RigNode
+
+
+@pytest.fixture(scope="module")
+def gains(params):
+    return load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
+
+
+class Tamper(can.BusABC):
+    """Wraps the rig's bus and changes chosen outgoing frames: the fault injector."""
+
+    def __init__(self, inner: can.BusABC, edit) -> None:
+        self.inner, self.edit, self.sent = inner, edit, 0
+        super().__init__(channel="tamper")
+
+    def send(self, msg, timeout=None):
+        self.sent += 1
+        for m in self.edit(msg, self.sent):
+            self.inner.send(m, timeout)
+
+    def _recv_internal(self, timeout):
+        return self.inner.recv(timeout), False
+
+    def shutdown(self):
+        self.inner.shutdown()
+        super().shutdown()
+
+
+def run_pair(params, gains, seconds=1.0, edit=None):
+    ch = f"ddhcd-{uuid.uuid4().hex[:8]}"
+    rig_bus = open_bus(f"virtual:{ch}")
+    ctl_bus = open_bus(f"virtual:{ch}")
+    if edit is not None:
+        rig_bus = Tamper(rig_bus, edit)
+    rig = RigNode(params, rig_bus, realtime=False, duration_s=seconds, lockstep_timeout_s=2.0)
+    node = ControllerNode(make_controller(params, gains, None), ctl_bus,
+                          sample_period_s=params.ddm.sample_period_s,
+                          n_chambers=params.ddm.chambers_per_bank, end_after_silence_s=5.0,
+                          timeout_samples=1000, log=lambda s: None)  # lock-step: no deadline
+    out = {}
+    t = threading.Thread(target=lambda: out.setdefault("ctl", node.run()))
+    t.start()
+    rig_summary = rig.run()
+    t.join(timeout=30)
+    rig_bus.shutdown()
+    ctl_bus.shutdown()
+    return rig_summary, out["ctl"], node
+
+
+def test_virtual_loop_tracks_and_is_deterministic(params, gains):
+    r1, c1, n1 = run_pair(params, gains, 1.5)
+    r2, c2, n2 = run_pair(params, gains, 1.5)
+    assert r1["samples"] == 750 and r1["missing_commands"] == 0 and r1["bad_commands"] == 0
+    assert c1["rejected_frames"] == {} and r1["rejected_frames"] == {}
+    assert c1["rms_position_error_m"] < 0.006
+    assert n1.decisions == n2.decisions  # lock-step: the same decisions, every sample
+    # and the same as the offline loop with the wire's quantisation
+    off = simulate(params, gains, None, 1.5, start_sample=c1["first_run_sample"], wire=True)
+    hil = np.array([(m_p, m_r) for _, m_p, m_r in n1.decisions])
+    k0 = c1["first_run_sample"]
+    assert np.array_equal(hil[: 748 - k0], off.decisions[k0: 748].astype(int))
+
+
+def test_offline_quantisation_bound(params, gains):
+    """Wire quantisation (0.01 bar, 5 um) changes the tracking error by under 5 %."""
+    a = simulate(params, gains, None, 4.0, start_sample=2, wire=True)
+    b = simulate(params, gains, None, 4.0, start_sample=2, wire=False)
+    ra, rb = a.metrics["rms_position_error_run_m"], b.metrics["rms_position_error_run_m"]
+    assert abs(ra - rb) / rb < 0.05
+
+
+def _flip_pressure_of_sample(target):
+    def edit(msg, n):
+        if msg.arbitration_id == P.PRESSURE and msg.data[2] == target & 0xFF and n > 500:
+            data = bytearray(msg.data)
+            data[3] ^= 0x04
+            return [can.Message(arbitration_id=msg.arbitration_id, data=bytes(data),
+                                is_extended_id=False)]
+        return [msg]
+    return edit
+
+
+def test_bad_crc_is_counted_never_used_and_the_loop_recovers(params, gains):
+    r, c, node = run_pair(params, gains, 1.0, edit=_flip_pressure_of_sample(300))
+    assert c["rejected_frames"].get("bad_crc") == 1
+    states = [(k, s, why) for k, s, why in c["transitions"]]
+    hold = [t for t in states if t[1] == "HOLD"]
+    assert hold and hold[0][2] in ("e2e_error", "incomplete_sample")
+    assert 299 <= hold[0][0] <= 301
+    resumed = [t for t in states if t[1] == "RUN" and t[0] > hold[0][0]]
+    assert resumed and resumed[0][0] - hold[0][0] <= 5
+    # the corrupted sample was never decided on: its command was the idle fallback
+    decided = {k for k, _, _ in node.decisions}
+    corrupted = 300
+    assert corrupted in decided - {corrupted + 1} and corrupted + 1 not in decided
+    assert r["missing_commands"] == 0  # the rig got a command for every sample
+
+
+def test_foreign_frames_and_wrong_sample_are_rejected(params, gains):
+    codec = P.Codec()
+
+    def edit(msg, n):
+        out = [msg]
+        if n == 301:   # a foreign id and a wrong DLC on the bus
+            out.append(can.Message(arbitration_id=0x333, data=b"\x01" * 8, is_extended_id=False))
+            out.append(can.Message(arbitration_id=P.SHAFT, data=b"\x01" * 3, is_extended_id=False))
+        if msg.arbitration_id == P.POSITION and msg.data[2] == 400 & 0xFF and n > 1100:
+            d = codec.decode(msg)
+            # a valid frame (good CRC, next counter) for the wrong sample
+            out = [codec.position(d.signals["SampleLow"] + 7, 0.1, d.counter)]
+        return out
+
+    r, c, node = run_pair(params, gains, 1.0, edit=edit)
+    rej = c["rejected_frames"]
+    assert rej.get("unknown_id") == 1 and rej.get("bad_dlc") == 1
+    assert rej.get("wrong_sample", 0) + rej.get("stale", 0) >= 1
+    assert c["samples_run"] > 400
+
+
+def test_two_processes_over_udp_multicast_lockstep(params):
+    out = loopback(duration_s=2.0, lockstep=True)
+    assert out["ok"], out.get("stderr")
+    assert out["bus"].startswith("udp_multicast:") or out["bus"].startswith("socketcan:")
+    assert out["samples"] == 1000 and out["missing_commands"] == 0
+    assert out["rejected_frames"] == {"controller": {}, "rig": {}}
+    # the HIL result is the offline result, quantised as on the wire: to round-off
+    assert out["rms_position_error_m"] == pytest.approx(out["offline_rms_position_error_m"],
+                                                        rel=1e-9)
+
+
+def test_two_processes_real_time(params):
+    out = loopback(duration_s=2.0, lockstep=False, offline=False)
+    assert out["ok"], out.get("stderr")
+    assert out["samples"] == 1000
+    assert out["command_latency_us"]["n"] > 900
+    assert out["rms_position_error_m"] < 0.01
