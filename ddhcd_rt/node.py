@@ -166,6 +166,16 @@ class ControllerNode:
         self.k_last = max(self.k_last, k)
         self._idle(k + 1)
 
+    def _decide(self, s: Sample) -> None:
+        """Run the law on sample s, send the command for s.k + 1, book the tracking."""
+        d = self.ctl.step(s)
+        self._cmd(d.k, d.chamber_piston, d.mode_piston, d.chamber_rod, d.mode_rod,
+                  d.u_piston, d.u_rod)
+        self.samples_run += 1
+        self.errors.append(s.position_m - self.ctl.ref(s.k * self.ts))
+        self.pressure_errors.append(s.pressure_rod_pa - self.ctl.p_rod_ref)
+        self.decisions.append((d.k, d.mode_piston, d.mode_rod))
+
     def _hold(self, reason: str) -> None:
         if self.state in ("RUN", "READY", "HOLD"):
             self._set("HOLD" if self.state != "READY" else "READY", reason, self.k_last)
@@ -183,25 +193,13 @@ class ControllerNode:
         if not consecutive:
             self._hold("out_of_order")
         if self.state == "RUN":
-            d = self.ctl.step(s)
-            self._cmd(d.k, d.chamber_piston, d.mode_piston, d.chamber_rod, d.mode_rod,
-                      d.u_piston, d.u_rod)
-            self.samples_run += 1
-            self.errors.append(x - self.ctl.ref(k * self.ts))
-            self.pressure_errors.append(s.pressure_rod_pa - self.ctl.p_rod_ref)
-            self.decisions.append((k + 1, d.mode_piston, d.mode_rod))
+            self._decide(s)
         else:
             self.good_run += 1
             if self.good_run >= self.resume_samples:
                 self.ctl.reset(s)  # estimate from this sample, bumpless integral states
                 self._set("RUN", "none", k)
-                d = self.ctl.step(s)
-                self._cmd(d.k, d.chamber_piston, d.mode_piston, d.chamber_rod, d.mode_rod,
-                          d.u_piston, d.u_rod)
-                self.samples_run += 1
-                self.errors.append(x - self.ctl.ref(k * self.ts))
-                self.pressure_errors.append(s.pressure_rod_pa - self.ctl.p_rod_ref)
-                self.decisions.append((k + 1, d.mode_piston, d.mode_rod))
+                self._decide(s)
             else:
                 self._idle(k + 1)
         dt = (time.perf_counter() - t_in) * 1e6

@@ -7,7 +7,6 @@ accuracy of the plant core), ``run`` (the rig on a CAN bus).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
 
@@ -20,11 +19,9 @@ def _add_config(p: argparse.ArgumentParser) -> None:
 
 
 def _print(data: dict[str, Any], as_json: bool) -> None:
-    if as_json:
-        print(json.dumps(data, indent=2, sort_keys=True))
-        return
-    for k, v in data.items():
-        print(f"{k:34s} {v:.6g}" if isinstance(v, float) else f"{k:34s} {v}")
+    from ddhcd_rt.commands import print_result
+
+    print_result(data, as_json)
 
 
 def cmd_openloop(args: argparse.Namespace) -> int:
@@ -56,6 +53,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from ddhcd_rt.bus import open_bus
+    from ddhcd_rt.commands import write_summary
     from ddhcd_rt.protocol import CTRL_TO_RIG
 
     from .rig import RigNode
@@ -75,13 +73,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         bus.shutdown()
     summary["bus"] = args.bus
-    text = json.dumps(summary, indent=2, sort_keys=True)
-    if args.summary:
-        from pathlib import Path
-
-        Path(args.summary).write_text(text + "\n")
-    else:
-        print(text)
+    write_summary(summary, args.summary)
     return 0
 
 

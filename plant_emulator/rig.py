@@ -200,25 +200,20 @@ class RigNode:
             self.stats.phase_us.append(((tb - ta) * 1e6, (tc - tb) * 1e6))
             self.stats.samples += 1
             k += 1
-            if self.realtime:
-                until = t0 + k * self.ts - self.margin
-                while True:
-                    rem = until - time.monotonic()
-                    if rem <= 0:
-                        break
-                    msg = self.bus.recv(timeout=rem)
-                    if msg is not None:
-                        self._on_frame(msg, k)
-            else:
-                until = time.monotonic() + self.lockstep_timeout
-                while k not in self.pending and not self._stop:
-                    rem = until - time.monotonic()
-                    if rem <= 0:
-                        break
-                    msg = self.bus.recv(timeout=rem)
-                    if msg is not None:
-                        self._on_frame(msg, k)
+            if self.realtime:  # commands for k until its deadline minus the valve margin
+                self._receive(k, t0 + k * self.ts - self.margin, until_command=False)
+            else:  # lock-step: until the command for k is here (or the timeout)
+                self._receive(k, time.monotonic() + self.lockstep_timeout, until_command=True)
         return self.summary()
+
+    def _receive(self, k: int, until: float, until_command: bool) -> None:
+        while not (until_command and (k in self.pending or self._stop)):
+            rem = until - time.monotonic()
+            if rem <= 0:
+                return
+            msg = self.bus.recv(timeout=rem)
+            if msg is not None:
+                self._on_frame(msg, k)
 
     def summary(self) -> dict[str, Any]:
         s = self.stats

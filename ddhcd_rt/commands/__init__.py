@@ -20,3 +20,14 @@ def print_result(data: dict[str, Any], as_json: bool) -> None:
                 print(f"  {kk:32s} {vv:.6g}" if isinstance(vv, float) else f"  {kk:32s} {vv}")
         else:
             print(f"{k:34s} {v:.6g}" if isinstance(v, float) else f"{k:34s} {v}")
+
+
+def write_summary(summary: dict[str, Any], path: str | None) -> None:
+    """A node's end-of-run summary: to ``path`` if given, else to stdout (JSON)."""
+    text = json.dumps(summary, indent=2, sort_keys=True)
+    if path:
+        from pathlib import Path
+
+        Path(path).write_text(text + "\n")
+    else:
+        print(text)

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 from ..gains import load
 from ..params import load_params
+from . import write_summary
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,11 +37,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         bus.shutdown()
     summary["bus"] = args.bus
-    text = json.dumps(summary, indent=2, sort_keys=True)
-    if args.summary:
-        Path(args.summary).write_text(text + "\n")
-    else:
-        print(text)
+    write_summary(summary, args.summary)
     return 0 if summary["state"] != "FAULT" else 1
 
 
