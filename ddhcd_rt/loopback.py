@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import select
 import subprocess
 import sys
 import tempfile
@@ -55,7 +56,8 @@ def rt_args(lockstep: bool, cpu: int) -> list[str]:
 
 def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | None = None,
              lockstep: bool = False, gains_path: str | None = None, config: str | None = None,
-             offline: bool = True, extra_rig_args: tuple[str, ...] = ()) -> dict[str, Any]:
+             offline: bool = True, extra_rig_args: tuple[str, ...] = (),
+             startup_timeout_s: float = 900.0) -> dict[str, Any]:
     why = "given"
     if bus is None:
         bus, why = default_bus()
@@ -68,7 +70,8 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         ctl_cmd = [sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", bus, "--gains",
                    str(gains), "--summary", str(tmp / "ctl.json"), "--end-after-silence",
-                   "1.0" if not lockstep else "3.0", "--duration", str(duration_s + 30.0),
+                   "1.0" if not lockstep else "3.0",
+                   "--duration", str(duration_s * (40 if lockstep else 3) + startup_timeout_s + 60),
                    *common, *ref, *rt_args(lockstep, cpu=1),
                    *(["--sample-timeout", "2.0"] if lockstep else [])]
         rig_cmd = [sys.executable, "-m", "plant_emulator.cli", "run", "--bus", bus,
@@ -86,6 +89,14 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
             raise RuntimeError(f"controller did not start: {line!r} {err}")
         rig = subprocess.Popen(rig_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                text=True, env=env)
+        # the rig says READY once its compiled kernel is loaded (minutes on a slow guest
+        # that compiles it for the first time); only then does the run's time limit start
+        ready, _, _ = select.select([rig.stdout], [], [], startup_timeout_s)
+        if not ready or (rig.stdout and rig.stdout.readline().strip() != "READY"):
+            rig.kill()
+            ctl.terminate()
+            _, err = rig.communicate()
+            raise RuntimeError(f"plant emulator did not start: {err[-2000:]}")
         limit = duration_s * (40 if lockstep else 3) + 60
         try:
             rig_out, rig_err = rig.communicate(timeout=limit)

@@ -176,6 +176,7 @@ class RigNode:
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, self.stop)
         self.plant.advance_samples(0)  # load the compiled kernel before the clock starts
+        print("READY", flush=True)  # the loopback waits for this word, not for a sleep
         gc.collect()
         gc.disable()  # no collector pauses between deadlines
         try:

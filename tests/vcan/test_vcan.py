@@ -1,0 +1,144 @@
+"""The controller and the plant emulator on a real SocketCAN bus (vcan0)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import can
+import pytest
+
+from ddhcd_rt import protocol as P
+from ddhcd_rt.bus import open_bus
+from ddhcd_rt.loopback import loopback
+
+BUS = "socketcan:vcan0"
+
+
+def test_socketcan_round_trip_through_the_codec():
+    codec = P.Codec()
+    a = open_bus(BUS)
+    b = open_bus(BUS, receive_ids=(P.PRESSURE,))
+    try:
+        a.send(can.Message(arbitration_id=0x333, data=b"\x01" * 8, is_extended_id=False))
+        a.send(codec.pressure(7, 47e5, 40e5, 3))
+        m = b.recv(timeout=2.0)
+        # the kernel filter let only the id b asked for through
+        assert m is not None and m.arbitration_id == P.PRESSURE
+        d = codec.decode(m)
+        assert d.signals["PressurePiston"] == pytest.approx(47.0)
+        assert b.recv(timeout=0.2) is None
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_controller_and_plant_over_vcan_lockstep():
+    out = loopback(bus=BUS, duration_s=1.0, lockstep=True)
+    assert out["ok"], out.get("stderr")
+    assert out["samples"] == 500 and out["missing_commands"] == 0
+    assert out["rejected_frames"] == {"controller": {}, "rig": {}}
+    assert out["rms_position_error_m"] == pytest.approx(out["offline_rms_position_error_m"],
+                                                        rel=1e-9)
+
+
+def _wait_in_file(path, needle, proc, timeout=60.0):
+    """Wait until ``needle`` shows up in the file a tool writes (its own word that it is
+    recording), re-sending the probe that should produce it."""
+    t_end = time.monotonic() + timeout
+    with open_bus(BUS) as probe:
+        while time.monotonic() < t_end:
+            probe.send(can.Message(arbitration_id=0x7FF, data=b"\xaa", is_extended_id=False))
+            if path.exists() and needle in path.read_text():
+                return
+            assert proc.poll() is None, "the tool died"
+            time.sleep(0.05)
+    raise AssertionError(f"{needle!r} never appeared in {path}")
+
+
+def test_candump_recording_decodes_with_the_dbc(tmp_path):
+    log = tmp_path / "run.log"
+    with open(log, "w") as fh:
+        dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=fh)
+    try:
+        _wait_in_file(log, "7FF#AA", dump)
+        out = loopback(bus=BUS, duration_s=0.4, lockstep=True, offline=False)
+        assert out["ok"], out.get("stderr")
+    finally:
+        dump.terminate()
+        dump.wait(timeout=10)
+    codec = P.Codec()
+    names = {}
+    for m in can.CanutilsLogReader(str(log)):
+        if m.arbitration_id == 0x7FF:
+            continue
+        d = codec.decode(m)  # raises on any frame that does not decode with the DBC
+        names[d.name] = names.get(d.name, 0) + 1
+    assert names["SHAFT"] == names["PRESSURE"] == names["POSITION"] == out["samples"] == 200
+    assert names["VALVE_CMD"] >= 199
+
+
+def _cansend(frame):
+    subprocess.run(["cansend", "vcan0", frame], check=True)
+
+
+def test_cansend_faults_are_rejected_and_counted(tmp_path):
+    from ddhcd_rt.loopback import default_gains_path
+
+    summary = tmp_path / "ctl.json"
+    ctl = subprocess.Popen([sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", BUS,
+                            "--gains", str(default_gains_path()), "--summary", str(summary),
+                            "--duration", "600"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert ctl.stdout.readline().strip() == "READY"
+        codec = P.Codec()
+        good = codec.pressure(0, 47e5, 40e5, 5)
+        bad_crc = bytes([good.data[0] ^ 0xFF]) + bytes(good.data[1:])
+        _cansend(f"101#{bad_crc.hex().upper()}")        # PRESSURE with a wrong CRC
+        _cansend("101#0102")                              # PRESSURE with DLC 2
+        _cansend("333#1122334455667788")                  # a foreign id: kernel-filtered
+        # a valid sample 0; the controller answers with its command for sample 1, so it
+        # has read everything sent before (CAN keeps the order)
+        with open_bus(BUS, receive_ids=(P.VALVE_CMD,)) as bus:
+            for m in (codec.shaft(0, 0.0, 157.0, 0), codec.pressure(0, 47e5, 40e5, 0),
+                      codec.position(0, 0.1, 0)):
+                bus.send(m)
+            reply = bus.recv(timeout=60)
+        assert reply is not None and codec.decode(reply).signals["Sample"] == 1
+    finally:
+        ctl.terminate()
+        ctl.wait(timeout=60)
+    s = json.loads(summary.read_text())
+    # the foreign id never reached the process (kernel filter); the E2E failure made the
+    # controller give up the next sample it saw (sample 0: its 3 frames are stale), and
+    # it answered that sample with the idle command for sample 1
+    assert s["rejected_frames"] == {"bad_crc": 1, "bad_dlc": 1, "stale": 3}
+
+
+def test_bus_down_and_up_mid_run_holds_and_recovers():
+    import threading
+
+    result = {}
+    t = threading.Thread(target=lambda: result.setdefault(
+        "out", loopback(bus=BUS, duration_s=3.0, lockstep=True, offline=False)))
+    t.start()
+    codec = P.Codec()
+    with open_bus(BUS, receive_ids=(P.VALVE_CMD,)) as watch:
+        while True:  # wait until the loop runs: command for sample 300 seen on the bus
+            m = watch.recv(timeout=600)
+            assert m is not None
+            if codec.decode(m).signals["Sample"] >= 300:
+                break
+    subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
+    time.sleep(0.5)  # the outage itself: half a second without a bus
+    subprocess.run(["ip", "link", "set", "vcan0", "up"], check=True)
+    t.join(timeout=900)
+    out = result["out"]
+    states = [(k, s, why) for k, s, why in out["controller"]["transitions"]]
+    holds = [x for x in states if x[1] == "HOLD" and x[0] >= 300 and x[2] != "shutdown"]
+    assert holds, states
+    assert holds[0][2] in ("bus_error", "sample_timeout")
+    assert any(s == "RUN" and k > holds[0][0] for k, s, _ in states), states
+    assert out["samples"] == 1500
