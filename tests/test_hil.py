@@ -44,7 +44,7 @@ class Tamper(can.BusABC):
         super().shutdown()
 
 
-def run_pair(params, gains, seconds=1.0, edit=None):
+def run_pair(params, gains, seconds=1.0, edit=None, record=None):
     ch = f"ddhcd-{uuid.uuid4().hex[:8]}"
     rig_bus = open_bus(f"virtual:{ch}")
     ctl_bus = open_bus(f"virtual:{ch}")
@@ -54,7 +54,8 @@ def run_pair(params, gains, seconds=1.0, edit=None):
     node = ControllerNode(make_controller(params, gains, None), ctl_bus,
                           sample_period_s=params.ddm.sample_period_s,
                           n_chambers=params.ddm.chambers_per_bank, end_after_silence_s=5.0,
-                          timeout_samples=1000, log=lambda s: None)  # lock-step: no deadline
+                          timeout_samples=1000, record=record,
+                          log=lambda s: None)  # lock-step: no deadline
     out = {}
     t = threading.Thread(target=lambda: out.setdefault("ctl", node.run()))
     t.start()
@@ -152,3 +153,16 @@ def test_two_processes_real_time(params):
     assert out["samples"] == 1000
     assert out["command_latency_us"]["n"] > 900
     assert out["rms_position_error_m"] < 0.01
+
+
+@pytest.mark.parametrize("ext", [".asc", ".blf", ".log"])
+def test_record_writes_a_python_can_log_of_both_directions(params, gains, tmp_path, ext):
+    path = tmp_path / f"run{ext}"
+    r, c, _ = run_pair(params, gains, 0.2, record=str(path))
+    codec = P.Codec()
+    seen = {}
+    for m in can.LogReader(str(path)):
+        d = codec.decode(m)
+        seen[d.name] = seen.get(d.name, 0) + 1
+    assert seen["SHAFT"] == seen["PRESSURE"] == seen["POSITION"] == r["samples"] == 100
+    assert seen["VALVE_CMD"] >= 99 and seen.get("CTRL_STATUS", 0) >= 1

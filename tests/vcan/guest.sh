@@ -9,7 +9,9 @@ export NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR="$CACHE_DIR/numba"
 mount -t proc proc /proc
 mount -t sysfs sys /sys
 mountpoint -q /dev || mount -t devtmpfs dev /dev
-mount -t tmpfs -o size=512m tmp /tmp
+# a private scratch space; /tmp stays the host's (the checkout may live there)
+mkdir -p "$OUT/tmp" && mount -t tmpfs -o size=512m guesttmp "$OUT/tmp"
+export TMPDIR="$OUT/tmp"
 for m in net/can/can net/can/can-raw net/can/can-bcm drivers/net/can/dev/can-dev drivers/net/can/vcan; do
   insmod "$MODS/$m.ko" 2>>"$OUT/guest.err" || echo "guest: insmod $m failed" >>"$OUT/guest.err"
 done
