@@ -212,7 +212,12 @@ class RigNode:
             rem = until - time.monotonic()
             if rem <= 0:
                 return
-            msg = self.bus.recv(timeout=rem)
+            try:
+                msg = self.bus.recv(timeout=rem)
+            except can.CanError as exc:  # the bus went down: count it, keep the shaft turning
+                self.counters[f"recv_error:{type(exc).__name__}"] += 1
+                time.sleep(min(rem, self.ts / 4))  # poll the dead bus, do not spin on it
+                continue
             if msg is not None:
                 self._on_frame(msg, k)
 
@@ -228,6 +233,6 @@ class RigNode:
             "lateness_us": _pct(s.lateness_us), "command_latency_us": _pct(s.latency_us),
             "publish_us": _pct([p for p, _ in s.phase_us]),
             "plant_step_us": _pct([q for _, q in s.phase_us]),
-            "send_errors": {k: v for k, v in self.counters.items() if isinstance(k, str)},
+            "bus_errors": {k: v for k, v in self.counters.items() if isinstance(k, str)},
             "final_position_m": m.position_m, "totals": self.plant.totals(),
         }

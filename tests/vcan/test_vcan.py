@@ -112,9 +112,11 @@ def test_cansend_faults_are_rejected_and_counted(tmp_path):
         ctl.wait(timeout=60)
     s = json.loads(summary.read_text())
     # the foreign id never reached the process (kernel filter); the E2E failure made the
-    # controller give up the next sample it saw (sample 0: its 3 frames are stale), and
-    # it answered that sample with the idle command for sample 1
-    assert s["rejected_frames"] == {"bad_crc": 1, "bad_dlc": 1, "stale": 3}
+    # controller give up the next sample it saw (sample 0: its frames are stale; it may
+    # be stopped before it has counted all three), answered with idle for sample 1
+    rej = s["rejected_frames"]
+    assert rej["bad_crc"] == 1 and rej["bad_dlc"] == 1 and 1 <= rej["stale"] <= 3
+    assert set(rej) == {"bad_crc", "bad_dlc", "stale"}
 
 
 def test_bus_down_and_up_mid_run_holds_and_recovers():
@@ -142,3 +144,4 @@ def test_bus_down_and_up_mid_run_holds_and_recovers():
     assert holds[0][2] in ("bus_error", "sample_timeout")
     assert any(s == "RUN" and k > holds[0][0] for k, s, _ in states), states
     assert out["samples"] == 1500
+    assert any(k.startswith(("recv_error", "send_error")) for k in out["rig"]["bus_errors"])
