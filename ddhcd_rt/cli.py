@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-from .commands import MODULES
+from .commands import MODULES, dispatch
 from .gains import GainError
 from .params import ConfigError
 
@@ -26,13 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return args.func(args)
-    except ConfigError as exc:
-        print(f"ddhcd: bad config: {exc}", file=sys.stderr)
-        return 2
-    except GainError as exc:
-        print(f"ddhcd: gain set refused: {exc}", file=sys.stderr)
-        return 3
+        return dispatch("ddhcd", args, ((ConfigError, "bad config", 2),
+                                        (GainError, "gain set refused", 3)))
     except ModuleNotFoundError as exc:
         print(f"ddhcd {args.cmd}: needs {exc.name}: pip install 'ddhcd[design]'",
               file=sys.stderr)

@@ -58,7 +58,6 @@ class ControllerNode:
         self.compute_us: list[float] = []
         self.errors: list[float] = []         # position error per RUN sample (m)
         self.pressure_errors: list[float] = []
-        self.positions: list[tuple[int, float]] = []
         self.decisions: list[tuple[int, int, int]] = []
         self.error_frames = 0
         self.send_errors = 0
@@ -189,7 +188,6 @@ class ControllerNode:
         p = f[proto.PRESSURE].signals
         x = f[proto.POSITION].signals["Position"] * 1e-3
         s = Sample(k, p["PressurePiston"] * 1e5, p["PressureRod"] * 1e5, x)
-        self.positions.append((k, x))
         if not consecutive:
             self._hold("out_of_order")
         if self.state == "RUN":

@@ -117,12 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except ConfigError as exc:
-        print(f"plant-emulator: bad config: {exc}", file=sys.stderr)
-        return 2
+    from ddhcd_rt.commands import dispatch
+
+    return dispatch("plant-emulator", build_parser().parse_args(argv),
+                    ((ConfigError, "bad config", 2),))
 
 
 if __name__ == "__main__":

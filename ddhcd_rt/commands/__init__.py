@@ -31,3 +31,18 @@ def write_summary(summary: dict[str, Any], path: str | None) -> None:
         Path(path).write_text(text + "\n")
     else:
         print(text)
+
+
+def dispatch(prog: str, args: Any, refusals: tuple[tuple[type, str, int], ...]) -> int:
+    """Run a parsed subcommand; a refusal (exception type, what it means, exit code) ends
+    it with one clear line on stderr instead of a traceback."""
+    import sys
+
+    try:
+        return args.func(args)
+    except tuple(t for t, _, _ in refusals) as exc:
+        for typ, what, code in refusals:
+            if isinstance(exc, typ):
+                print(f"{prog}: {what}: {exc}", file=sys.stderr)
+                return code
+        raise  # pragma: no cover - every type above is in the table
