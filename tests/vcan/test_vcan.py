@@ -145,3 +145,33 @@ def test_bus_down_and_up_mid_run_holds_and_recovers():
     assert any(s == "RUN" and k > holds[0][0] for k, s, _ in states), states
     assert out["samples"] == 1500
     assert any(k.startswith(("recv_error", "send_error")) for k in out["rig"]["bus_errors"])
+
+
+def test_error_frames_reach_the_controller_and_are_counted(tmp_path):
+    """The controller enables error frames on its socket (CAN_RAW_ERR_FILTER); one on the
+    bus is counted, is not a protocol error, and does not stop the loop."""
+    from ddhcd_rt.loopback import default_gains_path
+
+    summary = tmp_path / "ctl.json"
+    ctl = subprocess.Popen([sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", BUS,
+                            "--gains", str(default_gains_path()), "--summary", str(summary),
+                            "--duration", "600"], stdout=subprocess.PIPE, text=True)
+    codec = P.Codec()
+    try:
+        assert ctl.stdout.readline().strip() == "READY"
+        with open_bus(BUS, receive_ids=(P.VALVE_CMD,)) as bus:
+            # a controller-problem error frame (CAN_ERR_CRTL, 0x004), as a driver reports it
+            bus.send(can.Message(arbitration_id=0x004, is_error_frame=True,
+                                 data=bytes([0, 0x04, 0, 0, 0, 0, 0, 0]), is_extended_id=False))
+            for m in (codec.shaft(0, 0.0, 157.0, 0), codec.pressure(0, 47e5, 40e5, 0),
+                      codec.position(0, 0.1, 0)):
+                bus.send(m)
+            reply = bus.recv(timeout=60)  # read in order: the error frame came first
+        assert reply is not None and codec.decode(reply).signals["Sample"] == 1
+    finally:
+        ctl.terminate()
+        ctl.wait(timeout=60)
+    s = json.loads(summary.read_text())
+    assert s["error_frames"] == 1
+    assert s["rejected_frames"] == {}
+    assert s["state"] != "FAULT"
