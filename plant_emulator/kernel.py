@@ -27,7 +27,6 @@ from . import physics
 _jit = nb.njit(cache=True, fastmath=True, nogil=True)
 
 orifice_flow = _jit(physics.orifice_flow)
-orifice_dflow = _jit(physics.orifice_dflow)
 
 
 @_jit
@@ -48,8 +47,8 @@ X, V, PP, PR, VOP, VOR = range(6)
 CP, LS, HS = range(3)  # pressure (Pa), LPV progress, HPV progress (0 closed .. 1 open)
 
 # --- chamber int state: int8[2, N, 10]
-LDIR, HDIR, LHOLD, HHOLD, PARM, MARM, PACT, MACT, PPEND, MPEND = range(10)
-N_INT = 10
+LDIR, HDIR, LHOLD, HHOLD, PARM, PACT, MACT, PPEND, MPEND = range(9)
+N_INT = 9
 
 # --- packed parameters: float64[N_PAR]
 (
@@ -70,11 +69,10 @@ N_PAR = 39
     A_PISTON,                  # work of the pressures on the piston (J)
     A_ACCL,                    # dissipation in the accumulator lines (J)
     A_STROKES_P, A_STROKES_M,  # strokes started (pump, motor), both banks
-    A_MISSED,                  # decision latches with nothing latched (idled)
     A_LATCHES,                 # decision latches
     A_RELIEF,                  # oil through the relief valves (m^3)
-) = range(14)
-N_ACC = 14
+) = range(13)
+N_ACC = 13
 
 # --- trace of one chamber per step: float64[n, N_TR]
 TR_T, TR_ANGLE, TR_P, TR_XL, TR_XH, TR_QH, TR_QL, TR_PMAN = range(8)
@@ -115,12 +113,10 @@ def _event(chf, chi, acc, b, i, kind, f, dt, ts):
         acc[A_LATCHES] += 0.5  # one latch per slot: pump + motor = 1 decision
         arm = chi[b, i, MPEND]
         chi[b, i, MPEND] = 0
-        chi[b, i, MARM] = arm
         if not arm and not chi[b, i, PACT]:
             chi[b, i, LHOLD] = 0  # no stale hold may seal an idle chamber
         if arm:
             chi[b, i, MACT] = 1
-            chi[b, i, MARM] = 0
             acc[A_STROKES_M] += 1.0
             if chi[b, i, LDIR] > 0:
                 _start(chf, chi, b, i, LS, -1, f, dt, ts)
