@@ -3,8 +3,10 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import random
+import time
 
 import can
 
@@ -70,3 +72,37 @@ def default_bus() -> tuple[str, str]:
     group = f"239.255.{random.randint(0, 255)}.{random.randint(1, 254)}"
     return (f"udp_multicast:{group}",
             f"no vcan0 on this machine (pid {os.getpid()}): udp multicast on loopback")
+
+
+RETRY_S = 100e-6  # wait between attempts while the transmit queue is full
+
+
+def send_before(bus: can.BusABC, msg: can.Message, deadline: float) -> int:
+    """Send ``msg``; while the transmit queue is full (ENOBUFS: a qdisc at its limit, a
+    controller's tx ring full) try again every 100 us until the monotonic ``deadline`` (s).
+
+    Returns the number of ENOBUFS retries (0: sent at once). Raises ``can.CanError`` if
+    the frame could not be sent by the deadline (``TxQueueFull``) or for any other error
+    (a bus that is down), so the caller counts it and goes on in a safe state.
+    """
+    retries = 0
+    while True:
+        try:
+            bus.send(msg)
+            return retries
+        except can.CanOperationError as exc:
+            if exc.error_code != errno.ENOBUFS:
+                raise
+            if time.monotonic() + RETRY_S > deadline:
+                raise TxQueueFull(retries + 1) from None
+            retries += 1
+            time.sleep(RETRY_S)
+
+
+class TxQueueFull(can.CanOperationError):
+    """The transmit queue stayed full until the frame's deadline."""
+
+    def __init__(self, attempts: int) -> None:
+        super().__init__(f"transmit queue full (ENOBUFS) for {attempts} attempts",
+                         errno.ENOBUFS)
+        self.attempts = attempts

@@ -16,12 +16,14 @@ import signal
 import sys
 import threading
 import time
+from collections import Counter
 from typing import Any
 
 import can
 import numpy as np
 
 from . import protocol as proto
+from .bus import TxQueueFull, send_before
 from .controller import Controller, Sample
 from .protocol import Codec, E2EReceiver
 from .timing import IDLE, motor_slot
@@ -40,6 +42,7 @@ class ControllerNode:
         self.duration = duration_s
         self.resume_samples = resume_samples
         self.timeout_s = timeout_samples * sample_period_s
+        self.valve_margin_s = 0.3e-3
         self.end_after_silence = end_after_silence_s
         self.codec = codec or Codec()
         self.rx = E2EReceiver(self.codec, proto.RIG_TO_CTRL)
@@ -60,7 +63,8 @@ class ControllerNode:
         self.pressure_errors: list[float] = []
         self.decisions: list[tuple[int, int, int]] = []
         self.error_frames = 0
-        self.send_errors = 0
+        self.send_errors: Counter[str] = Counter()   # frames given up, by cause
+        self.tx_retries = 0                           # ENOBUFS retries that then got through
         self._stop = False
         self.poison = False
         self._last_rx = time.monotonic()
@@ -77,12 +81,18 @@ class ControllerNode:
         self._stop = True
 
     # -- frames --------------------------------------------------------------------------
-    def _send(self, msg: can.Message) -> None:
+    def _send(self, msg: can.Message, deadline: float | None = None) -> None:
+        """Send; a full transmit queue is retried until ``deadline`` (monotonic s; default:
+        one attempt). A frame that cannot go is counted and dropped: for a valve command
+        the rig then idles that sample, the safe state."""
         msg.timestamp = time.time()
         try:
-            self.bus.send(msg)
-        except can.CanError:
-            self.send_errors += 1
+            self.tx_retries += send_before(self.bus, msg, deadline or 0.0)
+        except TxQueueFull:
+            self.send_errors["tx_queue_full"] += 1
+            return
+        except can.CanError as exc:
+            self.send_errors[type(exc).__name__] += 1
             return
         if self.logger:
             self.logger.on_message_received(msg)
@@ -91,7 +101,11 @@ class ControllerNode:
              ) -> None:
         c = self.counter[proto.VALVE_CMD]
         self.counter[proto.VALVE_CMD] = (c + 1) & 0xF
-        self._send(self.codec.valve_cmd(k, ch_p, m_p, ch_r, m_r, u_p, u_r, c))
+        # the command must be on the bus before the rig's latch: one sample period after
+        # the measurement came, less the valve margin
+        t = self._last_sample_t or time.monotonic()
+        self._send(self.codec.valve_cmd(k, ch_p, m_p, ch_r, m_r, u_p, u_r, c),
+                   deadline=t + self.ts - self.valve_margin_s)
 
     def _idle(self, k: int) -> None:
         ch = motor_slot(k, self.n)
@@ -263,7 +277,7 @@ class ControllerNode:
             "samples_run": self.samples_run, "last_sample": self.k_last,
             "deadline_misses": self.deadline_misses,
             "rejected_frames": dict(self.rx.rejected), "error_frames": self.error_frames,
-            "send_errors": self.send_errors,
+            "send_errors": dict(self.send_errors), "tx_retries": self.tx_retries,
             "transitions": self.transitions[:200],
             "rms_position_error_m": float(np.sqrt(np.mean(e ** 2))) if e.size else math.nan,
             "max_position_error_m": float(np.abs(e).max()) if e.size else math.nan,

@@ -26,6 +26,7 @@ import can
 import numpy as np
 
 from ddhcd_rt import protocol as proto
+from ddhcd_rt.bus import TxQueueFull, send_before
 from ddhcd_rt.params import Params
 from ddhcd_rt.protocol import Codec, E2EReceiver
 from ddhcd_rt.timing import IDLE, MOTOR, PUMP, motor_slot, pump_slot
@@ -86,6 +87,7 @@ class RigNode:
         self.stats = RigStats()
         self.pending: dict[int, proto.Decoded] = {}
         self.counters = Counter()
+        self.tx_retries = 0
         self._stop = False
         self._t_pub = 0.0
         self._last_ok = -1
@@ -95,9 +97,15 @@ class RigNode:
 
     # -- frames ---------------------------------------------------------------------------
     def _send(self, msg: can.Message) -> None:
+        """Send; a full transmit queue is retried for up to a quarter sample period (the
+        controller needs the frames before it can decide), then the frame is counted and
+        dropped: the controller then misses the sample and holds."""
         try:
-            self.bus.send(msg)
-        except can.CanError as exc:  # a full queue or a bus going down: count, go on
+            self.tx_retries += send_before(self.bus, msg,
+                                                       time.monotonic() + self.ts / 4)
+        except TxQueueFull:
+            self.counters["send_error:tx_queue_full"] += 1
+        except can.CanError as exc:  # a bus going down: count, go on
             self.counters[f"send_error:{type(exc).__name__}"] += 1
 
     def _ctr(self, frame_id: int) -> int:
@@ -234,5 +242,6 @@ class RigNode:
             "publish_us": _pct([p for p, _ in s.phase_us]),
             "plant_step_us": _pct([q for _, q in s.phase_us]),
             "bus_errors": {k: v for k, v in self.counters.items() if isinstance(k, str)},
+            "tx_retries": self.tx_retries,
             "final_position_m": m.position_m, "totals": self.plant.totals(),
         }

@@ -12,7 +12,8 @@ mountpoint -q /dev || mount -t devtmpfs dev /dev
 # a private scratch space; /tmp stays the host's (the checkout may live there)
 mkdir -p "$OUT/tmp" && mount -t tmpfs -o size=512m guesttmp "$OUT/tmp"
 export TMPDIR="$OUT/tmp"
-for m in net/can/can net/can/can-raw net/can/can-bcm drivers/net/can/dev/can-dev drivers/net/can/vcan; do
+for m in net/can/can net/can/can-raw net/can/can-bcm drivers/net/can/dev/can-dev drivers/net/can/vcan \
+         net/sched/sch_tbf; do
   insmod "$MODS/$m.ko" 2>>"$OUT/guest.err" || echo "guest: insmod $m failed" >>"$OUT/guest.err"
 done
 ip link set lo up

@@ -175,3 +175,75 @@ def test_error_frames_reach_the_controller_and_are_counted(tmp_path):
     assert s["error_frames"] == 1
     assert s["rejected_frames"] == {}
     assert s["state"] != "FAULT"
+
+
+def test_full_transmit_queue_is_retried_and_counted():
+    """A token-bucket qdisc on vcan0 (about 780 frames/s, 16 queued) and a babbling third
+    node fill the transmit queue for 3 s: sends fail with ENOBUFS. Both nodes retry until
+    the frame's deadline, count what they gave up (the peer sees the loss as E2E counter
+    skips), the controller holds, nobody crashes, and when the babble stops the loop runs
+    again to the end."""
+    import errno
+    import threading
+
+    subprocess.run(["tc", "qdisc", "replace", "dev", "vcan0", "root", "tbf", "rate",
+                    "100kbit", "burst", "48", "limit", "16"], check=True)
+    flood = {"sent": 0, "enobufs": 0}
+    stop = threading.Event()
+
+    def babble(bus):
+        m = can.Message(arbitration_id=0x7FE, data=b"\x55" * 8, is_extended_id=False)
+        while not stop.is_set():
+            try:
+                bus.send(m)
+                flood["sent"] += 1
+            except can.CanOperationError as exc:
+                assert exc.error_code == errno.ENOBUFS, exc
+                flood["enobufs"] += 1
+                time.sleep(0)
+
+    result = {}
+    runner = threading.Thread(target=lambda: result.setdefault(
+        "out", loopback(bus=BUS, duration_s=1.2, lockstep=True, offline=False)))
+    codec = P.Codec()
+    try:
+        runner.start()
+        with open_bus(BUS, receive_ids=(P.VALVE_CMD,)) as watch:
+            k = 0
+            while k < 100:  # the loop runs
+                m = watch.recv(timeout=600)
+                assert m is not None
+                k = codec.decode(m).signals["Sample"]
+        with open_bus(BUS) as noisy:
+            babbler = threading.Thread(target=babble, args=(noisy,))
+            babbler.start()
+            stop.wait(3.0)  # the fault lasts three seconds of wall time
+            stop.set()
+            babbler.join()
+        runner.join(timeout=900)
+    finally:
+        stop.set()
+        subprocess.run(["tc", "qdisc", "del", "dev", "vcan0", "root"], check=False)
+    out = result["out"]
+    ctl, rig = out["controller"], out["rig"]
+    print(json.dumps({"flood": flood, "ctl_retries": ctl["tx_retries"],
+                      "ctl_send_errors": ctl["send_errors"], "rig_retries": rig["tx_retries"],
+                      "rig_bus_errors": rig["bus_errors"], "transitions": ctl["transitions"],
+                      "missing": out["missing_commands"], "rejected": out["rejected_frames"]}))
+    assert flood["enobufs"] > 0, flood  # the queue really was full
+    # both nodes met ENOBUFS and dealt with it: retried, or gave the frame up and counted it
+    assert ctl["tx_retries"] + sum(ctl["send_errors"].values()) > 0, ctl
+    assert rig["tx_retries"] + rig["bus_errors"].get("send_error:tx_queue_full", 0) > 0, rig
+    assert set(ctl["send_errors"]) <= {"tx_queue_full"}, ctl["send_errors"]
+    assert set(rig["bus_errors"]) <= {"send_error:tx_queue_full"}, rig["bus_errors"]
+    # a frame given up is a gap in the peer's E2E counters (and the rest of its sample
+    # comes too late), nothing else
+    for node in ("controller", "rig"):
+        assert set(out["rejected_frames"][node]) <= {"counter_skip", "wrong_sample", "stale"}
+    assert out["samples"] == 600  # the rig's shaft kept turning to the end
+    # the controller held during the fault, and ran again after it (to the last sample; then
+    # the rig stops and the controller times out, as at the end of every run)
+    states = [t for t in ctl["transitions"] if t[2] != "shutdown" and t[0] < 599]
+    assert any(s == "HOLD" for _, s, _ in states), states
+    assert states[-1][1] == "RUN", states
+    assert ctl["samples_run"] > 300

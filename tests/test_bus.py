@@ -1,0 +1,75 @@
+"""Bus specs and the send path: a full transmit queue is retried until the frame's
+deadline, then refused with a class of its own; other errors are not retried."""
+
+from __future__ import annotations
+
+import errno
+import time
+
+import can
+import pytest
+
+from ddhcd_rt.bus import BusSpecError, TxQueueFull, parse, send_before
+
+
+class QueueFullFor(can.BusABC):
+    """A bus whose transmit queue is full (ENOBUFS) for the first ``n`` sends."""
+
+    def __init__(self, n: int, code: int = errno.ENOBUFS) -> None:
+        self.n, self.code, self.attempts, self.sent = n, code, 0, []
+        super().__init__(channel="full")
+
+    def send(self, msg, timeout=None):
+        self.attempts += 1
+        if self.attempts <= self.n:
+            raise can.CanOperationError("Failed to transmit: No buffer space available",
+                                        self.code)
+        self.sent.append(msg)
+
+    def _recv_internal(self, timeout):
+        return None, False
+
+
+MSG = can.Message(arbitration_id=0x80, data=bytes(8), is_extended_id=False)
+
+
+def test_enobufs_is_retried_until_it_goes():
+    bus = QueueFullFor(3)
+    assert send_before(bus, MSG, time.monotonic() + 1.0) == 3
+    assert bus.sent == [MSG] and bus.attempts == 4
+
+
+def test_enobufs_past_the_deadline_is_refused_and_says_how_often_it_tried():
+    bus = QueueFullFor(10**9)
+    t0 = time.monotonic()
+    with pytest.raises(TxQueueFull) as ei:
+        send_before(bus, MSG, t0 + 0.01)
+    assert ei.value.attempts == bus.attempts > 1
+    assert ei.value.error_code == errno.ENOBUFS
+    assert time.monotonic() - t0 < 0.5  # it gave up, it did not hang
+    assert bus.sent == []
+
+
+def test_one_attempt_without_a_deadline():
+    bus = QueueFullFor(1)
+    with pytest.raises(TxQueueFull):
+        send_before(bus, MSG, 0.0)
+    assert bus.attempts == 1
+
+
+def test_other_errors_are_not_retried():
+    bus = QueueFullFor(1, code=errno.ENETDOWN)
+    with pytest.raises(can.CanOperationError) as ei:
+        send_before(bus, MSG, time.monotonic() + 1.0)
+    assert not isinstance(ei.value, TxQueueFull) and bus.attempts == 1
+
+
+@pytest.mark.parametrize("spec", ["vcan0", ":vcan0", "socketcan:", ""])
+def test_bus_spec_needs_interface_and_channel(spec):
+    with pytest.raises(BusSpecError, match="INTERFACE:CHANNEL"):
+        parse(spec)
+
+
+def test_bus_spec_keeps_colons_in_the_channel():
+    assert parse("udp_multicast:ff15:7079:7468:6f6e:6465:6d6f:6d63:6173") == (
+        "udp_multicast", "ff15:7079:7468:6f6e:6465:6d6f:6d63:6173")
