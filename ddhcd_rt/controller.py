@@ -84,11 +84,15 @@ class Controller:
 
     def __init__(self, gains: GainSet, n_chambers: int, reference, p_rod_ref_pa: float,
                  sample_period_s: float) -> None:
-        self.g = gains
         self.n = n_chambers
         self.ref = reference
         self.p_rod_ref = p_rod_ref_pa
         self.ts = sample_period_s
+        self._load(gains)
+        self.reset()
+
+    def _load(self, gains: GainSet) -> None:
+        self.g = gains
         self.full = gains.kind == "full"
         self._Ap, self._Bp, self._L = gains.Ap, gains.Bp, gains.L
         self._K = gains.K_s
@@ -101,7 +105,27 @@ class Controller:
         self._tp0, self._tr0 = float(gains.taps_p[0]), float(gains.taps_r[0])
         self._tp, self._tr = gains.taps_p[1:].copy(), gains.taps_r[1:].copy()
         self._bp0, self._bp1 = gains.Bp[:, 0].copy(), gains.Bp[:, 1].copy()
-        self.reset()
+
+    def adopt(self, gains: GainSet) -> tuple[np.ndarray, np.ndarray]:
+        """Swap to ``gains`` between two steps, bumpless; return (u_old, u_new) at the
+        present state (equal to round-off).
+
+        The estimate, decision history and modulators stay (same model: the gain set has
+        passed ``check_model``); the integral states are solved again so that the new law
+        gives the old law's fractions at the present state, as ``bumpless_integral`` does
+        for a start.
+        """
+        g = self.g
+        if (gains.kind, gains.n_p, gains.p, gains.n_states) != (g.kind, g.n_p, g.p,
+                                                                g.n_states):
+            raise ValueError("adopt: the new gain set has another state layout")
+        if not np.allclose(gains.norm, g.norm):
+            raise ValueError("adopt: the new gain set has another normalisation")
+        u_old = -(self._K @ self.xs)
+        self._load(gains)
+        n_t = self._K.shape[1] - 2
+        self.xs[-2:] = np.linalg.solve(self._K[:, n_t:], -u_old - self._K[:, :n_t] @ self.xs[:n_t])
+        return u_old, -(self._K @ self.xs)
 
     # -- state ------------------------------------------------------------------------
     def reset(self, sample: Sample | None = None) -> None:

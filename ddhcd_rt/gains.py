@@ -148,6 +148,30 @@ def validate(doc: Any, fingerprint: str, sample_period_s: float) -> GainSet:
                    float(ts), rho, doc)
 
 
+def check_model(g: GainSet, model: Any) -> None:
+    """Refuse a gain set whose design model is not this controller's own.
+
+    ``model`` is the controller's DLTI model built from its parameters
+    (``ddhcd_rt.design.dlti.build_model``): the gain set must have its structure (kind,
+    timing, states) and the same matrices, so the stability check in :func:`validate`
+    was made with the plant this controller runs, not with one the file brought along.
+    """
+    d = g.doc["design"]
+    if (g.kind, g.timing, g.n_p, g.p) != (model.kind, model.timing, model.n_p, model.p):
+        raise GainError(f"model structure {g.kind}/{g.timing}/{g.n_p}+{g.p} differs from "
+                        f"this controller's {model.kind}/{model.timing}/{model.n_p}+{model.p}")
+    for key, mine in (("A", model.At), ("B", model.Bt), ("C", model.Ct), ("Ap", model.Ap),
+                      ("Bp", model.Bp), ("taps_piston_m3s", model.taps_p),
+                      ("taps_rod_m3s", model.taps_r)):
+        theirs = np.asarray(d[key], dtype=float)
+        if theirs.shape != mine.shape or not np.allclose(theirs, mine, rtol=1e-9, atol=1e-15):
+            raise GainError(f"design.{key} differs from this controller's design model")
+    n = model.norm
+    if not np.allclose(g.norm[:4], [n.pressure_pa, n.pressure_pa, n.velocity_m_s,
+                                    n.position_m], rtol=1e-12):
+        raise GainError("normalisation differs from this controller's")
+
+
 def load(path: str | Path, fingerprint: str, sample_period_s: float) -> GainSet:
     """Read and validate a gain file."""
     try:
@@ -158,6 +182,15 @@ def load(path: str | Path, fingerprint: str, sample_period_s: float) -> GainSet:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:
         raise GainError(f"{path}: not valid JSON: {exc}") from None
+    return validate(doc, fingerprint, sample_period_s)
+
+
+def parse(text: str | bytes, fingerprint: str, sample_period_s: float) -> GainSet:
+    """Validate a gain document given as JSON text (an upload)."""
+    try:
+        doc = json.loads(text)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise GainError(f"not valid JSON: {exc}") from None
     return validate(doc, fingerprint, sample_period_s)
 
 

@@ -57,6 +57,7 @@ def rt_args(lockstep: bool, cpu: int) -> list[str]:
 def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | None = None,
              lockstep: bool = False, gains_path: str | None = None, config: str | None = None,
              offline: bool = True, extra_rig_args: tuple[str, ...] = (),
+             extra_ctl_args: tuple[str, ...] = (),
              startup_timeout_s: float = 900.0) -> dict[str, Any]:
     why = "given"
     if bus is None:
@@ -73,7 +74,7 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
                    "1.0" if not lockstep else "3.0",
                    "--duration", str(duration_s * (40 if lockstep else 3) + startup_timeout_s + 60),
                    *common, *ref, *rt_args(lockstep, cpu=1),
-                   *(["--sample-timeout", "2.0"] if lockstep else [])]
+                   *(["--sample-timeout", "2.0"] if lockstep else []), *extra_ctl_args]
         rig_cmd = [sys.executable, "-m", "plant_emulator.cli", "run", "--bus", bus,
                    "--lockstep" if lockstep else "--realtime", "--duration", str(duration_s),
                    "--summary", str(tmp / "rig.json"), *common, *rt_args(lockstep, cpu=0),

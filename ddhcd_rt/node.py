@@ -16,7 +16,8 @@ import signal
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
+from collections.abc import Callable
 from typing import Any
 
 import can
@@ -28,13 +29,17 @@ from .controller import Controller, Sample
 from .protocol import Codec, E2EReceiver
 from .timing import IDLE, motor_slot
 
+HISTORY = 1 << 20
+
 
 class ControllerNode:
     def __init__(self, controller: Controller, bus: can.BusABC, *, sample_period_s: float,
                  n_chambers: int, duration_s: float | None = None,
                  resume_samples: int = 3, timeout_samples: float = 2.0,
                  end_after_silence_s: float | None = None, record: str | None = None,
-                 codec: Codec | None = None, log=print) -> None:
+                 codec: Codec | None = None, log=print,
+                 notify: Callable[[str], None] | None = None,
+                 watchdog_interval_s: float = 0.5) -> None:
         self.ctl = controller
         self.bus = bus
         self.ts = sample_period_s
@@ -58,20 +63,40 @@ class ControllerNode:
         self.counter = {proto.VALVE_CMD: 0, proto.CTRL_STATUS: 0}
         self.samples_run = 0
         self.deadline_misses = 0
-        self.compute_us: list[float] = []
-        self.errors: list[float] = []         # position error per RUN sample (m)
-        self.pressure_errors: list[float] = []
-        self.decisions: list[tuple[int, int, int]] = []
+        self.miss_samples: list[int] = []   # the first 100 samples that missed
+        # per-sample records for the summary, bounded: a service runs for weeks (the last
+        # HISTORY samples, 35 min at 2 ms)
+        self.compute_us: deque[float] = deque(maxlen=HISTORY)
+        self.errors: deque[float] = deque(maxlen=HISTORY)   # position error per RUN sample (m)
+        self.pressure_errors: deque[float] = deque(maxlen=HISTORY)
+        self.decisions: deque[tuple[int, int, int]] = deque(maxlen=HISTORY)
         self.error_frames = 0
         self.send_errors: Counter[str] = Counter()   # frames given up, by cause
         self.tx_retries = 0                           # ENOBUFS retries that then got through
         self._stop = False
+        self.service = None            # the GainService, when uploads are served
+        self.gain_switches: list[dict[str, Any]] = []
+        self._swap: list[Any] | None = None   # [gain set, source, done event, sample]
+        self.notify = notify
+        self.watchdog_interval = watchdog_interval_s
+        self.watchdog_pings = 0
+        self._wd_last = 0.0
+        self._wd_mark = (0, 0)          # (samples, misses) at the last ping
+        self.holds = 0
+        self.sample_timeouts = 0
+        self._t_boot = time.monotonic()
+        self._hb_last = 0.0
+        self._info_mux = 0
         self.poison = False
         self._last_rx = time.monotonic()
         self._last_sample_t = None
 
     # -- state ---------------------------------------------------------------------------
     def _set(self, state: str, reason: str, k: int) -> None:
+        if state == "HOLD" and self.state != "HOLD":
+            self.holds += 1
+        if reason == "sample_timeout" and self.reason != "sample_timeout":
+            self.sample_timeouts += 1
         if state != self.state or reason != self.reason:
             self.transitions.append((k, state, reason))
             self.log(f"ddhcd: sample {k}: {self.state} -> {state} ({reason})")
@@ -120,6 +145,74 @@ class ControllerNode:
             "Rejected": min(self.rx.total_rejected, 65535),
             "DeadlineMisses": min(self.deadline_misses, 65535), "GainsId": gid}, c))
 
+    def info(self) -> None:
+        """One CTRL_INFO frame, the next multiplexed group (status and counters for
+        ``ddhcd status``; monitoring only, no decision depends on it)."""
+        mux = self._info_mux
+        self._info_mux = (mux + 1) % 4
+        cap24, cap16 = (1 << 24) - 1, (1 << 16) - 1
+        if mux == 0:
+            sig = {"UptimeS": min(int(time.monotonic() - self._t_boot), 2**32 - 1),
+                   "Holds": min(self.holds, cap24)}
+        elif mux == 1:
+            sig = {"SamplesRun": self.samples_run & 0xFFFFFFFF,
+                   "DeadlineMisses": min(self.deadline_misses, cap24)}
+        elif mux == 2:
+            sig = {"E2ERejected": min(self.rx.total_rejected, cap24),
+                   "SampleTimeouts": min(self.sample_timeouts, cap16),
+                   "SendErrors": min(sum(self.send_errors.values()), cap16)}
+        else:
+            sig = {"GainsId": int(self.ctl.g.id, 16)}
+        self._send(self.codec.encode(proto.CTRL_INFO, {"Mux": mux, **sig}))
+
+    def _periodic(self, now: float) -> None:
+        """Heartbeat and info every 100 ms (GenMsgCycleTime), by the clock: they also go
+        out while no samples come; the watchdog ping while the loop keeps its deadlines."""
+        if now - self._hb_last >= 0.1:
+            self._hb_last = now
+            self.heartbeat()
+            self.info()
+        if self.notify is not None and now - self._wd_last >= self.watchdog_interval:
+            s0, m0 = self._wd_mark
+            ds, dm = self.samples_run - s0, self.deadline_misses - m0
+            self._wd_mark = (self.samples_run, self.deadline_misses)
+            self._wd_last = now
+            # kept its deadlines: at most 1 in 10 samples of this interval missed (a rare
+            # miss is counted and reported, not a reason to restart the controller)
+            if dm * 10 <= max(ds, 1):
+                self.notify("WATCHDOG=1")
+                self.watchdog_pings += 1
+
+    # -- gain swap -------------------------------------------------------------------------
+    def request_swap(self, gains: Any, source: str, timeout_s: float = 5.0) -> int:
+        """From the gain service's thread: swap at the loop's next sample boundary; return
+        the first sample decided with ``gains`` (-1 if the loop did not take it)."""
+        done = threading.Event()
+        job = [gains, source, done, -1]
+        self._swap = job
+        if not done.wait(timeout_s):
+            self._swap = None
+            return -1
+        return int(job[3])
+
+    def _apply_swap(self, k_first: int) -> None:
+        job, self._swap = self._swap, None
+        if job is None:
+            return
+        gains, source, done, _ = job
+        old = self.ctl.g.id
+        if self.ctl.x_prior is not None:
+            u_old, u_new = self.ctl.adopt(gains)
+            bump = float(np.abs(u_new - u_old).max())
+        else:
+            self.ctl._load(gains)
+            self.ctl.reset()
+            bump = 0.0
+        self.gain_switches.append({"sample": k_first, "id": gains.id, "previous": old,
+                                   "source": source, "bump": bump})
+        job[3] = k_first
+        done.set()
+
     def _full_index(self, d: proto.Decoded) -> int:
         """Full sample index of a frame: SHAFT carries 16 bits, the others 8."""
         ref = self.k_last + 1
@@ -134,6 +227,10 @@ class ControllerNode:
             self.logger.on_message_received(msg)
         if msg.is_error_frame:
             self.error_frames += 1
+            return
+        if msg.arbitration_id == proto.GAIN_REQ and not msg.is_extended_id:
+            if self.service is not None:
+                self.service.feed(msg)
             return
         before = self.rx.total_rejected
         d = self.rx.accept(msg)
@@ -204,6 +301,8 @@ class ControllerNode:
         s = Sample(k, p["PressurePiston"] * 1e5, p["PressureRod"] * 1e5, x)
         if not consecutive:
             self._hold("out_of_order")
+        if self._swap is not None:  # the sample boundary: the decision for k+1 on is new
+            self._apply_swap(k + 1)
         if self.state == "RUN":
             self._decide(s)
         else:
@@ -218,8 +317,8 @@ class ControllerNode:
         self.compute_us.append(dt)
         if dt > (self.ts - 0.3e-3) * 1e6:
             self.deadline_misses += 1
-        if k % 50 == 0:
-            self.heartbeat()
+            if len(self.miss_samples) < 100:
+                self.miss_samples.append(k)
 
     # -- the loop ------------------------------------------------------------------------
     def warm_up(self) -> None:
@@ -238,7 +337,12 @@ class ControllerNode:
             signal.signal(signal.SIGTERM, self.stop)
         self.warm_up()
         self._set("READY", "waiting_for_stream", -1)
+        if self.service is not None:
+            self.service.start()
         print("READY", flush=True)  # the loopback waits for this line, not for a sleep
+        if self.notify is not None:
+            self.notify("READY=1")
+            self.notify(f"STATUS=READY, gains {self.ctl.g.id}")
         gc.collect()
         gc.disable()  # no collector pauses in the loop; reference cycles are not made here
         t_start = time.monotonic()
@@ -253,6 +357,9 @@ class ControllerNode:
                 if (self.state == "RUN" and self._last_sample_t is not None
                         and now - self._last_sample_t > self.timeout_s):
                     self._hold("sample_timeout")
+                if self._swap is not None and self.state != "RUN":
+                    self._apply_swap(self.k_last + 1)  # no decisions running: swap now
+                self._periodic(now)
                 try:
                     msg = self.bus.recv(timeout=self.timeout_s)
                 except can.CanError:
@@ -263,6 +370,10 @@ class ControllerNode:
                     self.on_frame(msg)
         finally:
             gc.enable()
+            if self.service is not None:
+                self.service.stop()
+            if self.notify is not None:
+                self.notify("STOPPING=1")
             self._set(self.state, "shutdown", self.k_last)
             if self.logger:
                 self.logger.stop()
@@ -275,7 +386,7 @@ class ControllerNode:
         return {
             "node": "controller", "gains_id": self.ctl.g.id, "state": self.state,
             "samples_run": self.samples_run, "last_sample": self.k_last,
-            "deadline_misses": self.deadline_misses,
+            "deadline_misses": self.deadline_misses, "miss_samples": self.miss_samples,
             "rejected_frames": dict(self.rx.rejected), "error_frames": self.error_frames,
             "send_errors": dict(self.send_errors), "tx_retries": self.tx_retries,
             "transitions": self.transitions[:200],
@@ -285,6 +396,9 @@ class ControllerNode:
             "compute_us": {"p50": float(np.percentile(cu, 50)),
                            "p99": float(np.percentile(cu, 99)), "max": float(cu.max())},
             "first_run_sample": next((k for k, s, _ in self.transitions if s == "RUN"), None),
+            "gain_switches": self.gain_switches, "holds": self.holds,
+            "sample_timeouts": self.sample_timeouts, "watchdog_pings": self.watchdog_pings,
+            "gain_service": self.service.info() if self.service is not None else None,
         }
 
 

@@ -219,15 +219,22 @@ class Params:
         """Nested plain dict, TOML-shaped."""
         return dataclasses.asdict(self)
 
-    def fingerprint(self, sections: tuple[str, ...] = ("cylinder", "accumulator", "relief", "oil",
-                                                       "ddm", "control")) -> str:
-        """SHA-256 (hex, 16 chars) over the physical and design sections.
+    # the LQR weights only shape the response: a gain set designed with other weights is
+    # still for this drive, and an engineer must be able to upload it
+    TUNING_KEYS = ("q_integral_position", "q_integral_pressure", "r_piston", "r_rod")
 
-        The simulation and reference sections are left out: a gain set stays valid when
-        only the step size or the reference changes.
+    def fingerprint(self) -> str:
+        """SHA-256 (hex, 16 chars) over what a gain set must have been designed for: the
+        physical sections and the design model (control without its LQR weights).
+
+        Left out: the simulation and reference sections (a gain set stays valid when only
+        the step size or the reference changes) and the weights (``TUNING_KEYS``).
         """
-        d = {s: getattr(self, s) for s in sections}
-        blob = json.dumps({k: dataclasses.asdict(v) for k, v in d.items()}, sort_keys=True)
+        d = {s: dataclasses.asdict(getattr(self, s))
+             for s in ("cylinder", "accumulator", "relief", "oil", "ddm", "control")}
+        for k in self.TUNING_KEYS:
+            del d["control"][k]
+        blob = json.dumps(d, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     def validate(self) -> None:

@@ -20,13 +20,17 @@ import cantools
 from cantools.autosar.end_to_end import compute_profile2_crc
 
 __all__ = ["Codec", "FrameError", "E2EReceiver", "REJECT_CLASSES", "bus_load", "STATE",
-           "REASON", "RIG_STATE", "MODE_WIRE", "WIRE_MODE"]
+           "REASON", "RIG_STATE", "MODE_WIRE", "WIRE_MODE", "CTRL_INFO", "RIG_INFO",
+           "GAIN_REQ", "GAIN_RESP"]
 
 # ids (also in the DBC; checked by a test)
 VALVE_CMD, SHAFT, PRESSURE, POSITION, ACCUMULATOR = 0x080, 0x100, 0x101, 0x102, 0x110
 CTRL_STATUS, RIG_STATUS, GAIN_REQ, GAIN_RESP = 0x200, 0x201, 0x700, 0x708
+CTRL_INFO, RIG_INFO = 0x210, 0x211
 RIG_TO_CTRL = (SHAFT, PRESSURE, POSITION, ACCUMULATOR, RIG_STATUS)
 CTRL_TO_RIG = (VALVE_CMD, CTRL_STATUS)
+CTRL_RECEIVES = (*RIG_TO_CTRL, GAIN_REQ)  # the controller's kernel receive filter
+STATUS_FRAMES = (CTRL_STATUS, RIG_STATUS, CTRL_INFO, RIG_INFO)
 SAMPLE_FRAMES = (SHAFT, PRESSURE, POSITION)  # a sample is complete with these three
 
 STATE = {"INIT": 0, "READY": 1, "RUN": 2, "HOLD": 3, "FAULT": 4}
@@ -114,6 +118,8 @@ class Codec:
         except Exception as exc:  # cantools raises several types on bad payloads
             raise FrameError("decode_error", f"{msg.name}: {exc}") from None
         for s in msg.signals:  # strict on receive too: a value outside the DBC range
+            if s.name not in sig:
+                continue  # a multiplexed signal of another group
             v = sig[s.name]
             if s.minimum is not None and s.maximum is not None and not (
                     s.minimum - 1e-9 <= v <= s.maximum + 1e-9):

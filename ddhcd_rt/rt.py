@@ -39,3 +39,12 @@ def realtime_setup(priority: int | None = 50, cpu: int | None = None,
         else:
             got.append(f"memory not locked ({os.strerror(ctypes.get_errno())})")
     return ", ".join(got)
+
+
+def current_scheduling() -> str:
+    """What the process has without asking (e.g. given by systemd's CPUSchedulingPolicy=)."""
+    pol = os.sched_getscheduler(0)
+    name = {os.SCHED_FIFO: "SCHED_FIFO", os.SCHED_RR: "SCHED_RR"}.get(pol, "SCHED_OTHER")
+    prio = os.sched_getparam(0).sched_priority
+    cpus = sorted(os.sched_getaffinity(0))
+    return (f"{name} {prio}" if prio else name) + f", CPUs {cpus} (none requested)"

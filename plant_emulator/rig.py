@@ -88,6 +88,8 @@ class RigNode:
         self.pending: dict[int, proto.Decoded] = {}
         self.counters = Counter()
         self.tx_retries = 0
+        self._info_mux = 0
+        self._t_boot = time.monotonic()
         self._stop = False
         self._t_pub = 0.0
         self._last_ok = -1
@@ -132,6 +134,26 @@ class RigNode:
                 "State": st, "LateCommands": min(s.late, 65535),
                 "MissingCommands": min(s.missing, 65535), "BadCommands": min(s.bad, 65535)},
                 self._ctr(proto.RIG_STATUS)))
+            self._send(self.info_frame())
+
+    def info_frame(self) -> can.Message:
+        """One RIG_INFO frame, the next multiplexed group (for ``ddhcd status``)."""
+        mux = self._info_mux
+        self._info_mux = (mux + 1) % 4
+        s, cap = self.stats, (1 << 24) - 1
+        if mux == 0:
+            sig = {"UptimeS": min(int(time.monotonic() - self._t_boot), 2**32 - 1),
+                   "RejectedFrames": min(self.rx.total_rejected, cap)}
+        elif mux == 1:
+            sig = {"Samples": s.samples & 0xFFFFFFFF, "MissingCommands": min(s.missing, cap)}
+        elif mux == 2:
+            sig = {"LateCommands": min(s.late, cap), "BadCommands": min(s.bad, cap)}
+        else:
+            late = max(s.lateness_us[-5000:], default=0.0)
+            sig = {"LatenessMaxUs": int(min(max(late, 0.0), 2**32 - 1)),
+                   "SendErrors": min(sum(v for k, v in self.counters.items()
+                                         if isinstance(k, str) and k.startswith("send")), cap)}
+        return self.codec.encode(proto.RIG_INFO, {"Mux": mux, **sig})
 
     def _on_frame(self, msg: can.Message, k_next: int) -> None:
         d = self.rx.accept(msg)

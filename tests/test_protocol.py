@@ -33,7 +33,8 @@ def test_dbc_loads_in_cantools_and_dumps_cleanly():
     assert ids == {"VALVE_CMD": P.VALVE_CMD, "SHAFT": P.SHAFT, "PRESSURE": P.PRESSURE,
                    "POSITION": P.POSITION, "ACCUMULATOR": P.ACCUMULATOR,
                    "CTRL_STATUS": P.CTRL_STATUS, "RIG_STATUS": P.RIG_STATUS,
-                   "GAIN_REQ": P.GAIN_REQ, "GAIN_RESP": P.GAIN_RESP}
+                   "GAIN_REQ": P.GAIN_REQ, "GAIN_RESP": P.GAIN_RESP,
+                   "CTRL_INFO": P.CTRL_INFO, "RIG_INFO": P.RIG_INFO}
     # every frame a decision depends on is E2E protected
     for fid in (P.VALVE_CMD, P.SHAFT, P.PRESSURE, P.POSITION):
         assert fid in CODEC.e2e_ids
@@ -62,6 +63,28 @@ def test_every_frame_round_trips(fid, data, counter):
     assert d.counter == counter
     for k, v in values.items():
         assert d.signals[k] == pytest.approx(v, abs=msg.get_signal_by_name(k).scale / 2 + 1e-9)
+
+
+def _mux_groups(msg: cantools.database.Message):
+    groups: dict[int, list] = {}
+    for s in msg.signals:
+        for v in (s.multiplexer_ids or []):
+            groups.setdefault(v, []).append(s)
+    return groups
+
+
+@pytest.mark.parametrize("fid", [P.CTRL_INFO, P.RIG_INFO])
+@settings(max_examples=100, deadline=None)
+@given(data=st.data())
+def test_multiplexed_info_frames_round_trip_every_group(fid, data):
+    msg = CODEC.message(fid)
+    groups = _mux_groups(msg)
+    assert sorted(groups) == [0, 1, 2, 3]
+    mux = data.draw(st.sampled_from(sorted(groups)))
+    values = {s.name: data.draw(st.integers(int(s.minimum), int(s.maximum)))
+              for s in groups[mux]}
+    d = CODEC.decode(CODEC.encode(fid, {"Mux": mux, **values}))
+    assert d.signals == {"Mux": mux, **values}
 
 
 def test_out_of_range_values_are_refused_on_encode():

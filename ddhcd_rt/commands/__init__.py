@@ -5,7 +5,8 @@ from __future__ import annotations
 import json
 from typing import Any
 
-MODULES = ("config", "design", "simulate", "reproduce", "bench", "run", "loopback", "protocol")
+MODULES = ("config", "design", "simulate", "reproduce", "bench", "run", "loopback", "protocol",
+           "gains", "status")
 
 
 def print_result(data: dict[str, Any], as_json: bool) -> None:

@@ -1,53 +1,96 @@
-"""``ddhcd run``: the controller process on a CAN bus."""
+"""``ddhcd run``: the controller process on a CAN bus (also what the systemd unit runs)."""
 
 from __future__ import annotations
 
 import argparse
 
-from ..gains import load
-from ..params import load_params
+from ..gains import GainError, load
+from ..params import ConfigError, load_params
 from . import write_summary
+
+
+def _pick(cli, settings: dict, key: str, default=None):
+    return cli if cli is not None else settings.get(key, default)
 
 
 def run(args: argparse.Namespace) -> int:
     from ..bus import open_bus
     from ..controller import Controller
     from ..node import ControllerNode, log_stderr
-    from ..protocol import RIG_TO_CTRL
+    from ..protocol import CTRL_RECEIVES
     from ..references import position_reference
+    from ..service import key_path, notifier, read_settings, state_dir
 
-    params = load_params(args.config)
-    gains = load(args.gains, params.fingerprint(), params.ddm.sample_period_s)
-    ref = position_reference(params, args.reference)
+    settings = read_settings(args.etc)
+    bus_spec = _pick(args.bus, settings, "bus")
+    if not bus_spec:
+        raise ConfigError("no bus: give --bus INTERFACE:CHANNEL or bus = ... in "
+                          "controller.toml")
+    params = load_params(_pick(args.config, settings, "config"))
+    fp, ts = params.fingerprint(), params.ddm.sample_period_s
+
+    # the gain set: the persisted active one (a restart comes back with the last upload),
+    # else the configured file
+    sdir = state_dir(args.state_dir, settings)
+    store = None
+    gains, source = None, ""
+    if sdir:
+        from ..gainstore import GainStore
+
+        store = GainStore(sdir)
+        gains = store.load_active(fp, ts, log=log_stderr)
+        source = "persisted"
+    gains_file = _pick(args.gains, settings, "gains")
+    if gains is None:
+        if not gains_file:
+            raise GainError("no gain set: give --gains FILE (the state directory has none)")
+        gains, source = load(gains_file, fp, ts), f"file:{gains_file}"
+    from ..gainservice import attach, make_check
+
+    check = make_check(params, gains)  # also: the running set fits this controller's model
+    ref = position_reference(params, _pick(args.reference, settings, "reference"))
     ctl = Controller(gains, params.ddm.chambers_per_bank, ref,
-                     params.control.rod_pressure_reference_pa, params.ddm.sample_period_s)
-    bus = open_bus(args.bus, receive_ids=RIG_TO_CTRL)
-    if args.rt_priority or args.cpu is not None:
-        from ..rt import realtime_setup
+                     params.control.rod_pressure_reference_pa, ts)
+    notify, wd_interval = notifier()
+    bus = open_bus(bus_spec, receive_ids=CTRL_RECEIVES)
+    prio, cpu = _pick(args.rt_priority, settings, "rt_priority", 0), _pick(args.cpu, settings,
+                                                                          "cpu")
+    from ..rt import current_scheduling, realtime_setup
 
-        log_stderr("ddhcd: real-time: " + realtime_setup(args.rt_priority or None, args.cpu))
+    log_stderr("ddhcd: real-time: " + (realtime_setup(prio or None, cpu) if prio or cpu is not None
+                                       else current_scheduling()))
     try:
-        node = ControllerNode(ctl, bus, sample_period_s=params.ddm.sample_period_s,
+        node = ControllerNode(ctl, bus, sample_period_s=ts,
                               n_chambers=params.ddm.chambers_per_bank,
                               duration_s=args.duration, end_after_silence_s=args.end_after_silence,
-                              timeout_samples=(args.sample_timeout / params.ddm.sample_period_s
+                              timeout_samples=(args.sample_timeout / ts
                                                if args.sample_timeout else 2.0),
-                              record=args.record, log=log_stderr)
+                              record=args.record, log=log_stderr, notify=notify,
+                              watchdog_interval_s=wd_interval)
+        attach(node, check, store, key_path(args.key, settings), source, log=log_stderr)
+        log_stderr(f"ddhcd: gains {gains.id} ({source}), bus {bus_spec}")
         summary = node.run()
     finally:
         bus.shutdown()
-    summary["bus"] = args.bus
+    summary["bus"] = bus_spec
     write_summary(summary, args.summary)
     return 0 if summary["state"] != "FAULT" else 1
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="the controller on a CAN bus")
-    p.add_argument("--bus", required=True, metavar="INTERFACE:CHANNEL",
+    p.add_argument("--bus", metavar="INTERFACE:CHANNEL",
                    help="python-can interface and channel, e.g. socketcan:vcan0")
-    p.add_argument("--gains", required=True, metavar="GAINS.json")
+    p.add_argument("--gains", metavar="GAINS.json",
+                   help="gain file (used when the state directory has no active set)")
     p.add_argument("--config", metavar="FILE")
     p.add_argument("--reference", metavar="NAME|FILE.csv", default=None)
+    p.add_argument("--etc", metavar="DIR", help="read DIR/controller.toml (the service: "
+                   "/etc/ddhcd, or $CONFIGURATION_DIRECTORY)")
+    p.add_argument("--state-dir", metavar="DIR", help="persist uploaded gain sets here "
+                   "(the service: /var/lib/ddhcd, or $STATE_DIRECTORY)")
+    p.add_argument("--key", metavar="FILE", help="gain-upload key (root-only file; default: "
+                   "$CREDENTIALS_DIRECTORY/gain-key); without one, uploads are refused")
     p.add_argument("--record", metavar="LOG", help="python-can log of the bus (.asc/.blf/.log)")
     p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
     p.add_argument("--end-after-silence", type=float, default=None, metavar="S",
@@ -56,7 +99,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sample-timeout", type=float, default=None, metavar="S",
                    help="HOLD when no complete sample came for S seconds (default: two "
                         "sample periods; a lock-step rig needs longer)")
-    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="SCHED_FIFO priority of the loop (0: leave the scheduler alone)")
     p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
     p.set_defaults(func=run)
