@@ -247,3 +247,38 @@ def test_full_transmit_queue_is_retried_and_counted():
     assert any(s == "HOLD" for _, s, _ in states), states
     assert states[-1][1] == "RUN", states
     assert ctl["samples_run"] > 300
+
+
+def test_gain_upload_over_socketcan(tmp_path):
+    """The gain transfer over real SocketCAN: the controller's kernel filter lets GAIN_REQ
+    in, the CLI's lets GAIN_RESP in; a good upload is active, a wrong key is refused."""
+    from ddhcd_rt import gainproto as gp
+    from ddhcd_rt.loopback import default_gains_path
+
+    key, other = tmp_path / "key", tmp_path / "other"
+    gp.write_key(key)
+    gp.write_key(other)
+    doc = json.loads(default_gains_path().read_text())
+    ctl = subprocess.Popen([sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", BUS,
+                            "--gains", str(default_gains_path()), "--state-dir",
+                            str(tmp_path / "state"), "--key", str(key), "--duration", "600"],
+                           stdout=subprocess.PIPE, text=True)
+    cli = [sys.executable, "-m", "ddhcd_rt.cli", "gains"]
+    try:
+        assert ctl.stdout.readline().strip() == "READY"
+        (tmp_path / "g.json").write_text(json.dumps(doc))
+        bad = subprocess.run([*cli, "upload", str(tmp_path / "g.json"), "--bus", BUS, "--key",
+                              str(other), "--timeout", "120"], capture_output=True, text=True)
+        assert bad.returncode == 3 and "authentication failed" in bad.stderr, bad.stderr
+        good = subprocess.run([*cli, "upload", str(tmp_path / "g.json"), "--bus", BUS,
+                               "--key", str(key), "--json", "--timeout", "120"],
+                              capture_output=True, text=True)
+        assert good.returncode == 0, good.stderr
+        assert json.loads(good.stdout)["uploaded"] == doc["id"]
+        show = subprocess.run([*cli, "show", "--bus", BUS, "--json", "--timeout", "120"],
+                              capture_output=True, text=True)
+        info = json.loads(show.stdout)
+        assert info["source"] == "upload" and info["refused"] == {"invalid_key": 1}
+    finally:
+        ctl.terminate()
+        ctl.wait(timeout=60)
