@@ -26,7 +26,7 @@ import numpy as np
 from . import protocol as proto
 from .bus import TxQueueFull, send_before
 from .controller import Controller, Sample
-from .protocol import Codec, E2EReceiver
+from .protocol import AliveCounters, Codec, E2EReceiver
 from .timing import IDLE, motor_slot
 
 HISTORY = 1 << 20
@@ -60,7 +60,7 @@ class ControllerNode:
         self.k_last = -1           # last sample processed (full index)
         self.k_tag_base = 0
         self.good_run = 0
-        self.counter = {proto.VALVE_CMD: 0, proto.CTRL_STATUS: 0}
+        self.alive = AliveCounters()
         self.samples_run = 0
         self.deadline_misses = 0
         self.miss_samples: list[int] = []   # the first 100 samples that missed
@@ -124,8 +124,7 @@ class ControllerNode:
 
     def _cmd(self, k: int, ch_p: int, m_p: int, ch_r: int, m_r: int, u_p: float, u_r: float
              ) -> None:
-        c = self.counter[proto.VALVE_CMD]
-        self.counter[proto.VALVE_CMD] = (c + 1) & 0xF
+        c = self.alive.next(proto.VALVE_CMD)
         # the command must be on the bus before the rig's latch: one sample period after
         # the measurement came, less the valve margin
         t = self._last_sample_t or time.monotonic()
@@ -137,8 +136,7 @@ class ControllerNode:
         self._cmd(k, ch, IDLE, ch, IDLE, 0.0, 0.0)
 
     def heartbeat(self) -> None:
-        c = self.counter[proto.CTRL_STATUS]
-        self.counter[proto.CTRL_STATUS] = (c + 1) & 0xF
+        c = self.alive.next(proto.CTRL_STATUS)
         gid = int(self.ctl.g.id[:2], 16)
         self._send(self.codec.encode(proto.CTRL_STATUS, {
             "State": proto.STATE[self.state], "Reason": proto.REASON[self.reason],

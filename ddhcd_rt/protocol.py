@@ -19,9 +19,9 @@ import can
 import cantools
 from cantools.autosar.end_to_end import compute_profile2_crc
 
-__all__ = ["Codec", "FrameError", "E2EReceiver", "REJECT_CLASSES", "bus_load", "STATE",
-           "REASON", "RIG_STATE", "MODE_WIRE", "WIRE_MODE", "CTRL_INFO", "RIG_INFO",
-           "GAIN_REQ", "GAIN_RESP"]
+__all__ = ["Codec", "FrameError", "AliveCounters", "E2EReceiver", "REJECT_CLASSES",
+           "bus_load", "STATE", "REASON", "RIG_STATE", "MODE_WIRE", "WIRE_MODE",
+           "CTRL_INFO", "RIG_INFO", "GAIN_REQ", "GAIN_RESP"]
 
 # ids (also in the DBC; checked by a test)
 VALVE_CMD, SHAFT, PRESSURE, POSITION, ACCUMULATOR = 0x080, 0x100, 0x101, 0x102, 0x110
@@ -161,6 +161,19 @@ class Codec:
 def _clip_bar(p_pa: float) -> float:
     """Pa -> bar within the transducer range of the DBC (-1..600 bar)."""
     return min(600.0, max(-1.0, p_pa / 1e5))
+
+
+class AliveCounters:
+    """Send side of E2E: the 4-bit alive counter of each frame a node sends."""
+
+    def __init__(self) -> None:
+        self._c: dict[int, int] = {}
+
+    def next(self, frame_id: int) -> int:
+        """The counter for this frame's next transmission (0, 1, ..., 15, 0, ...)."""
+        c = self._c.get(frame_id, 0)
+        self._c[frame_id] = (c + 1) & 0xF
+        return c
 
 
 class E2EReceiver:

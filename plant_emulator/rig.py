@@ -28,7 +28,7 @@ import numpy as np
 from ddhcd_rt import protocol as proto
 from ddhcd_rt.bus import TxQueueFull, send_before
 from ddhcd_rt.params import Params
-from ddhcd_rt.protocol import Codec, E2EReceiver
+from ddhcd_rt.protocol import AliveCounters, Codec, E2EReceiver
 from ddhcd_rt.timing import IDLE, MOTOR, PUMP, motor_slot, pump_slot
 
 from .model import Plant
@@ -86,7 +86,8 @@ class RigNode:
         self.rx = E2EReceiver(self.codec, proto.CTRL_TO_RIG)
         self.stats = RigStats()
         self.pending: dict[int, proto.Decoded] = {}
-        self.counters = Counter()
+        self.alive = AliveCounters()
+        self.bus_errors: Counter[str] = Counter()  # send/receive errors by kind
         self.tx_retries = 0
         self._info_mux = 0
         self._t_boot = time.monotonic()
@@ -103,29 +104,23 @@ class RigNode:
         controller needs the frames before it can decide), then the frame is counted and
         dropped: the controller then misses the sample and holds."""
         try:
-            self.tx_retries += send_before(self.bus, msg,
-                                                       time.monotonic() + self.ts / 4)
+            self.tx_retries += send_before(self.bus, msg, time.monotonic() + self.ts / 4)
         except TxQueueFull:
-            self.counters["send_error:tx_queue_full"] += 1
+            self.bus_errors["send_error:tx_queue_full"] += 1
         except can.CanError as exc:  # a bus going down: count, go on
-            self.counters[f"send_error:{type(exc).__name__}"] += 1
-
-    def _ctr(self, frame_id: int) -> int:
-        c = self.counters[frame_id]
-        self.counters[frame_id] = (c + 1) & 0xF
-        return c
+            self.bus_errors[f"send_error:{type(exc).__name__}"] += 1
 
     def publish(self, k: int) -> None:
         m = self.plant.measure()
         c = self.codec
-        self._send(c.shaft(k, m.shaft_angle_rad, m.shaft_speed_rad_s, self._ctr(proto.SHAFT)))
+        self._send(c.shaft(k, m.shaft_angle_rad, m.shaft_speed_rad_s, self.alive.next(proto.SHAFT)))
         self._send(c.pressure(k, m.pressure_piston_pa, m.pressure_rod_pa,
-                              self._ctr(proto.PRESSURE)))
-        self._send(c.position(k, m.position_m, self._ctr(proto.POSITION)))
+                              self.alive.next(proto.PRESSURE)))
+        self._send(c.position(k, m.position_m, self.alive.next(proto.POSITION)))
         self._t_pub = time.time()
         if k % 5 == 0:
             self._send(c.accumulator(k, m.pressure_acc_piston_pa, m.pressure_acc_rod_pa,
-                                     self._ctr(proto.ACCUMULATOR)))
+                                     self.alive.next(proto.ACCUMULATOR)))
         if k % 50 == 0:
             st = proto.RIG_STATE["RUN"] if k - self._last_ok < 50 else proto.RIG_STATE[
                 "NO_COMMANDS"]
@@ -133,7 +128,7 @@ class RigNode:
             self._send(c.encode(proto.RIG_STATUS, {
                 "State": st, "LateCommands": min(s.late, 65535),
                 "MissingCommands": min(s.missing, 65535), "BadCommands": min(s.bad, 65535)},
-                self._ctr(proto.RIG_STATUS)))
+                self.alive.next(proto.RIG_STATUS)))
             self._send(self.info_frame())
 
     def info_frame(self) -> can.Message:
@@ -151,8 +146,8 @@ class RigNode:
         else:
             late = max(s.lateness_us[-5000:], default=0.0)
             sig = {"LatenessMaxUs": int(min(max(late, 0.0), 2**32 - 1)),
-                   "SendErrors": min(sum(v for k, v in self.counters.items()
-                                         if isinstance(k, str) and k.startswith("send")), cap)}
+                   "SendErrors": min(sum(v for k, v in self.bus_errors.items()
+                                         if k.startswith("send")), cap)}
         return self.codec.encode(proto.RIG_INFO, {"Mux": mux, **sig})
 
     def _on_frame(self, msg: can.Message, k_next: int) -> None:
@@ -245,7 +240,7 @@ class RigNode:
             try:
                 msg = self.bus.recv(timeout=rem)
             except can.CanError as exc:  # the bus went down: count it, keep the shaft turning
-                self.counters[f"recv_error:{type(exc).__name__}"] += 1
+                self.bus_errors[f"recv_error:{type(exc).__name__}"] += 1
                 time.sleep(min(rem, self.ts / 4))  # poll the dead bus, do not spin on it
                 continue
             if msg is not None:
@@ -263,7 +258,7 @@ class RigNode:
             "lateness_us": _pct(s.lateness_us), "command_latency_us": _pct(s.latency_us),
             "publish_us": _pct([p for p, _ in s.phase_us]),
             "plant_step_us": _pct([q for _, q in s.phase_us]),
-            "bus_errors": {k: v for k, v in self.counters.items() if isinstance(k, str)},
+            "bus_errors": dict(self.bus_errors),
             "tx_retries": self.tx_retries,
             "final_position_m": m.position_m, "totals": self.plant.totals(),
         }
