@@ -140,28 +140,27 @@ class ControllerNode:
         gid = int(self.ctl.g.id[:2], 16)
         self._send(self.codec.encode(proto.CTRL_STATUS, {
             "State": proto.STATE[self.state], "Reason": proto.REASON[self.reason],
-            "Rejected": min(self.rx.total_rejected, 65535),
-            "DeadlineMisses": min(self.deadline_misses, 65535), "GainsId": gid}, c))
+            "GainsId": gid, **self.codec.saturate(proto.CTRL_STATUS, {
+                "Rejected": self.rx.total_rejected, "DeadlineMisses": self.deadline_misses})},
+            c))
 
     def info(self) -> None:
         """One CTRL_INFO frame, the next multiplexed group (status and counters for
         ``ddhcd status``; monitoring only, no decision depends on it)."""
         mux = self._info_mux
         self._info_mux = (mux + 1) % 4
-        cap24, cap16 = (1 << 24) - 1, (1 << 16) - 1
         if mux == 0:
-            sig = {"UptimeS": min(int(time.monotonic() - self._t_boot), 2**32 - 1),
-                   "Holds": min(self.holds, cap24)}
+            sig = {"UptimeS": int(time.monotonic() - self._t_boot), "Holds": self.holds}
         elif mux == 1:
             sig = {"SamplesRun": self.samples_run & 0xFFFFFFFF,
-                   "DeadlineMisses": min(self.deadline_misses, cap24)}
+                   "DeadlineMisses": self.deadline_misses}
         elif mux == 2:
-            sig = {"E2ERejected": min(self.rx.total_rejected, cap24),
-                   "SampleTimeouts": min(self.sample_timeouts, cap16),
-                   "SendErrors": min(sum(self.send_errors.values()), cap16)}
+            sig = {"E2ERejected": self.rx.total_rejected, "SampleTimeouts": self.sample_timeouts,
+                   "SendErrors": sum(self.send_errors.values())}
         else:
             sig = {"GainsId": int(self.ctl.g.id, 16)}
-        self._send(self.codec.encode(proto.CTRL_INFO, {"Mux": mux, **sig}))
+        self._send(self.codec.encode(proto.CTRL_INFO, {
+            "Mux": mux, **self.codec.saturate(proto.CTRL_INFO, sig)}))
 
     def _periodic(self, now: float) -> None:
         """Heartbeat and info every 100 ms (GenMsgCycleTime), by the clock: they also go

@@ -127,6 +127,13 @@ class Codec:
                                                  f"[{s.minimum}, {s.maximum}]")
         return Decoded(m.arbitration_id, msg.name, counter, sig, float(m.timestamp or 0.0))
 
+    def saturate(self, frame_id: int, counters: dict[str, float]) -> dict[str, float]:
+        """Counters for a status frame, each held at its signal's DBC range: a count that
+        outgrew its field reads as the field's maximum, not as an encode error."""
+        msg = self._by_id[frame_id]
+        return {k: min(max(v, msg.get_signal_by_name(k).minimum),
+                       msg.get_signal_by_name(k).maximum) for k, v in counters.items()}
+
     # -- the frames in SI --------------------------------------------------------------
     def valve_cmd(self, sample: int, chamber_p: int, mode_p: int, chamber_r: int, mode_r: int,
                   u_p: float, u_r: float, counter: int) -> can.Message:

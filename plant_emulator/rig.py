@@ -125,9 +125,8 @@ class RigNode:
             st = proto.RIG_STATE["RUN"] if k - self._last_ok < 50 else proto.RIG_STATE[
                 "NO_COMMANDS"]
             s = self.stats
-            self._send(c.encode(proto.RIG_STATUS, {
-                "State": st, "LateCommands": min(s.late, 65535),
-                "MissingCommands": min(s.missing, 65535), "BadCommands": min(s.bad, 65535)},
+            self._send(c.encode(proto.RIG_STATUS, {"State": st, **c.saturate(proto.RIG_STATUS, {
+                "LateCommands": s.late, "MissingCommands": s.missing, "BadCommands": s.bad})},
                 self.alive.next(proto.RIG_STATUS)))
             self._send(self.info_frame())
 
@@ -135,20 +134,20 @@ class RigNode:
         """One RIG_INFO frame, the next multiplexed group (for ``ddhcd status``)."""
         mux = self._info_mux
         self._info_mux = (mux + 1) % 4
-        s, cap = self.stats, (1 << 24) - 1
+        s = self.stats
         if mux == 0:
-            sig = {"UptimeS": min(int(time.monotonic() - self._t_boot), 2**32 - 1),
-                   "RejectedFrames": min(self.rx.total_rejected, cap)}
+            sig = {"UptimeS": int(time.monotonic() - self._t_boot),
+                   "RejectedFrames": self.rx.total_rejected}
         elif mux == 1:
-            sig = {"Samples": s.samples & 0xFFFFFFFF, "MissingCommands": min(s.missing, cap)}
+            sig = {"Samples": s.samples & 0xFFFFFFFF, "MissingCommands": s.missing}
         elif mux == 2:
-            sig = {"LateCommands": min(s.late, cap), "BadCommands": min(s.bad, cap)}
+            sig = {"LateCommands": s.late, "BadCommands": s.bad}
         else:
-            late = max(s.lateness_us[-5000:], default=0.0)
-            sig = {"LatenessMaxUs": int(min(max(late, 0.0), 2**32 - 1)),
-                   "SendErrors": min(sum(v for k, v in self.bus_errors.items()
-                                         if k.startswith("send")), cap)}
-        return self.codec.encode(proto.RIG_INFO, {"Mux": mux, **sig})
+            sig = {"LatenessMaxUs": int(max(s.lateness_us[-5000:], default=0.0)),
+                   "SendErrors": sum(v for k, v in self.bus_errors.items()
+                                     if k.startswith("send"))}
+        return self.codec.encode(proto.RIG_INFO, {
+            "Mux": mux, **self.codec.saturate(proto.RIG_INFO, sig)})
 
     def _on_frame(self, msg: can.Message, k_next: int) -> None:
         d = self.rx.accept(msg)

@@ -136,3 +136,13 @@ def test_bus_load_leaves_room_at_500k():
     bl = bus_load(CODEC)
     assert 0.3 < bl["load"]["500000"] < 0.7
     assert bl["load"]["1000000"] == pytest.approx(bl["load"]["500000"] / 2)
+
+
+def test_status_counters_saturate_at_their_field():
+    big = {"LateCommands": 10**9, "BadCommands": -3}
+    d = CODEC.decode(CODEC.encode(P.RIG_INFO, {"Mux": 2, **CODEC.saturate(P.RIG_INFO, big)}))
+    assert d.signals["LateCommands"] == (1 << 24) - 1 and d.signals["BadCommands"] == 0
+    hb = CODEC.saturate(P.CTRL_STATUS, {"Rejected": 70000, "DeadlineMisses": 12})
+    assert hb == {"Rejected": 65535, "DeadlineMisses": 12}
+    with pytest.raises(cantools.database.EncodeError):  # encode itself stays strict
+        CODEC.encode(P.RIG_INFO, {"Mux": 2, **big})
