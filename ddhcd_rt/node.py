@@ -358,7 +358,10 @@ class ControllerNode:
                     self._apply_swap(self.k_last + 1)  # no decisions running: swap now
                 self._periodic(now)
                 try:
-                    msg = self.bus.recv(timeout=self.timeout_s)
+                    # wake at least every 50 ms, so the 100 ms heartbeat and the watchdog
+                    # keep their cycle while no frames come (a lock-step sample timeout
+                    # is seconds long)
+                    msg = self.bus.recv(timeout=min(self.timeout_s, 0.05))
                 except can.CanError:
                     self._hold("bus_error")
                     time.sleep(self.ts)  # a bus that went down: poll, do not spin

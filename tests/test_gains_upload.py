@@ -299,7 +299,9 @@ def test_upload_during_a_running_loopback(tmp_path, soft_doc):
     (tmp_path / "soft.json").write_text(json.dumps(soft_doc))
     res = {}
     t = threading.Thread(target=lambda: res.setdefault("out", loopback(
-        bus=bus, duration_s=6.0, lockstep=True, offline=False,
+        # lock-step runs about 2000 samples/s here: 10 000 samples leave the loop running
+        # through the upload (~1.7 s) and the status read (<= 1.5 s) after it
+        bus=bus, duration_s=20.0, lockstep=True, offline=False,
         extra_ctl_args=("--state-dir", str(state), "--key", str(key)))))
     t.start()
     codec = P.Codec()
