@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import sys
 import threading
 import time
 from collections import Counter
@@ -54,6 +55,7 @@ class GainService:
         self.accepted = 0
         self.last_refusal = ""
         self.switches: list[dict[str, Any]] = []
+        self._packed_for: tuple[str, bytes] = ("", b"")
         self._stop = threading.Event()
         self.stack = isotp.TransportLayer(rxfn=self._rx, txfn=self._tx,
                                           address=gp.controller_address(),
@@ -98,6 +100,9 @@ class GainService:
 
     # -- the server thread -------------------------------------------------------------------
     def start(self) -> None:
+        # the loop thread must get the GIL back within 0.1 ms when this thread is busy
+        # (JSON, numpy): CPython's default hand-over interval is 5 ms, over two deadlines
+        sys.setswitchinterval(1e-4)
         self.stack.start()
         self._thread.start()
 
@@ -180,10 +185,17 @@ class GainService:
         if did == gp.DID_INFO:
             body = json.dumps(self.info(), sort_keys=True).encode()
         elif did == gp.DID_GAINS:
-            body = gp.pack_gains(self.active().doc)
+            body = self._packed(self.active())
         else:
             return gp.negative(req[0], "request_out_of_range", f"no data identifier 0x{did:04x}")
         return bytes([gp.SID_READ + 0x40]) + req[1:3] + body
+
+    def _packed(self, g: GainSet) -> bytes:
+        """The wire form of a gain set, made once per set (serialising 17 kB of JSON holds
+        the GIL for milliseconds; a read-back must not cost the loop a deadline)."""
+        if self._packed_for[0] != g.id:
+            self._packed_for = (g.id, gp.pack_gains(g.doc))
+        return self._packed_for[1]
 
     def _write(self, req: bytes) -> bytes:
         sid = req[0]
