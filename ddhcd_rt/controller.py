@@ -113,7 +113,7 @@ class Controller:
         The estimate, decision history and modulators stay (same model: the gain set has
         passed ``check_model``); the integral states are solved again so that the new law
         gives the old law's fractions at the present state, as ``bumpless_integral`` does
-        for a start.
+        for a start. A controller that has not stepped yet simply starts with ``gains``.
         """
         g = self.g
         if (gains.kind, gains.n_p, gains.p, gains.n_states) != (g.kind, g.n_p, g.p,
@@ -121,6 +121,10 @@ class Controller:
             raise ValueError("adopt: the new gain set has another state layout")
         if not np.allclose(gains.norm, g.norm):
             raise ValueError("adopt: the new gain set has another normalisation")
+        if self.x_prior is None:
+            self._load(gains)
+            self.reset()
+            return np.zeros(2), np.zeros(2)
         u_old = -(self._K @ self.xs)
         self._load(gains)
         n_t = self._K.shape[1] - 2

@@ -148,12 +148,9 @@ def check_response(req: bytes, resp: bytes | None) -> bytes:
         raise Refused("no_response", "no response from the controller (is it running on "
                                      "this bus?)")
     if len(resp) >= 3 and resp[0] == NEGATIVE and resp[1] == req[0]:
-        return _raise(resp)
+        raise Refused(NRC_NAME.get(resp[2], f"0x{resp[2]:02x}"),
+                      resp[3:].decode("utf-8", "replace") or "refused")
     if not resp or resp[0] != req[0] + 0x40:
         raise Refused("bad_response", f"unexpected response {resp[:8].hex()}")
     return bytes(resp[1:])
 
-
-def _raise(resp: bytes) -> bytes:
-    raise Refused(NRC_NAME.get(resp[2], f"0x{resp[2]:02x}"),
-                  resp[3:].decode("utf-8", "replace") or "refused")

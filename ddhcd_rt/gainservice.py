@@ -12,6 +12,7 @@ from which the new set decides. Every refusal is answered with its reason and co
 
 from __future__ import annotations
 
+import hmac
 import json
 import os
 import queue
@@ -26,6 +27,7 @@ import can
 import isotp
 
 from . import gainproto as gp
+from .bus import send_before
 from .gains import GainError, GainSet
 from .gainstore import GainStore
 
@@ -77,8 +79,6 @@ class GainService:
                                 dlc=len(m.data), extended_id=m.is_extended_id)
 
     def _tx(self, m: isotp.CanMessage) -> None:
-        from .bus import send_before
-
         try:
             send_before(self.bus, can.Message(arbitration_id=m.arbitration_id,
                                               data=bytes(m.data), is_extended_id=False),
@@ -162,8 +162,6 @@ class GainService:
         seed, self.seed = self.seed, None
         if seed is None or time.monotonic() - self.seed_t > SEED_LIFETIME_S:
             return "request_sequence_error", "no fresh seed: request one (27 01) first"
-        import hmac
-
         if not hmac.compare_digest(tag, gp.mac(self.key, seed, head, body)):
             return ("invalid_key",
                     "authentication failed: wrong key, or the payload was changed on the way")

@@ -198,15 +198,10 @@ class ControllerNode:
             return
         gains, source, done, _ = job
         old = self.ctl.g.id
-        if self.ctl.x_prior is not None:
-            u_old, u_new = self.ctl.adopt(gains)
-            bump = float(np.abs(u_new - u_old).max())
-        else:
-            self.ctl._load(gains)
-            self.ctl.reset()
-            bump = 0.0
+        u_old, u_new = self.ctl.adopt(gains)
         self.gain_switches.append({"sample": k_first, "id": gains.id, "previous": old,
-                                   "source": source, "bump": bump})
+                                   "source": source,
+                                   "bump": float(np.abs(u_new - u_old).max())})
         job[3] = k_first
         done.set()
 
@@ -312,7 +307,7 @@ class ControllerNode:
                 self._idle(k + 1)
         dt = (time.perf_counter() - t_in) * 1e6
         self.compute_us.append(dt)
-        if dt > (self.ts - 0.3e-3) * 1e6:
+        if dt > (self.ts - self.valve_margin_s) * 1e6:
             self.deadline_misses += 1
             if len(self.miss_samples) < 100:
                 self.miss_samples.append(k)

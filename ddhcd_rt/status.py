@@ -22,6 +22,18 @@ RIG_FIELDS = ("state", "uptime_s", "samples", "missing_commands", "late_commands
               "bad_commands", "rejected_frames", "lateness_max_us", "send_errors")
 
 
+# info-frame signal -> status field
+INFO_FIELDS = {
+    proto.CTRL_INFO: {"UptimeS": "uptime_s", "Holds": "holds", "SamplesRun": "samples",
+                      "DeadlineMisses": "deadline_misses", "E2ERejected": "e2e_rejected",
+                      "SampleTimeouts": "sample_timeouts", "SendErrors": "send_errors"},
+    proto.RIG_INFO: {"UptimeS": "uptime_s", "RejectedFrames": "rejected_frames",
+                     "Samples": "samples", "MissingCommands": "missing_commands",
+                     "LateCommands": "late_commands", "BadCommands": "bad_commands",
+                     "LatenessMaxUs": "lateness_max_us", "SendErrors": "send_errors"},
+}
+
+
 class StatusListener:
     def __init__(self, bus: can.BusABC) -> None:
         self.bus = bus
@@ -41,22 +53,13 @@ class StatusListener:
             c["reason"] = REASON_NAME.get(int(s["Reason"]), "?")
         elif d.frame_id == proto.RIG_STATUS:
             r["state"] = RIG_STATE_NAME.get(int(s["State"]), "?")
-        elif d.frame_id == proto.CTRL_INFO:
-            for sig, key in (("UptimeS", "uptime_s"), ("Holds", "holds"),
-                             ("SamplesRun", "samples"), ("DeadlineMisses", "deadline_misses"),
-                             ("E2ERejected", "e2e_rejected"),
-                             ("SampleTimeouts", "sample_timeouts"), ("SendErrors", "send_errors")):
-                if sig in s:
-                    c[key] = int(s[sig])
+        elif d.frame_id in INFO_FIELDS:
+            node = c if d.frame_id == proto.CTRL_INFO else r
+            for sig, v in s.items():
+                if sig in INFO_FIELDS[d.frame_id]:
+                    node[INFO_FIELDS[d.frame_id][sig]] = int(v)
             if "GainsId" in s:
                 c["gains_id"] = f"{int(s['GainsId']):012x}"
-        elif d.frame_id == proto.RIG_INFO:
-            for sig, key in (("UptimeS", "uptime_s"), ("RejectedFrames", "rejected_frames"),
-                             ("Samples", "samples"), ("MissingCommands", "missing_commands"),
-                             ("LateCommands", "late_commands"), ("BadCommands", "bad_commands"),
-                             ("LatenessMaxUs", "lateness_max_us"), ("SendErrors", "send_errors")):
-                if sig in s:
-                    r[key] = int(s[sig])
 
     def complete(self) -> bool:
         return (all(k in self.nodes["controller"] for k in CTRL_FIELDS)

@@ -13,15 +13,9 @@ from . import print_result
 DEFAULT_KEY = "/etc/ddhcd/gain.key"
 
 
-def _key(path: str):
-    from ..gainproto import load_key
-
-    return load_key(path)
-
-
 def run(args: argparse.Namespace) -> int:
     from ..gainclient import GainClient
-    from ..gainproto import KeyFileError, Refused, write_key
+    from ..gainproto import KeyFileError, Refused, load_key, write_key
 
     if args.action == "keygen":
         write_key(args.out)
@@ -29,7 +23,7 @@ def run(args: argparse.Namespace) -> int:
               "the same file (systemd: LoadCredential=gain-key:...)")
         return 0
     try:
-        key = _key(args.key) if args.action in ("upload", "rollback") else None
+        key = load_key(args.key) if args.action in ("upload", "rollback") else None
         if args.action == "upload":
             try:
                 doc = json.loads(Path(args.file).read_text())
