@@ -284,13 +284,12 @@ def test_isotp_address_is_the_dbc_pair():
     assert b.get_tx_arbitration_id(isotp.TargetAddressType.Physical) == 0x700
 
 
-def test_upload_during_a_running_loopback(tmp_path, soft_doc):
+def test_upload_during_a_running_loopback(tmp_path, soft_doc, wait_for_command):
     """Controller and plant emulator as two processes (udp_multicast, lock-step), the CLI
     as a third: the upload switches at the sample it reports, without a bump or a missed
     deadline there; ``status`` shows the new id; a restarted controller comes back with it."""
     import random
 
-    from ddhcd_rt import protocol as P
     from ddhcd_rt.loopback import loopback
 
     bus = f"udp_multicast:239.255.{random.randint(0, 255)}.{random.randint(1, 254)}"
@@ -304,13 +303,7 @@ def test_upload_during_a_running_loopback(tmp_path, soft_doc):
         bus=bus, duration_s=20.0, lockstep=True, offline=False,
         extra_ctl_args=("--state-dir", str(state), "--key", str(key)))))
     t.start()
-    codec = P.Codec()
-    with open_bus(bus, receive_ids=(P.VALVE_CMD,)) as watch:
-        k = 0
-        while k < 300:  # the loop runs
-            m = watch.recv(timeout=120)
-            assert m is not None
-            k = codec.decode(m).signals["Sample"]
+    wait_for_command(bus, 300, timeout_s=120)  # the loop runs
     cli = [sys.executable, "-m", "ddhcd_rt.cli"]
     up = subprocess.run([*cli, "gains", "upload", str(tmp_path / "soft.json"), "--bus", bus,
                          "--key", str(key), "--json"], capture_output=True, text=True)

@@ -119,20 +119,14 @@ def test_cansend_faults_are_rejected_and_counted(tmp_path):
     assert set(rej) == {"bad_crc", "bad_dlc", "stale"}
 
 
-def test_bus_down_and_up_mid_run_holds_and_recovers():
+def test_bus_down_and_up_mid_run_holds_and_recovers(wait_for_command):
     import threading
 
     result = {}
     t = threading.Thread(target=lambda: result.setdefault(
         "out", loopback(bus=BUS, duration_s=3.0, lockstep=True, offline=False)))
     t.start()
-    codec = P.Codec()
-    with open_bus(BUS, receive_ids=(P.VALVE_CMD,)) as watch:
-        while True:  # wait until the loop runs: command for sample 300 seen on the bus
-            m = watch.recv(timeout=600)
-            assert m is not None
-            if codec.decode(m).signals["Sample"] >= 300:
-                break
+    wait_for_command(BUS, 300)  # the loop runs: the command for sample 300 is on the bus
     subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
     time.sleep(0.5)  # the outage itself: half a second without a bus
     subprocess.run(["ip", "link", "set", "vcan0", "up"], check=True)
@@ -177,7 +171,7 @@ def test_error_frames_reach_the_controller_and_are_counted(tmp_path):
     assert s["state"] != "FAULT"
 
 
-def test_full_transmit_queue_is_retried_and_counted():
+def test_full_transmit_queue_is_retried_and_counted(wait_for_command):
     """A token-bucket qdisc on vcan0 (about 780 frames/s, 16 queued) and a babbling third
     node fill the transmit queue for 3 s: sends fail with ENOBUFS. Both nodes retry until
     the frame's deadline, count what they gave up (the peer sees the loss as E2E counter
@@ -205,15 +199,9 @@ def test_full_transmit_queue_is_retried_and_counted():
     result = {}
     runner = threading.Thread(target=lambda: result.setdefault(
         "out", loopback(bus=BUS, duration_s=1.2, lockstep=True, offline=False)))
-    codec = P.Codec()
     try:
         runner.start()
-        with open_bus(BUS, receive_ids=(P.VALVE_CMD,)) as watch:
-            k = 0
-            while k < 100:  # the loop runs
-                m = watch.recv(timeout=600)
-                assert m is not None
-                k = codec.decode(m).signals["Sample"]
+        wait_for_command(BUS, 100)  # the loop runs
         with open_bus(BUS) as noisy:
             babbler = threading.Thread(target=babble, args=(noisy,))
             babbler.start()
