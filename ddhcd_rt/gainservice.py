@@ -38,7 +38,8 @@ class GainService:
     def __init__(self, bus: can.BusABC, *, key: bytes | None, key_problem: str,
                  store: GainStore | None, check: Callable[[bytes], GainSet],
                  swap: Callable[[GainSet, str], int], active: Callable[[], GainSet],
-                 source: str, log: Callable[[str], None] = print) -> None:
+                 source: str, switches: list[dict[str, Any]] | None = None,
+                 log: Callable[[str], None] = print) -> None:
         self.bus = bus
         self.key, self.key_problem = key, key_problem
         self.store = store
@@ -56,7 +57,8 @@ class GainService:
         self.transfer_errors: Counter[str] = Counter()
         self.accepted = 0
         self.last_refusal = ""
-        self.switches: list[dict[str, Any]] = []
+        # the loop's record of the swaps it made (ControllerNode.gain_switches)
+        self.switches = switches if switches is not None else []
         self._packed_for: tuple[str, bytes] = ("", b"")
         self._stop = threading.Event()
         self.stack = isotp.TransportLayer(rxfn=self._rx, txfn=self._tx,
@@ -189,8 +191,8 @@ class GainService:
         return bytes([gp.SID_READ + 0x40]) + req[1:3] + body
 
     def _packed(self, g: GainSet) -> bytes:
-        """The wire form of a gain set, made once per set (serialising 17 kB of JSON holds
-        the GIL for milliseconds; a read-back must not cost the loop a deadline)."""
+        """The wire form of a gain set, made once per set, not per read-back (serialising
+        and compressing the default set takes 0.7 ms of this process's time)."""
         if self._packed_for[0] != g.id:
             self._packed_for = (g.id, gp.pack_gains(g.doc))
         return self._packed_for[1]
@@ -245,9 +247,13 @@ class GainService:
             return gp.negative(sid, "general_programming_failure",
                                f"could not persist the set: {exc}; the running set stays")
         k = self.swap(new, source)
+        if k < 0:
+            return gp.negative(sid, "conditions_not_correct",
+                               f"the loop did not take set {new.id} at a sample boundary; "
+                               f"{current.id} stays active (the new set is persisted and "
+                               "becomes active at the next start)")
         self.previous_id, self.source, self.staged = current.id, source, None
         self.accepted += 1
-        self.switches.append({"sample": k, "id": new.id, "source": source})
         self.log(f"ddhcd: gain set {new.id} ({source}) decides from sample {k}; "
                  f"previous {current.id}")
         body = json.dumps({"id": new.id, "sample": k, "previous_id": current.id,
@@ -288,5 +294,5 @@ def attach(node: Any, check: Callable[[bytes], GainSet], store: GainStore | None
         log(f"ddhcd: gain uploads refused: {problem}")
     node.service = GainService(node.bus, key=key, key_problem=problem, store=store,
                                check=check, swap=node.request_swap, active=lambda: node.ctl.g,
-                               source=source, log=log)
+                               source=source, switches=node.gain_switches, log=log)
     return node.service

@@ -77,6 +77,7 @@ class ControllerNode:
         self.service = None            # the GainService, when uploads are served
         self.gain_switches: list[dict[str, Any]] = []
         self._swap: list[Any] | None = None   # [gain set, source, done event, sample]
+        self._swap_lock = threading.Lock()
         self.notify = notify
         self.watchdog_interval = watchdog_interval_s
         self.watchdog_pings = 0
@@ -188,12 +189,16 @@ class ControllerNode:
         job = [gains, source, done, -1]
         self._swap = job
         if not done.wait(timeout_s):
-            self._swap = None
-            return -1
+            with self._swap_lock:
+                if self._swap is job:  # never taken: withdraw it
+                    self._swap = None
+                    return -1
+            done.wait()  # taken just now: the loop is swapping
         return int(job[3])
 
     def _apply_swap(self, k_first: int) -> None:
-        job, self._swap = self._swap, None
+        with self._swap_lock:
+            job, self._swap = self._swap, None
         if job is None:
             return
         gains, source, done, _ = job

@@ -332,3 +332,41 @@ def test_upload_during_a_running_loopback(tmp_path, soft_doc, wait_for_command):
     assert again.returncode == 0, again.stderr
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["gains_id"] == soft_doc["id"] and s["gain_service"]["source"] == "persisted"
+
+
+def test_activation_the_loop_does_not_take_is_refused(params, tmp_path, soft_doc):
+    """A loop that does not reach a sample boundary in time (stalled): the activation is
+    answered with a refusal, and the running set is reported as still active."""
+    from ddhcd_rt.gainservice import GainService
+
+    g0 = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
+    key = _key(tmp_path / "key")
+    svc = GainService(None, key=key, key_problem="", store=GainStore(tmp_path / "s"),
+                      check=make_check(params, g0), swap=lambda g, s: -1,
+                      active=lambda: g0, source="file", log=lambda s: None)
+
+    def seed():
+        return svc.handle(bytes([gp.SID_SECURITY, 1]))[2:]
+
+    payload = gp.pack_gains(soft_doc)
+    head = bytes([gp.SID_WRITE, 0xD1, 0x02])
+    assert svc.handle(head + gp.mac(key, seed(), head, payload) + payload)[0] == 0x6E
+    act = bytes([gp.SID_ROUTINE, 0x01, 0xFF, 0x00])
+    resp = svc.handle(act + gp.mac(key, seed(), act))
+    assert resp[:3] == bytes([0x7F, gp.SID_ROUTINE, gp.NRC["conditions_not_correct"]])
+    assert f"{g0.id} stays active" in resp[3:].decode()
+    assert svc.info()["active_id"] == g0.id and svc.accepted == 0
+
+
+def test_a_swap_the_loop_never_takes_is_withdrawn(params, soft_doc):
+    from ddhcd_rt.gains import validate
+
+    g0 = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
+    g1 = validate(soft_doc, params.fingerprint(), params.ddm.sample_period_s)
+    with can.Bus(interface="virtual", channel=f"swap-{uuid.uuid4().hex[:6]}") as bus:
+        node = ControllerNode(make_controller(params, g0, None), bus, sample_period_s=0.002,
+                              n_chambers=20, log=lambda s: None)  # its loop is not running
+        assert node.request_swap(g1, "upload", timeout_s=0.05) == -1
+        assert node._swap is None and node.ctl.g.id == g0.id
+        node._apply_swap(7)  # a loop iteration after the withdrawal changes nothing
+        assert node.ctl.g.id == g0.id and node.gain_switches == []
