@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from .params import ConfigError
+from .references import NAMES as REFERENCE_NAMES
 
 SETTINGS_FILE = "controller.toml"
 # key -> (type, meaning); a key not listed here is refused with its name
@@ -51,8 +52,10 @@ def read_settings(etc: str | Path | None) -> dict[str, Any]:
         typ, what = SETTINGS[k]
         if not isinstance(v, typ) or isinstance(v, bool):
             raise ConfigError(f"{path}: {k} must be {typ.__name__} ({what}), got {v!r}")
-        if k in ("gains", "config", "key", "state_dir") or (k == "reference" and "/" in v):
-            v = str(Path(d) / v) if not Path(v).is_absolute() else v
+        is_path = k in ("gains", "config", "key", "state_dir") or (
+            k == "reference" and v not in REFERENCE_NAMES)  # else a CSV file
+        if is_path and not Path(v).is_absolute():
+            v = str(Path(d) / v)
         out[k] = v
     return out
 

@@ -46,9 +46,13 @@ def test_controller_unit_has_the_settings_the_issue_asks_for():
 
 
 def test_settings_file_is_strict(tmp_path):
-    (tmp_path / "controller.toml").write_text('bus = "socketcan:can0"\ngains = "g.json"\n')
+    (tmp_path / "controller.toml").write_text('bus = "socketcan:can0"\ngains = "g.json"\n'
+                                              'reference = "ramp.csv"\n')
     s = read_settings(tmp_path)
-    assert s == {"bus": "socketcan:can0", "gains": str(tmp_path / "g.json")}
+    assert s == {"bus": "socketcan:can0", "gains": str(tmp_path / "g.json"),
+                 "reference": str(tmp_path / "ramp.csv")}
+    (tmp_path / "controller.toml").write_text('reference = "sine"\n')
+    assert read_settings(tmp_path) == {"reference": "sine"}
     (tmp_path / "controller.toml").write_text('buss = "socketcan:can0"\n')
     with pytest.raises(ConfigError, match="unknown key 'buss'"):
         read_settings(tmp_path)
