@@ -110,7 +110,8 @@ class ControllerNode:
     def _send(self, msg: can.Message, deadline: float | None = None) -> None:
         """Send; a full transmit queue is retried until ``deadline`` (monotonic s; default:
         one attempt). A frame that cannot go is counted and dropped: for a valve command
-        the rig then idles that sample, the safe state."""
+        the rig then idles that sample, the safe state. Any other send error is a bus that
+        is down: HOLD (``bus_error``)."""
         msg.timestamp = time.time()
         try:
             self.tx_retries += send_before(self.bus, msg, deadline or 0.0)
@@ -118,7 +119,10 @@ class ControllerNode:
             self.send_errors["tx_queue_full"] += 1
             return
         except can.CanError as exc:
+            # not a full queue: the bus is down (the socket reports it on whichever call
+            # comes first, a send or a receive): hold, as a failed receive does
             self.send_errors[type(exc).__name__] += 1
+            self._hold("bus_error")
             return
         if self.logger:
             self.logger.on_message_received(msg)

@@ -73,3 +73,25 @@ def test_bus_spec_needs_interface_and_channel(spec):
 def test_bus_spec_keeps_colons_in_the_channel():
     assert parse("udp_multicast:ff15:7079:7468:6f6e:6465:6d6f:6d63:6173") == (
         "udp_multicast", "ff15:7079:7468:6f6e:6465:6d6f:6d63:6173")
+
+
+def test_a_controller_whose_send_finds_the_bus_down_holds(params):
+    """The socket reports a downed link on whichever call comes first; a failed send puts
+    the controller in HOLD (bus_error) as a failed receive does. A full queue does not."""
+    from ddhcd_rt.gains import load
+    from ddhcd_rt.loopback import default_gains_path
+    from ddhcd_rt.node import ControllerNode
+    from ddhcd_rt.simulate import make_controller
+
+    g = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
+    for code, state, reason, counted in ((errno.ENETDOWN, "HOLD", "bus_error",
+                                          "CanOperationError"),
+                                         (errno.ENOBUFS, "RUN", "none", "tx_queue_full")):
+        bus = QueueFullFor(10**9, code)
+        node = ControllerNode(make_controller(params, g, None), bus, sample_period_s=0.002,
+                              n_chambers=20, log=lambda s: None)
+        node.state = "RUN"
+        node.heartbeat()
+        bus.shutdown()
+        assert (node.state, node.reason) == (state, reason)
+        assert node.send_errors == {counted: 1}
