@@ -301,7 +301,10 @@ def test_upload_during_a_running_loopback(tmp_path, soft_doc, wait_for_command):
         # lock-step runs about 2000 samples/s here: 10 000 samples leave the loop running
         # through the upload (~1.7 s) and the status read (<= 1.5 s) after it
         bus=bus, duration_s=20.0, lockstep=True, offline=False,
-        extra_ctl_args=("--state-dir", str(state), "--key", str(key)))))
+        # SCHED_FIFO for the controller (root: CI; elsewhere it says it was not granted):
+        # the two CLI processes started below would otherwise preempt it on a 2-core
+        # machine, and an OS preemption is not what this test is about
+        extra_ctl_args=("--state-dir", str(state), "--key", str(key), "--rt-priority", "50"))))
     t.start()
     wait_for_command(bus, 300, timeout_s=120)  # the loop runs
     cli = [sys.executable, "-m", "ddhcd_rt.cli"]
