@@ -39,7 +39,23 @@ def open_bus(spec: str, receive_ids: tuple[int, ...] | None = None) -> can.BusAB
     bus = can.Bus(interface=interface, channel=channel, can_filters=filters, **kw)
     if interface == "socketcan":
         _enable_error_frames(bus)
+    if interface == "udp_multicast":
+        _deep_receive_buffer(bus)
     return bus
+
+
+UDP_RCVBUF = 4 << 20  # bytes; Linux caps it at net.core.rmem_max (4 MiB on Debian)
+
+
+def _deep_receive_buffer(bus: can.BusABC) -> None:
+    """udp_multicast has no kernel filters: every socket receives every frame of the bus
+    and filters in Python. The default 208 kB buffer holds about 300 datagrams, which a
+    lock-step loop fills in 30 ms while a reader is descheduled; give it 4 MiB."""
+    import socket
+
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if sock is not None:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF)
 
 
 def _enable_error_frames(bus: can.BusABC) -> None:

@@ -95,3 +95,17 @@ def test_a_controller_whose_send_finds_the_bus_down_holds(params):
         bus.shutdown()
         assert (node.state, node.reason) == (state, reason)
         assert node.send_errors == {counted: 1}
+
+
+def test_udp_multicast_gets_a_deep_receive_buffer():
+    import socket
+
+    from ddhcd_rt.bus import open_bus
+
+    with open_bus("udp_multicast:239.255.201.7") as bus:
+        got = bus._multicast._socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    from pathlib import Path
+
+    rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
+    # Linux doubles the value it grants (bookkeeping) and caps the request at rmem_max
+    assert got >= 2 * min(4 << 20, rmem_max)
