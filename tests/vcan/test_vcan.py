@@ -173,7 +173,7 @@ def test_error_frames_reach_the_controller_and_are_counted(tmp_path):
 
 def test_full_transmit_queue_is_retried_and_counted(wait_for_command):
     """A token-bucket qdisc on vcan0 (about 780 frames/s, 16 queued) and a babbling third
-    node fill the transmit queue for 3 s: sends fail with ENOBUFS. Both nodes retry until
+    node fill the transmit queue for 1.5 s: sends fail with ENOBUFS. Both nodes retry until
     the frame's deadline, count what they gave up (the peer sees the loss as E2E counter
     skips), the controller holds, nobody crashes, and when the babble stops the loop runs
     again to the end."""
@@ -205,7 +205,10 @@ def test_full_transmit_queue_is_retried_and_counted(wait_for_command):
         with open_bus(BUS) as noisy:
             babbler = threading.Thread(target=babble, args=(noisy,))
             babbler.start()
-            stop.wait(3.0)  # the fault lasts three seconds of wall time
+            # the fault lasts 1.5 s of wall time: with the rig's 1 s lock-step timeout the
+            # controller then hears nothing for at most 2.5 s, less than the 3 s of silence
+            # after which a lock-step loopback controller ends (a 3 s flood could end it)
+            stop.wait(1.5)
             stop.set()
             babbler.join()
         runner.join(timeout=900)
