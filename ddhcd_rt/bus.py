@@ -26,7 +26,15 @@ def parse(spec: str) -> tuple[str, str]:
 
 def open_bus(spec: str, receive_ids: tuple[int, ...] | None = None) -> can.BusABC:
     """Open a bus; on socketcan the kernel filters to ``receive_ids`` (standard ids) and
-    error frames are reported (python-can delivers them as is_error_frame messages)."""
+    error frames are reported (python-can delivers them as is_error_frame messages).
+
+    python-can binds the socket before it sets the kernel filter, so frames that came in
+    between sit unfiltered in the receive queue (a peer's heartbeat was read as a valve
+    command: a vcan test failed on it in CI), and a frame that another CPU was delivering
+    while the filter changed can land just after. So every frame is also checked against
+    the filters in Python (python-can's own check, which it skips once the kernel
+    filters); error frames always pass.
+    """
     interface, channel = parse(spec)
     kw: dict = {}
     filters = None
@@ -39,9 +47,19 @@ def open_bus(spec: str, receive_ids: tuple[int, ...] | None = None) -> can.BusAB
     bus = can.Bus(interface=interface, channel=channel, can_filters=filters, **kw)
     if interface == "socketcan":
         _enable_error_frames(bus)
+        if filters is not None:
+            _check_in_software(bus)
     if interface == "udp_multicast":
         _deep_receive_buffer(bus)
     return bus
+
+
+def _check_in_software(bus: can.BusABC) -> None:
+    """Make python-can check each received frame against the filters, as it does on
+    interfaces without kernel filters (about 1 us a frame), error frames excepted."""
+    match = bus._matches_filters
+    bus._matches_filters = lambda msg: msg.is_error_frame or match(msg)  # type: ignore[method-assign]
+    bus._is_filtered = False  # type: ignore[attr-defined]
 
 
 UDP_RCVBUF = 4 << 20  # bytes; Linux caps it at net.core.rmem_max (4 MiB on Debian)

@@ -22,8 +22,9 @@ cd "$REPO"
 t0=$(date +%s)
 "$PYTHON" -c "from ddhcd_rt.params import default_params; from plant_emulator.model import Plant; Plant(default_params()).advance_samples(1)" >>"$OUT/guest.err" 2>&1
 echo "guest: plant kernel ready after $(( $(date +%s) - t0 )) s" >>"$OUT/guest.err"
-# shellcheck disable=SC2086
-"$PYTHON" -m pytest $PYTEST_ARGS >"$OUT/log" 2>&1
+set --
+while IFS= read -r a; do set -- "$@" "$a"; done <"$OUT/args"
+"$PYTHON" -m pytest "$@" >"$OUT/log" 2>&1
 echo $? >"$OUT/rc"
 sync
 echo o >/proc/sysrq-trigger

@@ -35,6 +35,43 @@ def test_socketcan_round_trip_through_the_codec():
         b.shutdown()
 
 
+def test_a_filtered_bus_never_hands_out_a_frame_from_before_its_filter():
+    """python-can binds before it filters: frames from that instant must not leak out of
+    open_bus (a heartbeat read as a valve command failed a CI run). A peer babbles at full
+    speed while a filtered socket is opened 300 times."""
+    import threading
+
+    stop = threading.Event()
+    sent = [0]
+
+    def babble():
+        with open_bus(BUS) as tx:
+            m = can.Message(arbitration_id=0x201, data=b"\x00" * 8, is_extended_id=False)
+            while not stop.is_set():
+                try:
+                    tx.send(m)
+                    sent[0] += 1
+                except can.CanOperationError:
+                    time.sleep(0)
+
+    t = threading.Thread(target=babble)
+    t.start()
+    leaked = []
+    try:
+        while sent[0] == 0:
+            time.sleep(0.001)
+        for _ in range(300):
+            with open_bus(BUS, receive_ids=(P.VALVE_CMD,)) as rx:
+                m = rx.recv(timeout=0)
+                if m is not None:
+                    leaked.append(hex(m.arbitration_id))
+    finally:
+        stop.set()
+        t.join()
+    assert sent[0] > 1000
+    assert leaked == []
+
+
 def test_controller_and_plant_over_vcan_lockstep():
     out = loopback(bus=BUS, duration_s=1.0, lockstep=True)
     assert out["ok"], out.get("stderr")
@@ -161,7 +198,8 @@ def test_error_frames_reach_the_controller_and_are_counted(tmp_path):
                       codec.position(0, 0.1, 0)):
                 bus.send(m)
             reply = bus.recv(timeout=60)  # read in order: the error frame came first
-        assert reply is not None and codec.decode(reply).signals["Sample"] == 1
+        assert reply is not None and reply.arbitration_id == P.VALVE_CMD, reply
+        assert codec.decode(reply).signals["Sample"] == 1
     finally:
         ctl.terminate()
         ctl.wait(timeout=60)
