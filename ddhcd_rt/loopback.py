@@ -54,6 +54,90 @@ def rt_args(lockstep: bool, cpu: int) -> list[str]:
     return ["--rt-priority", "50", "--cpu", str(cpu % (os.cpu_count() or 1))]
 
 
+class Nodes:
+    """The controller and plant-emulator processes of one loopback: commands, start (each
+    waits for the process's own READY line), and their stderr, kept in files (a pipe that
+    nobody reads while a node logs a burst of faults would block that node)."""
+
+    def __init__(self, tmp: Path, *, ctl_bus: str, rig_bus: str, lockstep: bool, gains: Path,
+                 config: str | None, reference: str | None, ctl_limit_s: float,
+                 end_after_silence_s: float, extra_ctl_args: tuple[str, ...] = (),
+                 extra_rig_args: tuple[str, ...] = (), startup_timeout_s: float = 900.0
+                 ) -> None:
+        self.tmp = tmp
+        common = ["--config", config] if config else []
+        ref = ["--reference", reference] if reference else []
+        self.env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.lockstep = lockstep
+        self.startup_timeout_s = startup_timeout_s
+        self.ctl_cmd = [sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", ctl_bus,
+                        "--gains", str(gains), "--summary", str(tmp / "ctl.json"),
+                        "--end-after-silence", str(end_after_silence_s),
+                        "--duration", str(ctl_limit_s), *common, *ref,
+                        *rt_args(lockstep, cpu=1),
+                        *(["--sample-timeout", "2.0"] if lockstep else []), *extra_ctl_args]
+        self.rig_cmd = [sys.executable, "-m", "plant_emulator.cli", "run", "--bus", rig_bus,
+                        "--lockstep" if lockstep else "--realtime",
+                        "--summary", str(tmp / "rig.json"), *common,
+                        *rt_args(lockstep, cpu=0), *extra_rig_args]
+        self.starts = {"controller": 0, "rig": 0}
+
+    def _err(self, who: str) -> Any:
+        self.starts[who] += 1
+        return open(self.tmp / f"{who}-{self.starts[who]}.err", "w")
+
+    def stderr(self, who: str) -> str:
+        return "".join((self.tmp / f"{who}-{i}.err").read_text()
+                       for i in range(1, self.starts[who] + 1))
+
+    def start_controller(self) -> subprocess.Popen:
+        with self._err("controller") as err:
+            ctl = subprocess.Popen(self.ctl_cmd, stdout=subprocess.PIPE, stderr=err,
+                                   text=True, env=self.env)
+        # synchronise on the controller's own word that its bus is open
+        line = ctl.stdout.readline() if ctl.stdout else ""
+        if line.strip() != "READY":
+            ctl.kill()
+            ctl.wait()
+            raise RuntimeError(f"controller did not start: {line!r} "
+                               f"{self.stderr('controller')[-2000:]}")
+        return ctl
+
+    def start_rig(self, duration_s: float) -> subprocess.Popen:
+        with self._err("rig") as err:
+            rig = subprocess.Popen([*self.rig_cmd, "--duration", str(duration_s)],
+                                   stdout=subprocess.PIPE, stderr=err, text=True, env=self.env)
+        # the rig says READY once its compiled kernel is loaded (minutes on a slow guest
+        # that compiles it for the first time); only then does the run's time limit start
+        ready, _, _ = select.select([rig.stdout], [], [], self.startup_timeout_s)
+        if not ready or (rig.stdout and rig.stdout.readline().strip() != "READY"):
+            rig.kill()
+            rig.wait()
+            raise RuntimeError(f"plant emulator did not start: {self.stderr('rig')[-2000:]}")
+        return rig
+
+    def summaries(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        try:
+            rs = json.loads((self.tmp / "rig.json").read_text())
+            cs = json.loads((self.tmp / "ctl.json").read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise RuntimeError(f"a node did not report: {exc}\n"
+                               f"rig: {self.stderr('rig')[-2000:]}\n"
+                               f"controller: {self.stderr('controller')[-2000:]}") from None
+        return rs, cs
+
+
+def finish(proc: subprocess.Popen, timeout_s: float, *, terminate: bool = False) -> int:
+    """Wait for a node to end (SIGTERM first if ``terminate``); kill it past the time."""
+    if terminate and proc.poll() is None:
+        proc.terminate()
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait()
+
+
 def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | None = None,
              lockstep: bool = False, gains_path: str | None = None, config: str | None = None,
              offline: bool = True, extra_rig_args: tuple[str, ...] = (),
@@ -66,60 +150,40 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
     with tempfile.TemporaryDirectory(prefix="ddhcd-loopback-") as td:
         tmp = Path(td)
         gains = _resolve_gains(gains_path, config, tmp)
-        common = ["--config", config] if config else []
-        ref = ["--reference", reference] if reference else []
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        ctl_cmd = [sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", bus, "--gains",
-                   str(gains), "--summary", str(tmp / "ctl.json"), "--end-after-silence",
-                   "1.0" if not lockstep else "3.0",
-                   "--duration", str(duration_s * (40 if lockstep else 3) + startup_timeout_s + 60),
-                   *common, *ref, *rt_args(lockstep, cpu=1),
-                   *(["--sample-timeout", "2.0"] if lockstep else []), *extra_ctl_args]
-        rig_cmd = [sys.executable, "-m", "plant_emulator.cli", "run", "--bus", bus,
-                   "--lockstep" if lockstep else "--realtime", "--duration", str(duration_s),
-                   "--summary", str(tmp / "rig.json"), *common, *rt_args(lockstep, cpu=0),
-                   *extra_rig_args]
+        nodes = Nodes(tmp, ctl_bus=bus, rig_bus=bus, lockstep=lockstep, gains=gains,
+                      config=config, reference=reference,
+                      ctl_limit_s=duration_s * (40 if lockstep else 3) + startup_timeout_s + 60,
+                      end_after_silence_s=1.0 if not lockstep else 3.0,
+                      extra_ctl_args=extra_ctl_args, extra_rig_args=extra_rig_args,
+                      startup_timeout_s=startup_timeout_s)
         t0 = time.monotonic()
-        ctl = subprocess.Popen(ctl_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                               text=True, env=env)
-        # synchronise on the controller's own word that its bus is open
-        line = ctl.stdout.readline() if ctl.stdout else ""
-        if line.strip() != "READY":
-            ctl.kill()
-            _, err = ctl.communicate()
-            raise RuntimeError(f"controller did not start: {line!r} {err}")
-        rig = subprocess.Popen(rig_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                               text=True, env=env)
-        # the rig says READY once its compiled kernel is loaded (minutes on a slow guest
-        # that compiles it for the first time); only then does the run's time limit start
-        ready, _, _ = select.select([rig.stdout], [], [], startup_timeout_s)
-        if not ready or (rig.stdout and rig.stdout.readline().strip() != "READY"):
-            rig.kill()
-            ctl.terminate()
-            _, err = rig.communicate()
-            raise RuntimeError(f"plant emulator did not start: {err[-2000:]}")
-        limit = duration_s * (40 if lockstep else 3) + 60
+        ctl = nodes.start_controller()
         try:
-            rig_out, rig_err = rig.communicate(timeout=limit)
-        except subprocess.TimeoutExpired:
-            rig.kill()
-            rig_out, rig_err = rig.communicate()
-        try:
-            ctl_out, ctl_err = ctl.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            ctl.terminate()
-            ctl_out, ctl_err = ctl.communicate(timeout=10)
+            rig = nodes.start_rig(duration_s)
+        except RuntimeError:
+            finish(ctl, 10, terminate=True)
+            raise
+        rig_rc = finish(rig, duration_s * (40 if lockstep else 3) + 60)
+        ctl_rc = finish(ctl, 30)
         wall = time.monotonic() - t0
-        try:
-            rs = json.loads((tmp / "rig.json").read_text())
-            cs = json.loads((tmp / "ctl.json").read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise RuntimeError(f"a node did not report: {exc}\nrig: {rig_err[-2000:]}\n"
-                               f"controller: {ctl_err[-2000:]}") from None
+        rs, cs = nodes.summaries()
+        errs = {"rig": nodes.stderr("rig"), "controller": nodes.stderr("controller")}
+    out = report(rs, cs, bus=bus, why=why, lockstep=lockstep, duration_s=duration_s,
+                 wall_s=wall, stderr=errs, rig_exit=rig_rc, controller_exit=ctl_rc)
+    if offline:
+        out["offline_rms_position_error_m"] = offline_rms(
+            config, gains_path, reference, duration_s, cs["first_run_sample"])
+    return out
+
+
+def report(rs: dict[str, Any], cs: dict[str, Any], *, bus: str, why: str, lockstep: bool,
+           duration_s: float, wall_s: float, stderr: dict[str, str], rig_exit: int,
+           controller_exit: int) -> dict[str, Any]:
+    """One summary of a loopback from the two nodes' own summaries."""
     bl = bus_load(Codec())
     out: dict[str, Any] = {
         "bus": bus, "bus_choice": why, "mode": "lockstep" if lockstep else "realtime",
-        "duration_s": duration_s, "wall_s": wall,
+        "duration_s": duration_s, "wall_s": wall_s,
         "samples": rs["samples"],
         # a command not at the rig when its chamber's decision angle came (late ones are
         # counted there too), plus the controller's own compute overruns
@@ -136,17 +200,15 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
         "rejected_frames": {"controller": cs["rejected_frames"], "rig": rs["rejected_frames"]},
         "controller_state": cs["state"], "first_run_sample": cs["first_run_sample"],
         "transitions": cs["transitions"][:20],
-        "realtime": [line for line in (ctl_err + rig_err).splitlines() if "real-time:" in line],
-        "rig_exit": rig.returncode, "controller_exit": ctl.returncode,
+        "realtime": [line for line in (stderr["controller"] + stderr["rig"]).splitlines()
+                     if "real-time:" in line],
+        "rig_exit": rig_exit, "controller_exit": controller_exit,
         "controller": cs, "rig": rs,
     }
-    if offline:
-        out["offline_rms_position_error_m"] = offline_rms(
-            config, gains_path, reference, duration_s, cs["first_run_sample"])
-    out["ok"] = (rig.returncode == 0 and ctl.returncode == 0 and rs["samples"] > 0
+    out["ok"] = (rig_exit == 0 and controller_exit == 0 and rs["samples"] > 0
                  and cs["samples_run"] > 0 and not math.isnan(cs["rms_position_error_m"]))
     if not out["ok"]:
-        out["stderr"] = {"rig": rig_err[-2000:], "controller": ctl_err[-2000:]}
+        out["stderr"] = {k: v[-2000:] for k, v in stderr.items()}
     return out
 
 

@@ -2,10 +2,10 @@
 command frame out, once per sample (docs/protocol.md).
 
 States: INIT (opening the bus, loading gains) -> READY (bus up, gains valid, waiting for a
-consistent stream) -> RUN; HOLD (a sample missing, incomplete, out of order, or failing
-E2E: all idle, the load holds) back to RUN after ``resume_samples`` consistent samples,
-with a bumpless restart; FAULT (unrecoverable). Every state change has a reason, sent in
-the heartbeat and logged.
+consistent stream) -> RUN; HOLD (a sample missing, incomplete, out of order, failing E2E,
+or received too long ago: all idle, the load holds) back to RUN after ``resume_samples``
+consistent samples, with a bumpless restart; FAULT (unrecoverable). Every state change has
+a reason, sent in the heartbeat and logged.
 """
 
 from __future__ import annotations
@@ -54,6 +54,8 @@ class ControllerNode:
         self.state = "INIT"
         self.reason = "none"
         self.transitions: list[tuple[int, str, str]] = []
+        self.transition_t: list[float] = []   # monotonic s of each transition (the fault
+                                               # runner measures detection latency with it)
         self.log = log
         self.logger = can.Logger(record) if record else None
         self.parts: dict[int, dict[int, proto.Decoded]] = {}
@@ -90,7 +92,9 @@ class ControllerNode:
         self._info_mux = 0
         self.poison = False
         self._last_rx = time.monotonic()
-        self._last_sample_t = None
+        self._last_sample_t: float | None = None
+        self._silent = False   # no sample for longer than the sample timeout
+        self.resyncs = 0       # restarted streams followed (a rig that began again)
 
     # -- state ---------------------------------------------------------------------------
     def _set(self, state: str, reason: str, k: int) -> None:
@@ -100,6 +104,7 @@ class ControllerNode:
             self.sample_timeouts += 1
         if state != self.state or reason != self.reason:
             self.transitions.append((k, state, reason))
+            self.transition_t.append(time.monotonic())
             self.log(f"ddhcd: sample {k}: {self.state} -> {state} ({reason})")
         self.state, self.reason = state, reason
 
@@ -251,6 +256,24 @@ class ControllerNode:
         if d.frame_id not in proto.SAMPLE_FRAMES:
             return
         k = self._full_index(d)
+        if self._silent and d.frame_id == proto.SHAFT and k <= self.k_last:
+            # after a silence, a stream whose sample numbers went back: the rig began
+            # again. Follow its numbering (SHAFT carries 16 bits of it), drop the rest.
+            tag = int(d.signals["Sample"])
+            self.log(f"ddhcd: sample {self.k_last}: stream began again at sample {tag}")
+            self.resyncs += 1
+            self.parts.clear()
+            k = tag
+            self.k_last = tag - 1
+        age = time.time() - msg.timestamp if msg.timestamp else 0.0
+        if age > self.timeout_s:
+            # received longer ago than the sample timeout (the loop was stalled, frames
+            # queued): a command from it would come too late; never decide on it
+            self.parts.pop(k, None)
+            self.k_last = max(self.k_last, k)
+            self.rx.reject("stale", f"{d.name} for sample {k} received {age * 1e3:.1f} ms ago")
+            self._hold("late_sample")
+            return
         if self.poison and k > self.k_last:
             self.poison = False
             self._abandon(k)
@@ -287,6 +310,13 @@ class ControllerNode:
         self.pressure_errors.append(s.pressure_rod_pa - self.ctl.p_rod_ref)
         self.decisions.append((d.k, d.mode_piston, d.mode_rod))
 
+    def _on_silence(self) -> None:
+        """No sample for the sample timeout (2 periods): hold, in whatever state, and
+        re-learn the E2E counters from the next frames (a restarted peer counts from 0)."""
+        self._silent = True
+        self.rx.last_counter.clear()
+        self._hold("sample_timeout")
+
     def _hold(self, reason: str) -> None:
         if self.state in ("RUN", "READY", "HOLD"):
             self._set("HOLD" if self.state != "READY" else "READY", reason, self.k_last)
@@ -297,6 +327,7 @@ class ControllerNode:
         consecutive = k == self.k_last + 1
         self.k_last = k
         self._last_sample_t = time.monotonic()
+        self._silent = False
         p = f[proto.PRESSURE].signals
         x = f[proto.POSITION].signals["Position"] * 1e-3
         s = Sample(k, p["PressurePiston"] * 1e5, p["PressureRod"] * 1e5, x)
@@ -355,17 +386,20 @@ class ControllerNode:
                 if (self.end_after_silence is not None and self.k_last >= 0
                         and now - self._last_rx > self.end_after_silence):
                     break
-                if (self.state == "RUN" and self._last_sample_t is not None
-                        and now - self._last_sample_t > self.timeout_s):
-                    self._hold("sample_timeout")
+                wait = 0.05
+                if self._last_sample_t is not None and not self._silent:
+                    late = now - self._last_sample_t - self.timeout_s
+                    if late > 0:
+                        self._on_silence()
+                    else:
+                        wait = min(wait, -late)  # wake exactly at the timeout
                 if self._swap is not None and self.state != "RUN":
                     self._apply_swap(self.k_last + 1)  # no decisions running: swap now
                 self._periodic(now)
                 try:
-                    # wake at least every 50 ms, so the 100 ms heartbeat and the watchdog
-                    # keep their cycle while no frames come (a lock-step sample timeout
-                    # is seconds long)
-                    msg = self.bus.recv(timeout=min(self.timeout_s, 0.05))
+                    # wake at the sample timeout, and at least every 50 ms, so the 100 ms
+                    # heartbeat and the watchdog keep their cycle while no frames come
+                    msg = self.bus.recv(timeout=wait)
                 except can.CanError:
                     self._hold("bus_error")
                     time.sleep(self.ts)  # a bus that went down: poll, do not spin
@@ -394,6 +428,7 @@ class ControllerNode:
             "rejected_frames": dict(self.rx.rejected), "error_frames": self.error_frames,
             "send_errors": dict(self.send_errors), "tx_retries": self.tx_retries,
             "transitions": self.transitions[:200],
+            "transition_t": self.transition_t[:200], "resyncs": self.resyncs,
             "rms_position_error_m": float(np.sqrt(np.mean(e ** 2))) if e.size else math.nan,
             "max_position_error_m": float(np.abs(e).max()) if e.size else math.nan,
             "max_pressure_error_bar": float(np.abs(pe).max() / 1e5) if pe.size else math.nan,

@@ -35,7 +35,8 @@ SAMPLE_FRAMES = (SHAFT, PRESSURE, POSITION)  # a sample is complete with these t
 
 STATE = {"INIT": 0, "READY": 1, "RUN": 2, "HOLD": 3, "FAULT": 4}
 REASON = {"none": 0, "waiting_for_stream": 1, "sample_timeout": 2, "incomplete_sample": 3,
-          "e2e_error": 4, "out_of_order": 5, "bus_error": 6, "shutdown": 7}
+          "e2e_error": 4, "out_of_order": 5, "bus_error": 6, "shutdown": 7,
+          "late_sample": 8}
 RIG_STATE = {"INIT": 0, "RUN": 1, "NO_COMMANDS": 2}
 MODE_WIRE = {0: 0, 1: 1, -1: 2}   # IDLE, PUMP, MOTOR -> wire value
 WIRE_MODE = {v: k for k, v in MODE_WIRE.items()}

@@ -45,6 +45,12 @@ class RigStats:
     latency_us: list[float] = field(default_factory=list)
     bad_reasons: Counter[str] = field(default_factory=Counter)
     phase_us: list[tuple[float, float]] = field(default_factory=list)  # publish, step
+    # (sample, "missing" | "late" | "bad", monotonic s) of each command the rig did not
+    # apply, the first EVENTS of them (the fault runner times the rig's reaction with it)
+    events: list[tuple[int, str, float]] = field(default_factory=list)
+
+
+EVENTS = 20000
 
 
 def _pct(xs: list[float]) -> dict[str, float]:
@@ -158,6 +164,7 @@ class RigNode:
         full = k_next + ((s - k_next + 0x8000) & 0xFFFF) - 0x8000
         if full < k_next:
             self.stats.late += 1
+            self._event(full, "late")
             return
         t_rx = msg.timestamp if msg.timestamp else time.time()
         if full == k_next:
@@ -172,6 +179,7 @@ class RigNode:
         if d is None:
             if k > 0:
                 self.stats.missing += 1
+                self._event(k, "missing")
             return
         sig = d.signals
         ok = True
@@ -194,6 +202,11 @@ class RigNode:
             self._last_ok = k
         else:
             self.stats.bad += 1
+            self._event(k, "bad")
+
+    def _event(self, k: int, kind: str) -> None:
+        if len(self.stats.events) < EVENTS:
+            self.stats.events.append((k, kind, time.monotonic()))
 
     # -- the loop -------------------------------------------------------------------------
     def run(self) -> dict[str, Any]:
@@ -258,6 +271,7 @@ class RigNode:
             "publish_us": _pct([p for p, _ in s.phase_us]),
             "plant_step_us": _pct([q for _, q in s.phase_us]),
             "bus_errors": dict(self.bus_errors),
+            "command_events": list(s.events),
             "tx_retries": self.tx_retries,
             "final_position_m": m.position_m, "totals": self.plant.totals(),
         }
