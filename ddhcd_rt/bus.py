@@ -50,7 +50,7 @@ def open_bus(spec: str, receive_ids: tuple[int, ...] | None = None) -> can.BusAB
         if filters is not None:
             _check_in_software(bus)
     if interface == "udp_multicast":
-        _deep_receive_buffer(bus)
+        _udp_socket_options(bus)
     return bus
 
 
@@ -65,15 +65,24 @@ def _check_in_software(bus: can.BusABC) -> None:
 UDP_RCVBUF = 4 << 20  # bytes; Linux caps it at net.core.rmem_max (4 MiB on Debian)
 
 
-def _deep_receive_buffer(bus: can.BusABC) -> None:
-    """udp_multicast has no kernel filters: every socket receives every frame of the bus
-    and filters in Python. The default 208 kB buffer holds about 300 datagrams, which a
-    lock-step loop fills in 30 ms while a reader is descheduled; give it 4 MiB."""
+IP_MULTICAST_ALL = 49  # linux/in.h
+
+
+def _udp_socket_options(bus: can.BusABC) -> None:
+    """Two settings python-can does not make on its udp_multicast socket:
+
+    - a 4 MiB receive buffer: udp_multicast has no kernel filters, every socket receives
+      every frame of the bus and filters in Python; the default 208 kB holds about 300
+      datagrams, which a lock-step loop fills in 30 ms while a reader is descheduled;
+    - IP_MULTICAST_ALL off: python-can binds to the port on any address, and Linux then
+      delivers every group that any socket of the host joined on that port, so two buses
+      on different groups heard each other (the fault gateway's two sides did)."""
     import socket
 
     sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
     if sock is not None:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF)
+        sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
 
 
 def _enable_error_frames(bus: can.BusABC) -> None:

@@ -109,3 +109,21 @@ def test_udp_multicast_gets_a_deep_receive_buffer():
     rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
     # Linux doubles the value it grants (bookkeeping) and caps the request at rmem_max
     assert got >= 2 * min(4 << 20, rmem_max)
+
+
+def test_udp_multicast_buses_on_two_groups_do_not_hear_each_other():
+    """python-can binds to the port on any address; without IP_MULTICAST_ALL off, Linux
+    hands each socket every group joined on the host (the fault gateway's sides mixed)."""
+    import can
+
+    from ddhcd_rt.bus import open_bus
+
+    with (open_bus("udp_multicast:239.255.202.1") as a,
+          open_bus("udp_multicast:239.255.202.2") as other,
+          open_bus("udp_multicast:239.255.202.1") as same):
+        a.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
+        got = same.recv(timeout=5.0)
+        assert got is not None and got.arbitration_id == 0x123
+        # the datagram was delivered on the host (``same`` got it); the other group's
+        # socket, read after that, has nothing
+        assert other.recv(timeout=0) is None
