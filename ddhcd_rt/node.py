@@ -30,6 +30,7 @@ from .protocol import AliveCounters, Codec, E2EReceiver
 from .timing import IDLE, motor_slot
 
 HISTORY = 1 << 20
+TRANSITIONS = 5000  # the first ones, in the summary
 
 
 class ControllerNode:
@@ -73,6 +74,7 @@ class ControllerNode:
         self.pressure_errors: deque[float] = deque(maxlen=HISTORY)
         self.decisions: deque[tuple[int, int, int]] = deque(maxlen=HISTORY)
         self.error_frames = 0
+        self.frames_before_start = 0
         self.send_errors: Counter[str] = Counter()   # frames given up, by cause
         self.tx_retries = 0                           # ENOBUFS retries that then got through
         self._stop = False
@@ -377,6 +379,10 @@ class ControllerNode:
             self.notify(f"STATUS=READY, gains {self.ctl.g.id}")
         gc.collect()
         gc.disable()  # no collector pauses in the loop; reference cycles are not made here
+        # frames queued while the bus was open but the loop not yet running (warm-up, a
+        # restart into a running stream) are old: not judged, not decided on
+        while self.bus.recv(timeout=0) is not None:
+            self.frames_before_start += 1
         t_start = time.monotonic()
         try:
             while not self._stop:
@@ -426,9 +432,10 @@ class ControllerNode:
             "samples_run": self.samples_run, "last_sample": self.k_last,
             "deadline_misses": self.deadline_misses, "miss_samples": self.miss_samples,
             "rejected_frames": dict(self.rx.rejected), "error_frames": self.error_frames,
+            "frames_before_start": self.frames_before_start,
             "send_errors": dict(self.send_errors), "tx_retries": self.tx_retries,
-            "transitions": self.transitions[:200],
-            "transition_t": self.transition_t[:200], "resyncs": self.resyncs,
+            "transitions": self.transitions[:TRANSITIONS],
+            "transition_t": self.transition_t[:TRANSITIONS], "resyncs": self.resyncs,
             "rms_position_error_m": float(np.sqrt(np.mean(e ** 2))) if e.size else math.nan,
             "max_position_error_m": float(np.abs(e).max()) if e.size else math.nan,
             "max_pressure_error_bar": float(np.abs(pe).max() / 1e5) if pe.size else math.nan,

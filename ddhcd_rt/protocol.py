@@ -194,6 +194,8 @@ class E2EReceiver:
         self.last_counter: dict[int, int] = {}
         self.rejected: Counter[str] = Counter()
         self.accepted = 0
+        self.ignored = 0   # not_for_us: a DBC frame this node does not take (an echo)
+        self.rejected_later = 0  # of the rejections: frames accepted here, refused above
         self.last_error = ""
 
     def accept(self, m: can.Message) -> Decoded | None:
@@ -215,6 +217,8 @@ class E2EReceiver:
             if exc.kind != "not_for_us":
                 self.rejected[exc.kind] += 1
                 self.last_error = str(exc)
+            else:
+                self.ignored += 1
             return None
         self.accepted += 1
         return d
@@ -222,6 +226,7 @@ class E2EReceiver:
     def reject(self, kind: str, detail: str) -> None:
         """Count a rejection found above the frame level (e.g. a wrong sample)."""
         self.rejected[kind] += 1
+        self.rejected_later += 1
         self.last_error = f"{kind}: {detail}"
 
     @property

@@ -68,7 +68,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                                                              args.cpu), file=sys.stderr)
     try:
         node = RigNode(params, bus, realtime=not args.lockstep, duration_s=args.duration,
-                       lockstep_timeout_s=args.lockstep_timeout)
+                       lockstep_timeout_s=args.lockstep_timeout,
+                       record_strokes=args.strokes)
         summary = node.run()
     finally:
         bus.shutdown()
@@ -108,6 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--speed-rpm", type=float, default=None)
     r.add_argument("--duration", type=float, default=10.0, help="seconds of shaft time")
     r.add_argument("--summary", metavar="FILE.json")
+    r.add_argument("--strokes", action="store_true",
+                   help="put the cumulative pump + motor stroke count of every sample in "
+                        "the summary (the fault runner checks that nobody pumped)")
     r.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="SCHED_FIFO priority (0: leave the scheduler alone)")
     r.add_argument("--cpu", type=int, default=None, help="pin to this CPU")

@@ -78,7 +78,8 @@ class RigNode:
 
     def __init__(self, params: Params, bus: can.BusABC, *, realtime: bool = True,
                  duration_s: float = 10.0, margin_s: float = 0.3e-3,
-                 lockstep_timeout_s: float = 1.0, codec: Codec | None = None) -> None:
+                 lockstep_timeout_s: float = 1.0, codec: Codec | None = None,
+                 record_strokes: bool = False) -> None:
         self.params = params
         self.bus = bus
         self.realtime = realtime
@@ -100,6 +101,8 @@ class RigNode:
         self._stop = False
         self._t_pub = 0.0
         self._last_ok = -1
+        self.record_strokes = record_strokes
+        self.strokes: list[int] = []  # pump + motor strokes completed by each sample's end
 
     def stop(self, *_: Any) -> None:
         self._stop = True
@@ -234,6 +237,9 @@ class RigNode:
             tb = time.perf_counter()
             self._latch(k)
             self.plant.advance_samples(1)
+            if self.record_strokes:
+                t = self.plant.totals()
+                self.strokes.append(int(t["pump_strokes"] + t["motor_strokes"]))
             tc = time.perf_counter()
             self.stats.phase_us.append(((tb - ta) * 1e6, (tc - tb) * 1e6))
             self.stats.samples += 1
@@ -272,6 +278,7 @@ class RigNode:
             "plant_step_us": _pct([q for _, q in s.phase_us]),
             "bus_errors": dict(self.bus_errors),
             "command_events": list(s.events),
+            **({"strokes": self.strokes} if self.record_strokes else {}),
             "tx_retries": self.tx_retries,
             "final_position_m": m.position_m, "totals": self.plant.totals(),
         }

@@ -1,0 +1,122 @@
+"""Fault injection on the real-time loopback (``ddhcd loopback --fault KIND``): the two
+nodes as processes on two udp_multicast buses, the gateway between them injecting one
+fault from sample 500 for 0.5 s. Each fault must be noticed within 2 sample periods by
+the node whose input it takes, lead to the safe state (controller HOLD: all idle; rig:
+the late, missing or invalid command's chambers idle), be counted by class, crash
+nothing, and the run must recover."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from ddhcd_rt import protocol as P
+from ddhcd_rt.faults import KINDS, Fault, run_fault
+
+WITHIN = 2.0  # sample periods
+
+
+@pytest.fixture(scope="module")
+def rows():
+    return {}
+
+
+def _run(kind: str) -> dict:
+    r = run_fault(Fault(kind), duration_s=3.0)
+    print(json.dumps({k: v for k, v in r.items() if k not in ("stderr",)}))
+    assert r["crashed"] == [] and r["gateway_error"] is None, r.get("stderr")
+    assert r["exits"] == {"rig": 0, "controller": 0}, r.get("stderr")
+    assert r["recovered"], r.get("stderr") or r
+    for node in ("controller", "rig"):
+        assert set(r["rejected"][node]) <= set(P.REJECT_CLASSES)
+    return r
+
+
+def test_kill_plant_holds_on_the_timeout_and_follows_the_restarted_rig():
+    r = _run("kill-plant")
+    assert r["detected_by"] == "controller"
+    assert r["controller_detection_samples"] <= WITHIN
+    assert r["state"] == "HOLD (sample_timeout)"
+    assert r["resyncs"] >= 1  # the restarted emulator counts from sample 0 again
+
+
+@pytest.mark.parametrize("kind", ["kill-controller", "stall-controller"])
+def test_a_dead_or_stalled_controller_leaves_every_chamber_idle(kind):
+    r = _run(kind)
+    assert r["detected_by"] == "rig" and r["rig_detection_samples"] <= WITHIN
+    assert r["state"] == "idle (missing command)"
+    # from half a revolution after the start (the strokes already latched) to the end of
+    # the window, not one chamber pumped or motored: the load is held by closed valves
+    assert r["strokes_while_nobody_drives"] == 0
+    assert r["missing_commands"] >= 200  # 0.5 s of samples went by without commands
+    if kind == "stall-controller":
+        # after SIGCONT the queued samples are old: never decided on, counted as stale
+        assert r["rejected"]["controller"].get("stale", 0) > 100
+
+
+def test_dropped_frames_are_noticed_by_both_nodes():
+    r = _run("drop")
+    assert r["controller_detection_samples"] <= WITHIN
+    assert r["rig_detection_samples"] <= WITHIN
+    assert r["rejected"]["controller"].get("counter_skip", 0) > 0
+    assert r["rejected"]["rig"].get("counter_skip", 0) > 0
+
+
+def test_corrupted_frames_are_all_rejected_by_crc():
+    r = _run("corrupt")
+    assert r["controller_detection_samples"] <= WITHIN
+    assert r["state"] == "HOLD (e2e_error)"
+    # every flipped bit is caught: one bad_crc per corrupted frame, each way
+    assert r["rejected"]["controller"]["bad_crc"] == r["injected"]["to_ctl:corrupt"]
+    assert r["rejected"]["rig"]["bad_crc"] == r["injected"]["to_rig:corrupt"]
+
+
+def test_replayed_frames_are_rejected():
+    r = _run("replay")
+    assert r["controller_detection_samples"] <= WITHIN
+    for node, way in (("controller", "to_ctl"), ("rig", "to_rig")):
+        rej = r["rejected"][node]
+        # each old frame fails its counter (or, if that happened to fit, its sample)
+        assert (rej.get("counter_skip", 0) + rej.get("counter_repeat", 0)
+                + rej.get("stale", 0)) >= r["injected"][f"{way}:replay"]
+
+
+def test_delayed_frames_make_the_rig_idle_the_late_commands():
+    r = _run("delay")
+    assert r["rig_detection_samples"] <= WITHIN
+    assert r["late_commands"] + r["missing_commands"] >= 100
+
+
+def test_foreign_frames_are_rejected_and_counted_without_a_hold():
+    r = _run("foreign")
+    assert r["rejected"]["controller"]["bad_dlc"] == r["injected"]["to_ctl:wrong_dlc"]
+    assert r["rejected"]["rig"]["bad_dlc"] == r["injected"]["to_rig:wrong_dlc"]
+    assert r["injected"]["to_ctl:unknown_id"] > 100  # dropped by the receive filter
+
+
+def test_a_flood_crashes_nothing_and_the_run_recovers():
+    r = _run("flood")
+    assert r["injected"]["to_ctl:flood"] > 1000
+
+
+def test_fault_command_prints_a_row_per_fault(tmp_path):
+    """The CLI: ``ddhcd loopback --fault KIND --json`` prints the row, exit 0 when it
+    recovered; an unknown kind is refused by the argument parser."""
+    out = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "loopback", "--fault",
+                          "kill-controller", "--json"], capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    row = json.loads(out.stdout)
+    assert row["fault"] == "kill-controller" and row["recovered"] is True
+    bad = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "loopback", "--fault",
+                          "unplug"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "invalid choice" in bad.stderr
+
+
+def test_every_kind_has_a_test():
+    tested = {"kill-plant", "kill-controller", "stall-controller", "drop", "corrupt",
+              "replay", "delay", "foreign", "flood"}
+    assert tested == set(KINDS)

@@ -1,0 +1,237 @@
+"""Fuzzing (hypothesis): every decoder of the DBC, the E2E receiver, both nodes' frame
+handling and the gain-transfer receiver take random ids, DLCs and payloads without an
+exception; every frame is either decoded and valid or rejected and counted.
+
+Each example is a batch of frames, so the tests together put well over 100 000 random
+frames through (the counts are asserted at the end of the module, ``test_zz_...``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+import can
+import pytest
+from cantools.autosar.end_to_end import compute_profile2_crc
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from ddhcd_rt import gainproto as gp
+from ddhcd_rt import protocol as P
+from ddhcd_rt.gains import load
+from ddhcd_rt.gainservice import GainService, make_check
+from ddhcd_rt.loopback import default_gains_path
+from ddhcd_rt.node import ControllerNode
+from ddhcd_rt.simulate import make_controller
+from plant_emulator.rig import RigNode
+
+CODEC = P.Codec()
+IDS = sorted(m.frame_id for m in CODEC.db.messages)
+FRAMES = Counter()  # frames put through, by test
+PER_ID = Counter()  # frames through the decoder test, by id
+FUZZ = settings(max_examples=200, deadline=None, derandomize=True,
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+def _fix_crc(fid: int, data: bytes) -> bytes:
+    """Give an E2E frame a CRC that fits its counter, so the decoder behind it is reached."""
+    if fid not in CODEC.e2e_ids or len(data) != CODEC.message(fid).length:
+        return data
+    b = bytearray(data)
+    b[0] = compute_profile2_crc(bytes(b), P.data_id(fid, b[1] & 0xF))
+    return bytes(b)
+
+
+@st.composite
+def frame(draw):
+    """A random frame: mostly ids of the DBC (else any 11/29-bit id), any DLC 0-8, any
+    payload, half of them with a valid E2E CRC; now and then an error or remote frame."""
+    ext = draw(st.booleans()) if draw(st.integers(0, 9)) == 0 else False
+    fid = draw(st.integers(0, 0x1FFFFFFF if ext else 0x7FF)) if draw(
+        st.integers(0, 4)) == 0 else draw(st.sampled_from(IDS))
+    data = draw(st.binary(min_size=0, max_size=8))
+    if draw(st.booleans()):
+        data = _fix_crc(fid, data)
+    kind = draw(st.integers(0, 30))
+    return can.Message(arbitration_id=fid, data=data, dlc=len(data), is_extended_id=ext,
+                       is_error_frame=kind == 0, is_remote_frame=kind == 1,
+                       timestamp=0.0)
+
+
+batches = st.lists(frame(), min_size=50, max_size=150)
+
+
+def _in_range(fid: int, signals: dict) -> bool:
+    for s in CODEC.message(fid).signals:
+        if s.name in signals and s.minimum is not None and s.maximum is not None:
+            v = signals[s.name]
+            if not (math.isfinite(v) and s.minimum - 1e-9 <= v <= s.maximum + 1e-9):
+                return False
+    return True
+
+
+@settings(FUZZ, max_examples=400)
+@given(batches)
+def test_every_decoder_decodes_valid_or_rejects_with_a_class(frames):
+    for m in frames:
+        FRAMES["decode"] += 1
+        PER_ID[m.arbitration_id] += 1
+        try:
+            d = CODEC.decode(m)
+        except P.FrameError as exc:
+            assert exc.kind in P.REJECT_CLASSES
+            continue
+        # decoded: a data frame of the DBC with its length, a right CRC, values in range
+        assert not (m.is_error_frame or m.is_remote_frame or m.is_extended_id)
+        assert len(m.data) == CODEC.message(m.arbitration_id).length
+        assert _in_range(m.arbitration_id, d.signals)
+        if m.arbitration_id in CODEC.e2e_ids:
+            assert m.data[0] == compute_profile2_crc(bytes(m.data),
+                                                     P.data_id(m.arbitration_id, d.counter))
+
+
+@FUZZ
+@given(batches, st.sampled_from([P.RIG_TO_CTRL, P.CTRL_TO_RIG]))
+def test_e2e_receiver_counts_every_frame(frames, accept):
+    rx = P.E2EReceiver(CODEC, accept)
+    for m in frames:
+        FRAMES["e2e"] += 1
+        rx.accept(m)
+    assert rx.accepted + rx.total_rejected + rx.ignored == len(frames)
+    assert set(rx.rejected) <= set(P.REJECT_CLASSES)
+
+
+class Sink(can.BusABC):
+    """A bus that keeps what is sent and never receives."""
+
+    def __init__(self) -> None:
+        self.sent: list[can.Message] = []
+        super().__init__(channel="sink")
+
+    def send(self, msg, timeout=None):
+        self.sent.append(msg)
+
+    def _recv_internal(self, timeout):
+        return None, False
+
+
+@pytest.fixture(scope="module")
+def gains(params):
+    return load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
+
+
+def _stream(k: int, counters: P.AliveCounters) -> list[can.Message]:
+    """The three frames of a genuine sample k."""
+    return [CODEC.shaft(k, 0.1 * k, 157.0, counters.next(P.SHAFT)),
+            CODEC.pressure(k, 47e5, 40e5, counters.next(P.PRESSURE)),
+            CODEC.position(k, 0.1, counters.next(P.POSITION))]
+
+
+@FUZZ
+@given(st.lists(st.one_of(frame(), st.just(None)), min_size=50, max_size=150))
+def test_controller_node_takes_any_frames_and_only_decides_on_genuine_samples(
+        params, gains, items):
+    """Random frames between the genuine samples (``None`` marks where a genuine sample
+    goes): no exception; each frame is accepted, rejected and counted, ignored, or an
+    error frame; every command sent is idle or a decision on a complete sample."""
+    node = ControllerNode(make_controller(params, gains, None), Sink(),
+                          sample_period_s=params.ddm.sample_period_s,
+                          n_chambers=params.ddm.chambers_per_bank, timeout_samples=1e9,
+                          log=lambda s: None)
+    c = P.AliveCounters()
+    k, n, errors, gain_frames = 0, 0, 0, 0
+    for it in items:
+        batch = _stream(k, c) if it is None else [it]
+        k += it is None
+        for m in batch:
+            n += 1
+            errors += m.is_error_frame
+            gain_frames += (m.arbitration_id == P.GAIN_REQ and not m.is_extended_id
+                            and not m.is_error_frame)
+            node.on_frame(m)
+    FRAMES["controller"] += n
+    rx = node.rx
+    assert node.error_frames == errors
+    # each frame exactly once: accepted, rejected, ignored, an error frame or a gain frame
+    assert (rx.accepted + rx.total_rejected - rx.rejected_later + rx.ignored + errors
+            + gain_frames) == n
+    for m in node.bus.sent:
+        d = CODEC.decode(m)  # every frame it sent is valid
+        if d.frame_id == P.VALVE_CMD and (d.signals["ModePiston"] or d.signals["ModeRod"]):
+            # a pump or motor command only follows a genuine sample (k - 1 decided on)
+            assert 0 <= d.signals["Sample"] - 1 < k
+    node.bus.shutdown()
+
+
+@FUZZ
+@given(batches)
+def test_rig_takes_any_frames_and_applies_only_valid_commands(params, frames):
+    rig = RigNode(params, Sink(), realtime=False, duration_s=0.01)
+    for i, m in enumerate(frames):
+        FRAMES["rig"] += 1
+        rig._on_frame(m, k_next=i // 10)
+        if i % 10 == 9:
+            rig._latch(i // 10)
+    rig.bus.shutdown()
+    rx = rig.rx
+    assert rx.accepted + rx.total_rejected + rx.ignored == len(frames)
+    s = rig.stats
+    assert s.commands_ok + s.bad <= rx.accepted  # applied or refused: only accepted frames
+
+
+@pytest.fixture(scope="module")
+def service(params, gains):
+    swaps = []
+    svc = GainService(Sink(), key=b"k" * 32, key_problem="", store=None,
+                      check=make_check(params, gains),
+                      swap=lambda g, src: swaps.append(g) or 1, active=lambda: gains,
+                      source="test", log=lambda s: None)
+    svc.swaps = swaps
+    yield svc
+    svc.bus.shutdown()
+
+
+gain_frames = st.lists(st.binary(min_size=0, max_size=8).map(
+    lambda d: can.Message(arbitration_id=P.GAIN_REQ, data=d, dlc=len(d),
+                          is_extended_id=False)), min_size=50, max_size=150)
+
+
+@FUZZ
+@given(gain_frames)
+def test_gain_transfer_receiver_takes_any_frames(service, frames):
+    """Random ISO-TP frames into the service's own transport stack, each completed
+    request into its handler: no exception, every answer a well-formed response, and no
+    random request ever stages or activates a gain set."""
+    for m in frames:
+        FRAMES["gain_transfer"] += 1
+        service.feed(m)
+        service.stack.process(rx_timeout=0)
+        while (req := service.stack.recv()) is not None:
+            resp = service.handle(bytes(req))
+            assert isinstance(resp, bytes) and resp
+            assert resp[0] in (gp.NEGATIVE, req[0] + 0x40)
+    assert service.swaps == [] and service.staged is None
+
+
+@FUZZ
+@given(st.lists(st.tuples(st.sampled_from([gp.SID_SECURITY, gp.SID_READ, gp.SID_WRITE,
+                                           gp.SID_ROUTINE, 0x10, 0x3E]),
+                          st.binary(max_size=64)), min_size=20, max_size=60))
+def test_gain_service_handler_refuses_random_requests(service, reqs):
+    for sid, tail in reqs:
+        FRAMES["gain_requests"] += 1
+        resp = service.handle(bytes([sid]) + tail)
+        assert resp[0] in (gp.NEGATIVE, sid + 0x40)
+        if sid in (gp.SID_WRITE, gp.SID_ROUTINE):
+            assert resp[0] == gp.NEGATIVE  # no MAC over a fresh seed: never accepted
+    assert service.swaps == [] and service.staged is None
+
+
+def test_zz_at_least_100000_frames_went_through():
+    """Run last in this module (pytest keeps file order): the total of the above."""
+    if len(FRAMES) < 5:
+        pytest.skip("run with the whole module")
+    print(f"fuzzed frames: {sum(FRAMES.values())} {dict(FRAMES)}")
+    assert sum(FRAMES.values()) >= 100_000, FRAMES
+    assert all(PER_ID[i] >= 2000 for i in IDS), {hex(i): PER_ID[i] for i in IDS}
