@@ -74,7 +74,6 @@ class ControllerNode:
         self.pressure_errors: deque[float] = deque(maxlen=HISTORY)
         self.decisions: deque[tuple[int, int, int]] = deque(maxlen=HISTORY)
         self.error_frames = 0
-        self.frames_before_start = 0
         self.send_errors: Counter[str] = Counter()   # frames given up, by cause
         self.tx_retries = 0                           # ENOBUFS retries that then got through
         self._stop = False
@@ -379,10 +378,6 @@ class ControllerNode:
             self.notify(f"STATUS=READY, gains {self.ctl.g.id}")
         gc.collect()
         gc.disable()  # no collector pauses in the loop; reference cycles are not made here
-        # frames queued while the bus was open but the loop not yet running (warm-up, a
-        # restart into a running stream) are old: not judged, not decided on
-        while self.bus.recv(timeout=0) is not None:
-            self.frames_before_start += 1
         t_start = time.monotonic()
         try:
             while not self._stop:
@@ -432,7 +427,6 @@ class ControllerNode:
             "samples_run": self.samples_run, "last_sample": self.k_last,
             "deadline_misses": self.deadline_misses, "miss_samples": self.miss_samples,
             "rejected_frames": dict(self.rx.rejected), "error_frames": self.error_frames,
-            "frames_before_start": self.frames_before_start,
             "send_errors": dict(self.send_errors), "tx_retries": self.tx_retries,
             "transitions": self.transitions[:TRANSITIONS],
             "transition_t": self.transition_t[:TRANSITIONS], "resyncs": self.resyncs,
