@@ -156,11 +156,15 @@ class ControllerNode:
             c))
 
     def info(self) -> None:
-        """One CTRL_INFO frame, the next multiplexed group (status and counters for
-        ``ddhcd status``; monitoring only, no decision depends on it)."""
+        """One CTRL_INFO frame, the next multiplexed group (status and counters, rejected
+        frames by class, for ``ddhcd status``; monitoring only, no decision depends on
+        it)."""
         mux = self._info_mux
-        self._info_mux = (mux + 1) % 4
-        if mux == 0:
+        self._info_mux = (mux + 1) % proto.INFO_GROUPS
+        by_class = proto.reject_group(mux, self.rx.rejected)
+        if by_class is not None:
+            sig = by_class
+        elif mux == 0:
             sig = {"UptimeS": int(time.monotonic() - self._t_boot), "Holds": self.holds}
         elif mux == 1:
             sig = {"SamplesRun": self.samples_run & 0xFFFFFFFF,

@@ -21,7 +21,8 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 
 __all__ = ["Codec", "FrameError", "AliveCounters", "E2EReceiver", "REJECT_CLASSES",
            "bus_load", "STATE", "REASON", "RIG_STATE", "MODE_WIRE", "WIRE_MODE",
-           "CTRL_INFO", "RIG_INFO", "GAIN_REQ", "GAIN_RESP"]
+           "CTRL_INFO", "RIG_INFO", "GAIN_REQ", "GAIN_RESP", "REJECT_SIGNALS",
+           "INFO_GROUPS", "reject_group"]
 
 # ids (also in the DBC; checked by a test)
 VALVE_CMD, SHAFT, PRESSURE, POSITION, ACCUMULATOR = 0x080, 0x100, 0x101, 0x102, 0x110
@@ -43,6 +44,20 @@ WIRE_MODE = {v: k for k, v in MODE_WIRE.items()}
 
 REJECT_CLASSES = ("unknown_id", "bad_dlc", "bad_crc", "decode_error", "counter_repeat",
                   "counter_skip", "wrong_sample", "stale", "not_for_us")
+# rejected frames by class in the INFO frames (multiplexed groups 4-6 of both nodes)
+REJECT_SIGNALS = {"unknown_id": "RejUnknownId", "bad_dlc": "RejBadDlc",
+                  "bad_crc": "RejBadCrc", "decode_error": "RejDecodeError",
+                  "counter_repeat": "RejCounterRepeat", "counter_skip": "RejCounterSkip",
+                  "wrong_sample": "RejWrongSample", "stale": "RejStale"}
+INFO_GROUPS = 7
+
+
+def reject_group(mux: int, rejected: dict[str, int]) -> dict[str, int] | None:
+    """The class counters of INFO group ``mux`` (4, 5 or 6), else None."""
+    if not 4 <= mux <= 6:
+        return None
+    names = list(REJECT_SIGNALS.items())[3 * (mux - 4):3 * (mux - 4) + 3]
+    return {sig: int(rejected.get(cls, 0)) for cls, sig in names}
 
 
 class FrameError(ValueError):

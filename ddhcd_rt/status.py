@@ -16,10 +16,11 @@ STATE_NAME = {v: k for k, v in proto.STATE.items()}
 REASON_NAME = {v: k for k, v in proto.REASON.items()}
 RIG_STATE_NAME = {v: k for k, v in proto.RIG_STATE.items()}
 
+REJECTED = tuple(f"rejected.{c}" for c in proto.REJECT_SIGNALS)  # by class
 CTRL_FIELDS = ("state", "reason", "uptime_s", "samples", "deadline_misses", "e2e_rejected",
-               "sample_timeouts", "holds", "send_errors", "gains_id")
+               "sample_timeouts", "holds", "send_errors", "gains_id", *REJECTED)
 RIG_FIELDS = ("state", "uptime_s", "samples", "missing_commands", "late_commands",
-              "bad_commands", "rejected_frames", "lateness_max_us", "send_errors")
+              "bad_commands", "rejected_frames", "lateness_max_us", "send_errors", *REJECTED)
 
 
 # info-frame signal -> status field
@@ -32,6 +33,8 @@ INFO_FIELDS = {
                      "LateCommands": "late_commands", "BadCommands": "bad_commands",
                      "LatenessMaxUs": "lateness_max_us", "SendErrors": "send_errors"},
 }
+for _fields in INFO_FIELDS.values():
+    _fields.update({sig: f"rejected.{c}" for c, sig in proto.REJECT_SIGNALS.items()})
 
 
 class StatusListener:
@@ -88,9 +91,9 @@ def read_status(bus_spec: str, seconds: float = 1.5) -> dict[str, Any]:
 def table(status: dict[str, Any]) -> str:
     keys = list(dict.fromkeys(CTRL_FIELDS + RIG_FIELDS))
     c, r = status.get("controller") or {}, status.get("rig") or {}
-    lines = [f"{'':18s} {'controller':>14s} {'rig':>14s}"]
+    lines = [f"{'':24s} {'controller':>14s} {'rig':>14s}"]
     if not c:
-        lines.append(f"{'':18s} {'(no heartbeat)':>14s}")
+        lines.append(f"{'':24s} {'(no heartbeat)':>14s}")
     for k in keys:
-        lines.append(f"{k:18s} {str(c.get(k, '-')):>14s} {str(r.get(k, '-')):>14s}")
+        lines.append(f"{k:24s} {str(c.get(k, '-')):>14s} {str(r.get(k, '-')):>14s}")
     return "\n".join(lines)

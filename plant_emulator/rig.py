@@ -142,9 +142,12 @@ class RigNode:
     def info_frame(self) -> can.Message:
         """One RIG_INFO frame, the next multiplexed group (for ``ddhcd status``)."""
         mux = self._info_mux
-        self._info_mux = (mux + 1) % 4
+        self._info_mux = (mux + 1) % proto.INFO_GROUPS
         s = self.stats
-        if mux == 0:
+        by_class = proto.reject_group(mux, self.rx.rejected)
+        if by_class is not None:
+            sig = by_class
+        elif mux == 0:
             sig = {"UptimeS": int(time.monotonic() - self._t_boot),
                    "RejectedFrames": self.rx.total_rejected}
         elif mux == 1:

@@ -79,7 +79,7 @@ def _mux_groups(msg: cantools.database.Message):
 def test_multiplexed_info_frames_round_trip_every_group(fid, data):
     msg = CODEC.message(fid)
     groups = _mux_groups(msg)
-    assert sorted(groups) == [0, 1, 2, 3]
+    assert sorted(groups) == list(range(P.INFO_GROUPS))
     mux = data.draw(st.sampled_from(sorted(groups)))
     values = {s.name: data.draw(st.integers(int(s.minimum), int(s.maximum)))
               for s in groups[mux]}

@@ -24,6 +24,10 @@ def test_listener_assembles_both_nodes_from_their_frames():
         c.encode(P.RIG_INFO, {"Mux": 2, "LateCommands": 0, "BadCommands": 0}),
         can.Message(arbitration_id=P.RIG_INFO, data=b"\x03", is_extended_id=False),  # bad DLC
         c.encode(P.RIG_INFO, {"Mux": 3, "LatenessMaxUs": 250, "SendErrors": 5}),
+        *(c.encode(P.CTRL_INFO, {"Mux": m, **P.reject_group(m, {"bad_crc": 3, "stale": 1})})
+          for m in (4, 5, 6)),
+        *(c.encode(P.RIG_INFO, {"Mux": m, **P.reject_group(m, {"bad_dlc": 2})})
+          for m in (4, 5, 6)),
     ]
     li = StatusListener(bus=None)
     for i, m in enumerate(frames):
@@ -31,6 +35,11 @@ def test_listener_assembles_both_nodes_from_their_frames():
         li.feed(m)
     assert li.complete() and li.bad_frames == 1
     ctl, rig = li.nodes["controller"], li.nodes["rig"]
+    by_class = {k: ctl.pop(k) for k in list(ctl) if k.startswith("rejected.")}
+    assert by_class == {f"rejected.{k}": {"bad_crc": 3, "stale": 1}.get(k, 0)
+                        for k in P.REJECT_SIGNALS}
+    assert {k: rig.pop(k) for k in list(rig) if k.startswith("rejected.")} == {
+        f"rejected.{k}": 2 if k == "bad_dlc" else 0 for k in P.REJECT_SIGNALS}
     assert ctl == {"state": "HOLD", "reason": "e2e_error", "uptime_s": 12, "holds": 3,
                    "samples": 6000, "deadline_misses": 1, "e2e_rejected": 4,
                    "sample_timeouts": 2, "send_errors": 0, "gains_id": "51aecccc85fc"}
@@ -38,3 +47,46 @@ def test_listener_assembles_both_nodes_from_their_frames():
                    "missing_commands": 2, "late_commands": 0, "bad_commands": 0,
                    "lateness_max_us": 250, "send_errors": 5}
     assert "51aecccc85fc" in table({"controller": ctl, "rig": rig})
+
+
+def test_both_nodes_send_their_rejections_by_class(params):
+    """What the nodes really send: every class counter reaches ``ddhcd status``."""
+    from collections import Counter
+
+    from ddhcd_rt.gains import load
+    from ddhcd_rt.loopback import default_gains_path
+    from ddhcd_rt.node import ControllerNode
+    from ddhcd_rt.simulate import make_controller
+    from plant_emulator.rig import RigNode
+
+    class Sink(can.BusABC):
+        def __init__(self):
+            self.sent = []
+            super().__init__(channel="sink")
+
+        def send(self, msg, timeout=None):
+            self.sent.append(msg)
+
+        def _recv_internal(self, timeout):
+            return None, False
+
+    g = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
+    node = ControllerNode(make_controller(params, g, None), Sink(),
+                          sample_period_s=params.ddm.sample_period_s,
+                          n_chambers=params.ddm.chambers_per_bank, log=lambda s: None)
+    rig = RigNode(params, Sink(), realtime=False, duration_s=0.01)
+    want = Counter({c: i + 1 for i, c in enumerate(P.REJECT_SIGNALS)})
+    node.rx.rejected.update(want)
+    rig.rx.rejected.update(want)
+    li = StatusListener(bus=None)
+    for _ in range(P.INFO_GROUPS):
+        node.info()
+        li.feed(rig.info_frame())
+    for m in node.bus.sent:
+        li.feed(m)
+    for who in ("controller", "rig"):
+        got = {k[len("rejected."):]: v for k, v in li.nodes[who].items()
+               if k.startswith("rejected.")}
+        assert got == dict(want), who
+    node.bus.shutdown()
+    rig.bus.shutdown()
