@@ -490,7 +490,10 @@ def row(fault: Fault, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, Any]
         "strokes_while_nobody_drives": strokes_idle,
         "max_position_error_mm": round(cs["max_position_error_m"] * 1e3, 3),
         "recovered": recovered, "end_state": end_state, "resyncs": cs.get("resyncs", 0),
-        "holds": cs["holds"], "missing_commands": rs["missing_commands"],
+        "holds": cs["holds"], "resumes": cs.get("resumes", 0),
+        # bumpless: the first command of each return to RUN (|u| of the fractions, 0..1)
+        "resume_u_max": cs.get("resume_u_max", 0.0),
+        "missing_commands": rs["missing_commands"],
         "late_commands": rs["late_commands"], "bad_commands": rs["bad_commands"],
         "rig_samples": rs["samples"], "samples_run": cs["samples_run"],
         "exits": {"rig": rig_exit, "controller": controller_exit}, "crashed": crashed,

@@ -87,6 +87,7 @@ class ControllerNode:
         self._wd_last = 0.0
         self._wd_mark = (0, 0)          # (samples, misses) at the last ping
         self.holds = 0
+        self.resume_u: list[float] = []   # max |u| of the first decision of each RUN
         self.sample_timeouts = 0
         self._t_boot = time.monotonic()
         self._hb_last = 0.0
@@ -348,6 +349,8 @@ class ControllerNode:
                 self.ctl.reset(s)  # estimate from this sample, bumpless integral states
                 self._set("RUN", "none", k)
                 self._decide(s)
+                if len(self.resume_u) < 1000:  # the first command of each resume: ~0
+                    self.resume_u.append(max(abs(self.ctl.u[0]), abs(self.ctl.u[1])))
             else:
                 self._idle(k + 1)
         dt = (time.perf_counter() - t_in) * 1e6
@@ -441,6 +444,7 @@ class ControllerNode:
                            "p99": float(np.percentile(cu, 99)), "max": float(cu.max())},
             "first_run_sample": next((k for k, s, _ in self.transitions if s == "RUN"), None),
             "gain_switches": self.gain_switches, "holds": self.holds,
+            "resume_u_max": max(self.resume_u, default=0.0), "resumes": len(self.resume_u),
             "sample_timeouts": self.sample_timeouts, "watchdog_pings": self.watchdog_pings,
             "gain_service": self.service.info() if self.service is not None else None,
         }

@@ -32,6 +32,8 @@ def _run(kind: str) -> dict:
     assert r["recovered"], r.get("stderr") or r
     for node in ("controller", "rig"):
         assert set(r["rejected"][node]) <= set(P.REJECT_CLASSES)
+    # every return to RUN is bumpless: its first command asks for no displacement
+    assert r["resume_u_max"] < 1e-9
     return r
 
 
