@@ -15,6 +15,10 @@ from ddhcd_rt.bus import open_bus
 from ddhcd_rt.loopback import loopback
 
 BUS = "socketcan:vcan0"
+# a controller fed frames by hand, in a guest about 14 times slower than real time: a 2 s
+# sample timeout, as lock-step runs have (with the default two periods, a frame read 4 ms
+# after it came is stale and never decided on: a CI run failed on it)
+BY_HAND = ("--sample-timeout", "2.0")
 
 
 def test_socketcan_round_trip_through_the_codec():
@@ -127,7 +131,7 @@ def test_cansend_faults_are_rejected_and_counted(tmp_path):
     summary = tmp_path / "ctl.json"
     ctl = subprocess.Popen([sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", BUS,
                             "--gains", str(default_gains_path()), "--summary", str(summary),
-                            "--duration", "600"], stdout=subprocess.PIPE, text=True)
+                            "--duration", "600", *BY_HAND], stdout=subprocess.PIPE, text=True)
     try:
         assert ctl.stdout.readline().strip() == "READY"
         codec = P.Codec()
@@ -186,7 +190,7 @@ def test_error_frames_reach_the_controller_and_are_counted(tmp_path):
     summary = tmp_path / "ctl.json"
     ctl = subprocess.Popen([sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", BUS,
                             "--gains", str(default_gains_path()), "--summary", str(summary),
-                            "--duration", "600"], stdout=subprocess.PIPE, text=True)
+                            "--duration", "600", *BY_HAND], stdout=subprocess.PIPE, text=True)
     codec = P.Codec()
     try:
         assert ctl.stdout.readline().strip() == "READY"
