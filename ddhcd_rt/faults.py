@@ -440,11 +440,9 @@ def row(fault: Fault, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, Any]
                                 if hit_rig[0] <= t <= until), None)
     got = [(r[0], node, r[1]) for node, r in reaction.items() if r is not None]
     first = min(got) if got else None
-    # the state the stream ended in: the transitions before its last sample (when the rig
-    # stops, the controller holds on the timeout, as it should, before it is stopped)
-    last_k = rs["samples"] - 1
-    during = [x for x in trans if x[0] < last_k - 1 and x[2] != "shutdown"]
-    end_state = during[-1][1] if during else cs["state"]
+    from .loopback import state_at_stream_end
+
+    end_state = state_at_stream_end(cs, rs["samples"])
     # recovered: both ran to the end, and the controller was running again when the
     # stream ended (its last state change before then was back to RUN, or none)
     recovered = rig_exit == 0 and controller_exit == 0 and end_state == "RUN"

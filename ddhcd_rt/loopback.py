@@ -176,6 +176,15 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
     return out
 
 
+def state_at_stream_end(cs: dict[str, Any], rig_samples: int) -> str:
+    """The controller's state when the rig's stream ended: its last transition before the
+    last sample (when the rig stops, the controller holds on the sample timeout, as it
+    should, before it is stopped; that hold is not the run's result)."""
+    during = [st for k, st, why in cs["transitions"]
+              if k < rig_samples - 2 and why != "shutdown"]
+    return during[-1] if during else cs["state"]
+
+
 def report(rs: dict[str, Any], cs: dict[str, Any], *, bus: str, why: str, lockstep: bool,
            duration_s: float, wall_s: float, stderr: dict[str, str], rig_exit: int,
            controller_exit: int) -> dict[str, Any]:
@@ -198,7 +207,9 @@ def report(rs: dict[str, Any], cs: dict[str, Any], *, bus: str, why: str, lockst
         "max_position_error_m": cs["max_position_error_m"],
         "max_pressure_error_bar": cs["max_pressure_error_bar"],
         "rejected_frames": {"controller": cs["rejected_frames"], "rig": rs["rejected_frames"]},
-        "controller_state": cs["state"], "first_run_sample": cs["first_run_sample"],
+        "controller_state": cs["state"],
+        "controller_state_at_stream_end": state_at_stream_end(cs, rs["samples"]),
+        "first_run_sample": cs["first_run_sample"],
         "transitions": cs["transitions"][:20],
         "realtime": [line for line in (stderr["controller"] + stderr["rig"]).splitlines()
                      if "real-time:" in line],

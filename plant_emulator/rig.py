@@ -18,8 +18,10 @@ import math
 import signal
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from itertools import islice
 from typing import Any
 
 import can
@@ -33,6 +35,8 @@ from ddhcd_rt.timing import IDLE, MOTOR, PUMP, motor_slot, pump_slot
 
 from .model import Plant
 
+HISTORY = 1 << 20
+
 
 @dataclass
 class RigStats:
@@ -41,10 +45,13 @@ class RigStats:
     late: int = 0
     missing: int = 0
     bad: int = 0
-    lateness_us: list[float] = field(default_factory=list)
-    latency_us: list[float] = field(default_factory=list)
+    # per-sample records, bounded: a rig service runs for days (the last HISTORY samples,
+    # 35 min at 2 ms; the figures of a run are over those)
+    lateness_us: deque[float] = field(default_factory=lambda: deque(maxlen=HISTORY))
+    latency_us: deque[float] = field(default_factory=lambda: deque(maxlen=HISTORY))
     bad_reasons: Counter[str] = field(default_factory=Counter)
-    phase_us: list[tuple[float, float]] = field(default_factory=list)  # publish, step
+    phase_us: deque[tuple[float, float]] = field(  # publish, step
+        default_factory=lambda: deque(maxlen=HISTORY))
     # (sample, "missing" | "late" | "bad", monotonic s) of each command the rig did not
     # apply, the first EVENTS of them (the fault runner times the rig's reaction with it)
     events: list[tuple[int, str, float]] = field(default_factory=list)
@@ -53,7 +60,7 @@ class RigStats:
 EVENTS = 20000
 
 
-def _pct(xs: list[float]) -> dict[str, float]:
+def _pct(xs: Sequence[float]) -> dict[str, float]:
     if not xs:
         return {"p50": math.nan, "p99": math.nan, "max": math.nan, "n": 0}
     a = np.asarray(xs)
@@ -155,7 +162,8 @@ class RigNode:
         elif mux == 2:
             sig = {"LateCommands": s.late, "BadCommands": s.bad}
         else:
-            sig = {"LatenessMaxUs": int(max(s.lateness_us[-5000:], default=0.0)),
+            sig = {"LatenessMaxUs": int(max(islice(reversed(s.lateness_us), 5000),
+                                            default=0.0)),
                    "SendErrors": sum(v for k, v in self.bus_errors.items()
                                      if k.startswith("send"))}
         return self.codec.encode(proto.RIG_INFO, {

@@ -45,7 +45,9 @@ class Tamper(can.BusABC):
 
 
 def run_pair(params, gains, seconds=1.0, edit=None, record=None):
-    ch = f"ddhcd-{uuid.uuid4().hex[:8]}"
+    # no digits at the end: python-can's BLF writer takes them as the channel number
+    # (a 16-bit field; a random hex name ending in 65536 or more failed the .blf test)
+    ch = f"ddhcd-{uuid.uuid4().hex[:8]}-bus"
     rig_bus = open_bus(f"virtual:{ch}")
     ctl_bus = open_bus(f"virtual:{ch}")
     if edit is not None:
@@ -166,3 +168,14 @@ def test_record_writes_a_python_can_log_of_both_directions(params, gains, tmp_pa
         seen[d.name] = seen.get(d.name, 0) + 1
     assert seen["SHAFT"] == seen["PRESSURE"] == seen["POSITION"] == r["samples"] == 100
     assert seen["VALVE_CMD"] >= 99 and seen.get("CTRL_STATUS", 0) >= 1
+
+
+def test_state_at_stream_end_ignores_the_hold_after_the_last_sample():
+    from ddhcd_rt.loopback import state_at_stream_end
+
+    cs = {"state": "HOLD", "transitions": [
+        [-1, "READY", "waiting_for_stream"], [2, "RUN", "none"], [40, "HOLD", "e2e_error"],
+        [43, "RUN", "none"], [99, "HOLD", "sample_timeout"], [99, "HOLD", "shutdown"]]}
+    assert state_at_stream_end(cs, rig_samples=100) == "RUN"
+    cs["transitions"].insert(4, [95, "HOLD", "incomplete_sample"])
+    assert state_at_stream_end(cs, rig_samples=100) == "HOLD"
