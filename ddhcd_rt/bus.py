@@ -26,7 +26,8 @@ def parse(spec: str) -> tuple[str, str]:
 
 def open_bus(spec: str, receive_ids: tuple[int, ...] | None = None) -> can.BusABC:
     """Open a bus; on socketcan the kernel filters to ``receive_ids`` (standard ids) and
-    error frames are reported (python-can delivers them as is_error_frame messages).
+    error frames are reported (python-can's SocketcanBus sets CAN_RAW_ERR_FILTER to all
+    classes by default and delivers them as is_error_frame messages).
 
     python-can binds the socket before it sets the kernel filter, so frames that came in
     between sit unfiltered in the receive queue (a peer's heartbeat was read as a valve
@@ -45,10 +46,8 @@ def open_bus(spec: str, receive_ids: tuple[int, ...] | None = None) -> can.BusAB
     if interface == "udp_multicast":
         kw["fd"] = False
     bus = can.Bus(interface=interface, channel=channel, can_filters=filters, **kw)
-    if interface == "socketcan":
-        _enable_error_frames(bus)
-        if filters is not None:
-            _check_in_software(bus)
+    if interface == "socketcan" and filters is not None:
+        _check_in_software(bus)
     if interface == "udp_multicast":
         _udp_socket_options(bus)
     return bus
@@ -83,21 +82,6 @@ def _udp_socket_options(bus: can.BusABC) -> None:
     if sock is not None:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF)
         sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
-
-
-def _enable_error_frames(bus: can.BusABC) -> None:
-    import socket
-
-    sock = getattr(bus, "socket", None)
-    if sock is None:
-        return
-    SOL_CAN_RAW = 101  # noqa: N806 - linux/can/raw.h
-    CAN_RAW_ERR_FILTER = 2  # noqa: N806
-    CAN_ERR_MASK = 0x1FFFFFFF  # noqa: N806
-    try:
-        sock.setsockopt(SOL_CAN_RAW, CAN_RAW_ERR_FILTER, CAN_ERR_MASK)
-    except (OSError, AttributeError):  # pragma: no cover - kernel without error frames
-        del socket
 
 
 def vcan_available(name: str = "vcan0") -> bool:
