@@ -264,18 +264,17 @@ class Gateway(threading.Thread):
             return
         if m.arbitration_id == proto.SHAFT:
             self.k = int(d.signals["Sample"])
-
             f = self.fault
             if f is not None and self.t_start is None and self.k >= f.start_sample:
                 self.t_start = time.monotonic()
-                self.t_end = self.t_start + self.fault.window_s
+                self.t_end = self.t_start + f.window_s
                 self.k_start = self.k
                 self.x0_mm = self.x_mm
                 self._drifting = True
                 self._next_flood = self.t_start
                 if self.on_start:
-                    self.on_start(self.fault)
-                if self.fault.kind in ("kill-controller", "stall-controller"):
+                    self.on_start(f)
+                if f.kind in DRIFT:
                     self.first_hit["to_rig"] = (self.t_start, self.k)
         elif m.arbitration_id == proto.POSITION:
             now = time.monotonic()
@@ -313,8 +312,9 @@ class Gateway(threading.Thread):
     def drift(self, settle_s: float | None = None) -> dict[str, float | None]:
         """How far the cylinder moved while nobody drove it (mm): ``drift_mm`` from the
         start, which includes the strokes already latched (up to half a revolution) and
-        the stopping of the moving mass; ``creep_mm`` after ``settle_s``, which with
-        valves that do not leak is only the position quantum of the frame."""
+        the stopping of the moving mass; ``creep_mm`` after ``settle_s``: no oil moves
+        then (zero strokes), what is left is the friction law's creep (docs/model.md,
+        "Holding")."""
         if self.x0_mm is None or not self.trace or self.t_start is None:
             return {"drift_mm": None, "creep_mm": None}
         settle_s = SETTLE_S if settle_s is None else settle_s

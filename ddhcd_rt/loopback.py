@@ -68,7 +68,6 @@ class Nodes:
         common = ["--config", config] if config else []
         ref = ["--reference", reference] if reference else []
         self.env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.lockstep = lockstep
         self.startup_timeout_s = startup_timeout_s
         self.ctl_cmd = [sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", ctl_bus,
                         "--gains", str(gains), "--summary", str(tmp / "ctl.json"),

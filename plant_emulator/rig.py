@@ -248,11 +248,11 @@ class RigNode:
             tb = time.perf_counter()
             self._latch(k)
             self.plant.advance_samples(1)
-            if self.record_strokes:
-                t = self.plant.totals()
-                self.strokes.append(int(t["pump_strokes"] + t["motor_strokes"]))
             tc = time.perf_counter()
             self.stats.phase_us.append(((tb - ta) * 1e6, (tc - tb) * 1e6))
+            if self.record_strokes:  # after the timing: not part of the plant step
+                t = self.plant.totals()
+                self.strokes.append(int(t["pump_strokes"] + t["motor_strokes"]))
             self.stats.samples += 1
             k += 1
             if self.realtime:  # commands for k until its deadline minus the valve margin
