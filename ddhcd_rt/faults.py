@@ -442,7 +442,7 @@ def row(fault: Fault, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, Any]
     first = min(got) if got else None
     from .loopback import state_at_stream_end
 
-    end_state = state_at_stream_end(cs, rs["samples"])
+    end_state = state_at_stream_end(cs)
     # recovered: both ran to the end, and the controller was running again when the
     # stream ended (its last state change before then was back to RUN, or none)
     recovered = rig_exit == 0 and controller_exit == 0 and end_state == "RUN"

@@ -175,13 +175,16 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
     return out
 
 
-def state_at_stream_end(cs: dict[str, Any], rig_samples: int) -> str:
-    """The controller's state when the rig's stream ended: its last transition before the
-    last sample (when the rig stops, the controller holds on the sample timeout, as it
-    should, before it is stopped; that hold is not the run's result)."""
-    during = [st for k, st, why in cs["transitions"]
-              if k < rig_samples - 2 and why != "shutdown"]
-    return during[-1] if during else cs["state"]
+def state_at_stream_end(cs: dict[str, Any]) -> str:
+    """The controller's state when the rig's stream ended. The end of a stream is a
+    silence, so the controller's last change before its shutdown is a hold on the sample
+    timeout, as it must be; that one is not the run's result and is passed over. (It used
+    to be told by its sample number, within 2 of the rig's last, which failed when a
+    stall near the end made the controller log it a few samples earlier.)"""
+    during = [st_why for _, *st_why in cs["transitions"] if st_why[1] != "shutdown"]
+    if during and during[-1][1] == "sample_timeout":
+        during.pop()
+    return during[-1][0] if during else cs["state"]
 
 
 def report(rs: dict[str, Any], cs: dict[str, Any], *, bus: str, why: str, lockstep: bool,
@@ -207,7 +210,7 @@ def report(rs: dict[str, Any], cs: dict[str, Any], *, bus: str, why: str, lockst
         "max_pressure_error_bar": cs["max_pressure_error_bar"],
         "rejected_frames": {"controller": cs["rejected_frames"], "rig": rs["rejected_frames"]},
         "controller_state": cs["state"],
-        "controller_state_at_stream_end": state_at_stream_end(cs, rs["samples"]),
+        "controller_state_at_stream_end": state_at_stream_end(cs),
         "first_run_sample": cs["first_run_sample"],
         "transitions": cs["transitions"][:20],
         "realtime": [line for line in (stderr["controller"] + stderr["rig"]).splitlines()

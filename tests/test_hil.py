@@ -176,6 +176,16 @@ def test_state_at_stream_end_ignores_the_hold_after_the_last_sample():
     cs = {"state": "HOLD", "transitions": [
         [-1, "READY", "waiting_for_stream"], [2, "RUN", "none"], [40, "HOLD", "e2e_error"],
         [43, "RUN", "none"], [99, "HOLD", "sample_timeout"], [99, "HOLD", "shutdown"]]}
-    assert state_at_stream_end(cs, rig_samples=100) == "RUN"
+    assert state_at_stream_end(cs) == "RUN"
+    # the end-of-stream timeout logged a few samples before the rig's last (a stall near
+    # the end: a CI run of the kill-plant fault test saw it at 747 of 750)
+    cs["transitions"][4][0] = 95
+    assert state_at_stream_end(cs) == "RUN"
+    # a hold of another kind before the final silence is the state the stream ended in
     cs["transitions"].insert(4, [95, "HOLD", "incomplete_sample"])
-    assert state_at_stream_end(cs, rig_samples=100) == "HOLD"
+    assert state_at_stream_end(cs) == "HOLD"
+    # a run that never got back to RUN after a silence in the middle stays HOLD
+    cs["transitions"] = [[2, "RUN", "none"], [50, "HOLD", "sample_timeout"],
+                         [52, "HOLD", "incomplete_sample"], [99, "HOLD", "sample_timeout"],
+                         [99, "HOLD", "shutdown"]]
+    assert state_at_stream_end(cs) == "HOLD"
