@@ -2,34 +2,32 @@
 with after a restart), ``previous.json`` (what ``gains rollback`` returns to) and
 ``journal.jsonl`` (one line per activation: when, which id, from where).
 
-Every replacement is atomic: the new file is written and fsynced beside the old one, then
-renamed over it (``os.replace``), then the directory is fsynced. A kill at any point
-leaves ``active.json`` either the old set or the new one, never a torn file; a leftover
-temporary file is ignored and overwritten by the next write. The state directory is the
-only place the service may write (``/var/lib/ddhcd``, systemd ``StateDirectory=``).
+Every replacement is atomic: the new file is written and fsynced beside the old one under
+a fresh name (``mkstemp``: O_EXCL, mode 0600), renamed over it (``os.replace``), then the
+directory is fsynced. A kill at any point leaves ``active.json`` either the old set or the
+new one, never a torn file; a leftover temporary file is never read. No file is opened
+through a symbolic link (O_NOFOLLOW), and a state directory that anyone but its owner can
+write is refused: a link planted there cannot make the service overwrite another file.
+The state directory is the only place the service may write (``/var/lib/ddhcd``, systemd
+``StateDirectory=``).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import stat
+import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from .gains import GainError, GainSet, validate
+from .errors import ConfigError, GainError
+from .gains import GainSet
 
 ACTIVE, PREVIOUS, JOURNAL = "active.json", "previous.json", "journal.jsonl"
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
+MAX_READ = 4 << 20  # bytes of a persisted set (gains.MAX_GAIN_FILE_BYTES)
 
 
 def _fsync_dir(d: Path) -> None:
@@ -45,74 +43,120 @@ def _dumps(doc: dict[str, Any]) -> bytes:
 
 
 class GainStore:
-    """The gain sets under one state directory (created if missing, mode 0750)."""
+    """The gain sets under one state directory (created if missing, mode 0700).
+
+    ``check`` (JSON bytes -> GainSet) is the controller's full check of a set, the same
+    as for an upload (``gainservice.make_check``): a persisted set is trusted no more
+    than a new one.
+    """
 
     def __init__(self, state_dir: str | Path) -> None:
         self.dir = Path(state_dir)
-        self.dir.mkdir(parents=True, exist_ok=True, mode=0o750)
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True, mode=0o700)
+            st = os.lstat(self.dir)
+        except OSError as exc:
+            raise ConfigError(f"state directory {str(self.dir)!r}: {exc.strerror}") from None
+        if not stat.S_ISDIR(st.st_mode):
+            raise ConfigError(f"state directory {str(self.dir)!r}: not a directory (a "
+                              "symbolic link is refused too)")
+        if st.st_mode & 0o022:
+            raise ConfigError(f"state directory {str(self.dir)!r}: writable by group or "
+                              f"others (mode {stat.S_IMODE(st.st_mode):04o}); chmod go-w it")
+        if st.st_uid not in (os.geteuid(), 0):
+            raise ConfigError(f"state directory {str(self.dir)!r}: owned by uid {st.st_uid}, "
+                              "not by this service's user")
 
     @property
     def active_path(self) -> Path:
         return self.dir / ACTIVE
 
-    def _load(self, name: str, fingerprint: str, ts: float) -> GainSet | None:
-        path = self.dir / name
-        if not path.exists():
-            return None
+    # -- files -----------------------------------------------------------------------------
+    def _read(self, name: str) -> bytes | None:
+        """A file of the store as bytes (None if missing); never through a link."""
         try:
-            return validate(json.loads(path.read_bytes()), fingerprint, ts)
-        except (OSError, ValueError) as exc:  # GainError and JSONDecodeError are ValueErrors
-            raise GainError(f"{path}: {exc}") from None
+            fd = os.open(self.dir / name, os.O_RDONLY | os.O_NOFOLLOW)
+        except FileNotFoundError:
+            return None
+        except OSError as exc:
+            raise GainError(f"{self.dir / name}: cannot read: {exc.strerror} (a symbolic "
+                            "link is refused)") from None
+        with os.fdopen(fd, "rb") as fh:
+            return fh.read(MAX_READ + 1)
 
-    def load_active(self, fingerprint: str, ts: float, log=print) -> GainSet | None:
+    def _write_atomic(self, name: str, data: bytes) -> None:
+        fd, tmp = tempfile.mkstemp(dir=self.dir, prefix=f".{name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:   # mkstemp: O_EXCL, mode 0600
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, self.dir / name)  # replaces a link itself, never its target
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        _fsync_dir(self.dir)
+
+    # -- the sets --------------------------------------------------------------------------
+    def load_active(self, check: Callable[[bytes], GainSet],
+                    log: Callable[[str], None] = print) -> GainSet | None:
         """The persisted active set, or the previous one if the active file is unusable
-        (said in the log), or None when neither exists."""
+        (said in the log with the reason), or None when neither can be used."""
+        for name, then in ((ACTIVE, "trying the previous set"),
+                           (PREVIOUS, "starting with the configured gain file")):
+            try:
+                raw = self._read(name)
+                if raw is None:
+                    continue
+                if len(raw) > MAX_READ:
+                    raise GainError("larger than a gain set can be")
+                return check(raw)
+            except GainError as exc:
+                log(f"ddhcd: persisted gain set {name} unusable ({exc}); {then}")
+        return None
+
+    def previous_id(self) -> str | None:
+        """The id the previous set's file names (not validated: for ``gains show``)."""
         try:
-            return self._load(ACTIVE, fingerprint, ts)
-        except GainError as exc:
-            log(f"ddhcd: persisted active gains unusable ({exc}); trying the previous set")
-        try:
-            return self._load(PREVIOUS, fingerprint, ts)
-        except GainError as exc:
-            log(f"ddhcd: persisted previous gains unusable too ({exc})")
+            doc = json.loads(self._read(PREVIOUS) or b"null")
+        except (GainError, ValueError, RecursionError):
             return None
+        return doc.get("id") if isinstance(doc, dict) and isinstance(doc.get("id"), str) \
+            else None
 
     def previous_bytes(self) -> bytes | None:
         """The previous set's file as it is (the caller validates it)."""
-        try:
-            return (self.dir / PREVIOUS).read_bytes()
-        except FileNotFoundError:
-            return None
+        return self._read(PREVIOUS)
 
     def commit(self, doc: dict[str, Any], source: str, current: dict[str, Any] | None = None
                ) -> None:
         """Make ``doc`` the persisted active set; the set it replaces (``current``, or
         what ``active.json`` holds) becomes the previous one."""
         data = _dumps(doc)
-        if current is None and self.active_path.exists():
-            old = self.active_path.read_bytes()
-        else:
-            old = _dumps(current) if current is not None else None
+        old = _dumps(current) if current is not None else self._read(ACTIVE)
         if old is not None and old != data:
-            _write_atomic(self.dir / PREVIOUS, old)
-        _write_atomic(self.active_path, data)
+            self._write_atomic(PREVIOUS, old)
+        self._write_atomic(ACTIVE, data)
         self.journal({"event": "activate", "id": doc.get("id"), "source": source})
 
     def journal(self, entry: dict[str, Any]) -> None:
         entry = {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **entry}
-        with open(self.dir / JOURNAL, "a") as fh:
+        fd = os.open(self.dir / JOURNAL,
+                     os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW, 0o600)
+        with os.fdopen(fd, "a") as fh:
             fh.write(json.dumps(entry, sort_keys=True) + "\n")
 
     def last_activation(self) -> dict[str, Any] | None:
         try:
-            lines = (self.dir / JOURNAL).read_text().splitlines()
-        except OSError:
+            raw = self._read(JOURNAL)
+        except GainError:
             return None
-        for line in reversed(lines):
+        for line in reversed((raw or b"").decode("utf-8", "replace").splitlines()):
             try:
                 e = json.loads(line)
             except json.JSONDecodeError:
                 continue  # a line torn by a kill: the ones before it still count
-            if e.get("event") == "activate":
+            if isinstance(e, dict) and e.get("event") == "activate":
                 return e
         return None
+

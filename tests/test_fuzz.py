@@ -9,7 +9,7 @@ frames through (the counts are asserted at the end of the module, ``test_zz_...`
 from __future__ import annotations
 
 import math
-from collections import Counter
+from collections import Counter, deque
 
 import can
 import pytest
@@ -28,6 +28,7 @@ from plant_emulator.rig import RigNode
 
 CODEC = P.Codec()
 IDS = sorted(m.frame_id for m in CODEC.db.messages)
+KEY = bytes(range(32))  # the service's key: its answers are checked with it
 FRAMES = Counter()  # frames put through, by test
 PER_ID = Counter()  # frames through the decoder test, by id
 FUZZ = settings(max_examples=200, deadline=None, derandomize=True,
@@ -103,17 +104,18 @@ def test_e2e_receiver_counts_every_frame(frames, accept):
 
 
 class Sink(can.BusABC):
-    """A bus that keeps what is sent and never receives."""
+    """A bus that keeps what is sent and receives what was put in ``inbox``."""
 
     def __init__(self) -> None:
         self.sent: list[can.Message] = []
+        self.inbox: deque[can.Message] = deque()
         super().__init__(channel="sink")
 
     def send(self, msg, timeout=None):
         self.sent.append(msg)
 
     def _recv_internal(self, timeout):
-        return None, False
+        return (self.inbox.popleft() if self.inbox else None), False
 
 
 @pytest.fixture(scope="module")
@@ -153,9 +155,10 @@ def test_controller_node_takes_any_frames_and_only_decides_on_genuine_samples(
     FRAMES["controller"] += n
     rx = node.rx
     assert node.error_frames == errors
-    # each frame exactly once: accepted, rejected, ignored, an error frame or a gain frame
-    assert (rx.accepted + rx.total_rejected - rx.rejected_later + rx.ignored + errors
-            + gain_frames) == n
+    # each frame exactly once: accepted, rejected, ignored (a gain request among them: the
+    # gain service reads those on its own socket), or an error frame
+    assert (rx.accepted + rx.total_rejected - rx.rejected_later + rx.ignored + errors) == n
+    assert rx.ignored >= gain_frames
     for m in node.bus.sent:
         d = CODEC.decode(m)  # every frame it sent is valid
         if d.frame_id == P.VALVE_CMD and (d.signals["ModePiston"] or d.signals["ModeRod"]):
@@ -183,10 +186,10 @@ def test_rig_takes_any_frames_and_applies_only_valid_commands(params, frames):
 @pytest.fixture(scope="module")
 def service(params, gains):
     swaps = []
-    svc = GainService(Sink(), key=b"k" * 32, key_problem="", store=None,
+    svc = GainService(Sink(), key=KEY, key_problem="", store=None,
                       check=make_check(params, gains),
                       swap=lambda g, src: swaps.append(g) or 1, active=lambda: gains,
-                      source="test", log=lambda s: None)
+                      source="test", log=lambda s: None, rate_frames_s=1e12)
     svc.swaps = swaps
     yield svc
     svc.bus.shutdown()
@@ -205,27 +208,44 @@ def test_gain_transfer_receiver_takes_any_frames(service, frames):
     random request ever stages or activates a gain set."""
     for m in frames:
         FRAMES["gain_transfer"] += 1
-        service.feed(m)
+        service.bus.inbox.append(m)
         service.stack.process(rx_timeout=0)
         while (req := service.stack.recv()) is not None:
-            resp = service.handle(bytes(req))
-            assert isinstance(resp, bytes) and resp
-            assert resp[0] in (gp.NEGATIVE, req[0] + 0x40)
-    assert service.swaps == [] and service.staged is None
+            resp = service.answer(bytes(req))
+            _well_formed(bytes(req), resp)
+    assert service.swaps == [] and not _staged(service)
+
+
+def _staged(service):
+    return [c.staged for c in service.clients.values() if c.staged is not None]
+
+
+def _well_formed(req: bytes, resp: bytes | None) -> None:
+    """No answer to a request too short to name its tool; else an answer that echoes the
+    tool and the nonce, positive or negative, and carries the controller's MAC."""
+    r = gp.parse_request(req)
+    if r is None:
+        assert resp is None
+        return
+    assert isinstance(resp, bytes) and resp[0] in (gp.NEGATIVE, req[0] + 0x40)
+    ok = gp.open_response(req, resp, KEY)
+    assert ok is not None
 
 
 @FUZZ
-@given(st.lists(st.tuples(st.sampled_from([gp.SID_SECURITY, gp.SID_READ, gp.SID_WRITE,
-                                           gp.SID_ROUTINE, 0x10, 0x3E]),
+@given(st.lists(st.tuples(st.sampled_from([gp.SID_SECURITY, gp.SID_READ, gp.SID_DOWNLOAD,
+                                           gp.SID_TRANSFER, gp.SID_EXIT, gp.SID_ROUTINE,
+                                           0x10, 0x3E]),
                           st.binary(max_size=64)), min_size=20, max_size=60))
 def test_gain_service_handler_refuses_random_requests(service, reqs):
     for sid, tail in reqs:
         FRAMES["gain_requests"] += 1
-        resp = service.handle(bytes([sid]) + tail)
-        assert resp[0] in (gp.NEGATIVE, sid + 0x40)
-        if sid in (gp.SID_WRITE, gp.SID_ROUTINE):
+        req = bytes([sid]) + tail
+        resp = service.answer(req)
+        _well_formed(req, resp)
+        if resp is not None and sid in (gp.SID_DOWNLOAD, gp.SID_EXIT, gp.SID_ROUTINE):
             assert resp[0] == gp.NEGATIVE  # no MAC over a fresh seed: never accepted
-    assert service.swaps == [] and service.staged is None
+    assert service.swaps == [] and not _staged(service)
 
 
 def test_zz_at_least_100000_frames_went_through():
