@@ -10,17 +10,38 @@ import time
 
 import can
 
+from .errors import BusError
 
-class BusSpecError(ValueError):
+
+class BusSpecError(BusError, ValueError):
     """A --bus argument that is not INTERFACE:CHANNEL."""
 
 
+class MalformedFrame(can.CanOperationError):
+    """A bus delivered something that is not a CAN frame (a udp_multicast datagram that is
+    not a packed message). The receiver counts it as one rejected frame (``malformed``);
+    the bus itself is fine."""
+
+
 def parse(spec: str) -> tuple[str, str]:
-    if ":" not in spec:
+    """``INTERFACE:CHANNEL`` -> (interface, channel); BusSpecError if it has another form
+    or names an interface ddhcd does not open."""
+    interface, sep, channel = spec.partition(":")
+    if not sep or not interface or not channel:
         raise BusSpecError(f"--bus {spec!r}: expected INTERFACE:CHANNEL, e.g. socketcan:vcan0")
-    interface, channel = spec.split(":", 1)
-    if not interface or not channel:
-        raise BusSpecError(f"--bus {spec!r}: expected INTERFACE:CHANNEL, e.g. socketcan:vcan0")
+    if interface not in can.interfaces.VALID_INTERFACES:
+        raise BusSpecError(f"--bus {spec!r}: python-can has no interface {interface!r} "
+                           "(socketcan, udp_multicast, virtual, pcan, kvaser, ...)")
+    if interface == "udp_multicast":
+        import ipaddress
+
+        try:
+            ok = ipaddress.ip_address(channel).is_multicast
+        except ValueError:
+            ok = False
+        if not ok:
+            raise BusSpecError(f"--bus {spec!r}: udp_multicast needs a multicast group "
+                               "address as its channel, e.g. udp_multicast:239.255.10.20")
     return interface, channel
 
 
@@ -45,12 +66,43 @@ def open_bus(spec: str, receive_ids: tuple[int, ...] | None = None) -> can.BusAB
         kw["receive_own_messages"] = False
     if interface == "udp_multicast":
         kw["fd"] = False
-    bus = can.Bus(interface=interface, channel=channel, can_filters=filters, **kw)
+    try:
+        bus = can.Bus(interface=interface, channel=channel, can_filters=filters, **kw)
+    except (OSError, can.CanError, ValueError) as exc:
+        raise BusError(f"cannot open {spec}: {_why(interface, exc)}") from None
     if interface == "socketcan" and filters is not None:
         _check_in_software(bus)
     if interface == "udp_multicast":
         _udp_socket_options(bus)
+        _tolerate_malformed(bus)
     return bus
+
+
+def _why(interface: str, exc: BaseException) -> str:
+    """The reason a bus did not open, in the words a user can act on."""
+    if isinstance(exc, OSError) and exc.errno == errno.EAFNOSUPPORT:
+        return ("this kernel has no SocketCAN (CONFIG_CAN); use udp_multicast:GROUP here, or "
+                "run on a kernel with CAN (docs/operations.md, the vcan tier)")
+    if isinstance(exc, OSError) and exc.errno == errno.ENODEV:
+        return f"no such CAN interface ({exc.strerror}); ip link show type can lists them"
+    return f"{type(exc).__name__}: {exc}"
+
+
+def _tolerate_malformed(bus: can.BusABC) -> None:
+    """python-can raises CanOperationError for a datagram it cannot unpack, the same error
+    as for a bus that is down; raise MalformedFrame instead, so a receiver counts it as
+    one rejected frame rather than holding for a bus outage."""
+    recv_internal = bus._recv_internal
+
+    def _recv_internal(timeout: float | None):  # type: ignore[no-untyped-def]
+        try:
+            return recv_internal(timeout)
+        except can.CanOperationError as exc:
+            if exc.__cause__ is not None and "unpack" in str(exc):
+                raise MalformedFrame(f"not a CAN frame: {exc.__cause__!r}"[:200]) from None
+            raise
+
+    bus._recv_internal = _recv_internal  # type: ignore[method-assign]
 
 
 def _check_in_software(bus: can.BusABC) -> None:

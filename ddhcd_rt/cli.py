@@ -1,4 +1,4 @@
-"""``ddhcd``: design, simulate and (later) run the controller.
+"""``ddhcd``: design, simulate and run the controller, upload its gains, watch it.
 
 Each subcommand lives in its own module under ``ddhcd_rt/commands``; one whose optional
 dependency is missing fails alone, with a message, not the whole command.
@@ -11,8 +11,6 @@ import importlib
 import sys
 
 from .commands import MODULES, dispatch
-from .gains import GainError
-from .params import ConfigError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -24,14 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return dispatch("ddhcd", args, ((ConfigError, "bad config", 2),
-                                        (GainError, "gain set refused", 3)))
-    except ModuleNotFoundError as exc:
-        print(f"ddhcd {args.cmd}: needs {exc.name}: pip install 'ddhcd[design]'",
-              file=sys.stderr)
-        return 4
+    return dispatch("ddhcd", build_parser().parse_args(argv))
 
 
 if __name__ == "__main__":

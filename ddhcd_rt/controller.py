@@ -14,12 +14,13 @@ x_d.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from .gains import C_MEAS, GainSet
-from .timing import IDLE, MOTOR, PUMP, decision_chamber
+from .timing import IDLE, MOTOR, PUMP, decision_chamber, motor_slot
 
 
 @dataclass(frozen=True)
@@ -44,6 +45,7 @@ class Decisions:
     mode_rod: int
     u_piston: float
     u_rod: float
+    fault: str = ""   # why the law decided idle instead of running (e.g. "non_finite")
 
 
 def quantise(v: float) -> int:
@@ -88,6 +90,8 @@ class Controller:
         self.ref = reference
         self.p_rod_ref = p_rod_ref_pa
         self.ts = sample_period_s
+        self.saturated = 0   # samples whose fractions were clipped to [-1, 1]
+        self.faults = 0      # samples refused (a non-finite value), decided idle
         self._load(gains)
         self.reset()
 
@@ -142,7 +146,6 @@ class Controller:
         self.mod = (DeltaSigma(), DeltaSigma())
         self.ub = [IDLE, IDLE]             # ubar(k): the decisions latched at this sample
         self.u = [0.0, 0.0]
-        self.saturated = 0
         self.x_hat = np.zeros(g.n_p)
         self.x_prior: np.ndarray | None = None
         if sample is not None:
@@ -183,6 +186,11 @@ class Controller:
         """
         if self.x_prior is None:
             self.reset(s)
+        t = s.k * self.ts
+        r = self.ref(t)
+        if not (math.isfinite(s.pressure_piston_pa) and math.isfinite(s.pressure_rod_pa)
+                and math.isfinite(s.position_m) and math.isfinite(r)):
+            return self._refuse(s, "non_finite")
         nm = self._norm
         xpr = self.x_prior
         # 1. estimate x_p(k|k): current-form Kalman update with y = [p_p, p_r, x]
@@ -201,6 +209,8 @@ class Controller:
             xs[self._i_v + 1] = self.mod[1].v
         # 2. LQR on the augmented state, saturated to the displacement range
         u_raw = -(self._K @ xs)
+        if not (math.isfinite(u_raw[0]) and math.isfinite(u_raw[1])):
+            return self._refuse(s, "non_finite")
         u0 = min(1.0, max(-1.0, float(u_raw[0])))
         u1 = min(1.0, max(-1.0, float(u_raw[1])))
         sat = u0 != u_raw[0] or u1 != u_raw[1]
@@ -208,8 +218,7 @@ class Controller:
         if sat:
             self.saturated += 1
         else:
-            t = s.k * self.ts
-            xs[-2] += self.ref(t) / nm[3] - xp[3]
+            xs[-2] += r / nm[3] - xp[3]
             xs[-1] += self.p_rod_ref / nm[1] - xp[1]
         self.u = [u0, u1]
         # 4. modulators: ubar(k+1) from u(k)
@@ -229,3 +238,14 @@ class Controller:
         k1 = s.k + 1
         return Decisions(k1, decision_chamber(k1, self.n, ub0), ub0,
                          decision_chamber(k1, self.n, ub1), ub1, u0, u1)
+
+    def _refuse(self, s: Sample, why: str) -> Decisions:
+        """Idle both banks for sample s.k + 1 instead of deciding on a non-finite value (a
+        measurement, the reference, or the law's own output). The state is not advanced;
+        the next step starts again from its measurement (``reset``), bumpless."""
+        self.x_prior = None
+        self.u = [0.0, 0.0]
+        self.faults += 1
+        k1 = s.k + 1
+        ch = motor_slot(k1, self.n)
+        return Decisions(k1, ch, IDLE, ch, IDLE, 0.0, 0.0, fault=why)

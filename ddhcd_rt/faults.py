@@ -31,13 +31,13 @@ from typing import Any
 import can
 
 from . import protocol as proto
-from .bus import default_bus, open_bus, parse, vcan_available
+from .bus import MalformedFrame, default_bus, open_bus, parse, vcan_available
 
 KINDS = ("kill-plant", "kill-controller", "stall-controller", "drop", "delay", "corrupt",
-         "replay", "foreign", "flood")
+         "replay", "foreign", "flood", "gain-flood")
 # which node's reaction is the detection: the one whose input the fault takes away
 DETECTED_BY = {"kill-plant": ("controller",), "kill-controller": ("rig",),
-               "stall-controller": ("rig",), "foreign": ()}
+               "stall-controller": ("rig",), "foreign": (), "gain-flood": ()}
 # foreign frames change nothing: each is rejected and counted where it lands (a wrong DLC
 # on a known id), or dropped by the receive filter (an unknown id: kernel on socketcan,
 # python-can on udp_multicast), and the genuine frames still come
@@ -49,6 +49,54 @@ FORWARD_TO_RIG = frozenset({proto.VALVE_CMD, proto.CTRL_STATUS})  # what the rig
 FORWARD_TO_CTL = frozenset({proto.SHAFT, proto.PRESSURE, proto.POSITION, proto.ACCUMULATOR,
                             proto.RIG_STATUS, proto.RIG_INFO})
 FLOOD_ID = 0x000  # wins every arbitration on a real bus
+FLOODS = ("flood", "gain-flood")  # injected by a flooder process of their own
+
+
+def start_flooder(f: Fault, bus: str, duration_s: float) -> subprocess.Popen:
+    """A process that floods ``bus`` for ``duration_s`` from the moment a line comes on
+    its stdin (started ahead, so the flood begins when the window opens): id 0x000, 8
+    zero bytes at ``flood_hz`` (``flood``), or random 8-byte GAIN_REQ frames at
+    ``gain_flood_hz`` (``gain-flood``), at normal priority; it prints how many it sent."""
+    fid, hz, rand = ((FLOOD_ID, f.flood_hz, False) if f.kind == "flood"
+                     else (proto.GAIN_REQ, f.gain_flood_hz, True))
+    return subprocess.Popen([sys.executable, "-m", "ddhcd_rt.faults", bus, str(fid), str(hz),
+                             str(duration_s), "1" if rand else "0", str(f.seed)],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+
+def _flood_main(argv: list[str]) -> None:
+    """``python -m ddhcd_rt.faults BUS ID HZ SECONDS RANDOM SEED`` (start_flooder)."""
+    spec, fid, hz, secs, rand, seed = argv
+    rng = random.Random(int(seed))
+    n, period = 0, 1.0 / float(hz)
+    msgs = [can.Message(arbitration_id=int(fid), is_extended_id=False,
+                        data=rng.randbytes(8) if rand == "1" else bytes(8)) for _ in range(512)]
+    with open_bus(spec) as bus:
+        send = bus.send
+        mc = getattr(bus, "_multicast", None)
+        if mc is not None:  # udp_multicast: the datagrams packed once, sent as they are
+            from can.interfaces.udp_multicast.utils import pack_message
+
+            packed = [pack_message(m) for m in msgs]
+            msgs = packed  # type: ignore[assignment]
+
+            def send(d: bytes) -> None:  # type: ignore[misc]
+                mc.send(d)
+        sys.stdin.readline()  # go
+        t0 = time.monotonic()
+        t_end = t0 + float(secs)
+        nxt = t0
+        while (now := time.monotonic()) < t_end:
+            if now < nxt:
+                time.sleep(min(nxt - now, 1e-3))
+                continue
+            burst = min(64, int((now - nxt) / period) + 1)
+            nxt = max(nxt + burst * period, now - 0.01)  # behind by 10 ms: no catch-up
+            for _ in range(burst):
+                with contextlib.suppress(can.CanError, OSError):
+                    send(msgs[n % len(msgs)])
+                    n += 1
+    print(n, flush=True)
 
 
 @dataclass(frozen=True)
@@ -63,6 +111,7 @@ class Fault:
     replay_every: int = 5        # replay: one old frame each way every N samples ...
     replay_age: int = 100        # ... recorded N samples before
     flood_hz: float = 8000.0     # flood: id 0x000 frames on each side (a saturated 1 Mbit/s bus)
+    gain_flood_hz: float = 24000.0  # gain-flood: random GAIN_REQ frames to the controller
     seed: int = 1
 
     def __post_init__(self) -> None:
@@ -137,7 +186,6 @@ class Gateway(threading.Thread):
         self._drifting = False
         self._delayed: list[tuple[float, int, str, can.Message]] = []
         self._seq = 0
-        self._next_flood = 0.0
         self._history = {"to_ctl": deque(maxlen=2000), "to_rig": deque(maxlen=2000)}
         self.codec = proto.Codec()
         self._known = {m.frame_id for m in self.codec.db.messages}
@@ -154,6 +202,8 @@ class Gateway(threading.Thread):
             self.ready.set()
 
     def _run(self) -> None:
+        if self.specs[0] == self.specs[1]:
+            return self._watch()
         with contextlib.suppress(OSError):  # the gateway is the bus: let it preempt others
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
         a, b = open_bus(self.specs[0]), open_bus(self.specs[1])
@@ -166,19 +216,39 @@ class Gateway(threading.Thread):
                 due = [now + 0.01]
                 if self._delayed:
                     due.append(self._delayed[0][0])
-                if self._active() and self.fault and self.fault.kind == "flood":
-                    due.append(self._next_flood)
                 if self.t_end is not None and not self.ended:
                     due.append(self.t_end)
                 ready, _, _ = select.select(list(side), [], [], max(0.0, min(due) - now))
                 for fd in ready:
                     bus, direction = side[fd]
-                    while (m := bus.recv(timeout=0)) is not None:
+                    while True:
+                        try:
+                            m = bus.recv(timeout=0)
+                        except MalformedFrame:  # not a frame: nothing to forward
+                            self.hits[f"{direction}:malformed_dropped"] += 1
+                            continue
+                        if m is None:
+                            break
                         self._on(m, direction)
                 self._tick(time.monotonic())
         finally:
             a.shutdown()
             b.shutdown()
+
+    def _watch(self) -> None:
+        """Both nodes on one bus (the floods: another node only adds frames): forward
+        nothing, only follow the rig's samples and position to open and close the window,
+        at normal priority, as any listener on the bus."""
+        with open_bus(self.specs[0], receive_ids=(proto.SHAFT, proto.POSITION)) as bus:
+            self.ready.set()
+            while not self._halt.is_set():
+                try:
+                    m = bus.recv(timeout=0.01)
+                except MalformedFrame:
+                    continue
+                if m is not None:
+                    self._track(m)
+                self._tick(time.monotonic())
 
     def _active(self) -> bool:
         return self.t_start is not None and not self.ended
@@ -191,14 +261,6 @@ class Gateway(threading.Thread):
             self.ended = True
             if self.on_end:
                 self.on_end(self.fault)
-        if self._active() and self.fault and self.fault.kind == "flood":
-            if now - self._next_flood > 0.01:
-                self._next_flood = now  # behind by more than 10 ms: no catch-up burst
-            while self._next_flood <= now:
-                self._next_flood += 1.0 / self.fault.flood_hz
-                for direction in ("to_ctl", "to_rig"):
-                    self._inject(direction, "flood", can.Message(
-                        arbitration_id=FLOOD_ID, data=bytes(8), is_extended_id=False))
 
     # -- frames ---------------------------------------------------------------------------
     def _send(self, direction: str, m: can.Message) -> None:
@@ -271,7 +333,6 @@ class Gateway(threading.Thread):
                 self.k_start = self.k
                 self.x0_mm = self.x_mm
                 self._drifting = True
-                self._next_flood = self.t_start
                 if self.on_start:
                     self.on_start(f)
                 if f.kind in DRIFT:
@@ -339,7 +400,13 @@ def run_fault(fault: Fault, bus: str | None = None, duration_s: float = 3.0,
     from .loopback import Nodes, _resolve_gains, finish
     from .params import load_params
 
-    ctl_bus, rig_bus, why = bus_pair(bus)
+    if fault.kind in FLOODS:  # nothing to change on the way: one bus, a watching gateway
+        ctl_bus, why = (bus, "given") if bus else default_bus_udp()
+        if not bus and vcan_available("vcan0"):
+            ctl_bus, why = "socketcan:vcan0", "vcan0 is up"
+        rig_bus = ctl_bus
+    else:
+        ctl_bus, rig_bus, why = bus_pair(bus)
     ts = load_params(config).ddm.sample_period_s
     print(f"ddhcd loopback: fault {fault.kind}: controller on {ctl_bus}, rig on {rig_bus} "
           f"({why})", file=sys.stderr)
@@ -347,7 +414,15 @@ def run_fault(fault: Fault, bus: str | None = None, duration_s: float = 3.0,
     procs: dict[str, subprocess.Popen] = {}
     killed: set[int] = set()
 
+    floods: list[subprocess.Popen] = []
+
     def on_start(f: Fault) -> None:
+        if f.kind in FLOODS:
+            for fl in floods:
+                fl.stdin.write("go\n")
+                fl.stdin.flush()
+            gw.first_hit["to_ctl"] = (time.monotonic(), gw.k)
+            return
         who = {"kill-plant": "rig", "kill-controller": "ctl", "stall-controller": "ctl"}.get(
             f.kind)
         if who is None:
@@ -380,35 +455,52 @@ def run_fault(fault: Fault, bus: str | None = None, duration_s: float = 3.0,
         gw = Gateway(ctl_bus, rig_bus, fault, sample_period_s=ts, on_start=on_start,
                      on_end=on_end)
         gw.start()
-        gw.ready.wait(30)
-        if gw.error:
-            raise RuntimeError(f"fault gateway: {gw.error}")
-        t0 = time.monotonic()
-        procs["ctl"] = nodes.start_controller()
-        procs["rig"] = nodes.start_rig(duration_s)
-        watch(procs["rig"])
-        rig_rc = None
-        limit = time.monotonic() + 3 * duration_s + startup_timeout_s + 60
-        while rig_rc is None:
-            try:
-                what, arg = events.get(timeout=max(0.0, limit - time.monotonic()))
-            except queue.Empty:
-                break
-            if what == "restart" and arg == "rig":
-                # the restarted emulator runs what is left of the run, from its sample 0
-                left = duration_s - (fault.start_sample * ts + fault.window_s)
-                procs["rig"] = nodes.start_rig(max(left, 0.5))
-                watch(procs["rig"])
-            elif what == "restart":
-                procs["ctl"] = nodes.start_controller()  # as systemd's Restart= would
-            elif what == "exit" and arg[0] is procs["rig"] and arg[0].pid not in killed:
-                rig_rc = arg[1]
-        gw.stop()
-        gw.join(10)
-        if rig_rc is None:
-            rig_rc = finish(procs["rig"], 1)
-        ctl_rc = finish(procs["ctl"], 30, terminate=True)
-        wall = time.monotonic() - t0
+        try:
+            gw.ready.wait(30)
+            if gw.error:
+                raise RuntimeError(f"fault gateway: {gw.error}")
+            if fault.kind in FLOODS:
+                # another node on the bus, at normal priority: the nodes' real-time
+                # priority is theirs to use against it, as against any foreign traffic
+                floods.append(start_flooder(fault, ctl_bus, fault.window_s))
+            t0 = time.monotonic()
+            procs["ctl"] = nodes.start_controller()
+            procs["rig"] = nodes.start_rig(duration_s)
+            watch(procs["rig"])
+            rig_rc = None
+            limit = time.monotonic() + 3 * duration_s + startup_timeout_s + 60
+            while rig_rc is None:
+                try:
+                    what, arg = events.get(timeout=max(0.0, limit - time.monotonic()))
+                except queue.Empty:
+                    break
+                if what == "restart" and arg == "rig":
+                    # the restarted emulator runs what is left of the run, from its sample 0
+                    left = duration_s - (fault.start_sample * ts + fault.window_s)
+                    procs["rig"] = nodes.start_rig(max(left, 0.5))
+                    watch(procs["rig"])
+                elif what == "restart":
+                    procs["ctl"] = nodes.start_controller()  # as systemd's Restart= would
+                elif what == "exit" and arg[0] is procs["rig"] and arg[0].pid not in killed:
+                    rig_rc = arg[1]
+            gw.stop()
+            gw.join(10)
+            for fl in floods:  # one bus: what the flooder sent reached both nodes
+                out, _ = fl.communicate(timeout=30)
+                gw.hits[f"bus:{fault.kind.replace('-', '_')}"] += int((out.split() or [0])[0])
+            if rig_rc is None:
+                rig_rc = finish(procs["rig"], 1)
+            ctl_rc = finish(procs["ctl"], 30, terminate=True)
+            wall = time.monotonic() - t0
+        finally:
+            # whatever failed (a node that did not start, the gateway), nothing is left
+            # running: a SCHED_FIFO controller would otherwise wait out its time limit
+            gw.stop()
+            for p in [*procs.values(), *floods]:
+                if p.poll() is None:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(p.pid, signal.SIGCONT)  # a stopped one cannot take SIGTERM
+                    finish(p, 5, terminate=True)
         rs, cs = nodes.summaries()
         errs = {"rig": nodes.stderr("rig"), "controller": nodes.stderr("controller")}
     return row(fault, gw.report(), rs, cs, ts=ts, rig_exit=rig_rc, controller_exit=ctl_rc,
@@ -492,9 +584,20 @@ def row(fault: Fault, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, Any]
         # bumpless: the first command of each return to RUN (|u| of the fractions, 0..1)
         "resume_u_max": cs.get("resume_u_max", 0.0),
         "missing_commands": rs["missing_commands"],
+        "deadline_misses": rs["missing_commands"] + cs["deadline_misses"],
+        # commands the rig had to idle for while the fault lasted (the rest: the platform's)
+        "missed_in_window": sum(1 for _, kind, t in rs["command_events"]
+                                if kind in ("missing", "late")
+                                and (gw["t_start"] or 0) <= t <= (gw["t_end"] or 0)),
+        "controller_compute_us": cs["compute_us"],
+        "gain_requests": {k: (cs.get("gain_service") or {}).get(k) for k in
+                          ("dropped_frames", "malformed", "transfer_errors", "refused")},
         "late_commands": rs["late_commands"], "bad_commands": rs["bad_commands"],
         "rig_samples": rs["samples"], "samples_run": cs["samples_run"],
         "exits": {"rig": rig_exit, "controller": controller_exit}, "crashed": crashed,
+        "log_lines": {w: len(text.splitlines()) for w, text in stderr.items()},
+        "gain_log_lines": sum(1 for line in stderr["controller"].splitlines()
+                              if line.startswith("ddhcd: gain ")),
         "gateway_error": gw["error"], "wall_s": round(wall_s, 2), "buses": list(buses),
         "params": asdict(fault),
         "timeline_ms": timeline,  # reactions from 10 ms before to 50 ms after the start
@@ -518,3 +621,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
     for r in rows:
         lines.append("  ".join(f"{'-' if r[k] is None else r[k]!s:<{w}}" for k, w in TABLE))
     return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    _flood_main(sys.argv[1:])

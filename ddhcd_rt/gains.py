@@ -20,15 +20,14 @@ from typing import Any
 
 import numpy as np
 
+from .errors import GainError
+
 GAIN_SCHEMA = "ddhcd.gains"
 GAIN_VERSION = 1
+TIMINGS = ("rig", "paper")   # FIR timing of the design model (design.dlti.fir_taps)
 
 
 C_MEAS = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 0, 1.0]])  # y = [p_p, p_r, x]
-
-
-class GainError(ValueError):
-    """A gain set is refused; the message names the reason."""
 
 
 def _canonical(doc: dict[str, Any]) -> bytes:
@@ -66,16 +65,89 @@ class GainSet:
         return self.K_s.shape[1]
 
 
+MAX_GAIN_FILE_BYTES = 4 << 20   # a gain document; the default one is 27 kB
+
+# the schema of version 1, every level strict: key -> type (a dict: a nested object)
+_NUMBER, _ARRAY = "number", "array"
+SCHEMA_V1: dict[str, Any] = {
+    "schema": str, "version": int, "id": str, "fingerprint": str,
+    "model": {"kind": str, "timing": str, "accumulators": bool, "plant_states": int,
+              "states": int, "p": int, "x_lin_m": _NUMBER},
+    "normalisation": {"pressure_pa": _NUMBER, "velocity_m_s": _NUMBER, "position_m": _NUMBER},
+    "gains": {"K_s": _ARRAY, "L": _ARRAY},
+    "design": {"A": _ARRAY, "B": _ARRAY, "C": _ARRAY, "Q": _ARRAY, "R": _ARRAY,
+               "Ts": _NUMBER, "Ap": _ARRAY, "Bp": _ARRAY, "taps_piston_m3s": _ARRAY,
+               "taps_rod_m3s": _ARRAY},
+    "spectral_radius": _NUMBER, "observer_spectral_radius": _NUMBER,
+    "design_time_s": _NUMBER, "riccati_S_trace": _NUMBER,
+}
+OPTIONAL_V1 = frozenset({"design_time_s", "riccati_S_trace", "observer_spectral_radius",
+                         "model.accumulators", "model.states", "model.x_lin_m",
+                         "design.Q", "design.R"})
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _check_schema(obj: Any, schema: dict[str, Any], optional: frozenset[str],
+                  path: str = "") -> None:
+    """Every key known, of its type; every required key present (GainError otherwise)."""
+    where = path.rstrip(".") or "the document"
+    if not isinstance(obj, dict):
+        raise GainError(f"{where}: expected a JSON object, got {type(obj).__name__}")
+    for k in obj:
+        if k not in schema:
+            raise GainError(f"{path}{k}: unknown key (known in {where}: "
+                            f"{', '.join(schema)})")
+    for k, typ in schema.items():
+        key = f"{path}{k}"
+        if k not in obj:
+            if key in optional:
+                continue
+            raise GainError(f"missing key {key!r}")
+        v = obj[k]
+        if isinstance(typ, dict):
+            _check_schema(v, typ, optional, f"{key}.")
+        elif typ == _NUMBER:
+            if not _is_number(v) or not math.isfinite(v):
+                raise GainError(f"{key}: expected a finite number, got {v!r:.40}")
+        elif typ == _ARRAY:
+            if not isinstance(v, list):
+                raise GainError(f"{key}: expected an array of numbers, got "
+                                f"{type(v).__name__}")
+        elif typ is int:
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise GainError(f"{key}: expected an integer, got {v!r:.40}")
+        elif not isinstance(v, typ):
+            raise GainError(f"{key}: expected {typ.__name__}, got {type(v).__name__}")
+
+
 def _array(doc: dict[str, Any], path: str, shape: tuple[int | None, ...]) -> np.ndarray:
+    """The numeric array at ``path`` (dotted), of ``shape``: nested lists of JSON numbers
+    only (a string that looks like a number is refused, not converted), all finite."""
     cur: Any = doc
     for part in path.split("."):
         if not isinstance(cur, dict) or part not in cur:
             raise GainError(f"missing key {path!r}")
         cur = cur[part]
+
+    def numbers(x: Any, depth: int) -> None:
+        if depth == 0:
+            if not _is_number(x):
+                raise GainError(f"{path}: expected numbers, found {type(x).__name__} "
+                                f"{x!r:.40}")
+            return
+        if not isinstance(x, list):
+            raise GainError(f"{path}: expected {len(shape)}-dimensional nested arrays")
+        for item in x:
+            numbers(item, depth - 1)
+
+    numbers(cur, len(shape))
     try:
         a = np.asarray(cur, dtype=float)
-    except (TypeError, ValueError):
-        raise GainError(f"{path}: not a numeric array") from None
+    except (TypeError, ValueError):  # ragged
+        raise GainError(f"{path}: not a rectangular numeric array") from None
     if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape,
                                                                               strict=True)):
         raise GainError(f"{path}: wrong shape {a.shape}, expected "
@@ -90,25 +162,25 @@ def validate(doc: Any, fingerprint: str, sample_period_s: float) -> GainSet:
     if not isinstance(doc, dict):
         raise GainError("not a JSON object")
     if doc.get("schema") != GAIN_SCHEMA:
-        raise GainError(f"unknown schema {doc.get('schema')!r} (expected {GAIN_SCHEMA!r})")
+        raise GainError(f"unknown schema {doc.get('schema')!r:.60} (expected {GAIN_SCHEMA!r})")
     if doc.get("version") != GAIN_VERSION:
-        raise GainError(f"unknown version {doc.get('version')!r} (expected {GAIN_VERSION})")
-    for key in ("fingerprint", "model", "normalisation", "gains", "design", "id"):
-        if key not in doc:
-            raise GainError(f"missing key {key!r}")
+        raise GainError(f"unknown version {doc.get('version')!r:.20} (expected {GAIN_VERSION})")
+    _check_schema(doc, SCHEMA_V1, OPTIONAL_V1)
     if doc["fingerprint"] != fingerprint:
-        raise GainError(f"fingerprint {doc['fingerprint']!r} is for other parameters "
+        raise GainError(f"fingerprint {doc['fingerprint']!r:.40} is for other parameters "
                         f"(this controller: {fingerprint!r})")
     if gain_set_id(doc) != doc["id"]:
         raise GainError("id does not match the content (the file was edited or corrupted)")
     model = doc["model"]
-    kind, timing = model.get("kind"), model.get("timing")
+    kind, timing = model["kind"], model["timing"]
     if kind not in ("full", "reduced"):
-        raise GainError(f"model.kind {kind!r} unknown")
-    p = model.get("p")
-    if not isinstance(p, int) or isinstance(p, bool) or p < 0:
-        raise GainError(f"model.p must be a non-negative integer, got {p!r}")
-    n_p = model.get("plant_states")
+        raise GainError(f"model.kind {kind!r:.40} unknown (full or reduced)")
+    if timing not in TIMINGS:
+        raise GainError(f"model.timing {timing!r:.40} unknown ({' or '.join(TIMINGS)})")
+    p = model["p"]
+    if not 0 <= p <= 64:
+        raise GainError(f"model.p must lie in 0..64, got {p!r}")
+    n_p = model["plant_states"]
     if n_p not in (4, 6):
         raise GainError(f"model.plant_states must be 4 or 6, got {n_p!r}")
     n_t = n_p + 2 * p + 2 if kind == "full" else n_p
@@ -122,18 +194,15 @@ def validate(doc: Any, fingerprint: str, sample_period_s: float) -> GainSet:
     Bp = _array(doc, "design.Bp", (n_p, 2))
     taps_p = _array(doc, "design.taps_piston_m3s", (p + 1,))
     taps_r = _array(doc, "design.taps_rod_m3s", (p + 1,))
-    ts = doc["design"].get("Ts")
-    if not isinstance(ts, int | float) or not math.isclose(ts, sample_period_s, rel_tol=1e-9):
+    ts = doc["design"]["Ts"]
+    if not math.isclose(ts, sample_period_s, rel_tol=1e-9):
         raise GainError(f"design.Ts {ts!r} does not match the sample period "
                         f"{sample_period_s!r} s")
     nd = doc["normalisation"]
-    try:
-        norm = np.array([nd["pressure_pa"], nd["pressure_pa"], nd["velocity_m_s"],
-                         nd["position_m"]] + [nd["pressure_pa"]] * (n_p - 4), dtype=float)
-    except (KeyError, TypeError, ValueError):
-        raise GainError("normalisation: needs pressure_pa, velocity_m_s, position_m") from None
-    if not np.all(np.isfinite(norm)) or not np.all(norm > 0):
-        raise GainError("normalisation: values must be positive and finite")
+    norm = np.array([nd["pressure_pa"], nd["pressure_pa"], nd["velocity_m_s"],
+                     nd["position_m"]] + [nd["pressure_pa"]] * (n_p - 4), dtype=float)
+    if not np.all(norm > 0):
+        raise GainError("normalisation: values must be positive")
     As = np.block([[A, np.zeros((n_t, 2))], [-C, np.eye(2)]])
     Bs = np.vstack([B, np.zeros((2, 2))])
     rho = float(np.abs(np.linalg.eigvals(As - Bs @ K_s)).max())
@@ -172,26 +241,56 @@ def check_model(g: GainSet, model: Any) -> None:
         raise GainError("normalisation differs from this controller's")
 
 
-def load(path: str | Path, fingerprint: str, sample_period_s: float) -> GainSet:
-    """Read and validate a gain file."""
+def read_bytes(path: str | Path) -> bytes:
+    """A gain file's bytes (at most one more than MAX_GAIN_FILE_BYTES); GainError if it
+    cannot be read."""
     try:
-        text = Path(path).read_text()
+        with open(path, "rb") as fh:
+            return fh.read(MAX_GAIN_FILE_BYTES + 1)
+    except IsADirectoryError:
+        raise GainError(f"{path}: is a directory") from None
     except OSError as exc:
         raise GainError(f"{path}: cannot read: {exc.strerror}") from None
+
+
+def read_document(path: str | Path) -> dict[str, Any]:
+    """A gain file's JSON document (not yet validated); GainError if it cannot be read or
+    is not JSON text."""
+    data = read_bytes(path)
     try:
-        doc = json.loads(text)
+        return decode_document(data)
+    except GainError as exc:
+        raise GainError(f"{path}: {exc}") from None
+
+
+def decode_document(data: bytes | str) -> Any:
+    """JSON text -> document; GainError for anything that is not (too large, not UTF-8,
+    not JSON, nested too deeply for the parser)."""
+    if len(data) > MAX_GAIN_FILE_BYTES:
+        raise GainError(f"larger than {MAX_GAIN_FILE_BYTES} bytes")
+    try:
+        text = data.decode("utf-8") if isinstance(data, bytes) else data
+        return json.loads(text)
+    except UnicodeDecodeError:
+        raise GainError("not a text file (a gain file is UTF-8 JSON)") from None
     except json.JSONDecodeError as exc:
-        raise GainError(f"{path}: not valid JSON: {exc}") from None
-    return validate(doc, fingerprint, sample_period_s)
+        raise GainError(f"not valid JSON: {exc}") from None
+    except RecursionError:
+        raise GainError("not a gain file: JSON nested too deeply") from None
+
+
+def load(path: str | Path, fingerprint: str, sample_period_s: float) -> GainSet:
+    """Read and validate a gain file."""
+    doc = read_document(path)
+    try:
+        return validate(doc, fingerprint, sample_period_s)
+    except GainError as exc:
+        raise GainError(f"{path}: {exc}") from None
 
 
 def parse(text: str | bytes, fingerprint: str, sample_period_s: float) -> GainSet:
     """Validate a gain document given as JSON text (an upload)."""
-    try:
-        doc = json.loads(text)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise GainError(f"not valid JSON: {exc}") from None
-    return validate(doc, fingerprint, sample_period_s)
+    return validate(decode_document(text), fingerprint, sample_period_s)
 
 
 def dump(doc: dict[str, Any], path: str | Path) -> None:

@@ -17,8 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from .bus import default_bus
-from .gains import GainError, load
-from .params import load_params
+from .gains import load
+from .params import default_params, load_params
 from .protocol import Codec, bus_load
 
 
@@ -28,22 +28,25 @@ def default_gains_path() -> Path:
 
 
 def _resolve_gains(gains_path: str | None, config: str | None, tmp: Path) -> Path:
+    """The gain file of a run: the one given (checked against the parameters), else the
+    shipped one when the parameters are the defaults' drive and design, else a design
+    made now for them (a config that changes only the LQR weights changes the gains too,
+    though the shipped set would still load)."""
     params = load_params(config)
-    path = Path(gains_path) if gains_path else default_gains_path()
-    try:
-        load(path, params.fingerprint(), params.ddm.sample_period_s)
-        return path
-    except GainError as exc:
-        if gains_path:
-            raise
-        # other parameters than the shipped gains were designed for: design now (offline)
-        from .design.lqr import design
-        from .gains import dump
+    if gains_path:
+        load(gains_path, params.fingerprint(), params.ddm.sample_period_s)
+        return Path(gains_path)
+    default = default_params()
+    if params.fingerprint() == default.fingerprint() and params.control == default.control:
+        return default_gains_path()
+    from .design.lqr import design
+    from .gains import dump
 
-        print(f"ddhcd loopback: shipped gains do not fit ({exc}); designing", file=sys.stderr)
-        out = tmp / "gains.json"
-        dump(design(params), out)
-        return out
+    print("ddhcd loopback: the config changes the drive or its design: designing gains for "
+          "it", file=sys.stderr)
+    out = tmp / "gains.json"
+    dump(design(params), out)
+    return out
 
 
 def rt_args(lockstep: bool, cpu: int) -> list[str]:
@@ -90,30 +93,24 @@ class Nodes:
                        for i in range(1, self.starts[who] + 1))
 
     def start_controller(self) -> subprocess.Popen:
-        with self._err("controller") as err:
-            ctl = subprocess.Popen(self.ctl_cmd, stdout=subprocess.PIPE, stderr=err,
-                                   text=True, env=self.env)
-        # synchronise on the controller's own word that its bus is open
-        line = ctl.stdout.readline() if ctl.stdout else ""
-        if line.strip() != "READY":
-            ctl.kill()
-            ctl.wait()
-            raise RuntimeError(f"controller did not start: {line!r} "
-                               f"{self.stderr('controller')[-2000:]}")
-        return ctl
+        """Start the controller and wait for its READY (bus open, gains checked)."""
+        return self._start("controller", self.ctl_cmd)
 
     def start_rig(self, duration_s: float) -> subprocess.Popen:
-        with self._err("rig") as err:
-            rig = subprocess.Popen([*self.rig_cmd, "--duration", str(duration_s)],
-                                   stdout=subprocess.PIPE, stderr=err, text=True, env=self.env)
-        # the rig says READY once its compiled kernel is loaded (minutes on a slow guest
-        # that compiles it for the first time); only then does the run's time limit start
-        ready, _, _ = select.select([rig.stdout], [], [], self.startup_timeout_s)
-        if not ready or (rig.stdout and rig.stdout.readline().strip() != "READY"):
-            rig.kill()
-            rig.wait()
-            raise RuntimeError(f"plant emulator did not start: {self.stderr('rig')[-2000:]}")
-        return rig
+        """Start the emulator; it says READY once its compiled kernel is loaded (minutes on
+        a slow guest that compiles it for the first time); only then does the run's time
+        limit start."""
+        return self._start("rig", [*self.rig_cmd, "--duration", str(duration_s)])
+
+    def _start(self, who: str, cmd: list[str]) -> subprocess.Popen:
+        with self._err(who) as err:
+            proc, ok = spawn_ready(cmd, stdout=err, stderr=err, env=self.env,
+                                   timeout_s=self.startup_timeout_s)
+        if not ok:
+            proc.kill()
+            proc.wait()
+            raise RuntimeError(f"{who} did not start: {self.stderr(who)[-2000:]}")
+        return proc
 
     def summaries(self) -> tuple[dict[str, Any], dict[str, Any]]:
         try:
@@ -124,6 +121,32 @@ class Nodes:
                                f"rig: {self.stderr('rig')[-2000:]}\n"
                                f"controller: {self.stderr('controller')[-2000:]}") from None
         return rs, cs
+
+
+def spawn_ready(cmd: list[str], *, timeout_s: float, **popen: Any
+                ) -> tuple[subprocess.Popen, bool]:
+    """Start a node with ``--ready-fd`` on a pipe of its own and wait, at most
+    ``timeout_s``, for its READY; (process, whether it said READY in time). Its stdout
+    and stderr are the caller's to choose (``popen``)."""
+    r, w = os.pipe()
+    try:
+        proc = subprocess.Popen([*cmd, "--ready-fd", str(w)], pass_fds=(w,), **popen)
+    finally:
+        os.close(w)
+    got = b""
+    t_end = time.monotonic() + timeout_s
+    try:
+        while b"\n" not in got and (rem := t_end - time.monotonic()) > 0:
+            ready, _, _ = select.select([r], [], [], rem)
+            if not ready:
+                break
+            chunk = os.read(r, 64)
+            if not chunk:  # closed without READY: the process ended or failed
+                break
+            got += chunk
+    finally:
+        os.close(r)
+    return proc, got.strip() == b"READY"
 
 
 def finish(proc: subprocess.Popen, timeout_s: float, *, terminate: bool = False) -> int:
@@ -167,11 +190,11 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
         wall = time.monotonic() - t0
         rs, cs = nodes.summaries()
         errs = {"rig": nodes.stderr("rig"), "controller": nodes.stderr("controller")}
-    out = report(rs, cs, bus=bus, why=why, lockstep=lockstep, duration_s=duration_s,
-                 wall_s=wall, stderr=errs, rig_exit=rig_rc, controller_exit=ctl_rc)
-    if offline:
-        out["offline_rms_position_error_m"] = offline_rms(
-            config, gains_path, reference, duration_s, cs["first_run_sample"])
+        out = report(rs, cs, bus=bus, why=why, lockstep=lockstep, duration_s=duration_s,
+                     wall_s=wall, stderr=errs, rig_exit=rig_rc, controller_exit=ctl_rc)
+        if offline:  # with the same gains (a design made for the config lives in tmp)
+            out["offline_rms_position_error_m"] = offline_rms(
+                config, gains, reference, duration_s, cs["first_run_sample"])
     return out
 
 
@@ -225,15 +248,14 @@ def report(rs: dict[str, Any], cs: dict[str, Any], *, bus: str, why: str, lockst
     return out
 
 
-def offline_rms(config: str | None, gains_path: str | None, reference: str | None,
+def offline_rms(config: str | None, gains_path: str | Path, reference: str | None,
                 duration_s: float, start_sample: int | None) -> float:
     """The same reference through ``simulate`` (lock-step, no CAN, measurements quantised
     as on the wire), scored over the samples the HIL controller ran."""
     from .simulate import simulate
 
     params = load_params(config)
-    g = load(gains_path or default_gains_path(), params.fingerprint(),
-             params.ddm.sample_period_s)
+    g = load(gains_path, params.fingerprint(), params.ddm.sample_period_s)
     r = simulate(params, g, reference, duration_s, start_sample=start_sample or 0,
                  wire=True)
     return r.metrics["rms_position_error_run_m"]

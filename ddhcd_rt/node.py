@@ -24,23 +24,26 @@ import can
 import numpy as np
 
 from . import protocol as proto
-from .bus import TxQueueFull, send_before
+from .bus import MalformedFrame, TxQueueFull, send_before
 from .controller import Controller, Sample
+from .errors import GainError
 from .protocol import AliveCounters, Codec, E2EReceiver
+from .rt import announce_ready
 from .timing import IDLE, motor_slot
 
 HISTORY = 1 << 20
-TRANSITIONS = 5000  # the first ones, in the summary
+TRANSITIONS = 5000  # the last ones, in the summary
 
 
 class ControllerNode:
     def __init__(self, controller: Controller, bus: can.BusABC, *, sample_period_s: float,
                  n_chambers: int, duration_s: float | None = None,
                  resume_samples: int = 3, timeout_samples: float = 2.0,
+                 valve_margin_s: float = 0.3e-3,
                  end_after_silence_s: float | None = None, record: str | None = None,
                  codec: Codec | None = None, log=print,
                  notify: Callable[[str], None] | None = None,
-                 watchdog_interval_s: float = 0.5) -> None:
+                 watchdog_interval_s: float = 0.5, ready_fd: int | None = None) -> None:
         self.ctl = controller
         self.bus = bus
         self.ts = sample_period_s
@@ -48,15 +51,20 @@ class ControllerNode:
         self.duration = duration_s
         self.resume_samples = resume_samples
         self.timeout_s = timeout_samples * sample_period_s
-        self.valve_margin_s = 0.3e-3
+        self.valve_margin_s = valve_margin_s
         self.end_after_silence = end_after_silence_s
+        self.ready_fd = ready_fd
         self.codec = codec or Codec()
+        self.status_cycle_s = self.codec.cycle_s(proto.CTRL_STATUS)
         self.rx = E2EReceiver(self.codec, proto.RIG_TO_CTRL)
         self.state = "INIT"
         self.reason = "none"
-        self.transitions: list[tuple[int, str, str]] = []
-        self.transition_t: list[float] = []   # monotonic s of each transition (the fault
-                                               # runner measures detection latency with it)
+        # the last TRANSITIONS state changes (sample, state, reason) and their monotonic
+        # times (the fault runner measures detection latency with them); a service that
+        # flaps for weeks keeps the recent ones
+        self.transitions: deque[tuple[int, str, str]] = deque(maxlen=TRANSITIONS)
+        self.transition_t: deque[float] = deque(maxlen=TRANSITIONS)
+        self.first_run_sample: int | None = None
         self.log = log
         self.logger = can.Logger(record) if record else None
         self.parts: dict[int, dict[int, proto.Decoded]] = {}
@@ -104,6 +112,8 @@ class ControllerNode:
             self.holds += 1
         if reason == "sample_timeout" and self.reason != "sample_timeout":
             self.sample_timeouts += 1
+        if state == "RUN" and self.first_run_sample is None:
+            self.first_run_sample = k
         if state != self.state or reason != self.reason:
             self.transitions.append((k, state, reason))
             self.transition_t.append(time.monotonic())
@@ -179,9 +189,10 @@ class ControllerNode:
             "Mux": mux, **self.codec.saturate(proto.CTRL_INFO, sig)}))
 
     def _periodic(self, now: float) -> None:
-        """Heartbeat and info every 100 ms (GenMsgCycleTime), by the clock: they also go
-        out while no samples come; the watchdog ping while the loop keeps its deadlines."""
-        if now - self._hb_last >= 0.1:
+        """Heartbeat and info at their DBC cycle (GenMsgCycleTime), by the clock: they also
+        go out while no samples come; the watchdog ping while the loop keeps its
+        deadlines."""
+        if now - self._hb_last >= self.status_cycle_s:
             self._hb_last = now
             self.heartbeat()
             self.info()
@@ -199,9 +210,10 @@ class ControllerNode:
     # -- gain swap -------------------------------------------------------------------------
     def request_swap(self, gains: Any, source: str, timeout_s: float = 5.0) -> int:
         """From the gain service's thread: swap at the loop's next sample boundary; return
-        the first sample decided with ``gains`` (-1 if the loop did not take it)."""
+        the first sample decided with ``gains`` (-1 if the loop did not take it). Raises
+        GainError if the loop could not adopt the set (the running set stays)."""
         done = threading.Event()
-        job = [gains, source, done, -1]
+        job: list[Any] = [gains, source, done, -1, None]
         self._swap = job
         if not done.wait(timeout_s):
             with self._swap_lock:
@@ -209,6 +221,8 @@ class ControllerNode:
                     self._swap = None
                     return -1
             done.wait()  # taken just now: the loop is swapping
+        if job[4] is not None:
+            raise GainError(f"the loop could not adopt set {gains.id}: {job[4]}")
         return int(job[3])
 
     def _apply_swap(self, k_first: int) -> None:
@@ -216,9 +230,16 @@ class ControllerNode:
             job, self._swap = self._swap, None
         if job is None:
             return
-        gains, source, done, _ = job
+        gains, source, done = job[:3]
         old = self.ctl.g.id
-        u_old, u_new = self.ctl.adopt(gains)
+        try:
+            u_old, u_new = self.ctl.adopt(gains)
+        except Exception as exc:  # noqa: BLE001 - the loop goes on with the running set
+            job[4] = f"{type(exc).__name__}: {exc}"
+            self.log(f"ddhcd: sample {k_first}: gain set {gains.id} not adopted ({job[4]}); "
+                     f"{old} stays")
+            done.set()
+            return
         self.gain_switches.append({"sample": k_first, "id": gains.id, "previous": old,
                                    "source": source,
                                    "bump": float(np.abs(u_new - u_old).max())})
@@ -240,15 +261,10 @@ class ControllerNode:
         if msg.is_error_frame:
             self.error_frames += 1
             return
-        if msg.arbitration_id == proto.GAIN_REQ and not msg.is_extended_id:
-            if self.service is not None:
-                self.service.feed(msg)
-            return
         before = self.rx.total_rejected
         d = self.rx.accept(msg)
         if d is None:
-            if self.rx.total_rejected > before and self.rx.last_error.split(":")[0] in (
-                    "bad_crc", "counter_skip", "counter_repeat", "decode_error"):
+            if self.rx.total_rejected > before and self.rx.last_kind in proto.E2E_FAILURES:
                 # the sample this frame belonged to can no longer be trusted: give it up
                 # now (idle for the next sample), or, if it had not begun, the next one seen
                 self._hold("e2e_error")
@@ -307,10 +323,14 @@ class ControllerNode:
         self._idle(k + 1)
 
     def _decide(self, s: Sample) -> None:
-        """Run the law on sample s, send the command for s.k + 1, book the tracking."""
+        """Run the law on sample s, send the command for s.k + 1, book the tracking. A law
+        that refused (a non-finite value) has decided idle: hold, with its reason."""
         d = self.ctl.step(s)
         self._cmd(d.k, d.chamber_piston, d.mode_piston, d.chamber_rod, d.mode_rod,
                   d.u_piston, d.u_rod)
+        if d.fault:
+            self._hold(d.fault)
+            return
         self.samples_run += 1
         self.errors.append(s.position_m - self.ctl.ref(s.k * self.ts))
         self.pressure_errors.append(s.pressure_rod_pa - self.ctl.p_rod_ref)
@@ -379,7 +399,7 @@ class ControllerNode:
         self._set("READY", "waiting_for_stream", -1)
         if self.service is not None:
             self.service.start()
-        print("READY", flush=True)  # the loopback waits for this line, not for a sleep
+        announce_ready(self.ready_fd)  # the loopback waits for this, not for a sleep
         if self.notify is not None:
             self.notify("READY=1")
             self.notify(f"STATUS=READY, gains {self.ctl.g.id}")
@@ -408,6 +428,9 @@ class ControllerNode:
                     # wake at the sample timeout, and at least every 50 ms, so the 100 ms
                     # heartbeat and the watchdog keep their cycle while no frames come
                     msg = self.bus.recv(timeout=wait)
+                except MalformedFrame as exc:  # not a frame: one rejection, the bus is fine
+                    self.rx.malformed(str(exc))
+                    continue
                 except can.CanError:
                     self._hold("bus_error")
                     time.sleep(self.ts)  # a bus that went down: poll, do not spin
@@ -435,14 +458,14 @@ class ControllerNode:
             "deadline_misses": self.deadline_misses, "miss_samples": self.miss_samples,
             "rejected_frames": dict(self.rx.rejected), "error_frames": self.error_frames,
             "send_errors": dict(self.send_errors), "tx_retries": self.tx_retries,
-            "transitions": self.transitions[:TRANSITIONS],
-            "transition_t": self.transition_t[:TRANSITIONS], "resyncs": self.resyncs,
+            "transitions": list(self.transitions),
+            "transition_t": list(self.transition_t), "resyncs": self.resyncs,
             "rms_position_error_m": float(np.sqrt(np.mean(e ** 2))) if e.size else math.nan,
             "max_position_error_m": float(np.abs(e).max()) if e.size else math.nan,
             "max_pressure_error_bar": float(np.abs(pe).max() / 1e5) if pe.size else math.nan,
             "compute_us": {"p50": float(np.percentile(cu, 50)),
                            "p99": float(np.percentile(cu, 99)), "max": float(cu.max())},
-            "first_run_sample": next((k for k, s, _ in self.transitions if s == "RUN"), None),
+            "first_run_sample": self.first_run_sample,
             "gain_switches": self.gain_switches, "holds": self.holds,
             "resume_u_max": max(self.resume_u, default=0.0), "resumes": len(self.resume_u),
             "sample_timeouts": self.sample_timeouts, "watchdog_pings": self.watchdog_pings,
@@ -452,3 +475,4 @@ class ControllerNode:
 
 def log_stderr(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
+

@@ -21,6 +21,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from .errors import ConfigError
+
 __all__ = [
     "ConfigError",
     "Cylinder",
@@ -31,14 +33,11 @@ __all__ = [
     "Simulation",
     "Control",
     "Reference",
+    "Hil",
     "Params",
     "load_params",
     "default_params",
 ]
-
-
-class ConfigError(ValueError):
-    """A configuration value is missing, unknown, of the wrong type or out of range."""
 
 
 def _pos(**kw: Any) -> Any:
@@ -203,6 +202,18 @@ class Reference:
 
 
 @dataclass(frozen=True)
+class Hil:
+    """Timing of the loop on the bus (both nodes read these; not part of the physics, so
+    not in the fingerprint)."""
+
+    valve_margin_s: float = _pos()           # a command must be at the rig this long
+    #                                          before its sample instant (valve driver)
+    sample_timeout_samples: float = _pos()   # controller: HOLD after this many periods
+    #                                          without a complete sample
+    resume_samples: int = _pos()             # controller: good samples before RUN again
+
+
+@dataclass(frozen=True)
 class Params:
     """All parameters of one drive; ``fingerprint()`` identifies them for gain files."""
 
@@ -214,6 +225,7 @@ class Params:
     simulation: Simulation
     control: Control
     reference: Reference
+    hil: Hil
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Nested plain dict, TOML-shaped."""
@@ -227,8 +239,9 @@ class Params:
         """SHA-256 (hex, 16 chars) over what a gain set must have been designed for: the
         physical sections and the design model (control without its LQR weights).
 
-        Left out: the simulation and reference sections (a gain set stays valid when only
-        the step size or the reference changes) and the weights (``TUNING_KEYS``).
+        Left out: the simulation, reference and hil sections (a gain set stays valid when
+        only the step size, the reference or the bus timing changes) and the weights
+        (``TUNING_KEYS``).
         """
         d = {s: dataclasses.asdict(getattr(self, s))
              for s in ("cylinder", "accumulator", "relief", "oil", "ddm", "control")}
@@ -250,9 +263,40 @@ class Params:
             raise ConfigError("simulation.initial_position_m: must lie within [0, stroke_m]")
         if s.step_s > d.sample_period_s:
             raise ConfigError("simulation.step_s: larger than the sample period")
+        if self.hil.valve_margin_s >= d.sample_period_s / 2:
+            raise ConfigError(f"hil.valve_margin_s: must be less than half the sample period "
+                              f"({d.sample_period_s * 1e3:g} ms at this speed)")
         if d.valve_lead_rad >= d.sample_angle_rad * d.chambers_per_bank / 4:
             raise ConfigError("ddm.valve_time_s: the poppet travel spans more than a quarter "
                               "revolution at this speed")
+        self._check_wire()
+
+    def _check_wire(self) -> None:
+        """What the wire protocol (the DBC) must be able to carry: chamber numbers, the
+        shaft speed, positions over the whole stroke, pressures up to the relief setting
+        (the transducer range), one status frame per cycle."""
+        from .protocol import wire_limits
+
+        w = wire_limits()
+        c, d = self.cylinder, self.ddm
+        checks = (
+            ("ddm.chambers_per_bank", d.chambers_per_bank <= w.max_chambers,
+             f"{d.chambers_per_bank}: VALVE_CMD carries chambers 0..{w.max_chambers - 1}"),
+            ("ddm.speed_rpm", d.speed_rpm <= w.max_speed_rpm,
+             f"{d.speed_rpm:g}: SHAFT carries up to {w.max_speed_rpm:g} rpm"),
+            ("ddm.speed_rpm", d.sample_period_s <= w.max_sample_period_s,
+             f"{d.speed_rpm:g}: the sample period {d.sample_period_s * 1e3:g} ms is longer "
+             f"than the status cycle ({w.max_sample_period_s * 1e3:g} ms)"),
+            ("cylinder.stroke_m", c.stroke_m <= w.max_position_m,
+             f"{c.stroke_m:g}: POSITION carries up to {w.max_position_m * 1e3:g} mm"),
+            ("relief.pressure_pa", self.relief.pressure_pa <= w.max_pressure_pa,
+             f"{self.relief.pressure_pa:g}: PRESSURE carries up to "
+             f"{w.max_pressure_pa / 1e5:g} bar, and the transducer range must cover the "
+             "relief setting"),
+        )
+        for key, ok, why in checks:
+            if not ok:
+                raise ConfigError(f"{key}: more than the wire protocol can carry: {why}")
 
 
 _SECTIONS: dict[str, type] = {
@@ -264,6 +308,7 @@ _SECTIONS: dict[str, type] = {
     "simulation": Simulation,
     "control": Control,
     "reference": Reference,
+    "hil": Hil,
 }
 
 
@@ -282,6 +327,9 @@ def _coerce(section: str, f: dataclasses.Field[Any], value: Any) -> Any:
             raise ConfigError(f"{key}: expected an integer, got {type(value).__name__} {value!r}")
     elif typ is str and not isinstance(value, str):
         raise ConfigError(f"{key}: expected a string, got {type(value).__name__} {value!r}")
+    elif typ is bool and not isinstance(value, bool):
+        raise ConfigError(f"{key}: expected true or false, got {type(value).__name__} "
+                          f"{value!r}")
     check = f.metadata.get("check")
     if check == "positive" and not value > 0:
         raise ConfigError(f"{key}: must be positive, got {value!r}")
@@ -334,6 +382,12 @@ def _read_toml(path: Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such config file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, expected a TOML file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text file (TOML is UTF-8 text)") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
 

@@ -8,6 +8,7 @@ and from SI (Pa, m, rad, rad/s) at its boundary.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import Counter
 from dataclasses import dataclass
@@ -18,6 +19,9 @@ from typing import Any
 import can
 import cantools
 from cantools.autosar.end_to_end import compute_profile2_crc
+
+from .errors import FrameError
+from .timing import MODE_NAMES
 
 __all__ = ["Codec", "FrameError", "AliveCounters", "E2EReceiver", "REJECT_CLASSES",
            "bus_load", "STATE", "REASON", "RIG_STATE", "MODE_WIRE", "WIRE_MODE",
@@ -30,25 +34,65 @@ CTRL_STATUS, RIG_STATUS, GAIN_REQ, GAIN_RESP = 0x200, 0x201, 0x700, 0x708
 CTRL_INFO, RIG_INFO = 0x210, 0x211
 RIG_TO_CTRL = (SHAFT, PRESSURE, POSITION, ACCUMULATOR, RIG_STATUS)
 CTRL_TO_RIG = (VALVE_CMD, CTRL_STATUS)
-CTRL_RECEIVES = (*RIG_TO_CTRL, GAIN_REQ)  # the controller's kernel receive filter
+# the control loop's receive filter; the gain service has a socket of its own for GAIN_REQ,
+# so a flood on that id never reaches the loop's socket (SocketCAN filters in the kernel)
+CTRL_RECEIVES = RIG_TO_CTRL
 STATUS_FRAMES = (CTRL_STATUS, RIG_STATUS, CTRL_INFO, RIG_INFO)
 SAMPLE_FRAMES = (SHAFT, PRESSURE, POSITION)  # a sample is complete with these three
 
-STATE = {"INIT": 0, "READY": 1, "RUN": 2, "HOLD": 3, "FAULT": 4}
-REASON = {"none": 0, "waiting_for_stream": 1, "sample_timeout": 2, "incomplete_sample": 3,
-          "e2e_error": 4, "out_of_order": 5, "bus_error": 6, "shutdown": 7,
-          "late_sample": 8}
-RIG_STATE = {"INIT": 0, "RUN": 1, "NO_COMMANDS": 2}
-MODE_WIRE = {0: 0, 1: 1, -1: 2}   # IDLE, PUMP, MOTOR -> wire value
+
+
+def dbc_path() -> Path:
+    return Path(str(resources.files("ddhcd_rt").joinpath("data/ddhcd.dbc")))
+
+
+@functools.cache
+def database() -> cantools.database.Database:
+    """The DBC, parsed once per process (strict: overlapping signals are an error)."""
+    return cantools.database.load_file(str(dbc_path()), strict=True)
+
+
+def value_table(frame_id: int, signal: str) -> dict[str, int]:
+    """A signal's VAL_ table from the DBC: name -> wire value."""
+    sig = database().get_message_by_frame_id(frame_id).get_signal_by_name(signal)
+    return {str(name): int(v) for v, name in sig.choices.items()}
+
+
+# the value tables of the DBC (the single source of truth; nothing here retypes them)
+STATE = value_table(CTRL_STATUS, "State")          # INIT READY RUN HOLD FAULT
+REASON = value_table(CTRL_STATUS, "Reason")        # why the controller is in its state
+RIG_STATE = value_table(RIG_STATUS, "State")       # INIT RUN NO_COMMANDS
+MODE_WIRE = {mode: value_table(VALVE_CMD, "ModePiston")[name]   # IDLE, PUMP, MOTOR -> wire
+             for mode, name in MODE_NAMES.items()}
 WIRE_MODE = {v: k for k, v in MODE_WIRE.items()}
 
+
+def _data_id_bases() -> dict[int, int]:
+    """E2E DataID list of every protected message: DataID[c] = E2EDataIdBase + c (DBC
+    attribute), so each message has 16 DataIDs of its own."""
+    out = {}
+    for m in database().messages:
+        if any(s.name == "E2E_CRC" for s in m.signals):
+            attr = m.dbc.attributes.get("E2EDataIdBase") if m.dbc else None
+            if attr is None:
+                raise ValueError(f"DBC: {m.name} has E2E_CRC but no E2EDataIdBase")
+            out[m.frame_id] = int(attr.value)
+    return out
+
+
+DATA_ID_BASE = _data_id_bases()
+
 REJECT_CLASSES = ("unknown_id", "bad_dlc", "bad_crc", "decode_error", "counter_repeat",
-                  "counter_skip", "wrong_sample", "stale", "not_for_us")
+                  "counter_skip", "wrong_sample", "stale", "malformed", "not_for_us")
+# the classes after which the sample in progress can no longer be trusted (a frame of it
+# may be the one that failed): the controller gives it up at once
+E2E_FAILURES = frozenset({"bad_crc", "counter_skip", "counter_repeat", "decode_error"})
 # rejected frames by class in the INFO frames (multiplexed groups 4-6 of both nodes)
 REJECT_SIGNALS = {"unknown_id": "RejUnknownId", "bad_dlc": "RejBadDlc",
                   "bad_crc": "RejBadCrc", "decode_error": "RejDecodeError",
                   "counter_repeat": "RejCounterRepeat", "counter_skip": "RejCounterSkip",
-                  "wrong_sample": "RejWrongSample", "stale": "RejStale"}
+                  "wrong_sample": "RejWrongSample", "stale": "RejStale",
+                  "malformed": "RejMalformed"}
 INFO_GROUPS = 7
 
 
@@ -60,21 +104,40 @@ def reject_group(mux: int, rejected: dict[str, int]) -> dict[str, int] | None:
     return {sig: int(rejected.get(cls, 0)) for cls, sig in names}
 
 
-class FrameError(ValueError):
-    """A received frame is rejected; ``kind`` is one of REJECT_CLASSES."""
-
-    def __init__(self, kind: str, detail: str) -> None:
-        super().__init__(f"{kind}: {detail}")
-        self.kind = kind
-
-
 def data_id(frame_id: int, counter: int) -> int:
-    """E2E profile 2 DataID list of a frame: DataID[c] = (frame id + 17 c) mod 256."""
-    return (frame_id + 17 * counter) & 0xFF
+    """E2E profile 2 DataID of a frame at a counter value: E2EDataIdBase + counter."""
+    return DATA_ID_BASE[frame_id] + (counter & 0xF)
 
 
-def dbc_path() -> Path:
-    return Path(str(resources.files("ddhcd_rt").joinpath("data/ddhcd.dbc")))
+@dataclass(frozen=True)
+class WireLimits:
+    """What the DBC's signals can carry (SI units)."""
+
+    max_chambers: int
+    max_speed_rpm: float
+    max_position_m: float
+    max_pressure_pa: float
+    max_sample_period_s: float
+
+
+@functools.cache
+def wire_limits() -> WireLimits:
+    """The limits of :class:`WireLimits`, read from the DBC (once per process)."""
+    db = database()
+
+    def sig(msg: str, name: str) -> Any:
+        return db.get_message_by_name(msg).get_signal_by_name(name)
+
+    status_cycles = [m.cycle_time for m in db.messages
+                     if m.frame_id in STATUS_FRAMES and m.cycle_time]
+    return WireLimits(
+        max_chambers=int(min(sig("VALVE_CMD", "ChamberPiston").maximum,
+                             sig("VALVE_CMD", "ChamberRod").maximum)) + 1,
+        max_speed_rpm=float(sig("SHAFT", "ShaftSpeed").maximum),
+        max_position_m=float(sig("POSITION", "Position").maximum) * 1e-3,
+        max_pressure_pa=float(min(sig("PRESSURE", "PressurePiston").maximum,
+                                  sig("PRESSURE", "PressureRod").maximum)) * 1e5,
+        max_sample_period_s=min(status_cycles) * 1e-3)
 
 
 @dataclass(frozen=True)
@@ -90,13 +153,25 @@ class Codec:
     """Strict encoder/decoder of the ddhcd frames, with E2E CRC."""
 
     def __init__(self, path: str | Path | None = None) -> None:
-        self.db = cantools.database.load_file(str(path or dbc_path()), strict=True)
+        self.db = (cantools.database.load_file(str(path), strict=True) if path
+                   else database())
         self._by_id = {m.frame_id: m for m in self.db.messages}
         self.e2e_ids = {m.frame_id for m in self.db.messages
                         if any(s.name == "E2E_CRC" for s in m.signals)}
 
     def message(self, frame_id: int) -> cantools.database.Message:
         return self._by_id[frame_id]
+
+    def cycle_s(self, frame_id: int) -> float:
+        """The DBC's cycle time of a cyclic frame (GenMsgCycleTime), in s."""
+        ms = self._by_id[frame_id].cycle_time
+        if not ms:
+            raise ValueError(f"{self._by_id[frame_id].name} has no cycle time in the DBC")
+        return ms * 1e-3
+
+    def every_samples(self, frame_id: int, sample_period_s: float) -> int:
+        """A frame sent once every N samples keeps its DBC cycle time: N (at least 1)."""
+        return max(1, round(self.cycle_s(frame_id) / sample_period_s))
 
     def encode(self, frame_id: int, signals: dict[str, Any], counter: int = 0) -> can.Message:
         """Encode with strict range checks (cantools raises on an out-of-range value), then
@@ -212,6 +287,7 @@ class E2EReceiver:
         self.ignored = 0   # not_for_us: a DBC frame this node does not take (an echo)
         self.rejected_later = 0  # of the rejections: frames accepted here, refused above
         self.last_error = ""
+        self.last_kind = ""      # the class of the last frame rejected by ``accept``
 
     def accept(self, m: can.Message) -> Decoded | None:
         try:
@@ -231,12 +307,17 @@ class E2EReceiver:
         except FrameError as exc:
             if exc.kind != "not_for_us":
                 self.rejected[exc.kind] += 1
-                self.last_error = str(exc)
+                self.last_error, self.last_kind = str(exc), exc.kind
             else:
                 self.ignored += 1
             return None
         self.accepted += 1
         return d
+
+    def malformed(self, detail: str) -> None:
+        """Count something the bus delivered that is not a frame (bus.MalformedFrame)."""
+        self.rejected["malformed"] += 1
+        self.last_error, self.last_kind = f"malformed: {detail}", "malformed"
 
     def reject(self, kind: str, detail: str) -> None:
         """Count a rejection found above the frame level (e.g. a wrong sample)."""

@@ -64,23 +64,41 @@ def position_reference(params: Params, name: str | None = None) -> Reference:
 
 
 def _csv_reference(path: Path) -> tuple[Reference, float, float]:
+    """A CSV reference (columns ``t_s,position_m``). Every row is checked: numbers,
+    finite, times strictly increasing; a refusal names the file's line."""
     if path.suffix.lower() != ".csv":
         raise ConfigError(f"reference {str(path)!r}: not one of {', '.join(NAMES)} nor a "
                           ".csv file")
+    where = f"reference {str(path)!r}"
     try:
         with path.open(newline="") as fh:
-            rows = list(csv.DictReader(fh))
+            reader = csv.DictReader(fh)
+            if not reader.fieldnames or not {"t_s", "position_m"} <= set(reader.fieldnames):
+                raise ConfigError(f"{where}: needs a header with the columns t_s,position_m")
+            ts, xs = [], []
+            for row in reader:
+                line = reader.line_num
+                try:
+                    tt, xx = float(row["t_s"]), float(row["position_m"])
+                except (TypeError, ValueError):
+                    raise ConfigError(f"{where}, line {line}: t_s and position_m must be "
+                                      f"numbers, got {row.get('t_s')!r}, "
+                                      f"{row.get('position_m')!r}") from None
+                if not (math.isfinite(tt) and math.isfinite(xx)):
+                    raise ConfigError(f"{where}, line {line}: t_s and position_m must be "
+                                      f"finite, got {tt!r}, {xx!r}")
+                if ts and tt <= ts[-1]:
+                    raise ConfigError(f"{where}, line {line}: t_s {tt!r} does not increase "
+                                      f"(the row before has {ts[-1]!r})")
+                ts.append(tt)
+                xs.append(xx)
     except OSError as exc:
-        raise ConfigError(f"reference {str(path)!r}: cannot read: {exc.strerror}") from None
-    try:
-        t = np.array([float(r["t_s"]) for r in rows])
-        x = np.array([float(r["position_m"]) for r in rows])
-    except (KeyError, ValueError, TypeError):
-        raise ConfigError(f"reference {str(path)!r}: needs numeric columns t_s,position_m"
-                          ) from None
-    if t.size < 2 or np.any(np.diff(t) <= 0) or not np.all(np.isfinite(x)):
-        raise ConfigError(f"reference {str(path)!r}: needs >= 2 rows with increasing t_s "
-                          "and finite positions")
+        raise ConfigError(f"{where}: cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{where}: not a text file") from None
+    if len(ts) < 2:
+        raise ConfigError(f"{where}: needs at least 2 rows")
+    t, x = np.array(ts), np.array(xs)
     return (lambda tt: float(np.interp(tt, t, x))), float(x.min()), float(x.max())
 
 

@@ -48,3 +48,15 @@ def current_scheduling() -> str:
     prio = os.sched_getparam(0).sched_priority
     cpus = sorted(os.sched_getaffinity(0))
     return (f"{name} {prio}" if prio else name) + f", CPUs {cpus} (none requested)"
+
+
+def announce_ready(fd: int | None) -> None:
+    """Tell whoever started this process that it is ready (its bus is open, its start-up
+    work done): one line ``READY`` on the file descriptor it passed (``--ready-fd``), then
+    the descriptor is closed. Stdout stays for the command's result."""
+    if fd is None:
+        return
+    try:
+        os.write(fd, b"READY\n")
+    finally:
+        os.close(fd)

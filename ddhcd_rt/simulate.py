@@ -33,6 +33,7 @@ class SimResult:
     metrics: dict[str, float]
     totals: dict[str, float] = field(default_factory=dict)
     decisions: np.ndarray | None = None     # ubar for sample k+1, per row k
+    rod_pressure_reference_pa: float = math.nan
 
     def col(self, name: str) -> np.ndarray:
         return self.records[:, COLUMNS.index(name)]
@@ -111,8 +112,10 @@ def simulate(params: Params, gains: GainSet, reference: str | None = None,
             bar.update(50)
     if bar is not None:
         bar.close()
-    res = SimResult(rec, {}, plant.totals())
+    res = SimResult(rec, {}, plant.totals(),
+                    rod_pressure_reference_pa=params.control.rod_pressure_reference_pa)
     res.metrics = metrics(res, params, reference, ctl.saturated / max(n, 1))
+    res.metrics["refused_samples"] = ctl.faults
     e_run = (res.col("position_m") - res.col("reference_m"))[start_sample:]
     res.metrics["rms_position_error_run_m"] = float(np.sqrt(np.mean(e_run ** 2)))
     res.decisions = rec[:, [COLUMNS.index("ubar_piston"), COLUMNS.index("ubar_rod")]]
@@ -197,7 +200,7 @@ def plot(res: SimResult, path: str, title: str) -> None:
     ax[1].set_ylabel("v (mm/s)")
     ax[2].plot(t, res.col("pressure_piston_pa") / 1e5, label="piston side")
     ax[2].plot(t, res.col("pressure_rod_pa") / 1e5, label="rod side")
-    ax[2].axhline(res.metrics.get("_p_ref_bar", 30.0), ls="--", c="gray", label="rod reference")
+    ax[2].axhline(res.rod_pressure_reference_pa / 1e5, ls="--", c="gray", label="rod reference")
     ax[2].set_ylabel("p (bar)")
     ax[3].plot(t, res.col("flow_piston_m3s") * 6e4, lw=0.6, label="piston bank")
     ax[3].plot(t, res.col("flow_rod_m3s") * 6e4, lw=0.6, label="rod bank")

@@ -10,7 +10,7 @@ from typing import Any
 import can
 
 from . import protocol as proto
-from .bus import open_bus
+from .bus import MalformedFrame, open_bus
 
 STATE_NAME = {v: k for k, v in proto.STATE.items()}
 REASON_NAME = {v: k for k, v in proto.REASON.items()}
@@ -77,7 +77,11 @@ class StatusListener:
             rem = t_end - time.monotonic()
             if rem <= 0:
                 break
-            m = self.bus.recv(timeout=rem)
+            try:
+                m = self.bus.recv(timeout=rem)
+            except MalformedFrame:
+                self.bad_frames += 1
+                continue
             if m is not None:
                 self.feed(m)
         return {k: (dict(v) if v else None) for k, v in self.nodes.items()}

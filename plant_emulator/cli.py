@@ -10,7 +10,19 @@ import argparse
 import sys
 from typing import Any
 
-from ddhcd_rt.params import ConfigError, load_params
+from ddhcd_rt.commands import add_ready_fd, bus_spec, dispatch, out_file, positive_float
+from ddhcd_rt.params import load_params
+
+
+def _fraction(text: str) -> float:
+    """A number in [0, 1]."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must lie in [0, 1]")
+    return v
 
 
 def _add_config(p: argparse.ArgumentParser) -> None:
@@ -28,10 +40,6 @@ def cmd_openloop(args: argparse.Namespace) -> int:
     from .openloop import run_openloop, stroke_sequence_trace
 
     params = load_params(args.config)
-    if not 0.0 <= args.fraction <= 1.0:
-        raise SystemExit("plant-emulator: --fraction must lie in [0, 1]")
-    if args.duration <= 0:
-        raise SystemExit("plant-emulator: --duration must be positive")
     res = run_openloop(params, args.piston, args.rod, args.fraction, args.duration)
     _print(res.summary(), args.json)
     if args.plot:
@@ -69,7 +77,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         node = RigNode(params, bus, realtime=not args.lockstep, duration_s=args.duration,
                        lockstep_timeout_s=args.lockstep_timeout,
-                       record_strokes=args.strokes)
+                       record_strokes=args.strokes, ready_fd=args.ready_fd)
         summary = node.run()
     finally:
         bus.shutdown()
@@ -84,47 +92,48 @@ def build_parser() -> argparse.ArgumentParser:
     o = sub.add_parser("openloop", help="run the rig open loop with fixed decisions")
     o.add_argument("--piston", choices=("pump", "idle", "motor"), default="pump")
     o.add_argument("--rod", choices=("pump", "idle", "motor"), default="motor")
-    o.add_argument("--fraction", type=float, default=0.5,
+    o.add_argument("--fraction", type=_fraction, default=0.5,
                    help="fraction of the decisions in that mode, evenly spread (0..1)")
-    o.add_argument("--duration", type=float, default=0.5, help="model seconds")
+    o.add_argument("--duration", type=positive_float, default=0.5, help="model seconds")
     o.add_argument("--json", action="store_true", help="print one JSON object")
-    o.add_argument("--plot", metavar="FILE.png", help="Figure-4-style plot (needs matplotlib)")
+    o.add_argument("--plot", metavar="FILE.png", type=out_file,
+                   help="Figure-4-style plot (needs matplotlib)")
     _add_config(o)
     o.set_defaults(func=cmd_openloop)
     b = sub.add_parser("bench", help="plant speed and accuracy against the reference solver")
-    b.add_argument("--seconds", type=float, default=3.0, help="model seconds for the rate")
-    b.add_argument("--reference-seconds", type=float, default=0.2)
+    b.add_argument("--seconds", type=positive_float, default=3.0,
+                   help="model seconds for the rate")
+    b.add_argument("--reference-seconds", type=positive_float, default=0.2)
     b.add_argument("--json", action="store_true")
     _add_config(b)
     b.set_defaults(func=cmd_bench)
     r = sub.add_parser("run", help="play the rig on a CAN bus")
-    r.add_argument("--bus", required=True, metavar="INTERFACE:CHANNEL",
+    r.add_argument("--bus", required=True, metavar="INTERFACE:CHANNEL", type=bus_spec,
                    help="python-can interface and channel, e.g. socketcan:vcan0")
     mode = r.add_mutually_exclusive_group()
     mode.add_argument("--realtime", action="store_true", default=True,
                       help="pace the shaft by the wall clock at absolute deadlines (default)")
     mode.add_argument("--lockstep", action="store_true",
                       help="advance one sample when its command arrives (or a timeout)")
-    r.add_argument("--lockstep-timeout", type=float, default=1.0, metavar="S")
-    r.add_argument("--speed-rpm", type=float, default=None)
-    r.add_argument("--duration", type=float, default=10.0, help="seconds of shaft time")
-    r.add_argument("--summary", metavar="FILE.json")
+    r.add_argument("--lockstep-timeout", type=positive_float, default=1.0, metavar="S")
+    r.add_argument("--speed-rpm", type=positive_float, default=None)
+    r.add_argument("--duration", type=positive_float, default=10.0,
+                   help="seconds of shaft time")
+    r.add_argument("--summary", metavar="FILE.json", type=out_file)
     r.add_argument("--strokes", action="store_true",
                    help="put the cumulative pump + motor stroke count of every sample in "
                         "the summary (the fault runner checks that nobody pumped)")
     r.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="SCHED_FIFO priority (0: leave the scheduler alone)")
     r.add_argument("--cpu", type=int, default=None, help="pin to this CPU")
+    add_ready_fd(r)
     _add_config(r)
     r.set_defaults(func=cmd_run)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
-    from ddhcd_rt.commands import dispatch
-
-    return dispatch("plant-emulator", build_parser().parse_args(argv),
-                    ((ConfigError, "bad config", 2),))
+    return dispatch("plant-emulator", build_parser().parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -3,7 +3,8 @@
 Per sample k (docs/protocol.md, "Timing"):
 
 1. at the sample instant (``--realtime``: the absolute deadline t0 + k T_s) publish
-   SHAFT, PRESSURE, POSITION for sample k (ACCUMULATOR every 5, RIG_STATUS every 50);
+   SHAFT, PRESSURE, POSITION for sample k (ACCUMULATOR, RIG_STATUS and RIG_INFO at their
+   DBC cycle times: every 5 and 50 samples at 1500 rpm);
 2. latch the command for sample k, received before its deadline; a late, missing or bad
    command idles both banks' slots and is counted;
 3. integrate the plant over [k, k+1];
@@ -28,9 +29,10 @@ import can
 import numpy as np
 
 from ddhcd_rt import protocol as proto
-from ddhcd_rt.bus import TxQueueFull, send_before
+from ddhcd_rt.bus import MalformedFrame, TxQueueFull, send_before
 from ddhcd_rt.params import Params
 from ddhcd_rt.protocol import AliveCounters, Codec, E2EReceiver
+from ddhcd_rt.rt import announce_ready
 from ddhcd_rt.timing import IDLE, MOTOR, PUMP, motor_slot, pump_slot
 
 from .model import Plant
@@ -84,9 +86,9 @@ class RigNode:
     """One emulated rig on one bus."""
 
     def __init__(self, params: Params, bus: can.BusABC, *, realtime: bool = True,
-                 duration_s: float = 10.0, margin_s: float = 0.3e-3,
-                 lockstep_timeout_s: float = 1.0, codec: Codec | None = None,
-                 record_strokes: bool = False) -> None:
+                 duration_s: float = 10.0, lockstep_timeout_s: float = 1.0,
+                 codec: Codec | None = None, record_strokes: bool = False,
+                 ready_fd: int | None = None) -> None:
         self.params = params
         self.bus = bus
         self.realtime = realtime
@@ -94,9 +96,13 @@ class RigNode:
         self.n = params.ddm.chambers_per_bank
         self.ts = params.ddm.sample_period_s
         self.n_samples = int(round(duration_s / self.ts))
-        self.margin = margin_s
+        self.margin = params.hil.valve_margin_s
         self.lockstep_timeout = lockstep_timeout_s
+        self.ready_fd = ready_fd
         self.codec = codec or Codec()
+        # the monitoring frames keep their DBC cycle times at any shaft speed
+        self.acc_every = self.codec.every_samples(proto.ACCUMULATOR, self.ts)
+        self.status_every = self.codec.every_samples(proto.RIG_STATUS, self.ts)
         self.rx = E2EReceiver(self.codec, proto.CTRL_TO_RIG)
         self.stats = RigStats()
         self.pending: dict[int, proto.Decoded] = {}
@@ -134,12 +140,12 @@ class RigNode:
                               self.alive.next(proto.PRESSURE)))
         self._send(c.position(k, m.position_m, self.alive.next(proto.POSITION)))
         self._t_pub = time.time()
-        if k % 5 == 0:
+        if k % self.acc_every == 0:
             self._send(c.accumulator(k, m.pressure_acc_piston_pa, m.pressure_acc_rod_pa,
                                      self.alive.next(proto.ACCUMULATOR)))
-        if k % 50 == 0:
-            st = proto.RIG_STATE["RUN"] if k - self._last_ok < 50 else proto.RIG_STATE[
-                "NO_COMMANDS"]
+        if k % self.status_every == 0:
+            st = proto.RIG_STATE["RUN"] if k - self._last_ok < self.status_every \
+                else proto.RIG_STATE["NO_COMMANDS"]
             s = self.stats
             self._send(c.encode(proto.RIG_STATUS, {"State": st, **c.saturate(proto.RIG_STATUS, {
                 "LateCommands": s.late, "MissingCommands": s.missing, "BadCommands": s.bad})},
@@ -227,7 +233,7 @@ class RigNode:
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, self.stop)
         self.plant.advance_samples(0)  # load the compiled kernel before the clock starts
-        print("READY", flush=True)  # the loopback waits for this word, not for a sleep
+        announce_ready(self.ready_fd)  # the loopback waits for this, not for a sleep
         gc.collect()
         gc.disable()  # no collector pauses between deadlines
         try:
@@ -268,6 +274,9 @@ class RigNode:
                 return
             try:
                 msg = self.bus.recv(timeout=rem)
+            except MalformedFrame as exc:  # not a frame: one rejection, the bus is fine
+                self.rx.malformed(str(exc))
+                continue
             except can.CanError as exc:  # the bus went down: count it, keep the shaft turning
                 self.bus_errors[f"recv_error:{type(exc).__name__}"] += 1
                 time.sleep(min(rem, self.ts / 4))  # poll the dead bus, do not spin on it

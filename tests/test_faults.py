@@ -101,7 +101,25 @@ def test_foreign_frames_are_rejected_and_counted_without_a_hold():
 
 def test_a_flood_crashes_nothing_and_the_run_recovers():
     r = _run("flood")
-    assert r["injected"]["to_ctl:flood"] > 1000
+    assert r["injected"]["bus:flood"] > 1000
+
+
+def test_item3_a_gain_request_flood_is_dropped_counted_and_costs_no_deadline():
+    """Random frames on the gain-request id at the flooder's full rate (issue 11, item 3:
+    they used to take the loop's GIL for 33-40 ms and write a log line each): the gain
+    service (its own socket) hands on at most a transfer's rate, answers nothing malformed
+    and logs a few lines. (What udp_multicast's delivery of every datagram to every socket
+    costs the loop is the transport's; the benchmark figures are in docs/operations.md.)"""
+    r = _run("gain-flood")
+    sent = r["injected"]["bus:gain_flood"]
+    assert sent > 2000
+    g = r["gain_requests"]
+    handed_on = sent - g["dropped_frames"]["rate"]
+    # at most a transfer's rate (2000/s) plus one burst reaches the gain service
+    assert handed_on <= 2000 * 0.5 + 64 + 50, g
+    assert g["refused"] == {}                        # nothing answered: all malformed
+    assert r["gain_log_lines"] <= 12, r["gain_log_lines"]  # was one a frame: 33 000
+    assert r["state"] == "RUN (no state change)"  # nothing the controller reacts to
 
 
 def test_fault_command_prints_a_row_per_fault(tmp_path):
@@ -120,5 +138,5 @@ def test_fault_command_prints_a_row_per_fault(tmp_path):
 
 def test_every_kind_has_a_test():
     tested = {"kill-plant", "kill-controller", "stall-controller", "drop", "corrupt",
-              "replay", "delay", "foreign", "flood"}
+              "replay", "delay", "foreign", "flood", "gain-flood"}
     assert tested == set(KINDS)

@@ -1,18 +1,136 @@
-"""Subcommands of ``ddhcd``: each module has ``add_subparser(subparsers)``."""
+"""Subcommands of ``ddhcd``: each module has ``add_subparser(subparsers)``. Shared here:
+the argument types that refuse bad values at parse time, the result printer and the one
+place where errors become an exit code."""
 
 from __future__ import annotations
 
+import argparse
 import json
+import math
+import sys
+from pathlib import Path
 from typing import Any
+
+from ..errors import DdhcdError
 
 MODULES = ("config", "design", "simulate", "reproduce", "bench", "run", "loopback", "protocol",
            "gains", "status")
+
+# optional dependencies -> the extra that installs them
+OPTIONAL = {"control": "design", "matplotlib": "design"}
+
+
+# -- argument types (argparse reports a bad value in one line, exit code 2) -----------------
+def positive_float(text: str) -> float:
+    """A finite number > 0 (durations, timeouts)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number > 0")
+    return v
+
+
+def positive_int(text: str) -> int:
+    """An integer > 0 (counts)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be > 0")
+    return v
+
+
+def bus_spec(text: str) -> str:
+    """``INTERFACE:CHANNEL`` (checked for its form here; opening it may still fail)."""
+    from ..bus import parse
+
+    try:
+        parse(text)
+    except DdhcdError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--bus ")) from None
+    return text
+
+
+def _parent_exists(text: str) -> Path:
+    p = Path(text)
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r}: directory {str(parent)!r} does not exist")
+    if p.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a directory, expected a file name")
+    return p
+
+
+def out_file(text: str) -> str:
+    """A file to write: its directory must exist."""
+    _parent_exists(text)
+    return text
+
+
+def new_file(text: str) -> str:
+    """A file to create that must not exist yet (never overwritten)."""
+    if Path(text).exists():
+        raise argparse.ArgumentTypeError(f"{text!r} exists; it is never overwritten (remove "
+                                         "it first, or choose another name)")
+    return out_file(text)
+
+
+def log_file(text: str) -> str:
+    """A python-can log to write: a format python-can writes, in a directory that exists."""
+    from can.io.logger import MESSAGE_WRITERS
+
+    suffixes = sorted(MESSAGE_WRITERS)
+    suffix = Path(text).suffix.lower()
+    if suffix not in suffixes:
+        raise argparse.ArgumentTypeError(f"{text!r}: python-can writes {', '.join(suffixes)} "
+                                         f"logs, not {suffix or 'a file without a suffix'!r}")
+    return out_file(text)
+
+
+def out_dir(path: str | Path) -> Path:
+    """Create an output directory (and its parents), or refuse with the reason."""
+    from ..errors import UsageError
+
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"cannot create directory {str(p)!r}: {exc.strerror}") from None
+    return p
+
+
+def add_ready_fd(p: argparse.ArgumentParser) -> None:
+    """``--ready-fd N``: the process writes ``READY`` to descriptor N when it is ready."""
+    p.add_argument("--ready-fd", type=int, default=None, metavar="N",
+                   help="write READY to this file descriptor once ready (for a supervisor "
+                        "that starts the process; systemd gets READY=1 instead)")
+
+
+# -- results ---------------------------------------------------------------------------------
+def json_safe(obj: Any) -> Any:
+    """``obj`` with every non-finite float replaced by None: strict JSON (RFC 8259) has no
+    NaN or Infinity, and a bare NaN breaks every reader that is not Python's."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
+def dumps(data: Any) -> str:
+    """Strict JSON, sorted and indented (non-finite numbers become null)."""
+    return json.dumps(json_safe(data), indent=2, sort_keys=True, allow_nan=False)
 
 
 def print_result(data: dict[str, Any], as_json: bool) -> None:
     """JSON (sorted, indented) or an aligned key/value table."""
     if as_json:
-        print(json.dumps(data, indent=2, sort_keys=True))
+        print(dumps(data))
         return
     for k, v in data.items():
         if isinstance(v, dict):
@@ -25,25 +143,33 @@ def print_result(data: dict[str, Any], as_json: bool) -> None:
 
 def write_summary(summary: dict[str, Any], path: str | None) -> None:
     """A node's end-of-run summary: to ``path`` if given, else to stdout (JSON)."""
-    text = json.dumps(summary, indent=2, sort_keys=True)
+    text = dumps(summary)
     if path:
-        from pathlib import Path
-
         Path(path).write_text(text + "\n")
     else:
         print(text)
 
 
-def dispatch(prog: str, args: Any, refusals: tuple[tuple[type, str, int], ...]) -> int:
-    """Run a parsed subcommand; a refusal (exception type, what it means, exit code) ends
-    it with one clear line on stderr instead of a traceback."""
-    import sys
-
+# -- errors -> exit codes ----------------------------------------------------------------------
+def dispatch(prog: str, args: Any) -> int:
+    """Run a parsed subcommand. Every :class:`DdhcdError` ends it with one line on stderr
+    and its class's exit code; a missing optional dependency names the extra to install
+    (exit 4); an operating-system error on a file or device is one line, exit 1. Anything
+    else is a bug and keeps its traceback."""
+    name = " ".join(str(w) for w in (prog, getattr(args, "cmd", None),
+                                     getattr(args, "action", None)) if w)
     try:
         return args.func(args)
-    except tuple(t for t, _, _ in refusals) as exc:
-        for typ, what, code in refusals:
-            if isinstance(exc, typ):
-                print(f"{prog}: {what}: {exc}", file=sys.stderr)
-                return code
-        raise  # pragma: no cover - every type above is in the table
+    except DdhcdError as exc:
+        print(f"{name}: {exc.what}: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except ModuleNotFoundError as exc:
+        extra = OPTIONAL.get((exc.name or "").split(".")[0])
+        if extra is None:
+            raise
+        print(f"{name}: needs {exc.name}: pip install 'ddhcd[{extra}]'", file=sys.stderr)
+        return 4
+    except OSError as exc:
+        where = f" {exc.filename!r}" if exc.filename else ""
+        print(f"{name}: error:{where} {exc.strerror or exc}", file=sys.stderr)
+        return 1

@@ -9,7 +9,7 @@ import time
 import numpy as np
 
 from ..params import load_params
-from . import print_result
+from . import positive_int, print_result
 
 
 def run(args: argparse.Namespace) -> int:
@@ -51,6 +51,6 @@ def run(args: argparse.Namespace) -> int:
 def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="controller step cost (p50/p99) and design time")
     p.add_argument("--config", metavar="FILE")
-    p.add_argument("--steps", type=int, default=100_000)
+    p.add_argument("--steps", type=positive_int, default=100_000, metavar="N")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run)

@@ -3,23 +3,18 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 from ..gains import dump
 from ..params import load_params
-from . import print_result
+from . import out_file, print_result
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..design.lqr import DesignError, design
+    from ..design.lqr import design
 
     params = load_params(args.config)
     acc = None if args.accumulators is None else args.accumulators == "yes"
-    try:
-        doc = design(params, args.model, args.timing, acc)
-    except DesignError as exc:
-        print(f"ddhcd design: refused: {exc}", file=sys.stderr)
-        return 5
+    doc = design(params, args.model, args.timing, acc)
     dump(doc, args.output)
     summary = {"output": args.output, "id": doc["id"], "states": doc["model"]["states"],
                "model": args.model, "timing": doc["model"]["timing"],
@@ -41,6 +36,6 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="FIR timing (default: control.fir_timing)")
     p.add_argument("--accumulators", choices=("yes", "no"), default=None,
                    help="accumulators in the design model (default: control.model_accumulators)")
-    p.add_argument("-o", "--output", metavar="GAINS.json", required=True)
+    p.add_argument("-o", "--output", metavar="GAINS.json", required=True, type=out_file)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from . import print_result
+from . import bus_spec, positive_float, print_result
 
 
 def run(args: argparse.Namespace) -> int:
@@ -91,9 +91,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     from ..faults import KINDS
 
     p = sub.add_parser("loopback", help="controller + plant emulator on one bus (the main job)")
-    p.add_argument("--bus", default=None, metavar="INTERFACE:CHANNEL",
+    p.add_argument("--bus", default=None, metavar="INTERFACE:CHANNEL", type=bus_spec,
                    help="default: socketcan:vcan0 where it is up, else udp_multicast")
-    p.add_argument("--duration", type=float, default=None,
+    p.add_argument("--duration", type=positive_float, default=None,
                    help="seconds (default 10; 3 per fault with --fault)")
     p.add_argument("--reference", default=None)
     p.add_argument("--lockstep", action="store_true",
@@ -108,7 +108,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                         "'all': each in turn, one row each")
     p.add_argument("--fault-start", type=int, default=500, metavar="SAMPLE",
                    help="the rig's sample at which the fault begins (default 500)")
-    p.add_argument("--fault-window", type=float, default=0.5, metavar="S",
+    p.add_argument("--fault-window", type=positive_float, default=0.5, metavar="S",
                    help="how long the fault lasts, s (default 0.5)")
     p.add_argument("--stress", action="store_true",
                    help="load the other core with a CPU-bound process during the run")

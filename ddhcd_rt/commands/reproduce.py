@@ -3,16 +3,16 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 from ..params import load_params
+from . import out_dir, positive_float
 
 
 def run(args: argparse.Namespace) -> int:
     from ..reproduce import reproduce
 
     params = load_params(args.config)
-    out = Path(args.out)
+    out = out_dir(args.out)
     reproduce(params, out, args.duration, args.reference)
     print((out / "summary.md").read_text())
     return 0
@@ -22,6 +22,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("reproduce", help="regenerate the paper's Figures 11-13 and a summary")
     p.add_argument("--config", metavar="FILE")
     p.add_argument("--out", metavar="DIR", default="out/reproduce")
-    p.add_argument("--duration", type=float, default=10.0, help="model seconds per run")
+    p.add_argument("--duration", type=positive_float, default=10.0,
+                   help="model seconds per run")
     p.add_argument("--reference", default="sine")
     p.set_defaults(func=run)

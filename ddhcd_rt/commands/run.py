@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import argparse
 
-from ..gains import GainError, load
+from ..gains import GainError, read_bytes
 from ..params import ConfigError, load_params
-from . import write_summary
+from . import add_ready_fd, bus_spec, log_file, out_file, positive_float, write_summary
 
 
 def _pick(cli, settings: dict, key: str, default=None):
@@ -27,10 +27,12 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("no bus: give --bus INTERFACE:CHANNEL or bus = ... in "
                           "controller.toml")
     params = load_params(_pick(args.config, settings, "config"))
-    fp, ts = params.fingerprint(), params.ddm.sample_period_s
+    ts = params.ddm.sample_period_s
+    from ..gainservice import attach, make_check
 
     # the gain set: the persisted active one (a restart comes back with the last upload),
-    # else the configured file
+    # else the previous one, else the configured file; each passes the full check
+    check_any = make_check(params)
     sdir = state_dir(args.state_dir, settings)
     store = None
     gains, source = None, ""
@@ -38,16 +40,18 @@ def run(args: argparse.Namespace) -> int:
         from ..gainstore import GainStore
 
         store = GainStore(sdir)
-        gains = store.load_active(fp, ts, log=log_stderr)
+        gains = store.load_active(check_any, log=log_stderr)
         source = "persisted"
     gains_file = _pick(args.gains, settings, "gains")
     if gains is None:
         if not gains_file:
             raise GainError("no gain set: give --gains FILE (the state directory has none)")
-        gains, source = load(gains_file, fp, ts), f"file:{gains_file}"
-    from ..gainservice import attach, make_check
-
-    check = make_check(params, gains)  # also: the running set fits this controller's model
+        try:
+            gains = check_any(read_bytes(gains_file))
+        except GainError as exc:
+            raise GainError(f"{gains_file}: {exc}") from None
+        source = f"file:{gains_file}"
+    check = make_check(params, gains)  # uploads: the running set's structure
     ref = position_reference(params, _pick(args.reference, settings, "reference"))
     ctl = Controller(gains, params.ddm.chambers_per_bank, ref,
                      params.control.rod_pressure_reference_pa, ts)
@@ -60,14 +64,18 @@ def run(args: argparse.Namespace) -> int:
     log_stderr("ddhcd: real-time: " + (realtime_setup(prio or None, cpu) if prio or cpu is not None
                                        else current_scheduling()))
     try:
+        hil = params.hil
         node = ControllerNode(ctl, bus, sample_period_s=ts,
                               n_chambers=params.ddm.chambers_per_bank,
                               duration_s=args.duration, end_after_silence_s=args.end_after_silence,
-                              timeout_samples=(args.sample_timeout / ts
-                                               if args.sample_timeout else 2.0),
+                              timeout_samples=(args.sample_timeout / ts if args.sample_timeout
+                                               else hil.sample_timeout_samples),
+                              resume_samples=hil.resume_samples,
+                              valve_margin_s=hil.valve_margin_s,
                               record=args.record, log=log_stderr, notify=notify,
-                              watchdog_interval_s=wd_interval)
-        attach(node, check, store, key_path(args.key, settings), source, log=log_stderr)
+                              watchdog_interval_s=wd_interval, ready_fd=args.ready_fd)
+        attach(node, check, store, key_path(args.key, settings), source, bus_spec,
+               log=log_stderr)
         log_stderr(f"ddhcd: gains {gains.id} ({source}), bus {bus_spec}")
         summary = node.run()
     finally:
@@ -79,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="the controller on a CAN bus")
-    p.add_argument("--bus", metavar="INTERFACE:CHANNEL",
+    p.add_argument("--bus", metavar="INTERFACE:CHANNEL", type=bus_spec,
                    help="python-can interface and channel, e.g. socketcan:vcan0")
     p.add_argument("--gains", metavar="GAINS.json",
                    help="gain file (used when the state directory has no active set)")
@@ -91,15 +99,18 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    "(the service: /var/lib/ddhcd, or $STATE_DIRECTORY)")
     p.add_argument("--key", metavar="FILE", help="gain-upload key (root-only file; default: "
                    "$CREDENTIALS_DIRECTORY/gain-key); without one, uploads are refused")
-    p.add_argument("--record", metavar="LOG", help="python-can log of the bus (.asc/.blf/.log)")
-    p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
-    p.add_argument("--end-after-silence", type=float, default=None, metavar="S",
+    p.add_argument("--record", metavar="LOG", type=log_file,
+                   help="python-can log of the bus (.asc/.blf/.log)")
+    p.add_argument("--duration", type=positive_float, default=None, help="stop after S seconds")
+    p.add_argument("--end-after-silence", type=positive_float, default=None, metavar="S",
                    help="stop when no frame came for S seconds after the stream began")
-    p.add_argument("--summary", metavar="FILE.json", help="write the summary here")
-    p.add_argument("--sample-timeout", type=float, default=None, metavar="S",
+    p.add_argument("--summary", metavar="FILE.json", type=out_file,
+                   help="write the summary here")
+    p.add_argument("--sample-timeout", type=positive_float, default=None, metavar="S",
                    help="HOLD when no complete sample came for S seconds (default: two "
                         "sample periods; a lock-step rig needs longer)")
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="SCHED_FIFO priority of the loop (0: leave the scheduler alone)")
     p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
+    add_ready_fd(p)
     p.set_defaults(func=run)

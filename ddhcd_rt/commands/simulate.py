@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
-from pathlib import Path
 
 from ..gains import load
 from ..params import load_params
-from . import print_result
+from . import dumps, out_dir, positive_float, print_result
 
 
 def run(args: argparse.Namespace) -> int:
@@ -18,11 +16,10 @@ def run(args: argparse.Namespace) -> int:
     params = load_params(args.config)
     gains = load(args.gains, params.fingerprint(), params.ddm.sample_period_s)
     res = simulate(params, gains, args.reference, args.duration, args.full_state, progress=True)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = out_dir(args.out)
     m = dict(res.metrics)
     m["gains_id"] = gains.id
-    (out / "metrics.json").write_text(json.dumps(m, indent=2, sort_keys=True) + "\n")
+    (out / "metrics.json").write_text(dumps(m) + "\n")  # strict JSON: NaN -> null
     with contextlib.suppress(ImportError):  # without matplotlib: metrics only
         plot(res, str(out / "simulate.png"),
              f"{gains.kind} design ({gains.n_states} states), reference "
@@ -37,7 +34,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gains", metavar="GAINS.json", required=True)
     p.add_argument("--reference", metavar="NAME|FILE.csv", default=None,
                    help="sine, trapezoid, step, hold or a CSV t_s,position_m")
-    p.add_argument("--duration", type=float, default=10.0, help="model seconds")
+    p.add_argument("--duration", type=positive_float, default=10.0, help="model seconds")
     p.add_argument("--full-state", action="store_true",
                    help="feed back the true plant state instead of the estimate")
     p.add_argument("--out", metavar="DIR", default="out/simulate")

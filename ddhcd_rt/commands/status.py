@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from . import bus_spec, positive_float
+
 
 def run(args: argparse.Namespace) -> int:
     from ..status import read_status, table
@@ -24,9 +26,9 @@ def run(args: argparse.Namespace) -> int:
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("status", help="state and counters of the controller and the rig")
-    p.add_argument("--bus", required=True, metavar="INTERFACE:CHANNEL")
+    p.add_argument("--bus", required=True, metavar="INTERFACE:CHANNEL", type=bus_spec)
     p.add_argument("--json", action="store_true")
     p.add_argument("--watch", action="store_true", help="refresh until interrupted")
-    p.add_argument("--listen", type=float, default=1.5, metavar="S",
+    p.add_argument("--listen", type=positive_float, default=1.5, metavar="S",
                    help="listen at most this long per refresh (default 1.5)")
     p.set_defaults(func=run)

@@ -18,9 +18,8 @@ import numpy as np
 from scipy.linalg import expm
 
 from ddhcd_rt.gains import C_MEAS as C_MEAS_PHYS
+from ddhcd_rt.gains import TIMINGS
 from ddhcd_rt.params import Params
-
-TIMINGS = ("rig", "paper")
 
 
 def _vbar(theta: float) -> float:

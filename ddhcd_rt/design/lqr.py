@@ -8,14 +8,11 @@ from typing import Any
 
 import numpy as np
 
+from ddhcd_rt.errors import DesignError
 from ddhcd_rt.gains import GAIN_SCHEMA, GAIN_VERSION, gain_set_id
 from ddhcd_rt.params import Params
 
 from .dlti import DLTIModel, augment_integral, build_model, c_meas
-
-
-class DesignError(RuntimeError):
-    """The design cannot be used (for instance: the closed loop is not stable)."""
 
 
 def weights(params: Params, model: DLTIModel) -> tuple[np.ndarray, np.ndarray]:

@@ -12,7 +12,7 @@ import pytest
 
 from ddhcd_rt import protocol as P
 from ddhcd_rt.bus import open_bus
-from ddhcd_rt.loopback import loopback
+from ddhcd_rt.loopback import loopback, spawn_ready
 
 BUS = "socketcan:vcan0"
 # a controller fed frames by hand, in a guest about 14 times slower than real time: a 2 s
@@ -129,11 +129,11 @@ def test_cansend_faults_are_rejected_and_counted(tmp_path):
     from ddhcd_rt.loopback import default_gains_path
 
     summary = tmp_path / "ctl.json"
-    ctl = subprocess.Popen([sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", BUS,
-                            "--gains", str(default_gains_path()), "--summary", str(summary),
-                            "--duration", "600", *BY_HAND], stdout=subprocess.PIPE, text=True)
+    ctl, ready = spawn_ready([sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", BUS,
+                              "--gains", str(default_gains_path()), "--summary", str(summary),
+                              "--duration", "600", *BY_HAND], timeout_s=600)
     try:
-        assert ctl.stdout.readline().strip() == "READY"
+        assert ready
         codec = P.Codec()
         good = codec.pressure(0, 47e5, 40e5, 5)
         bad_crc = bytes([good.data[0] ^ 0xFF]) + bytes(good.data[1:])
@@ -188,12 +188,12 @@ def test_error_frames_reach_the_controller_and_are_counted(tmp_path):
     from ddhcd_rt.loopback import default_gains_path
 
     summary = tmp_path / "ctl.json"
-    ctl = subprocess.Popen([sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", BUS,
-                            "--gains", str(default_gains_path()), "--summary", str(summary),
-                            "--duration", "600", *BY_HAND], stdout=subprocess.PIPE, text=True)
+    ctl, ready = spawn_ready([sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", BUS,
+                              "--gains", str(default_gains_path()), "--summary", str(summary),
+                              "--duration", "600", *BY_HAND], timeout_s=600)
     codec = P.Codec()
     try:
-        assert ctl.stdout.readline().strip() == "READY"
+        assert ready
         with open_bus(BUS, receive_ids=(P.VALVE_CMD,)) as bus:
             # a controller-problem error frame (CAN_ERR_CRTL, 0x004), as a driver reports it
             bus.send(can.Message(arbitration_id=0x004, is_error_frame=True,
@@ -292,17 +292,17 @@ def test_gain_upload_over_socketcan(tmp_path):
     gp.write_key(key)
     gp.write_key(other)
     doc = json.loads(default_gains_path().read_text())
-    ctl = subprocess.Popen([sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", BUS,
-                            "--gains", str(default_gains_path()), "--state-dir",
-                            str(tmp_path / "state"), "--key", str(key), "--duration", "600"],
-                           stdout=subprocess.PIPE, text=True)
+    ctl, ready = spawn_ready([sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", BUS,
+                              "--gains", str(default_gains_path()), "--state-dir",
+                             str(tmp_path / "state"), "--key", str(key), "--duration", "600"],
+                             timeout_s=600)
     cli = [sys.executable, "-m", "ddhcd_rt.cli", "gains"]
     try:
-        assert ctl.stdout.readline().strip() == "READY"
+        assert ready
         (tmp_path / "g.json").write_text(json.dumps(doc))
         bad = subprocess.run([*cli, "upload", str(tmp_path / "g.json"), "--bus", BUS, "--key",
                               str(other), "--timeout", "120"], capture_output=True, text=True)
-        assert bad.returncode == 3 and "authentication failed" in bad.stderr, bad.stderr
+        assert bad.returncode == 3 and "does not match this key" in bad.stderr, bad.stderr
         good = subprocess.run([*cli, "upload", str(tmp_path / "g.json"), "--bus", BUS,
                                "--key", str(key), "--json", "--timeout", "120"],
                               capture_output=True, text=True)
@@ -311,7 +311,7 @@ def test_gain_upload_over_socketcan(tmp_path):
         show = subprocess.run([*cli, "show", "--bus", BUS, "--json", "--timeout", "120"],
                               capture_output=True, text=True)
         info = json.loads(show.stdout)
-        assert info["source"] == "upload" and info["refused"] == {"invalid_key": 1}
+        assert info["source"] == "upload" and info["active_id"] == doc["id"]
     finally:
         ctl.terminate()
         ctl.wait(timeout=60)
