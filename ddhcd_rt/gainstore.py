@@ -66,6 +66,7 @@ class GainStore:
         if st.st_uid not in (os.geteuid(), 0):
             raise ConfigError(f"state directory {str(self.dir)!r}: owned by uid {st.st_uid}, "
                               "not by this service's user")
+        self.journal_errors: list[str] = []   # journal lines that could not be written
 
     @property
     def active_path(self) -> Path:
@@ -137,7 +138,10 @@ class GainStore:
         if old is not None and old != data:
             self._write_atomic(PREVIOUS, old)
         self._write_atomic(ACTIVE, data)
-        self.journal({"event": "activate", "id": doc.get("id"), "source": source})
+        try:
+            self.journal({"event": "activate", "id": doc.get("id"), "source": source})
+        except OSError as exc:  # the record, not the set: the activation stands
+            self.journal_errors.append(f"{self.dir / JOURNAL}: {exc.strerror}")
 
     def journal(self, entry: dict[str, Any]) -> None:
         entry = {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **entry}

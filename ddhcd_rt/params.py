@@ -252,6 +252,7 @@ class Params:
 
     def validate(self) -> None:
         """Cross-field checks that a single key cannot express."""
+        self._check_wire()
         c, d, s = self.cylinder, self.ddm, self.simulation
         if d.chambers_per_bank % 2:
             raise ConfigError("ddm.chambers_per_bank: must be even (the pump slot is the "
@@ -269,7 +270,6 @@ class Params:
         if d.valve_lead_rad >= d.sample_angle_rad * d.chambers_per_bank / 4:
             raise ConfigError("ddm.valve_time_s: the poppet travel spans more than a quarter "
                               "revolution at this speed")
-        self._check_wire()
 
     def _check_wire(self) -> None:
         """What the wire protocol (the DBC) must be able to carry: chamber numbers, the
