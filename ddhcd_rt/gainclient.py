@@ -20,8 +20,11 @@ from .bus import MalformedFrame, open_bus
 from .errors import TransferRefused
 from .protocol import GAIN_RESP
 
+TRIES = 4                # sends of one request that may be sent again
 BLOCK_TRIES = 8          # sends of one block before the upload gives up
-BLOCK_TIMEOUT_S = 2.0    # wait for a block's answer (a transfer of 256 bytes: ~40 ms)
+ANSWER_TIMEOUT_S = 2.0   # wait before sending again (an answer takes ms here, 14 times
+#                          that in the slow vcan guest)
+RESEND = ("invalid_key", "no_response")  # a signed request changed or lost on the way
 
 
 class GainClient:
@@ -104,14 +107,30 @@ class GainClient:
         raise TransferRefused("no_response", "no response from the controller (is it "
                                              "running on this bus?)")
 
-    def request(self, head: bytes, body: bytes = b"", signed: bool = False) -> bytes:
-        return self.send(self.build(head, body, signed))
+    def request(self, head: bytes, body: bytes = b"", signed: bool = False,
+                retry_on: tuple[str, ...] = ()) -> bytes:
+        """Send a request, again (a new nonce, and a new seed if signed) while the answer
+        is a refusal in ``retry_on``, up to TRIES times. Each attempt waits ANSWER_TIMEOUT_S
+        (at most the tool's timeout) when it may be retried, else the whole timeout."""
+        tries = TRIES if retry_on else 1
+        for attempt in range(tries):
+            last = attempt == tries - 1
+            wait = self.timeout if last else min(self.timeout, ANSWER_TIMEOUT_S)
+            try:
+                return self.send(self.build(head, body, signed), timeout_s=wait)
+            except TransferRefused as exc:
+                if exc.nrc not in retry_on or last:
+                    raise
+                self.resent += 1
+        raise AssertionError("unreachable")  # pragma: no cover
 
     def seed(self) -> bytes:
-        return self.request(bytes([gp.SID_SECURITY, 0x01]))[:gp.SEED_LEN]
+        return self.request(bytes([gp.SID_SECURITY, 0x01]),
+                            retry_on=("no_response",))[:gp.SEED_LEN]
 
     def read(self, did: int) -> bytes:
-        return self.request(bytes([gp.SID_READ]) + did.to_bytes(2, "big"))
+        return self.request(bytes([gp.SID_READ]) + did.to_bytes(2, "big"),
+                            retry_on=("no_response",))
 
     def show(self) -> dict[str, Any]:
         info = json.loads(self.read(gp.DID_INFO))
@@ -121,38 +140,66 @@ class GainClient:
     def active_set(self) -> dict[str, Any]:
         return json.loads(gp.unpack_gains(self.read(gp.DID_GAINS)))
 
-    def write(self, payload: bytes) -> str:
-        """Download ``payload`` (a packed gain set) in blocks; the id of the staged set.
+    def write(self, payload: bytes, set_id: str | None = None) -> str:
+        """Download ``payload`` (a packed gain set, id ``set_id`` if known) in blocks; the
+        id of the staged set.
 
-        A block the controller got changed (CRC) or never answered is sent again, up to
-        BLOCK_TRIES times: a foreign frame on the bus costs one block (``resent``)."""
+        On a shared bus a foreign frame can get into any request: a signed request that
+        arrived changed is refused as ``invalid_key`` by a controller whose answers carry
+        this tool's key (so the key is right and the request was changed on the way), and
+        is sent again with a new seed; a block that arrived changed (CRC) or was not
+        answered is sent again; each counts in ``resent``. A request changed so much that
+        the answer is for another tool is not answered for this one: it is sent again
+        after ANSWER_TIMEOUT_S."""
         digest = hashlib.sha256(payload).digest()
-        self.request(bytes([gp.SID_DOWNLOAD]),
-                     len(payload).to_bytes(4, "big") + digest, signed=True)
+        self.request(bytes([gp.SID_DOWNLOAD]), len(payload).to_bytes(4, "big") + digest,
+                     signed=True, retry_on=RESEND)
         for i, at in enumerate(range(0, len(payload), gp.BLOCK_BYTES)):
             block = payload[at:at + gp.BLOCK_BYTES]
             req = self.build(bytes([gp.SID_TRANSFER, (i + 1) & 0xFF]), gp.crc32(block) + block)
             for attempt in range(BLOCK_TRIES):
                 try:
-                    self.send(req, timeout_s=min(self.timeout, BLOCK_TIMEOUT_S))
+                    self.send(req, timeout_s=min(self.timeout, ANSWER_TIMEOUT_S))
                     break
                 except TransferRefused as exc:
                     if exc.nrc not in ("transfer_data_suspended", "no_response") \
                             or attempt == BLOCK_TRIES - 1:
                         raise
                     self.resent += 1
-        return self.request(bytes([gp.SID_EXIT])).decode()
+        try:
+            return self.request(bytes([gp.SID_EXIT]), retry_on=("no_response",)).decode()
+        except TransferRefused as exc:
+            # an exit carried out whose answer was lost: the retry finds nothing to finish,
+            # and the set is staged
+            if exc.nrc == "request_sequence_error" and set_id is not None \
+                    and self.show()["staged_id"] == set_id:
+                return set_id
+            raise
 
     def routine(self, rid: int, set_id: str) -> dict[str, Any]:
+        """Activate (or roll back to) ``set_id``. A request changed on the way is sent
+        again; one whose answer never came is checked against the controller's report: if
+        the set is active, it was carried out."""
         head = bytes([gp.SID_ROUTINE, 0x01]) + rid.to_bytes(2, "big")
-        return json.loads(self.request(head, set_id.encode("ascii"), signed=True))
+        try:
+            return json.loads(self.request(head, set_id.encode("ascii"), signed=True,
+                                           retry_on=("invalid_key",)))
+        except TransferRefused as exc:
+            if exc.nrc != "no_response":
+                raise
+            info = self.show()
+            done = [s for s in info["switches"] if s["id"] == set_id]
+            if info["active_id"] != set_id or not done:
+                raise
+            return {"id": set_id, "sample": done[-1]["sample"],
+                    "previous_id": done[-1]["previous"], "source": done[-1]["source"]}
 
     def upload(self, doc: dict[str, Any]) -> dict[str, Any]:
         """Write, activate, read back; returns the activation (id, sample, previous_id).
 
         The read-back is the controller's own report of its active set (``show``): with
         the key, an authenticated answer, so it proves the set runs."""
-        staged = self.write(gp.pack_gains(doc))
+        staged = self.write(gp.pack_gains(doc), set_id=doc.get("id"))
         done = self.routine(gp.RID_ACTIVATE, staged)
         back = self.show()
         if back["active_id"] != staged or done["id"] != staged:
