@@ -10,8 +10,15 @@ import argparse
 import sys
 from typing import Any
 
-from ddhcd_rt.commands import add_ready_fd, bus_spec, dispatch, out_file, positive_float
-from ddhcd_rt.params import load_params
+from ddhcd_rt.config.args import (
+    add_ready_fd,
+    add_verbosity,
+    bus_spec,
+    dispatch,
+    out_file,
+    positive_float,
+)
+from ddhcd_rt.config.params import load_params
 
 
 def _fraction(text: str) -> float:
@@ -31,19 +38,19 @@ def _add_config(p: argparse.ArgumentParser) -> None:
 
 
 def _print(data: dict[str, Any], as_json: bool) -> None:
-    from ddhcd_rt.commands import print_result
+    from ddhcd_rt.config.args import print_result
 
     print_result(data, as_json)
 
 
 def cmd_openloop(args: argparse.Namespace) -> int:
-    from .openloop import run_openloop, stroke_sequence_trace
+    from plant_emulator.openloop import run_openloop, stroke_sequence_trace
 
     params = load_params(args.config)
     res = run_openloop(params, args.piston, args.rod, args.fraction, args.duration)
     _print(res.summary(), args.json)
     if args.plot:
-        from .plots import plot_openloop
+        from plant_emulator.plots import plot_openloop
 
         plot_openloop(args.plot, stroke_sequence_trace(params), res, params)
         print(f"plot written to {args.plot}", file=sys.stderr)
@@ -51,7 +58,7 @@ def cmd_openloop(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from .openloop import bench
+    from plant_emulator.openloop import bench
 
     params = load_params(args.config)
     _print(bench(params, model_seconds=args.seconds, reference_seconds=args.reference_seconds),
@@ -60,17 +67,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from ddhcd_rt.bus import open_bus
-    from ddhcd_rt.commands import write_summary
-    from ddhcd_rt.protocol import CTRL_TO_RIG
-
-    from .rig import RigNode
+    from ddhcd_rt.config.args import write_summary
+    from ddhcd_rt.wire.bus import open_bus
+    from ddhcd_rt.wire.protocol import CTRL_TO_RIG
+    from plant_emulator.rig import RigNode
 
     overrides = {"ddm": {"speed_rpm": args.speed_rpm}} if args.speed_rpm else None
     params = load_params(args.config, overrides)
     bus = open_bus(args.bus, receive_ids=CTRL_TO_RIG)
     if args.rt_priority or args.cpu is not None:
-        from ddhcd_rt.rt import realtime_setup
+        from ddhcd_rt.core.rt import realtime_setup
 
         print("plant-emulator: real-time: " + realtime_setup(args.rt_priority or None,
                                                              args.cpu), file=sys.stderr)
@@ -88,6 +94,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="plant-emulator", description=__doc__.splitlines()[0])
+    add_verbosity(ap)
     sub = ap.add_subparsers(dest="cmd", required=True)
     o = sub.add_parser("openloop", help="run the rig open loop with fixed decisions")
     o.add_argument("--piston", choices=("pump", "idle", "motor"), default="pump")

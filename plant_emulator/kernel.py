@@ -22,7 +22,7 @@ import math
 import numba as nb
 import numpy as np
 
-from . import physics
+from ddhcd_rt.core import physics
 
 _jit = nb.njit(cache=True, fastmath=True, nogil=True)
 

@@ -18,11 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ddhcd_rt.params import Params
-from ddhcd_rt.timing import IDLE, MODE_NAMES, MOTOR, PUMP, motor_slot, pump_slot
-
-from . import kernel as K
-from .physics import bulk_modulus
+from ddhcd_rt.config.params import Params
+from ddhcd_rt.core.physics import bulk_modulus
+from ddhcd_rt.core.timing import IDLE, MODE_NAMES, MOTOR, PUMP, motor_slot, pump_slot
+from plant_emulator import kernel as K
 
 __all__ = ["PUMP", "IDLE", "MOTOR", "MODE_NAMES", "Plant", "Measurement"]
 BANK_PISTON, BANK_ROD = 0, 1
@@ -238,7 +237,7 @@ class Plant:
     # -- output -------------------------------------------------------------------------
     def measure(self) -> Measurement:
         a = self.params.accumulator
-        from .physics import accumulator_pressure
+        from ddhcd_rt.core.physics import accumulator_pressure
         return Measurement(
             sample=self.sample, time_s=self.time_s, shaft_angle_rad=self.shaft_angle_rad,
             shaft_speed_rad_s=self.params.ddm.omega_rad_s,

@@ -7,10 +7,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ddhcd_rt.params import Params
-
-from . import kernel as K
-from .model import IDLE, MOTOR, PUMP, Plant
+from ddhcd_rt.config.params import Params
+from plant_emulator import kernel as K
+from plant_emulator.model import IDLE, MOTOR, PUMP, Plant
 
 MODES = {"pump": PUMP, "idle": IDLE, "motor": MOTOR}
 
@@ -121,7 +120,7 @@ def alternating_decisions(k: int, period_samples: int = 125) -> tuple[int, int]:
 def bench(params: Params, model_seconds: float = 3.0, reference_seconds: float = 0.2
           ) -> dict[str, float]:
     """Measure the fixed-step plant against wall time and against the reference solver."""
-    from .reference import ReferenceSolver
+    from plant_emulator.stiff_reference import ReferenceSolver
 
     pl = Plant(params)
     pl.advance_samples(1)  # load the compiled kernel outside the timing

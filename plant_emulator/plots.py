@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from . import kernel as K
+from plant_emulator import kernel as K
 
 
 def _plt() -> Any:
@@ -56,7 +56,7 @@ def plot_openloop(path: str, trace: np.ndarray, res: Any, params: Any) -> None:
 
 def plot_beta(path: str, params: Any) -> None:
     """beta(p) of the chamber oil and of the cylinder-side oil, with the paper's 25 bar."""
-    from .physics import bulk_modulus
+    from ddhcd_rt.core.physics import bulk_modulus
 
     plt = _plt()
     o = params.oil

@@ -14,10 +14,7 @@ Per sample k (docs/protocol.md, "Timing"):
 
 from __future__ import annotations
 
-import gc
 import math
-import signal
-import threading
 import time
 from collections import Counter, deque
 from collections.abc import Sequence
@@ -28,14 +25,12 @@ from typing import Any
 import can
 import numpy as np
 
-from ddhcd_rt import protocol as proto
-from ddhcd_rt.bus import MalformedFrame, TxQueueFull, send_before
-from ddhcd_rt.params import Params
-from ddhcd_rt.protocol import AliveCounters, Codec, E2EReceiver
-from ddhcd_rt.rt import announce_ready
-from ddhcd_rt.timing import IDLE, MOTOR, PUMP, motor_slot, pump_slot
-
-from .model import Plant
+from ddhcd_rt.config.params import Params
+from ddhcd_rt.core.timing import IDLE, MOTOR, PUMP, motor_slot, pump_slot
+from ddhcd_rt.wire import protocol as proto
+from ddhcd_rt.wire.node import Node
+from ddhcd_rt.wire.protocol import Codec
+from plant_emulator.model import Plant
 
 HISTORY = 1 << 20
 
@@ -82,15 +77,17 @@ def _wait_until(deadline: float) -> None:
         pass
 
 
-class RigNode:
-    """One emulated rig on one bus."""
+class RigNode(Node):
+    """One emulated rig on one bus (the base: ``wire.node.Node``)."""
+
+    status_id, info_id = proto.RIG_STATUS, proto.RIG_INFO
 
     def __init__(self, params: Params, bus: can.BusABC, *, realtime: bool = True,
                  duration_s: float = 10.0, lockstep_timeout_s: float = 1.0,
                  codec: Codec | None = None, record_strokes: bool = False,
                  ready_fd: int | None = None) -> None:
+        super().__init__(bus, accept_ids=proto.CTRL_TO_RIG, codec=codec, ready_fd=ready_fd)
         self.params = params
-        self.bus = bus
         self.realtime = realtime
         self.plant = Plant(params)
         self.n = params.ddm.chambers_per_bank
@@ -98,39 +95,29 @@ class RigNode:
         self.n_samples = int(round(duration_s / self.ts))
         self.margin = params.hil.valve_margin_s
         self.lockstep_timeout = lockstep_timeout_s
-        self.ready_fd = ready_fd
-        self.codec = codec or Codec()
         # the monitoring frames keep their DBC cycle times at any shaft speed
         self.acc_every = self.codec.every_samples(proto.ACCUMULATOR, self.ts)
         self.status_every = self.codec.every_samples(proto.RIG_STATUS, self.ts)
-        self.rx = E2EReceiver(self.codec, proto.CTRL_TO_RIG)
         self.stats = RigStats()
         self.pending: dict[int, proto.Decoded] = {}
-        self.alive = AliveCounters()
-        self.bus_errors: Counter[str] = Counter()  # send/receive errors by kind
-        self.tx_retries = 0
-        self._info_mux = 0
-        self._t_boot = time.monotonic()
-        self._stop = False
+        self.recv_errors: Counter[str] = Counter()  # receive errors by kind
         self._t_pub = 0.0
         self._last_ok = -1
+        self._k = 0
         self.record_strokes = record_strokes
         self.strokes: list[int] = []  # pump + motor strokes completed by each sample's end
-
-    def stop(self, *_: Any) -> None:
-        self._stop = True
 
     # -- frames ---------------------------------------------------------------------------
     def _send(self, msg: can.Message) -> None:
         """Send; a full transmit queue is retried for up to a quarter sample period (the
         controller needs the frames before it can decide), then the frame is counted and
-        dropped: the controller then misses the sample and holds."""
-        try:
-            self.tx_retries += send_before(self.bus, msg, time.monotonic() + self.ts / 4)
-        except TxQueueFull:
-            self.bus_errors["send_error:tx_queue_full"] += 1
-        except can.CanError as exc:  # a bus going down: count, go on
-            self.bus_errors[f"send_error:{type(exc).__name__}"] += 1
+        dropped: the controller then misses the sample and holds. A bus that is down:
+        counted, the shaft keeps turning."""
+        self.send(msg, time.monotonic() + self.ts / 4)
+
+    def on_bus_error(self, exc: can.CanError, timeout: float) -> None:
+        self.recv_errors[type(exc).__name__] += 1
+        time.sleep(min(timeout, self.ts / 4))  # poll the dead bus, do not spin on it
 
     def publish(self, k: int) -> None:
         m = self.plant.measure()
@@ -144,34 +131,32 @@ class RigNode:
             self._send(c.accumulator(k, m.pressure_acc_piston_pa, m.pressure_acc_rod_pa,
                                      self.alive.next(proto.ACCUMULATOR)))
         if k % self.status_every == 0:
-            st = proto.RIG_STATE["RUN"] if k - self._last_ok < self.status_every \
-                else proto.RIG_STATE["NO_COMMANDS"]
-            s = self.stats
-            self._send(c.encode(proto.RIG_STATUS, {"State": st, **c.saturate(proto.RIG_STATUS, {
-                "LateCommands": s.late, "MissingCommands": s.missing, "BadCommands": s.bad})},
-                self.alive.next(proto.RIG_STATUS)))
-            self._send(self.info_frame())
+            self.heartbeat()
+            self.info()
+
+    def status_signals(self) -> dict[str, Any]:
+        s = self.stats
+        state = "RUN" if self._k - self._last_ok < self.status_every else "NO_COMMANDS"
+        return {"State": proto.RIG_STATE[state], "LateCommands": s.late,
+                "MissingCommands": s.missing, "BadCommands": s.bad}
+
+    def info_signals(self, mux: int) -> dict[str, Any]:
+        s = self.stats
+        if mux == 0:
+            return {"UptimeS": self.uptime_s, "RejectedFrames": self.rx.total_rejected}
+        if mux == 1:
+            return {"Samples": s.samples & 0xFFFFFFFF, "MissingCommands": s.missing}
+        if mux == 2:
+            return {"LateCommands": s.late, "BadCommands": s.bad}
+        return {"LatenessMaxUs": int(max(islice(reversed(s.lateness_us), 5000), default=0.0)),
+                "SendErrors": sum(self.send_errors.values())}
 
     def info_frame(self) -> can.Message:
-        """One RIG_INFO frame, the next multiplexed group (for ``ddhcd status``)."""
+        """The next RIG_INFO frame, not sent (for tests of the status listener)."""
         mux = self._info_mux
         self._info_mux = (mux + 1) % proto.INFO_GROUPS
-        s = self.stats
         by_class = proto.reject_group(mux, self.rx.rejected)
-        if by_class is not None:
-            sig = by_class
-        elif mux == 0:
-            sig = {"UptimeS": int(time.monotonic() - self._t_boot),
-                   "RejectedFrames": self.rx.total_rejected}
-        elif mux == 1:
-            sig = {"Samples": s.samples & 0xFFFFFFFF, "MissingCommands": s.missing}
-        elif mux == 2:
-            sig = {"LateCommands": s.late, "BadCommands": s.bad}
-        else:
-            sig = {"LatenessMaxUs": int(max(islice(reversed(s.lateness_us), 5000),
-                                            default=0.0)),
-                   "SendErrors": sum(v for k, v in self.bus_errors.items()
-                                     if k.startswith("send"))}
+        sig = by_class if by_class is not None else self.info_signals(mux)
         return self.codec.encode(proto.RIG_INFO, {
             "Mux": mux, **self.codec.saturate(proto.RIG_INFO, sig)})
 
@@ -229,22 +214,14 @@ class RigNode:
             self.stats.events.append((k, kind, time.monotonic()))
 
     # -- the loop -------------------------------------------------------------------------
-    def run(self) -> dict[str, Any]:
-        if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGTERM, self.stop)
+    def warm_up(self) -> None:
         self.plant.advance_samples(0)  # load the compiled kernel before the clock starts
-        announce_ready(self.ready_fd)  # the loopback waits for this, not for a sleep
-        gc.collect()
-        gc.disable()  # no collector pauses between deadlines
-        try:
-            return self._run()
-        finally:
-            gc.enable()
 
-    def _run(self) -> dict[str, Any]:
+    def loop(self) -> None:
         t0 = time.monotonic() + 0.05
         k = 0
         while k < self.n_samples and not self._stop:
+            self._k = k
             if self.realtime:
                 deadline = t0 + k * self.ts
                 _wait_until(deadline)
@@ -265,22 +242,13 @@ class RigNode:
                 self._receive(k, t0 + k * self.ts - self.margin, until_command=False)
             else:  # lock-step: until the command for k is here (or the timeout)
                 self._receive(k, time.monotonic() + self.lockstep_timeout, until_command=True)
-        return self.summary()
 
     def _receive(self, k: int, until: float, until_command: bool) -> None:
         while not (until_command and (k in self.pending or self._stop)):
             rem = until - time.monotonic()
             if rem <= 0:
                 return
-            try:
-                msg = self.bus.recv(timeout=rem)
-            except MalformedFrame as exc:  # not a frame: one rejection, the bus is fine
-                self.rx.malformed(str(exc))
-                continue
-            except can.CanError as exc:  # the bus went down: count it, keep the shaft turning
-                self.bus_errors[f"recv_error:{type(exc).__name__}"] += 1
-                time.sleep(min(rem, self.ts / 4))  # poll the dead bus, do not spin on it
-                continue
+            msg = self.receive(rem)
             if msg is not None:
                 self._on_frame(msg, k)
 
@@ -296,7 +264,8 @@ class RigNode:
             "lateness_us": _pct(s.lateness_us), "command_latency_us": _pct(s.latency_us),
             "publish_us": _pct([p for p, _ in s.phase_us]),
             "plant_step_us": _pct([q for _, q in s.phase_us]),
-            "bus_errors": dict(self.bus_errors),
+            "bus_errors": {**{f"send_error:{k}": v for k, v in self.send_errors.items()},
+                           **{f"recv_error:{k}": v for k, v in self.recv_errors.items()}},
             "command_events": list(s.events),
             **({"strokes": self.strokes} if self.record_strokes else {}),
             "tx_retries": self.tx_retries,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from ddhcd_rt.params import Params, default_params
+from ddhcd_rt.config.params import Params, default_params
 
 
 @pytest.fixture(scope="session")
@@ -16,8 +16,8 @@ def params() -> Params:
 def wait_for_command():
     """``wait_for_command(bus, k, timeout_s)``: block until a valve command for sample k or
     later is on the bus (the loop runs); return the sample seen."""
-    from ddhcd_rt import protocol as P
-    from ddhcd_rt.bus import open_bus
+    from ddhcd_rt.wire import protocol as P
+    from ddhcd_rt.wire.bus import open_bus
 
     def wait(bus_spec: str, sample: int, timeout_s: float = 600.0) -> int:
         codec = P.Codec()

@@ -9,7 +9,7 @@ import time
 import can
 import pytest
 
-from ddhcd_rt.bus import BusSpecError, TxQueueFull, parse, send_before
+from ddhcd_rt.wire.bus import BusSpecError, TxQueueFull, parse, send_before
 
 
 class QueueFullFor(can.BusABC):
@@ -78,10 +78,9 @@ def test_bus_spec_keeps_colons_in_the_channel():
 def test_a_controller_whose_send_finds_the_bus_down_holds(params):
     """The socket reports a downed link on whichever call comes first; a failed send puts
     the controller in HOLD (bus_error) as a failed receive does. A full queue does not."""
-    from ddhcd_rt.gains import load
-    from ddhcd_rt.loopback import default_gains_path
-    from ddhcd_rt.node import ControllerNode
-    from ddhcd_rt.simulate import make_controller
+    from ddhcd_rt.control.gains import default_gains_path, load
+    from ddhcd_rt.ops.simulate import make_controller
+    from ddhcd_rt.runtime.node import ControllerNode
 
     g = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
     for code, state, reason, counted in ((errno.ENETDOWN, "HOLD", "bus_error",
@@ -89,7 +88,7 @@ def test_a_controller_whose_send_finds_the_bus_down_holds(params):
                                          (errno.ENOBUFS, "RUN", "none", "tx_queue_full")):
         bus = QueueFullFor(10**9, code)
         node = ControllerNode(make_controller(params, g, None), bus, sample_period_s=0.002,
-                              n_chambers=20, log=lambda s: None)
+                              n_chambers=20)
         node.state = "RUN"
         node.heartbeat()
         bus.shutdown()
@@ -100,7 +99,7 @@ def test_a_controller_whose_send_finds_the_bus_down_holds(params):
 def test_udp_multicast_gets_a_deep_receive_buffer():
     import socket
 
-    from ddhcd_rt.bus import open_bus
+    from ddhcd_rt.wire.bus import open_bus
 
     with open_bus("udp_multicast:239.255.201.7") as bus:
         got = bus._multicast._socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
@@ -116,7 +115,7 @@ def test_udp_multicast_buses_on_two_groups_do_not_hear_each_other():
     hands each socket every group joined on the host (the fault gateway's sides mixed)."""
     import can
 
-    from ddhcd_rt.bus import open_bus
+    from ddhcd_rt.wire.bus import open_bus
 
     with (open_bus("udp_multicast:239.255.202.1") as a,
           open_bus("udp_multicast:239.255.202.2") as other,

@@ -11,8 +11,10 @@ import pytest
 from scipy.linalg import expm, solve_discrete_are
 from scipy.signal import cont2discrete
 
-from ddhcd_rt.controller import DeltaSigma
-from ddhcd_rt.design.dlti import (
+from ddhcd_rt.config.params import load_params
+from ddhcd_rt.control.gains import GainError, gain_set_id, validate
+from ddhcd_rt.control.law import DeltaSigma
+from ddhcd_rt.control.model import (
     augment_integral,
     build_model,
     cylinder_continuous,
@@ -21,9 +23,7 @@ from ddhcd_rt.design.dlti import (
     zoh,
 )
 from ddhcd_rt.design.lqr import DesignError, design, weights
-from ddhcd_rt.gains import GainError, gain_set_id, validate
-from ddhcd_rt.params import load_params
-from ddhcd_rt.simulate import simulate
+from ddhcd_rt.ops.simulate import simulate
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +139,7 @@ def test_edited_gain_file_fails_its_id(params, gains_doc):
 
 
 def test_gain_file_round_trips_through_json(params, gains_doc, tmp_path):
-    from ddhcd_rt.gains import dump, load
+    from ddhcd_rt.control.gains import dump, load
 
     f = tmp_path / "g.json"
     dump(gains_doc, f)
@@ -228,7 +228,7 @@ def test_cli_design_and_simulate(tmp_path, capsys):
 
 
 def test_phase_lag_measures_a_known_delay():
-    from ddhcd_rt.simulate import phase_lag_s
+    from ddhcd_rt.ops.simulate import phase_lag_s
 
     t = np.arange(0, 7.3, 2e-3)
     r = 0.1 + 0.04 * np.sin(2 * np.pi * 0.2 * t)

@@ -13,8 +13,8 @@ import sys
 
 import pytest
 
-from ddhcd_rt import protocol as P
-from ddhcd_rt.faults import KINDS, Fault, run_fault
+from ddhcd_rt.ops.faults import KINDS, Fault, run_fault
+from ddhcd_rt.wire import protocol as P
 
 WITHIN = 2.0  # sample periods
 

@@ -17,13 +17,12 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ddhcd_rt import gainproto as gp
-from ddhcd_rt import protocol as P
-from ddhcd_rt.gains import load
-from ddhcd_rt.gainservice import GainService, make_check
-from ddhcd_rt.loopback import default_gains_path
-from ddhcd_rt.node import ControllerNode
-from ddhcd_rt.simulate import make_controller
+from ddhcd_rt.control.gains import default_gains_path, load
+from ddhcd_rt.ops.simulate import make_controller
+from ddhcd_rt.runtime.gain_server import GainServer, make_check
+from ddhcd_rt.runtime.node import ControllerNode
+from ddhcd_rt.wire import gain_transfer as gp
+from ddhcd_rt.wire import protocol as P
 from plant_emulator.rig import RigNode
 
 CODEC = P.Codec()
@@ -139,8 +138,7 @@ def test_controller_node_takes_any_frames_and_only_decides_on_genuine_samples(
     error frame; every command sent is idle or a decision on a complete sample."""
     node = ControllerNode(make_controller(params, gains, None), Sink(),
                           sample_period_s=params.ddm.sample_period_s,
-                          n_chambers=params.ddm.chambers_per_bank, timeout_samples=1e9,
-                          log=lambda s: None)
+                          n_chambers=params.ddm.chambers_per_bank, timeout_samples=1e9)
     c = P.AliveCounters()
     k, n, errors, gain_frames = 0, 0, 0, 0
     for it in items:
@@ -186,10 +184,10 @@ def test_rig_takes_any_frames_and_applies_only_valid_commands(params, frames):
 @pytest.fixture(scope="module")
 def service(params, gains):
     swaps = []
-    svc = GainService(Sink(), key=KEY, key_problem="", store=None,
+    svc = GainServer(Sink(), key=KEY, key_problem="", store=None,
                       check=make_check(params, gains),
                       swap=lambda g, src: swaps.append(g) or 1, active=lambda: gains,
-                      source="test", log=lambda s: None, rate_frames_s=1e12)
+                      source="test", rate_frames_s=1e12)
     svc.swaps = swaps
     yield svc
     svc.bus.shutdown()

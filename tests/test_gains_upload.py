@@ -17,16 +17,15 @@ import isotp
 import numpy as np
 import pytest
 
-from ddhcd_rt import gainproto as gp
-from ddhcd_rt.bus import open_bus
-from ddhcd_rt.gainclient import GainClient
-from ddhcd_rt.gains import gain_set_id, load
-from ddhcd_rt.gainservice import attach, make_check
-from ddhcd_rt.gainstore import GainStore
-from ddhcd_rt.loopback import default_gains_path
-from ddhcd_rt.node import ControllerNode
-from ddhcd_rt.params import load_params
-from ddhcd_rt.simulate import make_controller
+from ddhcd_rt.config.params import load_params
+from ddhcd_rt.control.gains import default_gains_path, gain_set_id, load
+from ddhcd_rt.ops.gain_client import GainClient
+from ddhcd_rt.ops.simulate import make_controller
+from ddhcd_rt.runtime.gain_server import attach, make_check
+from ddhcd_rt.runtime.gain_store import GainStore
+from ddhcd_rt.runtime.node import ControllerNode
+from ddhcd_rt.wire import gain_transfer as gp
+from ddhcd_rt.wire.bus import open_bus
 
 DEFAULT = json.loads(default_gains_path().read_text())
 
@@ -54,7 +53,7 @@ SEED = bytes([gp.SID_SECURITY, 0x01])
 
 
 class Tool:
-    """A tool talking to a GainService's handler directly (no bus): requests built and
+    """A tool talking to a GainServer's handler directly (no bus): requests built and
     answers checked as GainClient does."""
 
     def __init__(self, svc, key, client=None):
@@ -105,11 +104,10 @@ class Controller:
         self.bus = can.Bus(interface="virtual", channel=self.channel.split(":", 1)[1])
         self.node = ControllerNode(make_controller(params, g, None), self.bus,
                                    sample_period_s=params.ddm.sample_period_s,
-                                   n_chambers=params.ddm.chambers_per_bank,
-                                   log=lambda s: None)
+                                   n_chambers=params.ddm.chambers_per_bank)
         self.store = GainStore(tmp_path / "state")
         self.service = attach(self.node, make_check(params, g), self.store, key_file,
-                              "file:default", self.channel, log=lambda s: None)
+                              "file:default", self.channel)
         self.t = threading.Thread(target=self.node.run)
 
     def __enter__(self):
@@ -330,8 +328,8 @@ def test_rollback_without_a_previous_set_is_refused(ctl):
 
 def test_adopt_is_bumpless(params, soft_doc):
     """Swapping gains mid-run leaves the fractions at the swap state unchanged."""
-    from ddhcd_rt.controller import Sample
-    from ddhcd_rt.gains import validate
+    from ddhcd_rt.control.gains import validate
+    from ddhcd_rt.control.law import Sample
 
     g0 = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
     g1 = validate(soft_doc, params.fingerprint(), params.ddm.sample_period_s)
@@ -347,7 +345,7 @@ def test_adopt_is_bumpless(params, soft_doc):
 
 KILL_AT = r"""
 import os, signal, sys, json
-from ddhcd_rt.gainstore import GainStore
+from ddhcd_rt.runtime.gain_store import GainStore
 n, which = int(sys.argv[2]), sys.argv[3]
 real = getattr(os, which)
 calls = [0]
@@ -389,7 +387,7 @@ def test_upload_during_a_running_loopback(tmp_path, soft_doc, wait_for_command):
     deadline there; ``status`` shows the new id; a restarted controller comes back with it."""
     import random
 
-    from ddhcd_rt.loopback import loopback
+    from ddhcd_rt.ops.loopback import loopback
 
     bus = f"udp_multicast:239.255.{random.randint(0, 255)}.{random.randint(1, 254)}"
     key, state = tmp_path / "key", tmp_path / "state"
@@ -441,13 +439,13 @@ def test_upload_during_a_running_loopback(tmp_path, soft_doc, wait_for_command):
 def test_activation_the_loop_does_not_take_is_refused(params, tmp_path, soft_doc):
     """A loop that does not reach a sample boundary in time (stalled): the activation is
     answered with a refusal, and the running set is reported as still active."""
-    from ddhcd_rt.gainservice import GainService
+    from ddhcd_rt.runtime.gain_server import GainServer
 
     g0 = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
     key = _key(tmp_path / "key")
-    svc = GainService(None, key=key, key_problem="", store=GainStore(tmp_path / "s"),
+    svc = GainServer(None, key=key, key_problem="", store=GainStore(tmp_path / "s"),
                       check=make_check(params, g0), swap=lambda g, s: -1,
-                      active=lambda: g0, source="file", log=lambda s: None)
+                      active=lambda: g0, source="file")
     tool = Tool(svc, key)
     assert tool.write(gp.pack_gains(soft_doc))[0]
     pos, body = tool.answer(ACTIVATE, soft_doc["id"].encode(), signed=True)
@@ -457,13 +455,13 @@ def test_activation_the_loop_does_not_take_is_refused(params, tmp_path, soft_doc
 
 
 def test_a_swap_the_loop_never_takes_is_withdrawn(params, soft_doc):
-    from ddhcd_rt.gains import validate
+    from ddhcd_rt.control.gains import validate
 
     g0 = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
     g1 = validate(soft_doc, params.fingerprint(), params.ddm.sample_period_s)
     with can.Bus(interface="virtual", channel=f"swap-{uuid.uuid4().hex[:6]}") as bus:
         node = ControllerNode(make_controller(params, g0, None), bus, sample_period_s=0.002,
-                              n_chambers=20, log=lambda s: None)  # its loop is not running
+                              n_chambers=20)  # its loop is not running
         assert node.request_swap(g1, "upload", timeout_s=0.05) == -1
         assert node._swap is None and node.ctl.g.id == g0.id
         node._apply_swap(7)  # a loop iteration after the withdrawal changes nothing
@@ -474,15 +472,15 @@ def test_a_swap_the_loop_never_takes_is_withdrawn(params, soft_doc):
 @pytest.fixture
 def svc(params, tmp_path):
     """A gain service on its own (no loop): swaps are recorded, the loop takes each."""
-    from ddhcd_rt.gainservice import GainService
+    from ddhcd_rt.runtime.gain_server import GainServer
 
     g0 = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
     key = _key(tmp_path / "key")
     active = [g0]
-    s = GainService(None, key=key, key_problem="", store=GainStore(tmp_path / "s"),
+    s = GainServer(None, key=key, key_problem="", store=GainStore(tmp_path / "s"),
                     check=make_check(params, g0),
                     swap=lambda g, src: active.__setitem__(0, g) or 100,
-                    active=lambda: active[0], source="file", log=lambda s: None)
+                    active=lambda: active[0], source="file")
     s.key_bytes = key
     return s
 
@@ -555,33 +553,35 @@ def test_item3_two_tools_on_one_bus_each_get_their_own_answers(ctl, soft_doc):
     assert ctl.node.ctl.g.id == soft_doc["id"]
 
 
-def test_item3_malformed_requests_are_not_answered_and_logs_are_bounded(params, tmp_path):
-    from ddhcd_rt.gainservice import GainService
+def test_item3_malformed_requests_are_not_answered_and_logs_are_bounded(params, tmp_path,
+                                                                         caplog):
+    from ddhcd_rt.runtime.gain_server import GainServer
 
     g0 = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
-    lines = []
-    s = GainService(None, key=_key(tmp_path / "key"), key_problem="", store=None,
-                    check=make_check(params, g0), swap=lambda g, src: 1,
-                    active=lambda: g0, source="file", log=lines.append)
+    s = GainServer(None, key=_key(tmp_path / "key"), key_problem="", store=None,
+                   check=make_check(params, g0), swap=lambda g, src: 1,
+                   active=lambda: g0, source="file")
+    caplog.set_level("INFO", logger="ddhcd_rt.runtime.gain_server")
     rng = np.random.default_rng(3)
     for _ in range(5000):
         assert s.answer(bytes(rng.integers(0, 256, rng.integers(0, 16)))) is None \
             or True
     answered = sum(s.refused.values())
     assert s.malformed + answered == 5000 and s.malformed > 4000
+    lines = [r for r in caplog.records if r.name == "ddhcd_rt.runtime.gain_server"]
     assert len(lines) <= 10, lines  # one line per kind of event per 10 s
 
 
 def test_item3_gain_frames_beyond_a_transfers_rate_are_dropped_and_counted(params):
-    from ddhcd_rt.gainservice import RATE_BURST, GainService
+    from ddhcd_rt.runtime.gain_server import RATE_BURST, GainServer
 
     g0 = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
     channel = f"flood-{uuid.uuid4().hex[:6]}"
     with can.Bus(interface="virtual", channel=channel) as mine, \
             can.Bus(interface="virtual", channel=channel) as other:
-        s = GainService(mine, key=None, key_problem="none", store=None,
+        s = GainServer(mine, key=None, key_problem="none", store=None,
                         check=make_check(params, g0), swap=lambda g, src: 1,
-                        active=lambda: g0, source="file", log=lambda s: None)
+                        active=lambda: g0, source="file")
         m = can.Message(arbitration_id=gp.GAIN_REQ, data=bytes([0x30, 0, 0, 0, 0, 0, 0, 0]),
                         is_extended_id=False)  # a flow-control frame: the guard passes it
         for _ in range(10_000):

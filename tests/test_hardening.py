@@ -18,18 +18,17 @@ import can
 import numpy as np
 import pytest
 
-from ddhcd_rt import protocol as P
-from ddhcd_rt.bus import open_bus
-from ddhcd_rt.commands import dumps
-from ddhcd_rt.controller import Controller
-from ddhcd_rt.errors import ConfigError, GainError
-from ddhcd_rt.gains import gain_set_id, load
-from ddhcd_rt.gainservice import make_check
-from ddhcd_rt.gainstore import GainStore
-from ddhcd_rt.loopback import default_gains_path
-from ddhcd_rt.node import ControllerNode
-from ddhcd_rt.params import load_params
-from ddhcd_rt.references import position_reference
+from ddhcd_rt.config.args import dumps
+from ddhcd_rt.config.params import load_params
+from ddhcd_rt.control.gains import default_gains_path, gain_set_id, load
+from ddhcd_rt.control.law import Controller
+from ddhcd_rt.control.references import position_reference
+from ddhcd_rt.core.errors import ConfigError, GainError
+from ddhcd_rt.runtime.gain_server import make_check
+from ddhcd_rt.runtime.gain_store import GainStore
+from ddhcd_rt.runtime.node import ControllerNode
+from ddhcd_rt.wire import protocol as P
+from ddhcd_rt.wire.bus import open_bus
 from plant_emulator.rig import RigNode
 
 CLI = [sys.executable, "-m", "ddhcd_rt.cli"]
@@ -95,7 +94,7 @@ def test_item2_the_law_decides_idle_on_a_non_finite_value_and_the_node_holds(par
     ctl = Controller(gains, params.ddm.chambers_per_bank, ref, 40e5, params.ddm.sample_period_s)
     node = ControllerNode(ctl, ctl_bus, sample_period_s=params.ddm.sample_period_s,
                           n_chambers=params.ddm.chambers_per_bank, end_after_silence_s=3.0,
-                          timeout_samples=1000, log=lambda s: None)
+                          timeout_samples=1000)
     out = {}
     t = threading.Thread(target=lambda: out.setdefault("c", node.run()))
     t.start()
@@ -159,13 +158,15 @@ def test_item2_config_refuses_what_the_wire_cannot_carry_and_untyped_booleans(tm
     json.dumps(_doc(model__timing="sideways")),
     json.dumps(_doc(design__Ap=(np.array(DEFAULT["design"]["Ap"]) * 1.001).tolist())),
 ], ids=["deeply_nested", "model_list", "unknown_timing", "foreign_design_model"])
-def test_item2_a_corrupt_active_set_falls_back_to_the_previous_one(params, tmp_path, active):
+def test_item2_a_corrupt_active_set_falls_back_to_the_previous_one(params, tmp_path, active,
+                                                                   caplog):
     store = GainStore(tmp_path / "state")
     store.commit(DEFAULT, "file")
     store.commit(_doc(design_time_s=1.0), "upload")  # previous = DEFAULT
     store.active_path.write_text(active)
-    said = []
-    g = store.load_active(make_check(params), log=said.append)
+    caplog.set_level("WARNING", logger="ddhcd_rt.runtime.gain_store")
+    g = store.load_active(make_check(params))
+    said = [r.getMessage() for r in caplog.records if r.name == "ddhcd_rt.runtime.gain_store"]
     assert g is not None and g.id == DEFAULT["id"]
     assert len(said) == 1 and "active.json unusable" in said[0] and "previous" in said[0]
     # the controller starts with it, says why, and runs
@@ -250,7 +251,7 @@ def test_item2_socketcan_without_kernel_can_is_one_line():
 
 
 def test_item2_loopback_designs_for_a_config_that_changes_the_drive_or_the_weights(tmp_path):
-    from ddhcd_rt.loopback import _resolve_gains
+    from ddhcd_rt.ops.loopback import _resolve_gains
 
     assert _resolve_gains(None, None, tmp_path) == default_gains_path()
     for name, text in (("weights", "[control]\nq_integral_position = 50.0\n"),
@@ -323,8 +324,7 @@ def test_item4_a_malformed_datagram_is_one_rejected_frame_not_a_bus_outage(param
     group = f"239.255.{random.randint(0, 255)}.{random.randint(1, 254)}"
     bus = open_bus(f"udp_multicast:{group}", receive_ids=P.CTRL_RECEIVES)
     node = ControllerNode(Controller(gains, 20, lambda t: 0.1, 40e5, 0.002), bus,
-                          sample_period_s=0.002, n_chambers=20, duration_s=1.5,
-                          log=lambda s: None)
+                          sample_period_s=0.002, n_chambers=20, duration_s=1.5)
     out = {}
     t = threading.Thread(target=lambda: out.setdefault("c", node.run()))
     t.start()
@@ -379,7 +379,7 @@ def test_item6_the_rod_pressure_reference_is_drawn_at_its_value(params, gains, m
                                                                 tmp_path):
     import matplotlib.axes
 
-    from ddhcd_rt.simulate import plot, simulate
+    from ddhcd_rt.ops.simulate import plot, simulate
 
     lines = []
     orig = matplotlib.axes.Axes.axhline
@@ -395,7 +395,7 @@ def test_item6_the_rod_pressure_reference_is_drawn_at_its_value(params, gains, m
 
 
 def test_item6_a_fault_run_whose_rig_does_not_start_leaves_nothing_running(monkeypatch):
-    from ddhcd_rt import faults, loopback
+    from ddhcd_rt.ops import faults, loopback
 
     started = []
     real = loopback.Nodes.start_controller
@@ -416,11 +416,11 @@ def test_item6_a_fault_run_whose_rig_does_not_start_leaves_nothing_running(monke
 
 
 def test_item6_transitions_keep_the_last_ones(params, gains):
-    from ddhcd_rt.node import TRANSITIONS
+    from ddhcd_rt.runtime.node import TRANSITIONS
 
     with can.Bus(interface="virtual", channel=uuid.uuid4().hex) as bus:
         node = ControllerNode(Controller(gains, 20, lambda t: 0.1, 40e5, 0.002), bus,
-                              sample_period_s=0.002, n_chambers=20, log=lambda s: None)
+                              sample_period_s=0.002, n_chambers=20)
         node._set("RUN", "none", 3)
         for k in range(4, 4 + 3 * TRANSITIONS):
             node._set("HOLD" if k % 2 else "RUN", "sample_timeout" if k % 2 else "none", k)
@@ -431,15 +431,14 @@ def test_item6_transitions_keep_the_last_ones(params, gains):
 
 
 def test_item6_a_set_the_loop_cannot_adopt_is_refused_and_the_loop_goes_on(params, gains):
+    from ddhcd_rt.control.gains import validate
     from ddhcd_rt.design.lqr import design
-    from ddhcd_rt.gains import validate
 
     reduced = validate(design(params, "reduced"), params.fingerprint(), 0.002)
     ch = uuid.uuid4().hex
     with can.Bus(interface="virtual", channel=ch) as bus:
         node = ControllerNode(Controller(gains, 20, lambda t: 0.1, 40e5, 0.002), bus,
-                              sample_period_s=0.002, n_chambers=20, duration_s=3.0,
-                              log=lambda s: None)
+                              sample_period_s=0.002, n_chambers=20, duration_s=3.0)
         t = threading.Thread(target=node.run)
         t.start()
         with pytest.raises(GainError, match="could not adopt.*another state layout"):
@@ -450,7 +449,7 @@ def test_item6_a_set_the_loop_cannot_adopt_is_refused_and_the_loop_goes_on(param
 
 
 def test_item6_ready_comes_on_its_own_descriptor_not_on_stdout(tmp_path):
-    from ddhcd_rt.loopback import spawn_ready
+    from ddhcd_rt.ops.loopback import spawn_ready
 
     proc, ok = spawn_ready([*CLI, "run", "--bus", f"virtual:{uuid.uuid4().hex[:6]}",
                             "--gains", GAINS, "--duration", "0.3"], timeout_s=120,
@@ -470,7 +469,7 @@ def test_item6_ready_comes_on_its_own_descriptor_not_on_stdout(tmp_path):
 def test_item6_a_loopback_at_1200_rpm_keeps_the_dbc_cycles(tmp_path):
     """Speed-bound constants are gone: at 1200 rpm (T_s = 2.5 ms) the loop runs, the rig
     sends its status frames every 100 ms (40 samples) and the accumulator every 10 ms."""
-    from ddhcd_rt.loopback import loopback
+    from ddhcd_rt.ops.loopback import loopback
 
     cfg = tmp_path / "slow.toml"
     cfg.write_text("[ddm]\nspeed_rpm = 1200.0\n")

@@ -10,12 +10,12 @@ import can
 import numpy as np
 import pytest
 
-from ddhcd_rt import protocol as P
-from ddhcd_rt.bus import open_bus
-from ddhcd_rt.gains import load
-from ddhcd_rt.loopback import default_gains_path, loopback
-from ddhcd_rt.node import ControllerNode
-from ddhcd_rt.simulate import make_controller, simulate
+from ddhcd_rt.control.gains import default_gains_path, load
+from ddhcd_rt.ops.loopback import loopback
+from ddhcd_rt.ops.simulate import make_controller, simulate
+from ddhcd_rt.runtime.node import ControllerNode
+from ddhcd_rt.wire import protocol as P
+from ddhcd_rt.wire.bus import open_bus
 from plant_emulator.rig import RigNode
 
 
@@ -56,8 +56,7 @@ def run_pair(params, gains, seconds=1.0, edit=None, record=None):
     node = ControllerNode(make_controller(params, gains, None), ctl_bus,
                           sample_period_s=params.ddm.sample_period_s,
                           n_chambers=params.ddm.chambers_per_bank, end_after_silence_s=5.0,
-                          timeout_samples=1000, record=record,
-                          log=lambda s: None)  # lock-step: no deadline
+                          timeout_samples=1000, record=record)  # lock-step: no deadline
     out = {}
     t = threading.Thread(target=lambda: out.setdefault("ctl", node.run()))
     t.start()
@@ -171,7 +170,7 @@ def test_record_writes_a_python_can_log_of_both_directions(params, gains, tmp_pa
 
 
 def test_state_at_stream_end_ignores_the_hold_after_the_last_sample():
-    from ddhcd_rt.loopback import state_at_stream_end
+    from ddhcd_rt.ops.loopback import state_at_stream_end
 
     cs = {"state": "HOLD", "transitions": [
         [-1, "READY", "waiting_for_stream"], [2, "RUN", "none"], [40, "HOLD", "e2e_error"],

@@ -1,29 +1,65 @@
-"""The real-time processes import what the loop needs, nothing of the design tools; the
-shipped gain file fits the default parameters."""
+"""The real-time processes import what the loop needs and nothing of the design tools,
+the emulator's physics or the fault runner (issue 12: ``ddhcd run`` used to load
+plant_emulator through the DLTI model); the shipped gain file fits the default
+parameters."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
+import uuid
 
 import numpy as np
 
-from ddhcd_rt.gains import load
-from ddhcd_rt.loopback import default_gains_path
+from ddhcd_rt.control.gains import default_gains_path, load
+
+HEAVY = ("plant_emulator", "matplotlib", "control", "numba", "ddhcd_rt.design",
+         "ddhcd_rt.ops", "ddhcd_rt.ops.faults")
+
+PROBE = r"""
+import json, sys
+from ddhcd_rt.cli import main
+rc = main(json.loads(sys.argv[1]))
+heavy = json.loads(sys.argv[2])
+loaded = [m for m in heavy if m in sys.modules]
+with open(sys.argv[3], "w") as fh:
+    json.dump({"rc": rc, "loaded": loaded}, fh)
+"""
 
 
-def test_realtime_processes_do_not_import_design_tools():
-    code = (
-        "import sys\n"
-        "from ddhcd_rt import cli\n"
-        "cli.build_parser()\n"
-        "import ddhcd_rt.node, ddhcd_rt.controller, ddhcd_rt.protocol, ddhcd_rt.bus\n"
-        "import plant_emulator.cli, plant_emulator.rig\n"
-        "plant_emulator.cli.build_parser()\n"
-        "bad = [m for m in ('control', 'matplotlib', 'ddhcd_rt.design.lqr') if m in sys.modules]\n"
-        "assert not bad, bad\n"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True)
+def _probe(tmp_path, argv):
+    out = tmp_path / "probe.json"
+    p = subprocess.run([sys.executable, "-c", PROBE, json.dumps(argv), json.dumps(HEAVY),
+                        str(out)], capture_output=True, text=True, timeout=120)
+    assert out.exists(), p.stderr
+    return json.loads(out.read_text()), p
+
+
+def test_ddhcd_run_loads_no_emulator_no_design_tools_no_fault_runner(tmp_path):
+    """The command path the systemd unit runs, start to summary."""
+    got, p = _probe(tmp_path, ["run", "--bus", f"virtual:{uuid.uuid4().hex[:6]}",
+                               "--gains", str(default_gains_path()), "--duration", "0.3",
+                               "--summary", str(tmp_path / "s.json")])
+    assert got["rc"] == 0, p.stderr
+    assert got["loaded"] == [], got
+
+
+def test_ddhcd_help_is_light(tmp_path):
+    code = ("import sys, json\nfrom ddhcd_rt.cli import build_parser\nbuild_parser()\n"
+            f"print(json.dumps([m for m in {list(HEAVY)!r} if m in sys.modules]))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert json.loads(out.stdout) == []
+
+
+def test_the_rig_loads_no_design_tools_and_no_controller(tmp_path):
+    code = ("import sys, json\nfrom plant_emulator import cli, rig\ncli.build_parser()\n"
+            "print(json.dumps([m for m in ('matplotlib', 'control', 'ddhcd_rt.design', "
+            "'ddhcd_rt.runtime', 'ddhcd_rt.control', 'ddhcd_rt.ops') if m in sys.modules]))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert json.loads(out.stdout) == []
 
 
 def test_shipped_gains_fit_the_defaults(params):

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from ddhcd_rt.params import ConfigError, default_params, load_params
+from ddhcd_rt.config.params import ConfigError, default_params, load_params
 
 
 def write(tmp_path: Path, text: str) -> Path:

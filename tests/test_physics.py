@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from plant_emulator import physics as ph
+from ddhcd_rt.core import physics as ph
 
 
 def beta(params, p_gauge, beta_f=None):

@@ -159,7 +159,7 @@ def test_end_stop_is_soft_and_holds(params):
 
 
 def test_relief_valve_bounds_pressure_against_the_stop():
-    from ddhcd_rt.params import load_params
+    from ddhcd_rt.config.params import load_params
 
     # small accumulators so that the pressure builds up within a second against the stop
     p = load_params(overrides={"accumulator": {"volume_piston_m3": 1e-4, "volume_rod_m3": 1e-4},
@@ -208,7 +208,7 @@ def test_decision_latched_only_at_its_slot(params):
 
 
 def test_kernel_orifice_equals_the_physics_laws():
-    from plant_emulator import physics
+    from ddhcd_rt.core import physics
 
     for g, dp in ((2e-7, 0.0), (2e-7, 3e3), (2e-7, -4e5), (5e-7, 1e6)):
         q, dq = K._orifice(g, dp, 0.05e5 ** 2)
@@ -219,7 +219,7 @@ def test_kernel_orifice_equals_the_physics_laws():
 def test_fixed_step_agrees_with_reference_solver(params):
     """0.2 s with all 40 chambers active through both integrators (about 20 s)."""
     from plant_emulator.openloop import alternating_decisions
-    from plant_emulator.reference import ReferenceSolver
+    from plant_emulator.stiff_reference import ReferenceSolver
 
     pl = Plant(params)
     n = round(0.2 / pl.sample_period_s)

@@ -13,8 +13,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ddhcd_rt import protocol as P
-from ddhcd_rt.protocol import Codec, E2EReceiver, FrameError, bus_load, frame_bits_worst_case
+from ddhcd_rt.wire import protocol as P
+from ddhcd_rt.wire.protocol import (
+    Codec,
+    E2EReceiver,
+    FrameError,
+    bus_load,
+    frame_bits_worst_case,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 CODEC = Codec()

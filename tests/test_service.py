@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from ddhcd_rt.loopback import default_gains_path
-from ddhcd_rt.params import ConfigError
-from ddhcd_rt.service import read_settings
+from ddhcd_rt.config.params import ConfigError
+from ddhcd_rt.control.gains import default_gains_path
+from ddhcd_rt.runtime.systemd import read_settings
 
 ROOT = Path(__file__).resolve().parents[1]
 UNITS = ("ddhcd-controller.service", "ddhcd-plant-emulator.service", "ddhcd-vcan.service")
@@ -103,7 +103,7 @@ def test_item5_the_documented_install_lets_the_service_user_read_its_config(tmp_
         assert p.returncode == 0, p.stderr
         assert (etc.stat().st_mode & 0o777) == 0o750
         assert ((etc / "gain.key").stat().st_mode & 0o777) == 0o600
-        read = ("import sys; from ddhcd_rt.service import read_settings; "
+        read = ("import sys; from ddhcd_rt.runtime.systemd import read_settings; "
                 "s = read_settings(sys.argv[1]); open(s['gains']).read(); print(s['bus'])")
         as_user = ["setpriv", f"--reuid={user}", f"--regid={user}", "--clear-groups"]
         r = subprocess.run([*as_user, sys.executable, "-c", read, str(etc)],
@@ -204,16 +204,15 @@ def test_ready_and_watchdog_pings_stop_while_the_loop_is_stalled(tmp_path):
 def test_watchdog_pings_only_while_deadlines_are_kept(params):
     import can
 
-    from ddhcd_rt.gains import load
-    from ddhcd_rt.node import ControllerNode
-    from ddhcd_rt.simulate import make_controller
+    from ddhcd_rt.control.gains import load
+    from ddhcd_rt.ops.simulate import make_controller
+    from ddhcd_rt.runtime.node import ControllerNode
 
     g = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
     sent = []
     with can.Bus(interface="virtual", channel=f"wd-{uuid.uuid4().hex[:6]}") as bus:
         node = ControllerNode(make_controller(params, g, None), bus, sample_period_s=0.002,
-                              n_chambers=20, notify=sent.append, watchdog_interval_s=0.5,
-                              log=lambda s: None)
+                              n_chambers=20, notify=sent.append, watchdog_interval_s=0.5)
         t = 100.0
         for samples, misses, pinged in ((250, 0, True), (500, 10, True), (750, 40, False),
                                         (750, 40, True), (1000, 300, False)):

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import can
 
-from ddhcd_rt import protocol as P
-from ddhcd_rt.status import StatusListener, table
+from ddhcd_rt.ops.status import StatusListener, table
+from ddhcd_rt.wire import protocol as P
 
 
 def test_listener_assembles_both_nodes_from_their_frames():
@@ -53,10 +53,9 @@ def test_both_nodes_send_their_rejections_by_class(params):
     """What the nodes really send: every class counter reaches ``ddhcd status``."""
     from collections import Counter
 
-    from ddhcd_rt.gains import load
-    from ddhcd_rt.loopback import default_gains_path
-    from ddhcd_rt.node import ControllerNode
-    from ddhcd_rt.simulate import make_controller
+    from ddhcd_rt.control.gains import default_gains_path, load
+    from ddhcd_rt.ops.simulate import make_controller
+    from ddhcd_rt.runtime.node import ControllerNode
     from plant_emulator.rig import RigNode
 
     class Sink(can.BusABC):
@@ -73,7 +72,7 @@ def test_both_nodes_send_their_rejections_by_class(params):
     g = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
     node = ControllerNode(make_controller(params, g, None), Sink(),
                           sample_period_s=params.ddm.sample_period_s,
-                          n_chambers=params.ddm.chambers_per_bank, log=lambda s: None)
+                          n_chambers=params.ddm.chambers_per_bank)
     rig = RigNode(params, Sink(), realtime=False, duration_s=0.01)
     want = Counter({c: i + 1 for i, c in enumerate(P.REJECT_SIGNALS)})
     node.rx.rejected.update(want)

@@ -8,11 +8,10 @@ from typing import Any
 
 import numpy as np
 
-from ddhcd_rt.errors import DesignError
-from ddhcd_rt.gains import GAIN_SCHEMA, GAIN_VERSION, gain_set_id
-from ddhcd_rt.params import Params
-
-from .dlti import DLTIModel, augment_integral, build_model, c_meas
+from ddhcd_rt.config.params import Params
+from ddhcd_rt.control.gains import GAIN_SCHEMA, GAIN_VERSION, gain_set_id
+from ddhcd_rt.control.model import DLTIModel, augment_integral, build_model, c_meas
+from ddhcd_rt.core.errors import DesignError
 
 
 def weights(params: Params, model: DLTIModel) -> tuple[np.ndarray, np.ndarray]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from ddhcd_rt.bus import vcan_available
+from ddhcd_rt.wire.bus import vcan_available
 
 
 def pytest_collection_modifyitems(config, items):

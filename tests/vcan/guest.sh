@@ -20,7 +20,7 @@ ip link set lo up
 ip link add dev vcan0 type vcan && ip link set up vcan0
 cd "$REPO"
 t0=$(date +%s)
-"$PYTHON" -c "from ddhcd_rt.params import default_params; from plant_emulator.model import Plant; Plant(default_params()).advance_samples(1)" >>"$OUT/guest.err" 2>&1
+"$PYTHON" -c "from ddhcd_rt.config.params import default_params; from plant_emulator.model import Plant; Plant(default_params()).advance_samples(1)" >>"$OUT/guest.err" 2>&1
 echo "guest: plant kernel ready after $(( $(date +%s) - t0 )) s" >>"$OUT/guest.err"
 set --
 while IFS= read -r a; do set -- "$@" "$a"; done <"$OUT/args"

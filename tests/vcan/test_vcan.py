@@ -10,9 +10,9 @@ import time
 import can
 import pytest
 
-from ddhcd_rt import protocol as P
-from ddhcd_rt.bus import open_bus
-from ddhcd_rt.loopback import loopback, spawn_ready
+from ddhcd_rt.ops.loopback import loopback, spawn_ready
+from ddhcd_rt.wire import protocol as P
+from ddhcd_rt.wire.bus import open_bus
 
 BUS = "socketcan:vcan0"
 # a controller fed frames by hand, in a guest about 14 times slower than real time: a 2 s
@@ -126,7 +126,7 @@ def _cansend(frame):
 
 
 def test_cansend_faults_are_rejected_and_counted(tmp_path):
-    from ddhcd_rt.loopback import default_gains_path
+    from ddhcd_rt.control.gains import default_gains_path
 
     summary = tmp_path / "ctl.json"
     ctl, ready = spawn_ready([sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", BUS,
@@ -185,7 +185,7 @@ def test_bus_down_and_up_mid_run_holds_and_recovers(wait_for_command):
 def test_error_frames_reach_the_controller_and_are_counted(tmp_path):
     """The controller enables error frames on its socket (CAN_RAW_ERR_FILTER); one on the
     bus is counted, is not a protocol error, and does not stop the loop."""
-    from ddhcd_rt.loopback import default_gains_path
+    from ddhcd_rt.control.gains import default_gains_path
 
     summary = tmp_path / "ctl.json"
     ctl, ready = spawn_ready([sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", BUS,
@@ -285,8 +285,8 @@ def test_full_transmit_queue_is_retried_and_counted(wait_for_command):
 def test_gain_upload_over_socketcan(tmp_path):
     """The gain transfer over real SocketCAN: the controller's kernel filter lets GAIN_REQ
     in, the CLI's lets GAIN_RESP in; a good upload is active, a wrong key is refused."""
-    from ddhcd_rt import gainproto as gp
-    from ddhcd_rt.loopback import default_gains_path
+    from ddhcd_rt.control.gains import default_gains_path
+    from ddhcd_rt.wire import gain_transfer as gp
 
     key, other = tmp_path / "key", tmp_path / "other"
     gp.write_key(key)

@@ -1,0 +1,56 @@
+"""``ddhcd bench``: the cost of one controller step and of a full design."""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import time
+
+import numpy as np
+
+from ddhcd_rt.config.args import positive_int, print_result
+from ddhcd_rt.config.params import load_params
+
+
+def run(args: argparse.Namespace) -> int:
+    from ddhcd_rt.control.gains import validate
+    from ddhcd_rt.control.law import Sample
+    from ddhcd_rt.design.lqr import design
+    from ddhcd_rt.ops.simulate import make_controller
+
+    params = load_params(args.config)
+    design(params, "full")  # warm the imports
+    t0 = time.perf_counter()
+    doc = design(params, "full")
+    design_s = time.perf_counter() - t0
+    g = validate(doc, params.fingerprint(), params.ddm.sample_period_s)
+    ctl = make_controller(params, g, None)
+    rng = np.random.default_rng(1)
+    n = args.steps
+    base = np.array([46.8e5, 30e5, 0.1])
+    noise = rng.normal(0, 1, (n, 3)) * np.array([0.2e5, 0.2e5, 1e-4])
+    samples = [Sample(k, *(base + noise[k])) for k in range(n)]
+    dts = np.empty(n)
+    gc.disable()  # as in the real-time loop
+    try:
+        for k, s in enumerate(samples):
+            t = time.perf_counter_ns()
+            ctl.step(s)
+            dts[k] = time.perf_counter_ns() - t
+    finally:
+        gc.enable()
+    us = dts / 1e3
+    print_result({"steps": n, "states": g.n_states,
+                  "step_us": {"p50": float(np.percentile(us, 50)),
+                              "p99": float(np.percentile(us, 99)),
+                              "max": float(us.max()), "mean": float(us.mean())},
+                  "design_s": design_s}, args.json)
+    return 0
+
+
+def add_subparser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="controller step cost (p50/p99) and design time")
+    p.add_argument("--config", metavar="FILE")
+    p.add_argument("--steps", type=positive_int, default=100_000, metavar="N")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=run)

@@ -1,0 +1,119 @@
+"""``ddhcd loopback``: the controller and the plant emulator as two processes on one bus;
+with ``--fault``, on two buses joined by a gateway that injects the fault; with
+``--stress``, with a CPU-bound process on the other core."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from ddhcd_rt.config.args import bus_spec, positive_float, print_result
+from ddhcd_rt.core.errors import UsageError
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.fault:
+        return _faults(args)
+    from ddhcd_rt.ops.loopback import loopback
+
+    with _stress(args.stress) as burner:
+        out = loopback(bus=args.bus, duration_s=args.duration or 10.0,
+                       reference=args.reference, lockstep=args.lockstep,
+                       gains_path=args.gains, config=args.config, offline=not args.no_offline)
+    if burner is not None:
+        out["stress"] = burner
+    if args.json:
+        print_result(out, True)
+    else:
+        print_result({k: v for k, v in out.items() if k not in ("controller", "rig")}, False)
+    return 0 if out["ok"] else 1
+
+
+def _faults(args: argparse.Namespace) -> int:
+    from ddhcd_rt.ops.faults import KINDS, Fault, format_table, run_fault
+
+    if args.fault != "all" and args.fault not in KINDS:  # checked here: --help stays light
+        raise UsageError(f"--fault: invalid choice: {args.fault!r} (choose from "
+                         f"{', '.join(KINDS)}, all)")
+
+    if args.lockstep:
+        raise ValueError("--fault runs in real time (the faults are about timing): "
+                         "drop --lockstep")
+    kinds = KINDS if args.fault == "all" else (args.fault,)
+    faults = [Fault(k, start_sample=args.fault_start, window_s=args.fault_window)
+              for k in kinds]  # all checked before the first run
+    rows = [run_fault(f, bus=args.bus, duration_s=args.duration or 3.0,
+                      gains_path=args.gains, config=args.config) for f in faults]
+    if args.json:
+        print(json.dumps(rows if args.fault == "all" else rows[0], indent=2, sort_keys=True))
+    else:
+        print(format_table(rows))
+    return 0 if all(r["recovered"] and not r["crashed"] for r in rows) else 1
+
+
+class _stress:
+    """``--stress``: one CPU-bound process on the core the controller does not use (CPU 0,
+    where the emulator runs), at normal priority, for as long as the run. What CPU time it
+    got is reported (proof that the core was loaded)."""
+
+    def __init__(self, on: bool) -> None:
+        self.on = on
+        self.proc = None
+        self.info: dict | None = None
+
+    def __enter__(self) -> dict | None:
+        if not self.on:
+            return None
+        import subprocess
+        import sys
+        import time
+
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", "import os; os.sched_setaffinity(0, {0})\n"
+             "x = 0\nwhile True: x = (x * 1103515245 + 12345) & 0xFFFFFFFF"])
+        self.t0 = time.monotonic()
+        self.info = {"burner_pid": self.proc.pid, "burner_cpu": 0}
+        return self.info
+
+    def __exit__(self, *exc: object) -> None:
+        if self.proc is None or self.info is None:
+            return
+        import os
+        import time
+
+        with open(f"/proc/{self.proc.pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        tick = os.sysconf("SC_CLK_TCK")
+        cpu_s = (int(fields[11]) + int(fields[12])) / tick  # utime + stime
+        wall = time.monotonic() - self.t0
+        self.proc.kill()
+        self.proc.wait()
+        self.info.update({"burner_cpu_s": cpu_s, "wall_s": wall,
+                          "burner_share_of_its_core": cpu_s / wall if wall else 0.0})
+
+
+def add_subparser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("loopback", help="controller + plant emulator on one bus (the main job)")
+    p.add_argument("--bus", default=None, metavar="INTERFACE:CHANNEL", type=bus_spec,
+                   help="default: socketcan:vcan0 where it is up, else udp_multicast")
+    p.add_argument("--duration", type=positive_float, default=None,
+                   help="seconds (default 10; 3 per fault with --fault)")
+    p.add_argument("--reference", default=None)
+    p.add_argument("--lockstep", action="store_true",
+                   help="the rig advances when the command arrives (deterministic)")
+    p.add_argument("--gains", default=None, metavar="GAINS.json",
+                   help="default: the shipped gains for the default parameters")
+    p.add_argument("--config", metavar="FILE")
+    p.add_argument("--no-offline", action="store_true",
+                   help="skip the offline run of the same reference")
+    p.add_argument("--fault", default=None, metavar="KIND|all",
+                   help="inject a fault between the nodes (a gateway joins two buses); "
+                        "'all': each in turn, one row each")
+    p.add_argument("--fault-start", type=int, default=500, metavar="SAMPLE",
+                   help="the rig's sample at which the fault begins (default 500)")
+    p.add_argument("--fault-window", type=positive_float, default=0.5, metavar="S",
+                   help="how long the fault lasts, s (default 0.5)")
+    p.add_argument("--stress", action="store_true",
+                   help="load the other core with a CPU-bound process during the run")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=run)

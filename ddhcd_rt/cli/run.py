@@ -1,0 +1,125 @@
+"""``ddhcd run``: the controller process on a CAN bus (also what the systemd unit runs)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from ddhcd_rt.config.args import (
+    add_ready_fd,
+    bus_spec,
+    log_file,
+    out_file,
+    positive_float,
+    write_summary,
+)
+from ddhcd_rt.config.params import ConfigError, load_params
+from ddhcd_rt.control.gains import GainError, read_bytes
+
+log = logging.getLogger(__name__)
+
+
+def _pick(cli, settings: dict, key: str, default=None):
+    return cli if cli is not None else settings.get(key, default)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ddhcd_rt.control.law import Controller
+    from ddhcd_rt.control.references import position_reference
+    from ddhcd_rt.runtime.node import ControllerNode
+    from ddhcd_rt.runtime.systemd import key_path, notifier, read_settings, state_dir
+    from ddhcd_rt.wire.bus import open_bus
+    from ddhcd_rt.wire.protocol import CTRL_RECEIVES
+
+    settings = read_settings(args.etc)
+    bus_spec = _pick(args.bus, settings, "bus")
+    if not bus_spec:
+        raise ConfigError("no bus: give --bus INTERFACE:CHANNEL or bus = ... in "
+                          "controller.toml")
+    params = load_params(_pick(args.config, settings, "config"))
+    ts = params.ddm.sample_period_s
+    from ddhcd_rt.runtime.gain_server import attach, make_check
+
+    # the gain set: the persisted active one (a restart comes back with the last upload),
+    # else the previous one, else the configured file; each passes the full check
+    check_any = make_check(params)
+    sdir = state_dir(args.state_dir, settings)
+    store = None
+    gains, source = None, ""
+    if sdir:
+        from ddhcd_rt.runtime.gain_store import GainStore
+
+        store = GainStore(sdir)
+        gains = store.load_active(check_any)
+        source = "persisted"
+    gains_file = _pick(args.gains, settings, "gains")
+    if gains is None:
+        if not gains_file:
+            raise GainError("no gain set: give --gains FILE (the state directory has none)")
+        try:
+            gains = check_any(read_bytes(gains_file))
+        except GainError as exc:
+            raise GainError(f"{gains_file}: {exc}") from None
+        source = f"file:{gains_file}"
+    check = make_check(params, gains)  # uploads: the running set's structure
+    ref = position_reference(params, _pick(args.reference, settings, "reference"))
+    ctl = Controller(gains, params.ddm.chambers_per_bank, ref,
+                     params.control.rod_pressure_reference_pa, ts)
+    notify, wd_interval = notifier()
+    bus = open_bus(bus_spec, receive_ids=CTRL_RECEIVES)
+    prio, cpu = _pick(args.rt_priority, settings, "rt_priority", 0), _pick(args.cpu, settings,
+                                                                          "cpu")
+    from ddhcd_rt.core.rt import current_scheduling, realtime_setup
+
+    log.info("real-time: %s", realtime_setup(prio or None, cpu) if prio or cpu is not None
+             else current_scheduling())
+    try:
+        hil = params.hil
+        node = ControllerNode(ctl, bus, sample_period_s=ts,
+                              n_chambers=params.ddm.chambers_per_bank,
+                              duration_s=args.duration, end_after_silence_s=args.end_after_silence,
+                              timeout_samples=(args.sample_timeout / ts if args.sample_timeout
+                                               else hil.sample_timeout_samples),
+                              resume_samples=hil.resume_samples,
+                              valve_margin_s=hil.valve_margin_s,
+                              record=args.record, notify=notify,
+                              watchdog_interval_s=wd_interval, ready_fd=args.ready_fd)
+        attach(node, check, store, key_path(args.key, settings), source, bus_spec)
+        log.info("gains %s (%s), bus %s", gains.id, source, bus_spec)
+        summary = node.run()
+    finally:
+        bus.shutdown()
+    summary["bus"] = bus_spec
+    write_summary(summary, args.summary)
+    return 0 if summary["state"] != "FAULT" else 1
+
+
+def add_subparser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="the controller on a CAN bus")
+    p.add_argument("--bus", metavar="INTERFACE:CHANNEL", type=bus_spec,
+                   help="python-can interface and channel, e.g. socketcan:vcan0")
+    p.add_argument("--gains", metavar="GAINS.json",
+                   help="gain file (used when the state directory has no active set)")
+    p.add_argument("--config", metavar="FILE")
+    p.add_argument("--reference", metavar="NAME|FILE.csv", default=None)
+    p.add_argument("--etc", metavar="DIR", help="read DIR/controller.toml (the service: "
+                   "/etc/ddhcd, or $CONFIGURATION_DIRECTORY)")
+    p.add_argument("--state-dir", metavar="DIR", help="persist uploaded gain sets here "
+                   "(the service: /var/lib/ddhcd, or $STATE_DIRECTORY)")
+    p.add_argument("--key", metavar="FILE", help="gain-upload key (root-only file; default: "
+                   "$CREDENTIALS_DIRECTORY/gain-key); without one, uploads are refused")
+    p.add_argument("--record", metavar="LOG", type=log_file,
+                   help="python-can log of the bus (.asc/.blf/.log)")
+    p.add_argument("--duration", type=positive_float, default=None, help="stop after S seconds")
+    p.add_argument("--end-after-silence", type=positive_float, default=None, metavar="S",
+                   help="stop when no frame came for S seconds after the stream began")
+    p.add_argument("--summary", metavar="FILE.json", type=out_file,
+                   help="write the summary here")
+    p.add_argument("--sample-timeout", type=positive_float, default=None, metavar="S",
+                   help="HOLD when no complete sample came for S seconds (default: two "
+                        "sample periods; a lock-step rig needs longer)")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="SCHED_FIFO priority of the loop (0: leave the scheduler alone)")
+    p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
+    add_ready_fd(p)
+    p.set_defaults(func=run)

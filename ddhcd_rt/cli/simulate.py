@@ -1,0 +1,42 @@
+"""``ddhcd simulate``: the runtime controller against the non-linear plant, no CAN."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+
+from ddhcd_rt.config.args import dumps, out_dir, positive_float, print_result
+from ddhcd_rt.config.params import load_params
+from ddhcd_rt.control.gains import load
+
+
+def run(args: argparse.Namespace) -> int:
+    from ddhcd_rt.ops.simulate import plot, simulate
+
+    params = load_params(args.config)
+    gains = load(args.gains, params.fingerprint(), params.ddm.sample_period_s)
+    res = simulate(params, gains, args.reference, args.duration, args.full_state, progress=True)
+    out = out_dir(args.out)
+    m = dict(res.metrics)
+    m["gains_id"] = gains.id
+    (out / "metrics.json").write_text(dumps(m) + "\n")  # strict JSON: NaN -> null
+    with contextlib.suppress(ImportError):  # without matplotlib: metrics only
+        plot(res, str(out / "simulate.png"),
+             f"{gains.kind} design ({gains.n_states} states), reference "
+             f"{args.reference or params.reference.name}")
+    print_result(m, args.json)
+    return 0
+
+
+def add_subparser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("simulate", help="closed loop against the non-linear plant (no CAN)")
+    p.add_argument("--config", metavar="FILE")
+    p.add_argument("--gains", metavar="GAINS.json", required=True)
+    p.add_argument("--reference", metavar="NAME|FILE.csv", default=None,
+                   help="sine, trapezoid, step, hold or a CSV t_s,position_m")
+    p.add_argument("--duration", type=positive_float, default=10.0, help="model seconds")
+    p.add_argument("--full-state", action="store_true",
+                   help="feed back the true plant state instead of the estimate")
+    p.add_argument("--out", metavar="DIR", default="out/simulate")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=run)

@@ -1,0 +1,223 @@
+"""What the command lines of ``ddhcd`` and ``plant-emulator`` share: the argument types
+that refuse bad values at parse time, the result printer (strict JSON or a table), the
+logging set-up (``-v``/``-q``, a journald-friendly format under systemd) and the one place
+where errors become an exit code."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from ddhcd_rt.core.errors import DdhcdError
+
+# optional dependencies -> the extra that installs them
+OPTIONAL = {"control": "design", "matplotlib": "design"}
+
+
+# -- argument types (argparse reports a bad value in one line, exit code 2) -----------------
+def positive_float(text: str) -> float:
+    """A finite number > 0 (durations, timeouts)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number > 0")
+    return v
+
+
+def positive_int(text: str) -> int:
+    """An integer > 0 (counts)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be > 0")
+    return v
+
+
+def bus_spec(text: str) -> str:
+    """``INTERFACE:CHANNEL`` (checked for its form here; opening it may still fail)."""
+    from ddhcd_rt.wire.bus import parse
+
+    try:
+        parse(text)
+    except DdhcdError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--bus ")) from None
+    return text
+
+
+def _parent_exists(text: str) -> Path:
+    p = Path(text)
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r}: directory {str(parent)!r} does not exist")
+    if p.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a directory, expected a file name")
+    return p
+
+
+def out_file(text: str) -> str:
+    """A file to write: its directory must exist."""
+    _parent_exists(text)
+    return text
+
+
+def new_file(text: str) -> str:
+    """A file to create that must not exist yet (never overwritten)."""
+    if Path(text).exists():
+        raise argparse.ArgumentTypeError(f"{text!r} exists; it is never overwritten (remove "
+                                         "it first, or choose another name)")
+    return out_file(text)
+
+
+def log_file(text: str) -> str:
+    """A python-can log to write: a format python-can writes, in a directory that exists."""
+    from can.io.logger import MESSAGE_WRITERS
+
+    suffixes = sorted(MESSAGE_WRITERS)
+    suffix = Path(text).suffix.lower()
+    if suffix not in suffixes:
+        raise argparse.ArgumentTypeError(f"{text!r}: python-can writes {', '.join(suffixes)} "
+                                         f"logs, not {suffix or 'a file without a suffix'!r}")
+    return out_file(text)
+
+
+def out_dir(path: str | Path) -> Path:
+    """Create an output directory (and its parents), or refuse with the reason."""
+    from ddhcd_rt.core.errors import UsageError
+
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"cannot create directory {str(p)!r}: {exc.strerror}") from None
+    return p
+
+
+def add_ready_fd(p: argparse.ArgumentParser) -> None:
+    """``--ready-fd N``: the process writes ``READY`` to descriptor N when it is ready."""
+    p.add_argument("--ready-fd", type=int, default=None, metavar="N",
+                   help="write READY to this file descriptor once ready (for a supervisor "
+                        "that starts the process; systemd gets READY=1 instead)")
+
+
+# -- results ---------------------------------------------------------------------------------
+def json_safe(obj: Any) -> Any:
+    """``obj`` with every non-finite float replaced by None: strict JSON (RFC 8259) has no
+    NaN or Infinity, and a bare NaN breaks every reader that is not Python's."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
+def dumps(data: Any) -> str:
+    """Strict JSON, sorted and indented (non-finite numbers become null)."""
+    return json.dumps(json_safe(data), indent=2, sort_keys=True, allow_nan=False)
+
+
+def print_result(data: dict[str, Any], as_json: bool) -> None:
+    """JSON (sorted, indented) or an aligned key/value table."""
+    if as_json:
+        print(dumps(data))
+        return
+    for k, v in data.items():
+        if isinstance(v, dict):
+            print(f"{k}:")
+            for kk, vv in v.items():
+                print(f"  {kk:32s} {vv:.6g}" if isinstance(vv, float) else f"  {kk:32s} {vv}")
+        else:
+            print(f"{k:34s} {v:.6g}" if isinstance(v, float) else f"{k:34s} {v}")
+
+
+def write_summary(summary: dict[str, Any], path: str | None) -> None:
+    """A node's end-of-run summary: to ``path`` if given, else to stdout (JSON)."""
+    text = dumps(summary)
+    if path:
+        Path(path).write_text(text + "\n")
+    else:
+        print(text)
+
+
+# -- logging --------------------------------------------------------------------------------
+class _JournalFormatter(logging.Formatter):
+    """Under systemd (stderr connected to the journal: $JOURNAL_STREAM) a line starts with
+    its syslog priority, ``<6>``, which journald takes as the level; no time stamp (the
+    journal has its own)."""
+
+    PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3,
+                logging.CRITICAL: 2}
+
+    def format(self, record: logging.LogRecord) -> str:
+        return f"<{self.PRIORITY.get(record.levelno, 6)}>{super().format(record)}"
+
+
+class _Stderr(logging.StreamHandler):
+    """A handler on whatever ``sys.stderr`` is when a line is written (tests replace it)."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property  # type: ignore[override]
+    def stream(self):  # noqa: ANN201
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:  # noqa: ANN001
+        pass
+
+
+def add_verbosity(p: argparse.ArgumentParser) -> None:
+    """``-v``/``-q``: more or less on stderr (default: state changes and refusals)."""
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log lines")
+    p.add_argument("-q", "--quiet", action="count", default=0, help="fewer log lines")
+
+
+def setup_logging(verbose: int = 0, quiet: int = 0) -> None:
+    """Log lines to stderr, ``name: message``; stdout stays for a command's result."""
+    level = min(max(logging.INFO - 10 * verbose + 10 * quiet, logging.DEBUG), logging.CRITICAL)
+    handler = _Stderr()
+    if os.environ.get("JOURNAL_STREAM"):
+        handler.setFormatter(_JournalFormatter("%(name)s: %(message)s"))
+    else:
+        handler.setFormatter(logging.Formatter("%(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+
+
+# -- errors -> exit codes ----------------------------------------------------------------------
+def dispatch(prog: str, args: Any) -> int:
+    """Run a parsed subcommand. Every :class:`DdhcdError` ends it with one line on stderr
+    and its class's exit code; a missing optional dependency names the extra to install
+    (exit 4); an operating-system error on a file or device is one line, exit 1. Anything
+    else is a bug and keeps its traceback."""
+    name = " ".join(str(w) for w in (prog, getattr(args, "cmd", None),
+                                     getattr(args, "action", None)) if w)
+    setup_logging(getattr(args, "verbose", 0), getattr(args, "quiet", 0))
+    try:
+        return args.func(args)
+    except DdhcdError as exc:
+        print(f"{name}: {exc.what}: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except ModuleNotFoundError as exc:
+        extra = OPTIONAL.get((exc.name or "").split(".")[0])
+        if extra is None:
+            raise
+        print(f"{name}: needs {exc.name}: pip install 'ddhcd[{extra}]'", file=sys.stderr)
+        return 4
+    except OSError as exc:
+        where = f" {exc.filename!r}" if exc.filename else ""
+        print(f"{name}: error:{where} {exc.strerror or exc}", file=sys.stderr)
+        return 1

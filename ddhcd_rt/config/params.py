@@ -1,0 +1,416 @@
+"""Parameters of the drive: one TOML file, typed frozen dataclasses, strict validation.
+
+The defaults ship as package data (``ddhcd_rt/data/ddhcd.toml``). A user file given with
+``--config FILE`` overrides any subset of keys; an unknown section or key, a value of the
+wrong type, a non-positive physical quantity or an angle outside [0, 360) stops the load
+with a :class:`ConfigError` that names the key and the reason.
+
+All values are SI (m, kg, s, Pa, m^3, N); angles are degrees in the file and the
+dataclasses (``*_deg``); pressures are gauge unless the key says ``_abs_``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from ddhcd_rt.core.errors import ConfigError
+
+__all__ = [
+    "ConfigError",
+    "Cylinder",
+    "Accumulator",
+    "Relief",
+    "Oil",
+    "DDM",
+    "Simulation",
+    "Control",
+    "Reference",
+    "Hil",
+    "Params",
+    "load_params",
+    "default_params",
+]
+
+
+def _pos(**kw: Any) -> Any:
+    return field(metadata={"check": "positive", **kw})
+
+
+def _nonneg(**kw: Any) -> Any:
+    return field(metadata={"check": "nonnegative", **kw})
+
+
+def _angle() -> Any:
+    return field(metadata={"check": "angle"})
+
+
+def _fraction() -> Any:
+    return field(metadata={"check": "fraction"})
+
+
+def _any() -> Any:
+    return field(metadata={})
+
+
+@dataclass(frozen=True)
+class Cylinder:
+    """Differential cylinder and load (paper Table 1, Eqs. 1-3)."""
+
+    mass_kg: float = _pos()
+    spring_n_per_m: float = _nonneg()
+    area_piston_m2: float = _pos()
+    area_rod_m2: float = _pos()
+    viscous_friction_ns_per_m: float = _nonneg()
+    coulomb_friction_n: float = _nonneg()
+    stribeck_friction_n: float = _nonneg()
+    stribeck_velocity_m_per_s: float = _pos()
+    friction_slope_s_per_m: float = _pos()
+    dead_volume_piston_m3: float = _pos()
+    dead_volume_rod_m3: float = _pos()
+    bulk_modulus_max_pa: float = _pos()
+    stroke_m: float = _pos()
+    end_stop_stiffness_n_per_m: float = _pos()
+    end_stop_damping_ns_per_m: float = _nonneg()
+
+
+@dataclass(frozen=True)
+class Accumulator:
+    """The two damping accumulators and their lines (Eqs. 4-5, corrected)."""
+
+    volume_piston_m3: float = _pos()
+    volume_rod_m3: float = _pos()
+    gas_exponent: float = _pos()
+    precharge_piston_pa: float = _pos()
+    precharge_rod_pa: float = _pos()
+    line_coefficient_m3_per_s_sqrt_pa: float = _pos()
+
+
+@dataclass(frozen=True)
+class Relief:
+    """Pressure-relief valve on each cylinder line (not in the paper; every rig has one)."""
+
+    pressure_pa: float = _pos()
+    conductance_m3_per_s_pa: float = _pos()
+
+
+@dataclass(frozen=True)
+class Oil:
+    """Entrained-air bulk-modulus law (Andersen & Hansen form, see docs/model.md)."""
+
+    air_fraction: float = _fraction()
+    air_reference_pressure_pa: float = _pos()
+    air_polytropic_exponent: float = _pos()
+    atmospheric_pressure_pa: float = _nonneg()
+
+
+@dataclass(frozen=True)
+class DDM:
+    """The digital displacement machine (paper Table 2, Eqs. 6-10)."""
+
+    speed_rpm: float = _pos()
+    chambers_per_bank: int = _pos()
+    displacement_piston_bank_m3: float = _pos()
+    displacement_rod_bank_m3: float = _pos()
+    valve_flow_coefficient_sqrt_pa_s_per_m3: float = _pos()
+    lpv_flow_coefficient_sqrt_pa_s_per_m3: float = _pos()
+    valve_time_s: float = _pos()
+    angle_lpv_motor_deg: float = _angle()
+    angle_hpv_motor_deg: float = _angle()
+    angle_lpv_pump_deg: float = _angle()
+    angle_hpv_pump_deg: float = _angle()
+    low_pressure_pa: float = _pos()
+    bulk_modulus_max_pa: float = _pos()
+    crack_pressure_pa: float = _nonneg()
+    laminar_pressure_pa: float = _pos()
+    cavitation_pressure_abs_pa: float = _pos()
+
+    @property
+    def omega_rad_s(self) -> float:
+        """Shaft speed in rad/s."""
+        return self.speed_rpm * 2.0 * math.pi / 60.0
+
+    @property
+    def sample_angle_rad(self) -> float:
+        """Sample angle theta_s = 2 pi / N_c (rad)."""
+        return 2.0 * math.pi / self.chambers_per_bank
+
+    @property
+    def sample_period_s(self) -> float:
+        """Sample period T_s = theta_s / omega (s); 2 ms at 1500 rpm and N_c = 20."""
+        return self.sample_angle_rad / self.omega_rad_s
+
+    @property
+    def valve_lead_rad(self) -> float:
+        """Shaft angle travelled while a poppet moves: omega * t_s (rad); 27 deg at 1500 rpm."""
+        return self.omega_rad_s * self.valve_time_s
+
+    @property
+    def decision_angle_rad(self) -> float:
+        """Local angle at which the rig latches a chamber's motor decision (rad).
+
+        The Table 2 angles are *closed-by* angles (docs/model.md, "Valve timing"), so the
+        LPV of a motoring stroke starts closing at theta_LM - omega*t_s. That is the last
+        moment the decision can act, hence the decision angle phi_m of Eq. 12. The pump
+        decision of the same sample goes to the opposite chamber, at phi_m - pi.
+        """
+        return (math.radians(self.angle_lpv_motor_deg) - self.valve_lead_rad) % (2 * math.pi)
+
+
+@dataclass(frozen=True)
+class Simulation:
+    """Integration settings and the initial state."""
+
+    step_s: float = _pos()
+    initial_position_m: float = _nonneg()
+    initial_rod_pressure_pa: float = _pos()
+
+
+@dataclass(frozen=True)
+class Control:
+    """Control design inputs (Eqs. 19-34) and the pressure reference."""
+
+    fir_timing: str = field(metadata={"check": "choice", "choices": ("rig", "paper")})
+    model_accumulators: bool = _any()
+    accumulator_line_dp_pa: float = _pos()
+    rod_pressure_reference_pa: float = _pos()
+    linearisation_pressure_pa: float = _pos()
+    position_max_m: float = _pos()
+    velocity_max_m_per_s: float = _pos()
+    pressure_max_pa: float = _pos()
+    q_integral_position: float = _nonneg()
+    q_integral_pressure: float = _nonneg()
+    r_piston: float = _pos()
+    r_rod: float = _pos()
+
+
+@dataclass(frozen=True)
+class Reference:
+    """The position reference (name or CSV path) and its shape parameters."""
+
+    name: str = _any()
+    mean_position_m: float = _nonneg()
+    amplitude_m: float = _nonneg()
+    frequency_hz: float = _pos()
+
+
+@dataclass(frozen=True)
+class Hil:
+    """Timing of the loop on the bus (both nodes read these; not part of the physics, so
+    not in the fingerprint)."""
+
+    valve_margin_s: float = _pos()           # a command must be at the rig this long
+    #                                          before its sample instant (valve driver)
+    sample_timeout_samples: float = _pos()   # controller: HOLD after this many periods
+    #                                          without a complete sample
+    resume_samples: int = _pos()             # controller: good samples before RUN again
+
+
+@dataclass(frozen=True)
+class Params:
+    """All parameters of one drive; ``fingerprint()`` identifies them for gain files."""
+
+    cylinder: Cylinder
+    accumulator: Accumulator
+    relief: Relief
+    oil: Oil
+    ddm: DDM
+    simulation: Simulation
+    control: Control
+    reference: Reference
+    hil: Hil
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """Nested plain dict, TOML-shaped."""
+        return dataclasses.asdict(self)
+
+    # the LQR weights only shape the response: a gain set designed with other weights is
+    # still for this drive, and an engineer must be able to upload it
+    TUNING_KEYS = ("q_integral_position", "q_integral_pressure", "r_piston", "r_rod")
+
+    def fingerprint(self) -> str:
+        """SHA-256 (hex, 16 chars) over what a gain set must have been designed for: the
+        physical sections and the design model (control without its LQR weights).
+
+        Left out: the simulation, reference and hil sections (a gain set stays valid when
+        only the step size, the reference or the bus timing changes) and the weights
+        (``TUNING_KEYS``).
+        """
+        d = {s: dataclasses.asdict(getattr(self, s))
+             for s in ("cylinder", "accumulator", "relief", "oil", "ddm", "control")}
+        for k in self.TUNING_KEYS:
+            del d["control"][k]
+        blob = json.dumps(d, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    def validate(self) -> None:
+        """Cross-field checks that a single key cannot express."""
+        self._check_wire()
+        c, d, s = self.cylinder, self.ddm, self.simulation
+        if d.chambers_per_bank % 2:
+            raise ConfigError("ddm.chambers_per_bank: must be even (the pump slot is the "
+                              "chamber opposite the motor slot)")
+        if c.stroke_m * c.area_rod_m2 >= c.dead_volume_rod_m3:
+            raise ConfigError("cylinder.stroke_m: rod-side volume V_r,0 - A_r*stroke must stay "
+                              f"positive (stroke < {c.dead_volume_rod_m3 / c.area_rod_m2:.4f} m)")
+        if not 0.0 <= s.initial_position_m <= c.stroke_m:
+            raise ConfigError("simulation.initial_position_m: must lie within [0, stroke_m]")
+        if s.step_s > d.sample_period_s:
+            raise ConfigError("simulation.step_s: larger than the sample period")
+        if self.hil.valve_margin_s >= d.sample_period_s / 2:
+            raise ConfigError(f"hil.valve_margin_s: must be less than half the sample period "
+                              f"({d.sample_period_s * 1e3:g} ms at this speed)")
+        if d.valve_lead_rad >= d.sample_angle_rad * d.chambers_per_bank / 4:
+            raise ConfigError("ddm.valve_time_s: the poppet travel spans more than a quarter "
+                              "revolution at this speed")
+
+    def _check_wire(self) -> None:
+        """What the wire protocol (the DBC) must be able to carry: chamber numbers, the
+        shaft speed, positions over the whole stroke, pressures up to the relief setting
+        (the transducer range), one status frame per cycle."""
+        from ddhcd_rt.wire.protocol import wire_limits
+
+        w = wire_limits()
+        c, d = self.cylinder, self.ddm
+        checks = (
+            ("ddm.chambers_per_bank", d.chambers_per_bank <= w.max_chambers,
+             f"{d.chambers_per_bank}: VALVE_CMD carries chambers 0..{w.max_chambers - 1}"),
+            ("ddm.speed_rpm", d.speed_rpm <= w.max_speed_rpm,
+             f"{d.speed_rpm:g}: SHAFT carries up to {w.max_speed_rpm:g} rpm"),
+            ("ddm.speed_rpm", d.sample_period_s <= w.max_sample_period_s,
+             f"{d.speed_rpm:g}: the sample period {d.sample_period_s * 1e3:g} ms is longer "
+             f"than the status cycle ({w.max_sample_period_s * 1e3:g} ms)"),
+            ("cylinder.stroke_m", c.stroke_m <= w.max_position_m,
+             f"{c.stroke_m:g}: POSITION carries up to {w.max_position_m * 1e3:g} mm"),
+            ("relief.pressure_pa", self.relief.pressure_pa <= w.max_pressure_pa,
+             f"{self.relief.pressure_pa:g}: PRESSURE carries up to "
+             f"{w.max_pressure_pa / 1e5:g} bar, and the transducer range must cover the "
+             "relief setting"),
+        )
+        for key, ok, why in checks:
+            if not ok:
+                raise ConfigError(f"{key}: more than the wire protocol can carry: {why}")
+
+
+_SECTIONS: dict[str, type] = {
+    "cylinder": Cylinder,
+    "accumulator": Accumulator,
+    "relief": Relief,
+    "oil": Oil,
+    "ddm": DDM,
+    "simulation": Simulation,
+    "control": Control,
+    "reference": Reference,
+    "hil": Hil,
+}
+
+
+def _coerce(section: str, f: dataclasses.Field[Any], value: Any) -> Any:
+    key = f"{section}.{f.name}"
+    typ = f.type if isinstance(f.type, type) else {"float": float, "int": int, "str": str,
+                                                    "bool": bool}[str(f.type)]
+    if typ is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{key}: expected a number, got {type(value).__name__} {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{key}: must be finite, got {value!r}")
+    elif typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {type(value).__name__} {value!r}")
+    elif typ is str and not isinstance(value, str):
+        raise ConfigError(f"{key}: expected a string, got {type(value).__name__} {value!r}")
+    elif typ is bool and not isinstance(value, bool):
+        raise ConfigError(f"{key}: expected true or false, got {type(value).__name__} "
+                          f"{value!r}")
+    check = f.metadata.get("check")
+    if check == "positive" and not value > 0:
+        raise ConfigError(f"{key}: must be positive, got {value!r}")
+    if check == "nonnegative" and not value >= 0:
+        raise ConfigError(f"{key}: must be >= 0, got {value!r}")
+    if check == "angle" and not 0.0 <= value < 360.0:
+        raise ConfigError(f"{key}: angle must lie in [0, 360) degrees, got {value!r}")
+    if check == "choice" and value not in f.metadata["choices"]:
+        raise ConfigError(f"{key}: must be one of {', '.join(f.metadata['choices'])}, "
+                          f"got {value!r}")
+    if check == "fraction" and not 0.0 <= value < 1.0:
+        raise ConfigError(f"{key}: must lie in [0, 1), got {value!r}")
+    return value
+
+
+def _merge(base: dict[str, Any], override: dict[str, Any], origin: str) -> dict[str, Any]:
+    out = {k: dict(v) for k, v in base.items()}
+    for sec, vals in override.items():
+        if sec not in _SECTIONS:
+            raise ConfigError(f"{origin}: unknown section [{sec}] (known: "
+                              f"{', '.join(_SECTIONS)})")
+        if not isinstance(vals, dict):
+            raise ConfigError(f"{origin}: [{sec}] must be a table")
+        names = {f.name for f in dataclasses.fields(_SECTIONS[sec])}
+        for k, v in vals.items():
+            if k not in names:
+                raise ConfigError(f"{sec}.{k}: unknown key ({origin})")
+            out.setdefault(sec, {})[k] = v
+    return out
+
+
+def _build(raw: dict[str, Any]) -> Params:
+    sections = {}
+    for sec, cls in _SECTIONS.items():
+        vals = raw.get(sec, {})
+        kw = {}
+        for f in dataclasses.fields(cls):
+            if f.name not in vals:
+                raise ConfigError(f"{sec}.{f.name}: missing")
+            kw[f.name] = _coerce(sec, f, vals[f.name])
+        sections[sec] = cls(**kw)
+    p = Params(**sections)
+    p.validate()
+    return p
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, expected a TOML file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text file (TOML is UTF-8 text)") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+
+
+def _defaults_raw() -> dict[str, Any]:
+    text = resources.files("ddhcd_rt").joinpath("data/ddhcd.toml").read_text()
+    return tomllib.loads(text)
+
+
+def default_params() -> Params:
+    """The shipped defaults (paper values plus this project's decisions)."""
+    return _build(_defaults_raw())
+
+
+def load_params(path: str | Path | None = None, overrides: dict[str, Any] | None = None
+                ) -> Params:
+    """Load the defaults, then ``path`` (a TOML file), then ``overrides`` (a nested dict).
+
+    Raises :class:`ConfigError` naming the offending key.
+    """
+    raw = _defaults_raw()
+    if path is not None:
+        raw = _merge(raw, _read_toml(Path(path)), str(path))
+    if overrides:
+        raw = _merge(raw, overrides, "overrides")
+    return _build(raw)

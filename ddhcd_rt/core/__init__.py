@@ -1,0 +1,1 @@
+"""ddhcd_rt.core"""

@@ -1,0 +1,215 @@
+"""The tool's side of the gain transfer (``ddhcd gains ...``): requests over ISO-TP to a
+running controller, each with this tool's client id and a fresh nonce; only the answers to
+its own requests are taken (another tool on the bus is ignored), and with a key each
+answer's MAC is checked, so a node without the key cannot answer in the controller's
+place. Refusals are raised with the controller's reason (``TransferRefused``)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from typing import Any
+
+import can
+import isotp
+
+from ddhcd_rt.core.errors import TransferRefused
+from ddhcd_rt.wire import gain_transfer as gp
+from ddhcd_rt.wire.bus import MalformedFrame, open_bus
+from ddhcd_rt.wire.protocol import GAIN_RESP
+
+TRIES = 4                # sends of one request that may be sent again
+BLOCK_TRIES = 8          # sends of one block before the upload gives up
+ANSWER_TIMEOUT_S = 2.0   # wait before sending again (an answer takes ms here, 14 times
+#                          that in the slow vcan guest)
+RESEND = ("invalid_key", "no_response")  # a signed request changed or lost on the way
+
+
+class GainClient:
+    """One tool on one bus: ``with GainClient("socketcan:can0", key=k) as c: c.show()``.
+
+    ``key``: the upload key; needed to write or activate, and to check that an answer
+    comes from the controller (without it, answers are taken on trust: ``show`` only).
+    """
+
+    def __init__(self, bus_spec: str, timeout_s: float = 15.0, key: bytes | None = None
+                 ) -> None:
+        self.timeout = timeout_s
+        self.key = key
+        self.client = os.urandom(gp.CLIENT_LEN)
+        self.ignored = 0          # answers that were not for this tool's requests
+        self.resent = 0           # blocks sent again (changed on the way, or unanswered)
+        self.guard = gp.IsoTpGuard()
+        self.bus = open_bus(bus_spec, receive_ids=(GAIN_RESP,))
+        self.stack = isotp.TransportLayer(rxfn=self._rx, txfn=self._tx,
+                                          address=gp.tool_address(),
+                                          params=dict(gp.ISOTP_PARAMS), read_timeout=0.02)
+        self.stack.start()
+
+    def __enter__(self) -> GainClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.stack.stop()
+        self.bus.shutdown()
+
+    # -- frames -------------------------------------------------------------------------
+    def _rx(self, timeout: float) -> isotp.CanMessage | None:
+        t_end = time.monotonic() + timeout
+        while (rem := t_end - time.monotonic()) > 0:
+            try:
+                m = self.bus.recv(timeout=rem)
+            except MalformedFrame:
+                continue
+            if m is None:
+                return None
+            data = bytes(m.data)
+            if self.guard.admit(data, time.monotonic()):
+                return isotp.CanMessage(arbitration_id=m.arbitration_id, data=data,
+                                        dlc=len(data), extended_id=m.is_extended_id)
+        return None
+
+    def _tx(self, m: isotp.CanMessage) -> None:
+        self.bus.send(can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data),
+                                  is_extended_id=False))
+
+    # -- requests -----------------------------------------------------------------------
+    def build(self, head: bytes, body: bytes = b"", signed: bool = False,
+              seed: bytes | None = None) -> bytes:
+        """A request from this tool with a fresh nonce; ``signed``: with the MAC over the
+        seed (a new one is requested unless given)."""
+        nonce = os.urandom(gp.NONCE_LEN)
+        tag = b""
+        if signed:
+            if self.key is None:
+                raise TransferRefused("no_key", "this request needs the upload key (--key)")
+            seed = self.seed() if seed is None else seed
+            tag = gp.mac(self.key, seed, head, self.client, nonce, body)
+        return gp.build_request(head, self.client, nonce, body, tag)
+
+    def send(self, req: bytes, timeout_s: float | None = None) -> bytes:
+        """Send ``req``; the body of the controller's positive answer to it, or raise."""
+        self.stack.send(req)
+        t_end = time.monotonic() + (self.timeout if timeout_s is None else timeout_s)
+        while (rem := t_end - time.monotonic()) > 0:
+            resp = self.stack.recv(block=True, timeout=rem)
+            answer = gp.open_response(req, None if resp is None else bytes(resp), self.key)
+            if answer is None:
+                if resp is not None:
+                    self.ignored += 1
+                continue
+            return gp.check_response(req, answer)
+        raise TransferRefused("no_response", "no response from the controller (is it "
+                                             "running on this bus?)")
+
+    def request(self, head: bytes, body: bytes = b"", signed: bool = False,
+                retry_on: tuple[str, ...] = ()) -> bytes:
+        """Send a request, again (a new nonce, and a new seed if signed) while the answer
+        is a refusal in ``retry_on``, up to TRIES times. Each attempt waits ANSWER_TIMEOUT_S
+        (at most the tool's timeout) when it may be retried, else the whole timeout."""
+        tries = TRIES if retry_on else 1
+        for attempt in range(tries):
+            last = attempt == tries - 1
+            wait = self.timeout if last else min(self.timeout, ANSWER_TIMEOUT_S)
+            try:
+                return self.send(self.build(head, body, signed), timeout_s=wait)
+            except TransferRefused as exc:
+                if exc.nrc not in retry_on or last:
+                    raise
+                self.resent += 1
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def seed(self) -> bytes:
+        return self.request(bytes([gp.SID_SECURITY, 0x01]),
+                            retry_on=("no_response",))[:gp.SEED_LEN]
+
+    def read(self, did: int) -> bytes:
+        return self.request(bytes([gp.SID_READ]) + did.to_bytes(2, "big"),
+                            retry_on=("no_response",))
+
+    def show(self) -> dict[str, Any]:
+        info = json.loads(self.read(gp.DID_INFO))
+        info["answer_authenticated"] = self.key is not None
+        return info
+
+    def active_set(self) -> dict[str, Any]:
+        return json.loads(gp.unpack_gains(self.read(gp.DID_GAINS)))
+
+    def write(self, payload: bytes, set_id: str | None = None) -> str:
+        """Download ``payload`` (a packed gain set, id ``set_id`` if known) in blocks; the
+        id of the staged set.
+
+        On a shared bus a foreign frame can get into any request: a signed request that
+        arrived changed is refused as ``invalid_key`` by a controller whose answers carry
+        this tool's key (so the key is right and the request was changed on the way), and
+        is sent again with a new seed; a block that arrived changed (CRC) or was not
+        answered is sent again; each counts in ``resent``. A request changed so much that
+        the answer is for another tool is not answered for this one: it is sent again
+        after ANSWER_TIMEOUT_S."""
+        digest = hashlib.sha256(payload).digest()
+        self.request(bytes([gp.SID_DOWNLOAD]), len(payload).to_bytes(4, "big") + digest,
+                     signed=True, retry_on=RESEND)
+        for i, at in enumerate(range(0, len(payload), gp.BLOCK_BYTES)):
+            block = payload[at:at + gp.BLOCK_BYTES]
+            req = self.build(bytes([gp.SID_TRANSFER, (i + 1) & 0xFF]), gp.crc32(block) + block)
+            for attempt in range(BLOCK_TRIES):
+                try:
+                    self.send(req, timeout_s=min(self.timeout, ANSWER_TIMEOUT_S))
+                    break
+                except TransferRefused as exc:
+                    if exc.nrc not in ("transfer_data_suspended", "no_response") \
+                            or attempt == BLOCK_TRIES - 1:
+                        raise
+                    self.resent += 1
+        try:
+            return self.request(bytes([gp.SID_EXIT]), retry_on=("no_response",)).decode()
+        except TransferRefused as exc:
+            # an exit carried out whose answer was lost: the retry finds nothing to finish,
+            # and the set is staged
+            if exc.nrc == "request_sequence_error" and set_id is not None \
+                    and self.show()["staged_id"] == set_id:
+                return set_id
+            raise
+
+    def routine(self, rid: int, set_id: str) -> dict[str, Any]:
+        """Activate (or roll back to) ``set_id``. A request changed on the way is sent
+        again; one whose answer never came is checked against the controller's report: if
+        the set is active, it was carried out."""
+        head = bytes([gp.SID_ROUTINE, 0x01]) + rid.to_bytes(2, "big")
+        try:
+            return json.loads(self.request(head, set_id.encode("ascii"), signed=True,
+                                           retry_on=("invalid_key",)))
+        except TransferRefused as exc:
+            if exc.nrc != "no_response":
+                raise
+            info = self.show()
+            done = [s for s in info["switches"] if s["id"] == set_id]
+            if info["active_id"] != set_id or not done:
+                raise
+            return {"id": set_id, "sample": done[-1]["sample"],
+                    "previous_id": done[-1]["previous"], "source": done[-1]["source"]}
+
+    def upload(self, doc: dict[str, Any]) -> dict[str, Any]:
+        """Write, activate, read back; returns the activation (id, sample, previous_id).
+
+        The read-back is the controller's own report of its active set (``show``): with
+        the key, an authenticated answer, so it proves the set runs."""
+        staged = self.write(gp.pack_gains(doc), set_id=doc.get("id"))
+        done = self.routine(gp.RID_ACTIVATE, staged)
+        back = self.show()
+        if back["active_id"] != staged or done["id"] != staged:
+            raise TransferRefused("read_back",
+                                  f"read back {back['active_id']!r}, expected {staged!r}")
+        return done
+
+    def rollback(self) -> dict[str, Any]:
+        """Back to the previous set (the one ``show`` names as previous)."""
+        prev = self.show()["previous_id"]
+        if prev is None:
+            raise TransferRefused("conditions_not_correct", "there is no previous set")
+        return self.routine(gp.RID_ROLLBACK, prev)

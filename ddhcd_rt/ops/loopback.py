@@ -1,0 +1,256 @@
+"""The main job: the controller (``ddhcd run``) and the plant emulator
+(``plant-emulator run``) as two OS processes on one bus, a reference run end to end, both
+stopped cleanly, and one summary (with the same reference through the offline loop)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import select
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from ddhcd_rt.config.params import default_params, load_params
+from ddhcd_rt.control.gains import default_gains_path, load
+from ddhcd_rt.wire.bus import default_bus
+from ddhcd_rt.wire.protocol import Codec, bus_load
+
+log = logging.getLogger(__name__)
+
+def _resolve_gains(gains_path: str | None, config: str | None, tmp: Path) -> Path:
+    """The gain file of a run: the one given (checked against the parameters), else the
+    shipped one when the parameters are the defaults' drive and design, else a design
+    made now for them (a config that changes only the LQR weights changes the gains too,
+    though the shipped set would still load)."""
+    params = load_params(config)
+    if gains_path:
+        load(gains_path, params.fingerprint(), params.ddm.sample_period_s)
+        return Path(gains_path)
+    default = default_params()
+    if params.fingerprint() == default.fingerprint() and params.control == default.control:
+        return default_gains_path()
+    from ddhcd_rt.control.gains import dump
+    from ddhcd_rt.design.lqr import design
+
+    log.info("the config changes the drive or its design: designing gains for it")
+    out = tmp / "gains.json"
+    dump(design(params), out)
+    return out
+
+
+def rt_args(lockstep: bool, cpu: int) -> list[str]:
+    """Real-time settings for a real-time run: each node on its own CPU at SCHED_FIFO 50
+    (taken where permitted, reported where not); none for lock-step."""
+    if lockstep:
+        return []
+    return ["--rt-priority", "50", "--cpu", str(cpu % (os.cpu_count() or 1))]
+
+
+class Nodes:
+    """The controller and plant-emulator processes of one loopback: commands, start (each
+    waits for the process's own READY line), and their stderr, kept in files (a pipe that
+    nobody reads while a node logs a burst of faults would block that node)."""
+
+    def __init__(self, tmp: Path, *, ctl_bus: str, rig_bus: str, lockstep: bool, gains: Path,
+                 config: str | None, reference: str | None, ctl_limit_s: float,
+                 end_after_silence_s: float, extra_ctl_args: tuple[str, ...] = (),
+                 extra_rig_args: tuple[str, ...] = (), startup_timeout_s: float = 900.0
+                 ) -> None:
+        self.tmp = tmp
+        common = ["--config", config] if config else []
+        ref = ["--reference", reference] if reference else []
+        self.env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.startup_timeout_s = startup_timeout_s
+        self.ctl_cmd = [sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", ctl_bus,
+                        "--gains", str(gains), "--summary", str(tmp / "ctl.json"),
+                        "--end-after-silence", str(end_after_silence_s),
+                        "--duration", str(ctl_limit_s), *common, *ref,
+                        *rt_args(lockstep, cpu=1),
+                        *(["--sample-timeout", "2.0"] if lockstep else []), *extra_ctl_args]
+        self.rig_cmd = [sys.executable, "-m", "plant_emulator.cli", "run", "--bus", rig_bus,
+                        "--lockstep" if lockstep else "--realtime",
+                        "--summary", str(tmp / "rig.json"), *common,
+                        *rt_args(lockstep, cpu=0), *extra_rig_args]
+        self.starts = {"controller": 0, "rig": 0}
+
+    def _err(self, who: str) -> Any:
+        self.starts[who] += 1
+        return open(self.tmp / f"{who}-{self.starts[who]}.err", "w")
+
+    def stderr(self, who: str) -> str:
+        return "".join((self.tmp / f"{who}-{i}.err").read_text()
+                       for i in range(1, self.starts[who] + 1))
+
+    def start_controller(self) -> subprocess.Popen:
+        """Start the controller and wait for its READY (bus open, gains checked)."""
+        return self._start("controller", self.ctl_cmd)
+
+    def start_rig(self, duration_s: float) -> subprocess.Popen:
+        """Start the emulator; it says READY once its compiled kernel is loaded (minutes on
+        a slow guest that compiles it for the first time); only then does the run's time
+        limit start."""
+        return self._start("rig", [*self.rig_cmd, "--duration", str(duration_s)])
+
+    def _start(self, who: str, cmd: list[str]) -> subprocess.Popen:
+        with self._err(who) as err:
+            proc, ok = spawn_ready(cmd, stdout=err, stderr=err, env=self.env,
+                                   timeout_s=self.startup_timeout_s)
+        if not ok:
+            proc.kill()
+            proc.wait()
+            raise RuntimeError(f"{who} did not start: {self.stderr(who)[-2000:]}")
+        return proc
+
+    def summaries(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        try:
+            rs = json.loads((self.tmp / "rig.json").read_text())
+            cs = json.loads((self.tmp / "ctl.json").read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise RuntimeError(f"a node did not report: {exc}\n"
+                               f"rig: {self.stderr('rig')[-2000:]}\n"
+                               f"controller: {self.stderr('controller')[-2000:]}") from None
+        return rs, cs
+
+
+def spawn_ready(cmd: list[str], *, timeout_s: float, **popen: Any
+                ) -> tuple[subprocess.Popen, bool]:
+    """Start a node with ``--ready-fd`` on a pipe of its own and wait, at most
+    ``timeout_s``, for its READY; (process, whether it said READY in time). Its stdout
+    and stderr are the caller's to choose (``popen``)."""
+    r, w = os.pipe()
+    try:
+        proc = subprocess.Popen([*cmd, "--ready-fd", str(w)], pass_fds=(w,), **popen)
+    finally:
+        os.close(w)
+    got = b""
+    t_end = time.monotonic() + timeout_s
+    try:
+        while b"\n" not in got and (rem := t_end - time.monotonic()) > 0:
+            ready, _, _ = select.select([r], [], [], rem)
+            if not ready:
+                break
+            chunk = os.read(r, 64)
+            if not chunk:  # closed without READY: the process ended or failed
+                break
+            got += chunk
+    finally:
+        os.close(r)
+    return proc, got.strip() == b"READY"
+
+
+def finish(proc: subprocess.Popen, timeout_s: float, *, terminate: bool = False) -> int:
+    """Wait for a node to end (SIGTERM first if ``terminate``); kill it past the time."""
+    if terminate and proc.poll() is None:
+        proc.terminate()
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait()
+
+
+def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | None = None,
+             lockstep: bool = False, gains_path: str | None = None, config: str | None = None,
+             offline: bool = True, extra_rig_args: tuple[str, ...] = (),
+             extra_ctl_args: tuple[str, ...] = (),
+             startup_timeout_s: float = 900.0) -> dict[str, Any]:
+    why = "given"
+    if bus is None:
+        bus, why = default_bus()
+    log.info("bus %s (%s)", bus, why)
+    with tempfile.TemporaryDirectory(prefix="ddhcd-loopback-") as td:
+        tmp = Path(td)
+        gains = _resolve_gains(gains_path, config, tmp)
+        nodes = Nodes(tmp, ctl_bus=bus, rig_bus=bus, lockstep=lockstep, gains=gains,
+                      config=config, reference=reference,
+                      ctl_limit_s=duration_s * (40 if lockstep else 3) + startup_timeout_s + 60,
+                      end_after_silence_s=1.0 if not lockstep else 3.0,
+                      extra_ctl_args=extra_ctl_args, extra_rig_args=extra_rig_args,
+                      startup_timeout_s=startup_timeout_s)
+        t0 = time.monotonic()
+        ctl = nodes.start_controller()
+        try:
+            rig = nodes.start_rig(duration_s)
+        except RuntimeError:
+            finish(ctl, 10, terminate=True)
+            raise
+        rig_rc = finish(rig, duration_s * (40 if lockstep else 3) + 60)
+        ctl_rc = finish(ctl, 30)
+        wall = time.monotonic() - t0
+        rs, cs = nodes.summaries()
+        errs = {"rig": nodes.stderr("rig"), "controller": nodes.stderr("controller")}
+        out = report(rs, cs, bus=bus, why=why, lockstep=lockstep, duration_s=duration_s,
+                     wall_s=wall, stderr=errs, rig_exit=rig_rc, controller_exit=ctl_rc)
+        if offline:  # with the same gains (a design made for the config lives in tmp)
+            out["offline_rms_position_error_m"] = offline_rms(
+                config, gains, reference, duration_s, cs["first_run_sample"])
+    return out
+
+
+def state_at_stream_end(cs: dict[str, Any]) -> str:
+    """The controller's state when the rig's stream ended. The end of a stream is a
+    silence, so the controller's last change before its shutdown is a hold on the sample
+    timeout, as it must be; that one is not the run's result and is passed over. (It used
+    to be told by its sample number, within 2 of the rig's last, which failed when a
+    stall near the end made the controller log it a few samples earlier.)"""
+    during = [st_why for _, *st_why in cs["transitions"] if st_why[1] != "shutdown"]
+    if during and during[-1][1] == "sample_timeout":
+        during.pop()
+    return during[-1][0] if during else cs["state"]
+
+
+def report(rs: dict[str, Any], cs: dict[str, Any], *, bus: str, why: str, lockstep: bool,
+           duration_s: float, wall_s: float, stderr: dict[str, str], rig_exit: int,
+           controller_exit: int) -> dict[str, Any]:
+    """One summary of a loopback from the two nodes' own summaries."""
+    bl = bus_load(Codec())
+    out: dict[str, Any] = {
+        "bus": bus, "bus_choice": why, "mode": "lockstep" if lockstep else "realtime",
+        "duration_s": duration_s, "wall_s": wall_s,
+        "samples": rs["samples"],
+        # a command not at the rig when its chamber's decision angle came (late ones are
+        # counted there too), plus the controller's own compute overruns
+        "deadline_misses": rs["missing_commands"] + cs["deadline_misses"],
+        "late_commands": rs["late_commands"], "missing_commands": rs["missing_commands"],
+        "bad_commands": rs["bad_commands"],
+        "command_latency_us": rs["command_latency_us"],
+        "rig_lateness_us": rs["lateness_us"],
+        "controller_compute_us": cs["compute_us"],
+        "bus_load": {k: float(v) for k, v in bl["load"].items()},
+        "rms_position_error_m": cs["rms_position_error_m"],
+        "max_position_error_m": cs["max_position_error_m"],
+        "max_pressure_error_bar": cs["max_pressure_error_bar"],
+        "rejected_frames": {"controller": cs["rejected_frames"], "rig": rs["rejected_frames"]},
+        "controller_state": cs["state"],
+        "controller_state_at_stream_end": state_at_stream_end(cs),
+        "first_run_sample": cs["first_run_sample"],
+        "transitions": cs["transitions"][:20],
+        "realtime": [line for line in (stderr["controller"] + stderr["rig"]).splitlines()
+                     if "real-time:" in line],
+        "rig_exit": rig_exit, "controller_exit": controller_exit,
+        "controller": cs, "rig": rs,
+    }
+    out["ok"] = (rig_exit == 0 and controller_exit == 0 and rs["samples"] > 0
+                 and cs["samples_run"] > 0 and not math.isnan(cs["rms_position_error_m"]))
+    if not out["ok"]:
+        out["stderr"] = {k: v[-2000:] for k, v in stderr.items()}
+    return out
+
+
+def offline_rms(config: str | None, gains_path: str | Path, reference: str | None,
+                duration_s: float, start_sample: int | None) -> float:
+    """The same reference through ``simulate`` (lock-step, no CAN, measurements quantised
+    as on the wire), scored over the samples the HIL controller ran."""
+    from ddhcd_rt.ops.simulate import simulate
+
+    params = load_params(config)
+    g = load(gains_path, params.fingerprint(), params.ddm.sample_period_s)
+    r = simulate(params, g, reference, duration_s, start_sample=start_sample or 0,
+                 wire=True)
+    return r.metrics["rms_position_error_run_m"]

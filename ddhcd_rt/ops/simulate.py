@@ -1,0 +1,219 @@
+"""Offline closed loop: the runtime controller against the non-linear plant, lock-step.
+
+No CAN: each sample the plant's measurement goes straight to ``Controller.step`` and the
+decisions straight back, with the same timing as the HIL loop (decisions for sample k+1
+from the measurement of sample k).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ddhcd_rt.config.params import Params
+from ddhcd_rt.control.gains import GainSet
+from ddhcd_rt.control.law import Controller, Decisions, Sample
+from ddhcd_rt.control.references import is_periodic, position_reference
+from plant_emulator import kernel as K
+from plant_emulator.model import Plant
+
+COLUMNS = ("t_s", "position_m", "reference_m", "velocity_m_s", "velocity_est_m_s",
+           "pressure_piston_pa", "pressure_rod_pa", "u_piston", "u_rod", "ubar_piston",
+           "ubar_rod", "flow_piston_m3s", "flow_rod_m3s")
+TRANSIENT_S = 1.0
+
+
+@dataclass
+class SimResult:
+    records: np.ndarray                     # one row per sample, COLUMNS
+    metrics: dict[str, float]
+    totals: dict[str, float] = field(default_factory=dict)
+    decisions: np.ndarray | None = None     # ubar for sample k+1, per row k
+    rod_pressure_reference_pa: float = math.nan
+
+    def col(self, name: str) -> np.ndarray:
+        return self.records[:, COLUMNS.index(name)]
+
+
+def make_controller(params: Params, gains: GainSet, reference: str | None) -> Controller:
+    return Controller(gains, params.ddm.chambers_per_bank, position_reference(params, reference),
+                      params.control.rod_pressure_reference_pa, params.ddm.sample_period_s)
+
+
+def true_state(plant: Plant, gains: GainSet) -> np.ndarray:
+    """The plant's state in the design model's coordinates (normalised)."""
+    from ddhcd_rt.core.physics import accumulator_pressure
+
+    m = plant.mech
+    x = [m[K.PP], m[K.PR], m[K.V], m[K.X]]
+    if gains.n_p == 6:
+        a, patm = plant.params.accumulator, plant.params.oil.atmospheric_pressure_pa
+        x += [accumulator_pressure(m[K.VOP], a.volume_piston_m3, a.precharge_piston_pa,
+                                   a.gas_exponent, patm),
+              accumulator_pressure(m[K.VOR], a.volume_rod_m3, a.precharge_rod_pa,
+                                   a.gas_exponent, patm)]
+    return np.array(x, dtype=float) / gains.norm
+
+
+def simulate(params: Params, gains: GainSet, reference: str | None = None,
+             duration_s: float = 10.0, full_state: bool = False, progress: bool = False,
+             start_sample: int = 0, wire: bool = False) -> SimResult:
+    """Run the closed loop for ``duration_s`` and compute the metrics.
+
+    ``start_sample``: the controller idles the drive until then and starts there
+    (bumpless), as the HIL node does after its first consistent samples. ``wire``: the
+    measurements pass through the CAN codec (quantised to the DBC's resolution) exactly as
+    the HIL controller receives them.
+    """
+    plant = Plant(params)
+    ctl = make_controller(params, gains, reference)
+    codec = None
+    if wire:
+        from ddhcd_rt.wire.protocol import Codec
+
+        codec = Codec()
+    n = int(round(duration_s / plant.sample_period_s))
+    rec = np.empty((n, len(COLUMNS)))
+    bar = None
+    if progress and sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, unit="sample", desc="simulate", leave=False)
+    for k in range(n):
+        m = plant.measure()
+        if codec is not None:
+            p = codec.decode(codec.pressure(k, m.pressure_piston_pa, m.pressure_rod_pa, 0))
+            x = codec.decode(codec.position(k, m.position_m, 0)).signals["Position"] * 1e-3
+            s = Sample(m.sample, p.signals["PressurePiston"] * 1e5,
+                       p.signals["PressureRod"] * 1e5, x)
+        else:
+            s = Sample(m.sample, m.pressure_piston_pa, m.pressure_rod_pa, m.position_m)
+        if k < start_sample:
+            plant.apply_sample_decisions(k + 1, 0, 0)
+            d = Decisions(k + 1, 0, 0, 0, 0, 0.0, 0.0)
+        else:
+            if k == start_sample:
+                ctl.reset(s)
+            d = ctl.step(s, true_state(plant, gains) if full_state else None)
+            plant.set_decision(0, d.chamber_piston, d.mode_piston)
+            plant.set_decision(1, d.chamber_rod, d.mode_rod)
+        v0 = plant.acc[K.A_VOL_P], plant.acc[K.A_VOL_R]
+        plant.advance_samples(1)
+        q = ((plant.acc[K.A_VOL_P] - v0[0]) / plant.sample_period_s,
+             (plant.acc[K.A_VOL_R] - v0[1]) / plant.sample_period_s)
+        rec[k] = (m.time_s, s.position_m, ctl.ref(m.time_s), m.velocity_m_s,
+                  ctl.x_hat[2] * gains.norm[2], m.pressure_piston_pa, m.pressure_rod_pa,
+                  d.u_piston, d.u_rod, d.mode_piston, d.mode_rod, q[0], q[1])
+        if bar is not None and k % 50 == 0:
+            bar.update(50)
+    if bar is not None:
+        bar.close()
+    res = SimResult(rec, {}, plant.totals(),
+                    rod_pressure_reference_pa=params.control.rod_pressure_reference_pa)
+    res.metrics = metrics(res, params, reference, ctl.saturated / max(n, 1))
+    res.metrics["refused_samples"] = ctl.faults
+    e_run = (res.col("position_m") - res.col("reference_m"))[start_sample:]
+    res.metrics["rms_position_error_run_m"] = float(np.sqrt(np.mean(e_run ** 2)))
+    res.decisions = rec[:, [COLUMNS.index("ubar_piston"), COLUMNS.index("ubar_rod")]]
+    return res
+
+
+def _moving_average(x: np.ndarray, n: int) -> np.ndarray:
+    if n <= 1 or x.size < n:
+        return x.copy()
+    k = np.ones(n) / n
+    return np.convolve(np.pad(x, (n // 2, n - 1 - n // 2), mode="edge"), k, mode="valid")
+
+
+def phase_lag_s(t: np.ndarray, r: np.ndarray, y: np.ndarray, frequency_hz: float) -> float:
+    """Delay (s) of y behind r at the reference's fundamental: both are fitted by least
+    squares with a sin(wt) + b cos(wt) + c, and the phase difference is converted to time
+    (in [-T/2, T/2))."""
+    w = 2 * math.pi * frequency_hz
+    M = np.column_stack([np.sin(w * t), np.cos(w * t), np.ones_like(t)])
+    (ar, br, _), *_ = np.linalg.lstsq(M, r, rcond=None)
+    (ay, by, _), *_ = np.linalg.lstsq(M, y, rcond=None)
+    dphi = math.atan2(br, ar) - math.atan2(by, ay)
+    dphi = (dphi + math.pi) % (2 * math.pi) - math.pi
+    return dphi / w
+
+
+def metrics(res: SimResult, params: Params, reference: str | None, sat_frac: float
+            ) -> dict[str, float]:
+    t = res.col("t_s")
+    ts = t[1] - t[0] if t.size > 1 else params.ddm.sample_period_s
+    e = res.col("position_m") - res.col("reference_m")
+    after = t >= TRANSIENT_S
+    if not after.any():
+        after = np.ones_like(t, dtype=bool)
+    pe = (res.col("pressure_rod_pa") - params.control.rod_pressure_reference_pa) / 1e5
+    v = res.col("velocity_m_s")
+    n_smooth = max(1, int(round(0.1 / ts)))
+    v_ripple = v - _moving_average(v, n_smooth)
+    qp = res.col("flow_piston_m3s")
+    q_ripple = qp - _moving_average(qp, n_smooth)
+    d = params.ddm
+    one_chamber_peak = 0.5 * d.displacement_piston_bank_m3 * d.omega_rad_s
+    out = {
+        "duration_s": float(t[-1] + ts),
+        "rms_position_error_m": float(np.sqrt(np.mean(e ** 2))),
+        "max_position_error_m": float(np.abs(e).max()),
+        "rms_position_error_after_transient_m": float(np.sqrt(np.mean(e[after] ** 2))),
+        "max_pressure_error_bar": float(np.abs(pe[after]).max()),
+        "rms_pressure_error_bar": float(np.sqrt(np.mean(pe[after] ** 2))),
+        "velocity_ripple_rms_m_s": float(np.sqrt(np.mean(v_ripple[after] ** 2))),
+        "estimator_velocity_rms_error_m_s": float(np.sqrt(np.mean(
+            (res.col("velocity_est_m_s") - v)[after] ** 2))),
+        "flow_ripple_piston_rms_m3s": float(np.sqrt(np.mean(q_ripple[after] ** 2))),
+        "flow_ripple_per_chamber_peak": float(np.sqrt(np.mean(q_ripple[after] ** 2))
+                                              / one_chamber_peak),
+        "saturated_fraction": float(sat_frac),
+        "shaft_energy_j": res.totals.get("shaft_energy_j", math.nan),
+        "hydraulic_energy_j": res.totals.get("hydraulic_energy_j", math.nan),
+        "valve_loss_j": res.totals.get("valve_loss_j", math.nan),
+    }
+    if is_periodic(params, reference):
+        out["phase_lag_s"] = phase_lag_s(t[after], res.col("reference_m")[after],
+                                         res.col("position_m")[after],
+                                         params.reference.frequency_hz)
+    return out
+
+
+def plot(res: SimResult, path: str, title: str) -> None:
+    """Figures 12-13 style: position, velocity, pressures, bank flows, decisions."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = res.col("t_s")
+    fig, ax = plt.subplots(5, 1, figsize=(9, 12), sharex=True)
+    ax[0].plot(t, res.col("reference_m") * 1e3, "--", label="reference")
+    ax[0].plot(t, res.col("position_m") * 1e3, label="position")
+    ax[0].set_ylabel("x_A (mm)")
+    ax[1].plot(t, res.col("velocity_m_s") * 1e3, label="velocity")
+    ax[1].plot(t, res.col("velocity_est_m_s") * 1e3, lw=0.7, label="estimate")
+    ax[1].set_ylabel("v (mm/s)")
+    ax[2].plot(t, res.col("pressure_piston_pa") / 1e5, label="piston side")
+    ax[2].plot(t, res.col("pressure_rod_pa") / 1e5, label="rod side")
+    ax[2].axhline(res.rod_pressure_reference_pa / 1e5, ls="--", c="gray", label="rod reference")
+    ax[2].set_ylabel("p (bar)")
+    ax[3].plot(t, res.col("flow_piston_m3s") * 6e4, lw=0.6, label="piston bank")
+    ax[3].plot(t, res.col("flow_rod_m3s") * 6e4, lw=0.6, label="rod bank")
+    ax[3].set_ylabel("Q (L/min)")
+    ax[4].step(t, res.col("ubar_piston"), lw=0.5, label="piston bank")
+    ax[4].step(t, res.col("ubar_rod") - 3, lw=0.5, label="rod bank (offset -3)")
+    ax[4].plot(t, res.col("u_piston"), lw=1.2, label="u piston")
+    ax[4].plot(t, res.col("u_rod") - 3, lw=1.2, label="u rod")
+    ax[4].set_ylabel("decision / u")
+    ax[4].set_xlabel("t (s)")
+    for a in ax:
+        a.grid(True, alpha=0.3)
+        a.legend(loc="upper right", fontsize=8)
+    ax[0].set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

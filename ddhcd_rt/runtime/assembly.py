@@ -1,0 +1,143 @@
+"""Sample assembly: the controller's receive side as a pure class. Frames (already
+decoded and E2E-checked) go in; out come events: a complete sample, a sample given up, a
+rejection by class, a reason to hold, a restarted stream. No bus, no clock, no state
+machine: ``runtime.node`` turns the events into actions (docs/protocol.md, "Controller
+states").
+
+A sample is complete with one SHAFT, PRESSURE and POSITION frame of the same number.
+SHAFT carries 16 bits of the number, the others 8; both are unwrapped against the sample
+expected next.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ddhcd_rt.wire import protocol as proto
+
+
+@dataclass(frozen=True)
+class Complete:
+    """Sample ``k`` is complete; ``consecutive``: it follows the last one directly."""
+
+    k: int
+    frames: dict[int, proto.Decoded]
+    consecutive: bool
+
+
+@dataclass(frozen=True)
+class GiveUp:
+    """Sample ``k`` will not be decided on: the drive idles for sample k + 1."""
+
+    k: int
+
+
+@dataclass(frozen=True)
+class Reject:
+    """A frame accepted by E2E but refused for its sample (counted by ``kind``)."""
+
+    kind: str
+    detail: str
+
+
+@dataclass(frozen=True)
+class Hold:
+    """The stream cannot be trusted for now: hold with ``reason``."""
+
+    reason: str
+
+
+@dataclass(frozen=True)
+class Resync:
+    """After a silence the stream began again at ``tag`` (a restarted rig)."""
+
+    last: int
+    tag: int
+
+
+Event = Complete | GiveUp | Reject | Hold | Resync
+
+
+class SampleAssembler:
+    """Frames -> samples for one stream. ``timeout_s``: a frame received longer ago than
+    this (the loop was stalled) is never decided on."""
+
+    def __init__(self, timeout_s: float) -> None:
+        self.timeout_s = timeout_s
+        self.parts: dict[int, dict[int, proto.Decoded]] = {}
+        self.k_last = -1        # the last sample completed or given up (full index)
+        self.poison = False     # an E2E failure came between samples: give up the next
+        self.silent = False     # no sample for the timeout: a stream may begin again
+        self.resyncs = 0
+
+    def full_index(self, d: proto.Decoded) -> int:
+        """Full sample index of a frame: SHAFT carries 16 bits, the others 8."""
+        ref = self.k_last + 1
+        if "Sample" in d.signals:
+            tag, mod = int(d.signals["Sample"]), 0x10000
+        else:
+            tag, mod = int(d.signals["SampleLow"]), 0x100
+        return ref + ((tag - ref + mod // 2) % mod) - mod // 2
+
+    def e2e_failure(self) -> list[Event]:
+        """A frame failed E2E: the sample it belonged to can no longer be trusted. Give up
+        the samples in progress now, or, if none had begun, the next one seen."""
+        out: list[Event] = [Hold("e2e_error")]
+        if self.parts:
+            for k in sorted(self.parts):
+                out.append(self._give_up(k))
+        else:
+            self.poison = True
+        return out
+
+    def silence(self) -> None:
+        """No sample for the sample timeout: the next SHAFT may start a new stream."""
+        self.silent = True
+
+    def frame(self, d: proto.Decoded, age_s: float = 0.0) -> list[Event]:
+        """One accepted frame of the stream (``age_s``: how long ago it was received)."""
+        if d.frame_id not in proto.SAMPLE_FRAMES:
+            return []
+        out: list[Event] = []
+        k = self.full_index(d)
+        if self.silent and d.frame_id == proto.SHAFT and k <= self.k_last:
+            # the numbers went back after a silence: the rig began again; follow it
+            tag = int(d.signals["Sample"])
+            out.append(Resync(self.k_last, tag))
+            self.resyncs += 1
+            self.parts.clear()
+            k, self.k_last = tag, tag - 1
+        if age_s > self.timeout_s:
+            # received longer ago than the timeout (frames queued while the loop stalled):
+            # a command from it would come too late
+            self.parts.pop(k, None)
+            self.k_last = max(self.k_last, k)
+            return [*out, Reject("stale", f"{d.name} for sample {k} received "
+                                          f"{age_s * 1e3:.1f} ms ago"), Hold("late_sample")]
+        if self.poison and k > self.k_last:
+            self.poison = False
+            out.append(self._give_up(k))
+        if k <= self.k_last:
+            return [*out, Reject("stale", f"{d.name} for sample {k}, already past "
+                                          f"{self.k_last}")]
+        for older in sorted(s for s in self.parts if s < k):
+            # a newer sample began while an older one is incomplete: never decide on it
+            del self.parts[older]
+            out += [Reject("wrong_sample", f"sample {older} incomplete when {k} began"),
+                    Hold("incomplete_sample")]
+        got = self.parts.setdefault(k, {})
+        if d.frame_id in got:
+            return [*out, Reject("wrong_sample", f"second {d.name} for sample {k}")]
+        got[d.frame_id] = d
+        if len(got) == len(proto.SAMPLE_FRAMES):
+            del self.parts[k]
+            consecutive = k == self.k_last + 1
+            self.k_last = k
+            self.silent = False
+            out.append(Complete(k, got, consecutive))
+        return out
+
+    def _give_up(self, k: int) -> GiveUp:
+        self.parts.pop(k, None)
+        self.k_last = max(self.k_last, k)
+        return GiveUp(k)

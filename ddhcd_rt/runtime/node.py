@@ -1,0 +1,385 @@
+"""The controller as a CAN node: frames in -> sample assembly and checks -> control law ->
+command frame out, once per sample (docs/protocol.md).
+
+States (the DBC's value table): INIT (opening the bus, loading gains) -> READY (bus up,
+gains valid, waiting for a consistent stream) -> RUN; HOLD (a sample missing, incomplete,
+out of order, failing E2E, received too long ago, or a non-finite value in the law: all
+idle, the load holds) back to RUN after ``resume_samples`` consistent samples, with a
+bumpless restart; FAULT (unrecoverable). Every state change has a reason, sent in the
+heartbeat and logged. The lifecycle, the receive and send paths and the telemetry are the
+base's (``wire.node.Node``); sample assembly is ``runtime.assembly``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import can
+import numpy as np
+
+from ddhcd_rt.control.law import Controller, Sample
+from ddhcd_rt.core.errors import GainError
+from ddhcd_rt.core.timing import IDLE, motor_slot
+from ddhcd_rt.runtime import assembly as A
+from ddhcd_rt.wire import protocol as proto
+from ddhcd_rt.wire.node import Node
+from ddhcd_rt.wire.protocol import Codec
+
+log = logging.getLogger(__name__)
+
+HISTORY = 1 << 20   # per-sample records kept for the summary (35 min at 2 ms)
+TRANSITIONS = 5000  # the last state changes, in the summary
+WAKE_S = 0.05       # the loop wakes at least this often (heartbeat, watchdog)
+
+
+class ControllerNode(Node):
+    status_id, info_id = proto.CTRL_STATUS, proto.CTRL_INFO
+
+    def __init__(self, controller: Controller, bus: can.BusABC, *, sample_period_s: float,
+                 n_chambers: int, duration_s: float | None = None,
+                 resume_samples: int = 3, timeout_samples: float = 2.0,
+                 valve_margin_s: float = 0.3e-3,
+                 end_after_silence_s: float | None = None, record: str | None = None,
+                 codec: Codec | None = None,
+                 notify: Callable[[str], None] | None = None,
+                 watchdog_interval_s: float = 0.5, ready_fd: int | None = None) -> None:
+        super().__init__(bus, accept_ids=proto.RIG_TO_CTRL, codec=codec, ready_fd=ready_fd)
+        self.ctl = controller
+        self.ts = sample_period_s
+        self.n = n_chambers
+        self.duration = duration_s
+        self.resume_samples = resume_samples
+        self.timeout_s = timeout_samples * sample_period_s
+        self.valve_margin_s = valve_margin_s
+        self.end_after_silence = end_after_silence_s
+        self.status_cycle_s = self.codec.cycle_s(proto.CTRL_STATUS)
+        self.asm = A.SampleAssembler(self.timeout_s)
+        self.state = "INIT"
+        self.reason = "none"
+        # the last TRANSITIONS state changes (sample, state, reason) and their monotonic
+        # times (the fault runner measures detection latency with them)
+        self.transitions: deque[tuple[int, str, str]] = deque(maxlen=TRANSITIONS)
+        self.transition_t: deque[float] = deque(maxlen=TRANSITIONS)
+        self.first_run_sample: int | None = None
+        self.recorder = can.Logger(record) if record else None
+        self.good_run = 0
+        self.samples_run = 0
+        self.deadline_misses = 0
+        self.miss_samples: list[int] = []   # the first 100 samples that missed
+        self.compute_us: deque[float] = deque(maxlen=HISTORY)
+        self.errors: deque[float] = deque(maxlen=HISTORY)   # position error per RUN sample (m)
+        self.pressure_errors: deque[float] = deque(maxlen=HISTORY)
+        self.decisions: deque[tuple[int, int, int]] = deque(maxlen=HISTORY)
+        self.service: Any = None       # the GainServer, when uploads are served
+        self.gain_switches: list[dict[str, Any]] = []
+        self._swap: list[Any] | None = None   # [gain set, source, done, sample, error]
+        self._swap_lock = threading.Lock()
+        self.notify = notify
+        self.watchdog_interval = watchdog_interval_s
+        self.watchdog_pings = 0
+        self._wd_last = 0.0
+        self._wd_mark = (0, 0)          # (samples, misses) at the last ping
+        self.holds = 0
+        self.resume_u: list[float] = []   # max |u| of the first decision of each RUN
+        self.sample_timeouts = 0
+        self._hb_last = 0.0
+        self._last_rx = time.monotonic()
+        self._last_sample_t: float | None = None
+
+    @property
+    def k_last(self) -> int:
+        """The last sample completed or given up (full index)."""
+        return self.asm.k_last
+
+    # -- state ---------------------------------------------------------------------------
+    def _set(self, state: str, reason: str, k: int) -> None:
+        if state == "HOLD" and self.state != "HOLD":
+            self.holds += 1
+        if reason == "sample_timeout" and self.reason != "sample_timeout":
+            self.sample_timeouts += 1
+        if state == "RUN" and self.first_run_sample is None:
+            self.first_run_sample = k
+        if state != self.state or reason != self.reason:
+            self.transitions.append((k, state, reason))
+            self.transition_t.append(time.monotonic())
+            log.info("sample %d: %s -> %s (%s)", k, self.state, state, reason)
+        self.state, self.reason = state, reason
+
+    def _hold(self, reason: str) -> None:
+        if self.state in ("RUN", "READY", "HOLD"):
+            self._set("HOLD" if self.state != "READY" else "READY", reason, self.k_last)
+        self.good_run = 0
+
+    # -- frames out ----------------------------------------------------------------------
+    def send(self, msg: can.Message, deadline: float = 0.0) -> bool:
+        """The base's send, recorded (``--record``). A valve command that cannot go makes
+        the rig idle that sample, the safe state."""
+        msg.timestamp = time.time()
+        ok = super().send(msg, deadline)
+        if ok and self.recorder:
+            self.recorder.on_message_received(msg)
+        return ok
+
+    def on_send_error(self, exc: can.CanError) -> None:
+        # not a full queue: the bus is down (the socket reports it on whichever call comes
+        # first, a send or a receive): hold, as a failed receive does
+        self._hold("bus_error")
+
+    def on_bus_error(self, exc: can.CanError, timeout: float) -> None:
+        self._hold("bus_error")
+        time.sleep(self.ts)  # a bus that went down: poll, do not spin
+
+    def _cmd(self, k: int, ch_p: int, m_p: int, ch_r: int, m_r: int, u_p: float, u_r: float
+             ) -> None:
+        c = self.alive.next(proto.VALVE_CMD)
+        # the command must be on the bus before the rig's latch: one sample period after
+        # the measurement came, less the valve margin
+        t = self._last_sample_t or time.monotonic()
+        self.send(self.codec.valve_cmd(k, ch_p, m_p, ch_r, m_r, u_p, u_r, c),
+                  deadline=t + self.ts - self.valve_margin_s)
+
+    def _idle(self, k: int) -> None:
+        ch = motor_slot(k, self.n)
+        self._cmd(k, ch, IDLE, ch, IDLE, 0.0, 0.0)
+
+    def status_signals(self) -> dict[str, Any]:
+        return {"State": proto.STATE[self.state], "Reason": proto.REASON[self.reason],
+                "GainsId": int(self.ctl.g.id[:2], 16), "Rejected": self.rx.total_rejected,
+                "DeadlineMisses": self.deadline_misses}
+
+    def info_signals(self, mux: int) -> dict[str, Any]:
+        if mux == 0:
+            return {"UptimeS": self.uptime_s, "Holds": self.holds}
+        if mux == 1:
+            return {"SamplesRun": self.samples_run & 0xFFFFFFFF,
+                    "DeadlineMisses": self.deadline_misses}
+        if mux == 2:
+            return {"E2ERejected": self.rx.total_rejected,
+                    "SampleTimeouts": self.sample_timeouts,
+                    "SendErrors": sum(self.send_errors.values())}
+        return {"GainsId": int(self.ctl.g.id, 16)}
+
+    def _periodic(self, now: float) -> None:
+        """Heartbeat and info at their DBC cycle, by the clock: they also go out while no
+        samples come; the watchdog ping while the loop keeps its deadlines."""
+        if now - self._hb_last >= self.status_cycle_s:
+            self._hb_last = now
+            self.heartbeat()
+            self.info()
+        if self.notify is not None and now - self._wd_last >= self.watchdog_interval:
+            s0, m0 = self._wd_mark
+            ds, dm = self.samples_run - s0, self.deadline_misses - m0
+            self._wd_mark = (self.samples_run, self.deadline_misses)
+            self._wd_last = now
+            # kept its deadlines: at most 1 in 10 samples of this interval missed (a rare
+            # miss is counted and reported, not a reason to restart the controller)
+            if dm * 10 <= max(ds, 1):
+                self.notify("WATCHDOG=1")
+                self.watchdog_pings += 1
+
+    # -- gain swap -------------------------------------------------------------------------
+    def request_swap(self, gains: Any, source: str, timeout_s: float = 5.0) -> int:
+        """From the gain server's thread: swap at the loop's next sample boundary; return
+        the first sample decided with ``gains`` (-1 if the loop did not take it). Raises
+        GainError if the loop could not adopt the set (the running set stays)."""
+        done = threading.Event()
+        job: list[Any] = [gains, source, done, -1, None]
+        self._swap = job
+        if not done.wait(timeout_s):
+            with self._swap_lock:
+                if self._swap is job:  # never taken: withdraw it
+                    self._swap = None
+                    return -1
+            done.wait()  # taken just now: the loop is swapping
+        if job[4] is not None:
+            raise GainError(f"the loop could not adopt set {gains.id}: {job[4]}")
+        return int(job[3])
+
+    def _apply_swap(self, k_first: int) -> None:
+        with self._swap_lock:
+            job, self._swap = self._swap, None
+        if job is None:
+            return
+        gains, source, done = job[:3]
+        old = self.ctl.g.id
+        try:
+            u_old, u_new = self.ctl.adopt(gains)
+        except Exception as exc:  # noqa: BLE001 - the loop goes on with the running set
+            job[4] = f"{type(exc).__name__}: {exc}"
+            log.warning("sample %d: gain set %s not adopted (%s); %s stays", k_first,
+                        gains.id, job[4], old)
+            done.set()
+            return
+        self.gain_switches.append({"sample": k_first, "id": gains.id, "previous": old,
+                                   "source": source,
+                                   "bump": float(np.abs(u_new - u_old).max())})
+        job[3] = k_first
+        done.set()
+
+    # -- frames in -----------------------------------------------------------------------
+    def on_frame(self, msg: can.Message) -> None:
+        if self.recorder:
+            self.recorder.on_message_received(msg)
+        if msg.is_error_frame:
+            self.error_frames += 1
+            return
+        before = self.rx.total_rejected
+        d = self.rx.accept(msg)
+        if d is None:
+            if self.rx.total_rejected > before and self.rx.last_kind in proto.E2E_FAILURES:
+                self._handle(self.asm.e2e_failure())
+            return
+        self._last_rx = time.monotonic()
+        age = time.time() - msg.timestamp if msg.timestamp else 0.0
+        self._handle(self.asm.frame(d, age))
+
+    def _handle(self, events: list[A.Event]) -> None:
+        """What the assembler found, as actions."""
+        for e in events:
+            if isinstance(e, A.Complete):
+                self.on_sample(e.k, e.frames, e.consecutive)
+            elif isinstance(e, A.GiveUp):
+                self._idle(e.k + 1)
+            elif isinstance(e, A.Reject):
+                self.rx.reject(e.kind, e.detail)
+            elif isinstance(e, A.Hold):
+                self._hold(e.reason)
+            elif isinstance(e, A.Resync):
+                log.info("sample %d: stream began again at sample %d", e.last, e.tag)
+
+    @property
+    def resyncs(self) -> int:
+        return self.asm.resyncs
+
+    def _on_silence(self) -> None:
+        """No sample for the sample timeout: hold, in whatever state, and re-learn the E2E
+        counters from the next frames (a restarted peer counts from 0)."""
+        self.asm.silence()
+        self.rx.last_counter.clear()
+        self._hold("sample_timeout")
+
+    # -- a sample --------------------------------------------------------------------------
+    def _decide(self, s: Sample) -> None:
+        """Run the law on sample s, send the command for s.k + 1, book the tracking. A law
+        that refused (a non-finite value) has decided idle: hold, with its reason."""
+        d = self.ctl.step(s)
+        self._cmd(d.k, d.chamber_piston, d.mode_piston, d.chamber_rod, d.mode_rod,
+                  d.u_piston, d.u_rod)
+        if d.fault:
+            self._hold(d.fault)
+            return
+        self.samples_run += 1
+        self.errors.append(s.position_m - self.ctl.ref(s.k * self.ts))
+        self.pressure_errors.append(s.pressure_rod_pa - self.ctl.p_rod_ref)
+        self.decisions.append((d.k, d.mode_piston, d.mode_rod))
+
+    def on_sample(self, k: int, f: dict[int, proto.Decoded], consecutive: bool = True) -> None:
+        t_in = time.perf_counter()
+        self._last_sample_t = time.monotonic()
+        p = f[proto.PRESSURE].signals
+        x = f[proto.POSITION].signals["Position"] * 1e-3
+        s = Sample(k, p["PressurePiston"] * 1e5, p["PressureRod"] * 1e5, x)
+        if not consecutive:
+            self._hold("out_of_order")
+        if self._swap is not None:  # the sample boundary: the decision for k+1 on is new
+            self._apply_swap(k + 1)
+        if self.state == "RUN":
+            self._decide(s)
+        else:
+            self.good_run += 1
+            if self.good_run >= self.resume_samples:
+                self.ctl.reset(s)  # estimate from this sample, bumpless integral states
+                self._set("RUN", "none", k)
+                self._decide(s)
+                if len(self.resume_u) < 1000:  # the first command of each resume: ~0
+                    self.resume_u.append(max(abs(self.ctl.u[0]), abs(self.ctl.u[1])))
+            else:
+                self._idle(k + 1)
+        dt = (time.perf_counter() - t_in) * 1e6
+        self.compute_us.append(dt)
+        if dt > (self.ts - self.valve_margin_s) * 1e6:
+            self.deadline_misses += 1
+            if len(self.miss_samples) < 100:
+                self.miss_samples.append(k)
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def warm_up(self) -> None:
+        """Run the control law and the codec once on a made-up sample, then reset: the
+        first call of each pays for lazy initialisation (LAPACK, caches), which must not
+        land on the first real deadline."""
+        s = Sample(0, 40e5, 40e5, 0.1)
+        self.ctl.reset(s)
+        for k in range(3):
+            self.ctl.step(Sample(k, 40e5, 40e5, 0.1))
+        self.codec.decode(self.codec.valve_cmd(1, 0, IDLE, 0, IDLE, 0.0, 0.0, 0))
+        self.ctl.reset()
+
+    def on_ready(self) -> None:
+        self._set("READY", "waiting_for_stream", -1)
+        if self.service is not None:
+            self.service.start()
+        if self.notify is not None:
+            self.notify("READY=1")
+            self.notify(f"STATUS=READY, gains {self.ctl.g.id}")
+
+    def on_stop(self) -> None:
+        if self.service is not None:
+            self.service.stop()
+        if self.notify is not None:
+            self.notify("STOPPING=1")
+        self._set(self.state, "shutdown", self.k_last)
+        if self.recorder:
+            self.recorder.stop()
+
+    def loop(self) -> None:
+        t_start = time.monotonic()
+        while not self._stop:
+            now = time.monotonic()
+            if self.duration is not None and now - t_start > self.duration:
+                return
+            if (self.end_after_silence is not None and self.k_last >= 0
+                    and now - self._last_rx > self.end_after_silence):
+                return
+            wait = WAKE_S  # heartbeat and watchdog keep their cycle while no frames come
+            if self._last_sample_t is not None and not self.asm.silent:
+                late = now - self._last_sample_t - self.timeout_s
+                if late > 0:
+                    self._on_silence()
+                else:
+                    wait = min(wait, -late)  # wake exactly at the timeout
+            if self._swap is not None and self.state != "RUN":
+                self._apply_swap(self.k_last + 1)  # no decisions running: swap now
+            self._periodic(now)
+            msg = self.receive(wait)
+            if msg is not None:
+                self.on_frame(msg)
+
+    def summary(self) -> dict[str, Any]:
+        e = np.asarray(self.errors)
+        pe = np.asarray(self.pressure_errors)
+        cu = np.asarray(self.compute_us) if self.compute_us else np.array([math.nan])
+        return {
+            "node": "controller", "gains_id": self.ctl.g.id, "state": self.state,
+            "samples_run": self.samples_run, "last_sample": self.k_last,
+            "deadline_misses": self.deadline_misses, "miss_samples": self.miss_samples,
+            "rejected_frames": dict(self.rx.rejected), "error_frames": self.error_frames,
+            "send_errors": dict(self.send_errors), "tx_retries": self.tx_retries,
+            "transitions": list(self.transitions),
+            "transition_t": list(self.transition_t), "resyncs": self.resyncs,
+            "rms_position_error_m": float(np.sqrt(np.mean(e ** 2))) if e.size else math.nan,
+            "max_position_error_m": float(np.abs(e).max()) if e.size else math.nan,
+            "max_pressure_error_bar": float(np.abs(pe).max() / 1e5) if pe.size else math.nan,
+            "compute_us": {"p50": float(np.percentile(cu, 50)),
+                           "p99": float(np.percentile(cu, 99)), "max": float(cu.max())},
+            "first_run_sample": self.first_run_sample,
+            "gain_switches": self.gain_switches, "holds": self.holds,
+            "resume_u_max": max(self.resume_u, default=0.0), "resumes": len(self.resume_u),
+            "sample_timeouts": self.sample_timeouts, "watchdog_pings": self.watchdog_pings,
+            "gain_service": self.service.info() if self.service is not None else None,
+        }

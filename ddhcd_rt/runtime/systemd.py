@@ -1,0 +1,86 @@
+"""What the controller needs when it runs as a service: its settings file
+(``/etc/ddhcd/controller.toml``), the state directory (``/var/lib/ddhcd``), the upload
+key (a systemd credential or a root-only file) and the systemd notifier.
+
+Paths follow systemd's conventions and can be overridden for tests: ``--etc DIR`` (or
+``$CONFIGURATION_DIRECTORY``), ``--state-dir DIR`` (or ``$STATE_DIRECTORY``),
+``--key FILE`` (or ``$CREDENTIALS_DIRECTORY/gain-key``).
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from ddhcd_rt.config.params import ConfigError
+from ddhcd_rt.control.references import NAMES as REFERENCE_NAMES
+
+SETTINGS_FILE = "controller.toml"
+# key -> (type, meaning); a key not listed here is refused with its name
+SETTINGS: dict[str, tuple[type | tuple[type, ...], str]] = {
+    "bus": (str, "INTERFACE:CHANNEL, e.g. socketcan:can0"),
+    "gains": (str, "gain file used while the state directory has no active set"),
+    "config": (str, "drive parameters (TOML)"),
+    "reference": (str, "reference name or CSV file"),
+    "key": (str, "gain-upload key file (root-only); the systemd credential wins"),
+    "state_dir": (str, "where the active and previous gain sets are kept"),
+    "rt_priority": (int, "SCHED_FIFO priority of the loop (0: leave the scheduler alone)"),
+    "cpu": (int, "CPU to pin the loop to"),
+}
+
+
+def read_settings(etc: str | Path | None) -> dict[str, Any]:
+    """``controller.toml`` from ``etc`` (or $CONFIGURATION_DIRECTORY); {} without either.
+    Relative paths in it are relative to that directory."""
+    d = etc or os.environ.get("CONFIGURATION_DIRECTORY")
+    if not d:
+        return {}
+    path = Path(d) / SETTINGS_FILE
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    out: dict[str, Any] = {}
+    for k, v in raw.items():
+        if k not in SETTINGS:
+            raise ConfigError(f"{path}: unknown key {k!r} (known: {', '.join(SETTINGS)})")
+        typ, what = SETTINGS[k]
+        if not isinstance(v, typ) or isinstance(v, bool):
+            raise ConfigError(f"{path}: {k} must be {typ.__name__} ({what}), got {v!r}")
+        is_path = k in ("gains", "config", "key", "state_dir") or (
+            k == "reference" and v not in REFERENCE_NAMES)  # else a CSV file
+        if is_path and not Path(v).is_absolute():
+            v = str(Path(d) / v)
+        out[k] = v
+    return out
+
+
+def key_path(cli: str | None, settings: dict[str, Any]) -> str | None:
+    cred = os.environ.get("CREDENTIALS_DIRECTORY")
+    if cli:
+        return cli
+    if cred and (Path(cred) / "gain-key").exists():
+        return str(Path(cred) / "gain-key")
+    return settings.get("key")
+
+
+def state_dir(cli: str | None, settings: dict[str, Any]) -> str | None:
+    return cli or os.environ.get("STATE_DIRECTORY") or settings.get("state_dir")
+
+
+def notifier() -> tuple[Callable[[str], None] | None, float]:
+    """systemd's notify function (sdnotify) and the watchdog ping interval (s): half of
+    WatchdogSec, or 0.5 s. None when not started by systemd (no $NOTIFY_SOCKET)."""
+    if not os.environ.get("NOTIFY_SOCKET"):
+        return None, 0.5
+    import sdnotify
+
+    n = sdnotify.SystemdNotifier()
+    usec = os.environ.get("WATCHDOG_USEC")
+    interval = int(usec) / 2e6 if usec and usec.isdigit() else 0.5
+    return n.notify, interval

@@ -1,0 +1,335 @@
+"""The gain transfer on the wire: ISO-TP (ISO 15765-2, can-isotp) on GAIN_REQ 0x700 (tool
+-> controller) and GAIN_RESP 0x708 (controller -> tool), with request/response messages in
+the style of UDS (ISO 14229) services. docs/protocol.md, "Gain transfer".
+
+Every request names its tool and itself: after the service's head (SID and identifier)
+come CLIENT(8), a random id a tool keeps for its session, and NONCE(8), new for every
+request. Every response echoes both, so a tool takes only the answers to its own requests
+(several tools can share the bus), and, when the controller has a key, ends with
+RMAC(32) = HMAC-SHA256(key, "ddhcd-gains-v2-resp" | response): a node without the key
+cannot answer in the controller's place, and an old answer does not fit a new nonce.
+
+=====================================  ==============================================
+request                                positive response (after CLIENT NONCE FLAG)
+=====================================  ==============================================
+27 01 C N                              67 01 ... SEED(16): a one-time seed for C
+22 D1 00 C N                           62 D1 00 ... JSON: active id, source, counters
+22 D1 02 C N                           62 D1 02 ... ZLIB(JSON): the active gain set
+34 C N MAC(32) SIZE(4) SHA256(32)      74 ... BLOCK(2): C may send SIZE bytes of a set
+36 SEQ C N CRC32(4) DATA               76 SEQ ...: block SEQ (1, 2, ..., 255, 0, 1...) kept
+37 C N                                 77 ... ID(12): the set (SHA-256 as announced)
+                                       passed every check and is staged for C
+31 01 FF 00 C N MAC(32) ID(12)         71 01 FF 00 ... JSON: set ID (C's staged) active
+31 01 FF 01 C N MAC(32) ID(12)         71 01 FF 01 ... JSON: set ID (the previous) active
+=====================================  ==============================================
+
+A gain set goes in blocks of at most ``BLOCK_BYTES`` (UDS RequestDownload, TransferData,
+RequestTransferExit): each block is a short ISO-TP message with its own CRC-32, and one
+that arrives changed (a foreign frame got into it on a shared bus) is refused and sent
+again, so a stray frame costs one block, not the upload. The authenticated download
+request carries the size and SHA-256 of the whole payload; the exit checks both.
+
+FLAG is 1 when RMAC follows, else 0. A refusal is ``7F SID NRC C N FLAG`` then the
+reason as UTF-8 text (this project's addition to UDS), then RMAC. A request too short to
+carry C and N is not answered (counted as malformed).
+
+MAC = HMAC-SHA256(key, "ddhcd-gains-v2" | SEED | head | C | N | body), on the download
+request (body: SIZE, SHA256) and the routines (body: the id of the set they make
+active, so an activation can only activate what its sender staged, or, for a rollback,
+the set it saw as previous). The seed is the one the controller issued to C, used once.
+The key comes from a file only root (or the service's credential) can read.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import os
+import stat
+import zlib
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import isotp
+
+from ddhcd_rt.core.errors import ConfigError
+from ddhcd_rt.core.errors import TransferRefused as Refused
+from ddhcd_rt.wire.protocol import GAIN_REQ, GAIN_RESP
+
+__all__ = ["GAIN_REQ", "GAIN_RESP", "mac", "pack_gains", "unpack_gains", "load_key"]
+
+SID_SECURITY, SID_READ, SID_ROUTINE, NEGATIVE = 0x27, 0x22, 0x31, 0x7F
+SID_DOWNLOAD, SID_TRANSFER, SID_EXIT = 0x34, 0x36, 0x37
+DID_INFO, DID_GAINS = 0xD100, 0xD102
+RID_ACTIVATE, RID_ROLLBACK = 0xFF00, 0xFF01
+SEED_LEN, MAC_LEN, CLIENT_LEN, NONCE_LEN, ID_LEN = 16, 32, 8, 8, 12
+HEAD_LEN = {SID_SECURITY: 2, SID_READ: 3, SID_DOWNLOAD: 1, SID_TRANSFER: 2, SID_EXIT: 1,
+            SID_ROUTINE: 4}
+BLOCK_BYTES = 256   # payload bytes per TransferData block: 38 frames, ~40 ms at STmin 1 ms
+MAX_GAIN_BYTES = 1 << 20   # decompressed gain document, bytes (the default one is 27 kB)
+REQ_LABEL, RESP_LABEL = b"ddhcd-gains-v2", b"ddhcd-gains-v2-resp"
+
+NRC = {
+    "service_not_supported": 0x11,
+    "incorrect_length": 0x13,
+    "conditions_not_correct": 0x22,
+    "request_sequence_error": 0x24,
+    "request_out_of_range": 0x31,
+    "security_access_denied": 0x33,
+    "invalid_key": 0x35,
+    "transfer_data_suspended": 0x71,
+    "general_programming_failure": 0x72,
+    "wrong_block_sequence_counter": 0x73,
+}
+NRC_NAME = {v: k for k, v in NRC.items()}
+
+# ISO-TP: 8-byte frames padded (the DBC's length), 32-bit lengths for sets over 4 kB; the
+# receiver asks for 1 ms between consecutive frames so a transfer adds at most one frame
+# per millisecond (about 13 % of a 500 kbit/s bus) to the control traffic.
+ISOTP_PARAMS: dict[str, Any] = {
+    "stmin": 1, "blocksize": 16, "tx_padding": 0xCC, "tx_data_min_length": 8,
+    "max_frame_size": 4 * MAX_GAIN_BYTES, "rx_flowcontrol_timeout": 1000,
+    "rx_consecutive_frame_timeout": 1000,
+}
+
+
+def controller_address() -> isotp.Address:
+    return isotp.Address(isotp.AddressingMode.Normal_11bits, rxid=GAIN_REQ, txid=GAIN_RESP)
+
+
+def tool_address() -> isotp.Address:
+    return isotp.Address(isotp.AddressingMode.Normal_11bits, rxid=GAIN_RESP, txid=GAIN_REQ)
+
+
+def mac(key: bytes, seed: bytes, head: bytes, client: bytes, nonce: bytes,
+        body: bytes = b"") -> bytes:
+    """The MAC of an authenticated request: HMAC-SHA256 over the seed, the head (SID and
+    identifier), the client id, the request nonce and the body."""
+    return hmac.new(key, REQ_LABEL + seed + head + client + nonce + body,
+                    hashlib.sha256).digest()
+
+
+def response_mac(key: bytes, resp: bytes) -> bytes:
+    """RMAC of a response (everything before it, CLIENT and NONCE included)."""
+    return hmac.new(key, RESP_LABEL + resp, hashlib.sha256).digest()
+
+
+class Request(NamedTuple):
+    """A parsed request: the head (SID and identifier), who sent it, and the rest."""
+
+    sid: int
+    head: bytes
+    client: bytes
+    nonce: bytes
+    rest: bytes
+
+
+def parse_request(req: bytes) -> Request | None:
+    """Split a request; None if it is too short to be one (no answer is sent)."""
+    if not req or req[0] not in HEAD_LEN:
+        return None
+    n = HEAD_LEN[req[0]]
+    if len(req) < n + CLIENT_LEN + NONCE_LEN:
+        return None
+    c = n + CLIENT_LEN
+    return Request(req[0], req[:n], req[n:c], req[c:c + NONCE_LEN], req[c + NONCE_LEN:])
+
+
+def build_request(head: bytes, client: bytes, nonce: bytes, body: bytes = b"",
+                  tag: bytes = b"") -> bytes:
+    return head + client + nonce + tag + body
+
+
+def positive(req: Request, body: bytes, key: bytes | None) -> bytes:
+    """The positive response to ``req``: its head with SID + 0x40, C, N, FLAG, body
+    [, RMAC]."""
+    head = bytes([req.sid + 0x40]) + req.head[1:]
+    return _sealed(head + req.client + req.nonce, body, key)
+
+
+def negative(req: Request, nrc: str, reason: str, key: bytes | None) -> bytes:
+    """A refusal of ``req``: 7F SID NRC, C, N, FLAG, the reason [, RMAC]."""
+    return _sealed(bytes([NEGATIVE, req.sid, NRC[nrc]]) + req.client + req.nonce,
+                   reason.encode(), key)
+
+
+def _sealed(head: bytes, body: bytes, key: bytes | None) -> bytes:
+    if key is None:
+        return head + b"\x00" + body
+    resp = head + b"\x01" + body
+    return resp + response_mac(key, resp)
+
+
+def crc32(data: bytes) -> bytes:
+    """CRC-32 (zlib's, ISO-HDLC) of a block, 4 bytes big-endian."""
+    return (zlib.crc32(data) & 0xFFFFFFFF).to_bytes(4, "big")
+
+
+def pack_gains(doc: dict[str, Any]) -> bytes:
+    return zlib.compress(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode(), 9)
+
+
+def unpack_gains(blob: bytes) -> bytes:
+    """zlib -> JSON bytes, at most MAX_GAIN_BYTES; ValueError says what is wrong."""
+    d = zlib.decompressobj()
+    try:
+        out = d.decompress(blob, MAX_GAIN_BYTES)
+    except zlib.error as exc:
+        raise ValueError(f"payload is not zlib data ({exc})") from None
+    if d.unconsumed_tail:
+        raise ValueError(f"payload inflates to more than {MAX_GAIN_BYTES} bytes")
+    if not d.eof:
+        raise ValueError("payload is truncated (the zlib stream does not end)")
+    return out
+
+
+# a random key of 16 bytes has 15.7 distinct byte values on average, and fewer than 8 with
+# a probability below 1e-12; a key with fewer was typed or derived, not drawn
+MIN_DISTINCT_KEY_BYTES = 8
+
+
+class KeyFileError(ConfigError):
+    """A key file that cannot be used; the message says why."""
+
+
+def load_key(path: str | Path) -> bytes:
+    """Read a gain-upload key: hex text of 16..64 bytes, in a regular file that neither
+    group nor others can read (the service gets it as a systemd credential)."""
+    p = Path(path)
+    try:
+        st = p.stat()
+    except OSError as exc:
+        raise KeyFileError(f"key file {p}: {exc.strerror}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise KeyFileError(f"key file {p}: not a regular file")
+    if st.st_mode & 0o077:
+        raise KeyFileError(f"key file {p}: readable by group or others (mode "
+                        f"{stat.S_IMODE(st.st_mode):04o}); chmod 600 it")
+    try:
+        key = bytes.fromhex(p.read_text().strip())
+    except (OSError, ValueError):
+        raise KeyFileError(f"key file {p}: not hex text") from None
+    if not 16 <= len(key) <= 64:
+        raise KeyFileError(f"key file {p}: {len(key)} bytes, need 16..64")
+    if len(set(key)) < MIN_DISTINCT_KEY_BYTES:
+        raise KeyFileError(f"key file {p}: {len(set(key))} distinct byte values in "
+                           f"{len(key)}: not a random key (make one with ddhcd gains "
+                           "keygen)")
+    return key
+
+
+def write_key(path: str | Path) -> None:
+    """Create a new random 32-byte key, mode 0600 (refuses to overwrite)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(os.urandom(32).hex() + "\n")
+
+
+def open_response(req: bytes, resp: bytes | None, key: bytes | None
+                  ) -> tuple[bool, bytes] | None:
+    """Check that ``resp`` answers ``req`` (same SID, head, client and nonce) and, with a
+    key, that its RMAC is right. Returns (positive, body), body without the echo, or None
+    when the response is not for this request (another tool's, a stray one).
+
+    Raises TransferRefused when it is for this request but not authentic."""
+    r = parse_request(req)
+    if resp is None or r is None:
+        return None
+    if resp[:1] == bytes([NEGATIVE]):
+        head, pos = resp[:3], False
+        if head[1:2] != bytes([r.sid]):
+            return None
+    else:
+        head, pos = resp[:len(r.head)], True
+        if head != bytes([r.sid + 0x40]) + r.head[1:]:
+            return None
+    n = len(head)
+    if resp[n:n + CLIENT_LEN + NONCE_LEN] != r.client + r.nonce:
+        return None
+    flag_at = n + CLIENT_LEN + NONCE_LEN
+    flag = resp[flag_at:flag_at + 1]
+    body = resp[flag_at + 1:]
+    if flag == b"\x01":
+        if len(body) < MAC_LEN:
+            raise Refused("bad_response", "response too short for its MAC")
+        body, tag = body[:-MAC_LEN], body[-MAC_LEN:]
+        if key is not None and not hmac.compare_digest(
+                tag, response_mac(key, resp[:-MAC_LEN])):
+            raise Refused("not_authentic", "the answer's MAC does not match this key: the "
+                                           "controller has another key (wrong --key?), or "
+                                           "the answer is not the controller's")
+    elif flag == b"\x00":
+        if key is not None:
+            raise Refused("not_authentic", "the answer is not signed: the controller on "
+                                           "this bus has no key, or it is not the controller")
+    else:
+        raise Refused("bad_response", f"unknown response flag {flag.hex()}")
+    if not pos:
+        return False, bytes([head[2]]) + body
+    return True, body
+
+
+def check_response(req: bytes, answer: tuple[bool, bytes]) -> bytes:
+    """The body of a positive answer to ``req``, or raise TransferRefused with the
+    controller's reason."""
+    pos, body = answer
+    if not pos:
+        raise Refused(NRC_NAME.get(body[0], f"0x{body[0]:02x}"),
+                      body[1:].decode("utf-8", "replace") or "refused")
+    return body
+
+
+class IsoTpGuard:
+    """A filter in front of an ISO-TP receiver (both sides of the gain transfer): while a
+    segmented message is being received, frames that cannot belong to it are dropped
+    instead of aborting it.
+
+    ISO 15765-2 has a receiver abort on a consecutive frame with the wrong sequence
+    number, and restart on a single or first frame; on a shared bus, one foreign node that
+    sends such frames (a stray CF every 50 ms) then makes every transfer fail. The guard
+    follows the transfer (length from the first frame, sequence numbers) and passes only
+    the next expected CF; a SF or FF during a transfer is dropped too, unless the transfer
+    has been silent for ``stale_s`` (the sender gave up). Flow-control frames always pass.
+    A frame that the guard passes but does not belong (a stray CF with the right number)
+    corrupts the payload, which the MAC then refuses. ``dropped`` counts what was held
+    back."""
+
+    def __init__(self, stale_s: float = 1.0) -> None:
+        self.stale_s = stale_s
+        self.remaining = 0       # payload bytes still to come in the transfer in progress
+        self.next_sn = 0
+        self.t_last = 0.0
+        self.dropped = 0
+
+    def admit(self, data: bytes, now: float) -> bool:
+        """True if the frame ``data`` is passed to the ISO-TP receiver."""
+        if not data:
+            self.dropped += 1
+            return False
+        pci = data[0] >> 4
+        if self.remaining > 0 and now - self.t_last > self.stale_s:
+            self.remaining = 0   # the transfer died; the receiver has timed it out too
+        if pci == 3:             # flow control (for our own transmissions)
+            return True
+        if self.remaining > 0:
+            if pci == 2 and data[0] & 0xF == self.next_sn:
+                self.remaining -= len(data) - 1
+                self.next_sn = (self.next_sn + 1) & 0xF
+                self.t_last = now
+                return True
+            self.dropped += 1
+            return False
+        if pci == 1:             # first frame: 12-bit length, or 0 then 32 bits
+            size = ((data[0] & 0xF) << 8) | data[1] if len(data) > 1 else 0
+            head = 2
+            if size == 0 and len(data) >= 6:
+                size, head = int.from_bytes(data[2:6], "big"), 6
+            self.remaining = size - (len(data) - head)
+            self.next_sn = 1
+            self.t_last = now
+            return True
+        if pci == 0:
+            return True
+        self.dropped += 1        # a CF with no transfer, or an unknown frame type
+        return False
