@@ -105,24 +105,37 @@ def _start(chf, chi, b, i, which, direction, frac, dt, ts):
     chf[b, i, which] -= direction * frac * dt / ts
 
 
-@_jit
-def _event(chf, chi, acc, b, i, kind, f, dt, ts):
-    """Apply angle event ``kind`` (one of the P_A_* indices) to chamber i of bank b at
-    fraction f of the step."""
+# What starts at an angle event (the return value of ``angle_event``)
+START_NONE, START_LPV_CLOSE, START_HPV_CLOSE = 0, 1, 2
+STROKE_NONE, STROKE_PUMP, STROKE_MOTOR = 0, 1, 2
+
+
+def angle_event(chi, b, i, kind):
+    """The valve law at an angle event: chamber i of bank b reaches the angle of event
+    ``kind`` (one of the P_A_* indices). Updates the chamber's flags in ``chi`` and returns
+    (what valve travel starts, what stroke begins): START_* and STROKE_*.
+
+    One source for both integrators: the fixed-step kernel compiles it with numba, the
+    stiff reference calls it as it is; the caller starts the travel (a closing, -1), at
+    its own notion of the event's time. The law (docs/model.md, "The valve logic"):
+    a decision latched at its slot arms a stroke; closings start a valve time before the
+    Table 2 angles; pump -> motor keeps the HPV open, motor -> pump keeps the LPV closed;
+    a slot without a decision releases a stale LPV hold (an idle chamber never stays
+    sealed)."""
+    start = START_NONE
+    stroke = STROKE_NONE
     if kind == P_A_LATCH_M:  # motor latch, also the start of the motoring LPV closure
-        acc[A_LATCHES] += 0.5  # one latch per slot: pump + motor = 1 decision
         arm = chi[b, i, MPEND]
         chi[b, i, MPEND] = 0
         if not arm and not chi[b, i, PACT]:
             chi[b, i, LHOLD] = 0  # no stale hold may seal an idle chamber
         if arm:
             chi[b, i, MACT] = 1
-            acc[A_STROKES_M] += 1.0
+            stroke = STROKE_MOTOR
             if chi[b, i, LDIR] > 0:
-                _start(chf, chi, b, i, LS, -1, f, dt, ts)
+                start = START_LPV_CLOSE
             chi[b, i, LHOLD] = 1
     elif kind == P_A_LATCH_P:  # pump latch (the chamber opposite the motor slot)
-        acc[A_LATCHES] += 0.5
         arm = chi[b, i, PPEND]
         chi[b, i, PPEND] = 0
         chi[b, i, PARM] = arm
@@ -134,20 +147,40 @@ def _event(chf, chi, acc, b, i, kind, f, dt, ts):
     elif kind == P_A_LP and chi[b, i, PARM]:  # pumping LPV closure
         chi[b, i, PARM] = 0
         chi[b, i, PACT] = 1
-        acc[A_STROKES_P] += 1.0
+        stroke = STROKE_PUMP
         if chi[b, i, LDIR] > 0:
-            _start(chf, chi, b, i, LS, -1, f, dt, ts)
+            start = START_LPV_CLOSE
         chi[b, i, LHOLD] = 1
     elif kind == P_A_HP and chi[b, i, PACT]:  # pumping HPV closure, unless a motor stroke follows
         chi[b, i, PACT] = 0
         if not chi[b, i, MACT] and chi[b, i, HDIR] > 0:
-            _start(chf, chi, b, i, HS, -1, f, dt, ts)
+            start = START_HPV_CLOSE
             chi[b, i, HHOLD] = 1
     elif kind == P_A_HM and chi[b, i, MACT]:  # motoring HPV closure
         chi[b, i, MACT] = 0
         if chi[b, i, HDIR] > 0:
-            _start(chf, chi, b, i, HS, -1, f, dt, ts)
+            start = START_HPV_CLOSE
         chi[b, i, HHOLD] = 1
+    return start, stroke
+
+
+_angle_event = _jit(angle_event)
+
+
+@_jit
+def _event(chf, chi, acc, b, i, kind, f, dt, ts):
+    """Apply angle event ``kind`` to chamber i of bank b at fraction f of the step."""
+    if kind == P_A_LATCH_M or kind == P_A_LATCH_P:  # noqa: SIM109 (numba: no tuple in)
+        acc[A_LATCHES] += 0.5  # one latch per slot: pump + motor = 1 decision
+    start, stroke = _angle_event(chi, b, i, kind)
+    if stroke == STROKE_MOTOR:
+        acc[A_STROKES_M] += 1.0
+    elif stroke == STROKE_PUMP:
+        acc[A_STROKES_P] += 1.0
+    if start == START_LPV_CLOSE:
+        _start(chf, chi, b, i, LS, -1, f, dt, ts)
+    elif start == START_HPV_CLOSE:
+        _start(chf, chi, b, i, HS, -1, f, dt, ts)
 
 
 EVENT_KINDS = (P_A_LATCH_M, P_A_LATCH_P, P_A_LP, P_A_HP, P_A_HM)
@@ -157,12 +190,13 @@ LATCH_KINDS = (P_A_LATCH_M, P_A_LATCH_P)
 LATCH_EPS_RAD = 1e-9
 
 
-def event_schedule(P: np.ndarray, n: int) -> np.ndarray:
-    """All angle events of one revolution, sorted: float64[5n, 3] rows (shaft angle of the
-    first occurrence after theta0, in (theta0, theta0 + 2 pi]; chamber; kind). Chamber i
-    meets local angle e when the shaft is at e - 2 pi i / n; an event exactly at theta0 has
-    passed (it belongs to the revolution before t = 0), except the decision latches, which
-    sit LATCH_EPS_RAD after their sample instant."""
+def event_offsets(P: np.ndarray, n: int) -> list[tuple[float, int, int, int]]:
+    """Every angle event of one revolution as (shaft angle after theta0 of its first
+    occurrence, in (0, 2 pi]; order of its kind; chamber; kind), sorted: one source for
+    both integrators' event schedules. Chamber i meets local angle e when the shaft is at
+    e - 2 pi i / n; an event exactly at theta0 has passed (it belongs to the revolution
+    before t = 0), except the decision latches, which sit LATCH_EPS_RAD after their sample
+    instant."""
     rows = []
     th0 = P[P_THETA0]
     for order, kind in enumerate(EVENT_KINDS):
@@ -176,7 +210,14 @@ def event_schedule(P: np.ndarray, n: int) -> np.ndarray:
                 off = TWO_PI
             rows.append((off, order, i, kind))
     rows.sort()
-    return np.array([(th0 + r[0], r[2], r[3]) for r in rows], dtype=np.float64)
+    return rows
+
+
+def event_schedule(P: np.ndarray, n: int) -> np.ndarray:
+    """The kernel's schedule: float64[5n, 3] rows (shaft angle, chamber, kind)."""
+    th0 = P[P_THETA0]
+    return np.array([(th0 + off, i, kind) for off, _, i, kind in event_offsets(P, n)],
+                    dtype=np.float64)
 
 
 @_jit

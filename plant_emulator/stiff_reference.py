@@ -180,42 +180,14 @@ class ReferenceSolver:
         self.chi[b, i, K.LDIR if w == 0 else K.HDIR] = direction
 
     def _angle_event(self, t: float, i: int, kind: int) -> None:
-        c = self.chi
+        """The valve law at an angle event, the kernel's own (``kernel.angle_event``);
+        a closing it starts begins at the event's exact time."""
         for b in range(2):
-            if kind == K.P_A_LATCH_M:
-                arm = c[b, i, K.MPEND]
-                c[b, i, K.MPEND] = 0
-                if not arm and not c[b, i, K.PACT]:
-                    c[b, i, K.LHOLD] = 0
-                if arm:
-                    c[b, i, K.MACT] = 1
-                    if c[b, i, K.LDIR] > 0:
-                        self._set_valve(t, b, i, 0, -1)
-                    c[b, i, K.LHOLD] = 1
-            elif kind == K.P_A_LATCH_P:
-                arm = c[b, i, K.PPEND]
-                c[b, i, K.PPEND] = 0
-                c[b, i, K.PARM] = arm
-                if not arm and not c[b, i, K.MACT]:
-                    c[b, i, K.LHOLD] = 0
-                if arm and c[b, i, K.LDIR] < 0:
-                    c[b, i, K.LHOLD] = 1
-            elif kind == K.P_A_LP and c[b, i, K.PARM]:
-                c[b, i, K.PARM] = 0
-                c[b, i, K.PACT] = 1
-                if c[b, i, K.LDIR] > 0:
-                    self._set_valve(t, b, i, 0, -1)
-                c[b, i, K.LHOLD] = 1
-            elif kind == K.P_A_HP and c[b, i, K.PACT]:
-                c[b, i, K.PACT] = 0
-                if not c[b, i, K.MACT] and c[b, i, K.HDIR] > 0:
-                    self._set_valve(t, b, i, 1, -1)
-                    c[b, i, K.HHOLD] = 1
-            elif kind == K.P_A_HM and c[b, i, K.MACT]:
-                c[b, i, K.MACT] = 0
-                if c[b, i, K.HDIR] > 0:
-                    self._set_valve(t, b, i, 1, -1)
-                c[b, i, K.HHOLD] = 1
+            start, _ = K.angle_event(self.chi, b, i, kind)
+            if start == K.START_LPV_CLOSE:
+                self._set_valve(t, b, i, 0, -1)
+            elif start == K.START_HPV_CLOSE:
+                self._set_valve(t, b, i, 1, -1)
 
     def _margins(self, t: float, y: np.ndarray) -> np.ndarray:
         """Signed margins of every armed pressure rule (a rule fires when > 0)."""
@@ -282,25 +254,14 @@ class ReferenceSolver:
         self.t0 = np.zeros((2, n, 2))
         y = np.concatenate([pl.mech, pl.chf[:, :, K.CP].ravel(), np.zeros(3)])
         omega, ts_sample = P[K.P_OMEGA], pl.sample_period_s
-        # the schedule of angle events: (time, chamber, kind); kinds in the kernel's order
-        kinds = (K.P_A_LATCH_M, K.P_A_LATCH_P, K.P_A_LP, K.P_A_HP, K.P_A_HM)
+        # the schedule of angle events: (time, order, chamber, kind), from the kernel's
+        # own offsets of one revolution, repeated
         sched = []
-        for i in range(n):
-            for kd in kinds:
-                phase = (P[kd] - P[K.P_THETA0] - 2 * math.pi * i / n) % (2 * math.pi)
-                if kd in K.LATCH_KINDS:
-                    if phase > 2 * math.pi - 1e-9:
-                        phase -= 2 * math.pi
-                    phase += K.LATCH_EPS_RAD  # as in the kernel: just after the sample
-                    q = 0
-                else:
-                    q = 0 if phase > 1e-12 else 1  # an event exactly at t = 0 has passed
-                while True:
-                    te = (phase + 2 * math.pi * q) / omega
-                    if te > duration_s:
-                        break
-                    sched.append((te, kinds.index(kd), i, kd))
-                    q += 1
+        for off, order, i, kd in K.event_offsets(P, n):
+            q = 0
+            while (te := (off + 2 * math.pi * q) / omega) <= duration_s:
+                sched.append((te, order, i, kd))
+                q += 1
         sched.sort()
         # at sample k the decisions for sample k+1 are set (the HIL timing: computed from
         # the measurements of sample k, latched just after the chambers reach sample k+1)

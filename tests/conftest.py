@@ -1,15 +1,105 @@
-"""Shared fixtures: the default parameters and fresh plants."""
+"""Shared fixtures of every tier: the default parameters, the shipped gain set and one
+designed with other weights, a fake bus, and waiting for a running loop.
+
+Tiers: ``tests/unit`` (one component, in process), ``tests/integration`` (nodes over a
+bus, processes, real time: marked ``integration``), ``tests/vcan`` (over SocketCAN, in a
+kernel with CAN: ``bash tests/vcan/run``). ``pytest -m "not integration"`` is the fast
+tier.
+"""
 
 from __future__ import annotations
 
+import errno
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+
+import can
 import pytest
 
 from ddhcd_rt.config.params import Params, default_params
+
+HERE = Path(__file__).resolve().parent
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if (HERE / "integration") in Path(str(item.fspath)).parents:
+            item.add_marker(pytest.mark.integration)
+
+
+class FakeBus(can.BusABC):
+    """A python-can bus for tests: keeps what is sent (``sent``), hands out what is put in
+    ``inbox``; ``full_for=n`` refuses the first n sends with ``code`` (ENOBUFS: a full
+    transmit queue); with ``inner``, it wraps another bus and passes each sent frame
+    through ``edit(msg, n) -> frames`` on the way (a fault injector)."""
+
+    def __init__(self, *, inner: can.BusABC | None = None,
+                 edit: Callable[[can.Message, int], list[can.Message]] | None = None,
+                 full_for: int = 0, code: int = errno.ENOBUFS) -> None:
+        self.inner, self.edit = inner, edit
+        self.full_for, self.code = full_for, code
+        self.sent: list[can.Message] = []
+        self.inbox: deque[can.Message] = deque()
+        self.attempts = 0
+        super().__init__(channel="fake")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.attempts += 1
+        if self.attempts <= self.full_for:
+            raise can.CanOperationError("Failed to transmit: No buffer space available",
+                                        self.code)
+        self.sent.append(msg)
+        if self.inner is not None:
+            for m in (self.edit(msg, len(self.sent)) if self.edit else [msg]):
+                self.inner.send(m, timeout)
+
+    def _recv_internal(self, timeout: float | None):
+        if self.inner is not None:
+            return self.inner.recv(timeout), False
+        return (self.inbox.popleft() if self.inbox else None), False
+
+    def shutdown(self) -> None:
+        if self.inner is not None:
+            self.inner.shutdown()
+        super().shutdown()
+
+
+@pytest.fixture(scope="session")
+def fake_bus() -> type[FakeBus]:
+    """The FakeBus class (session-scoped: usable in hypothesis tests)."""
+    return FakeBus
 
 
 @pytest.fixture(scope="session")
 def params() -> Params:
     return default_params()
+
+
+@pytest.fixture(scope="session")
+def gains(params):
+    """The shipped gain set, validated for the default parameters."""
+    from ddhcd_rt.control.gains import default_gains_path, load
+
+    return load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
+
+
+@pytest.fixture(scope="session")
+def soft_doc(tmp_path_factory, params):
+    """A set designed with other LQR weights: the same drive, so the same fingerprint."""
+    import json
+
+    from ddhcd_rt.control.gains import default_gains_path
+    from ddhcd_rt.design.lqr import design
+
+    d = tmp_path_factory.mktemp("soft")
+    (d / "soft.toml").write_text("[control]\nr_piston = 0.3\nr_rod = 0.3\n")
+    from ddhcd_rt.config.params import load_params
+
+    doc = design(load_params(d / "soft.toml"))
+    shipped = json.loads(default_gains_path().read_text())
+    assert doc["fingerprint"] == shipped["fingerprint"] and doc["id"] != shipped["id"]
+    return doc
 
 
 @pytest.fixture

@@ -193,7 +193,8 @@ def setup_logging(verbose: int = 0, quiet: int = 0) -> None:
     else:
         handler.setFormatter(logging.Formatter("%(name)s: %(message)s"))
     root = logging.getLogger()
-    root.handlers[:] = [handler]
+    # replace an earlier set-up of ours (a command run twice in one process), keep others'
+    root.handlers[:] = [h for h in root.handlers if not isinstance(h, _Stderr)] + [handler]
     root.setLevel(level)
 
 

@@ -11,36 +11,17 @@ import pytest
 
 from ddhcd_rt.wire.bus import BusSpecError, TxQueueFull, parse, send_before
 
-
-class QueueFullFor(can.BusABC):
-    """A bus whose transmit queue is full (ENOBUFS) for the first ``n`` sends."""
-
-    def __init__(self, n: int, code: int = errno.ENOBUFS) -> None:
-        self.n, self.code, self.attempts, self.sent = n, code, 0, []
-        super().__init__(channel="full")
-
-    def send(self, msg, timeout=None):
-        self.attempts += 1
-        if self.attempts <= self.n:
-            raise can.CanOperationError("Failed to transmit: No buffer space available",
-                                        self.code)
-        self.sent.append(msg)
-
-    def _recv_internal(self, timeout):
-        return None, False
-
-
 MSG = can.Message(arbitration_id=0x80, data=bytes(8), is_extended_id=False)
 
 
-def test_enobufs_is_retried_until_it_goes():
-    bus = QueueFullFor(3)
+def test_enobufs_is_retried_until_it_goes(fake_bus):
+    bus = fake_bus(full_for=3)
     assert send_before(bus, MSG, time.monotonic() + 1.0) == 3
     assert bus.sent == [MSG] and bus.attempts == 4
 
 
-def test_enobufs_past_the_deadline_is_refused_and_says_how_often_it_tried():
-    bus = QueueFullFor(10**9)
+def test_enobufs_past_the_deadline_is_refused_and_says_how_often_it_tried(fake_bus):
+    bus = fake_bus(full_for=10**9)
     t0 = time.monotonic()
     with pytest.raises(TxQueueFull) as ei:
         send_before(bus, MSG, t0 + 0.01)
@@ -50,15 +31,15 @@ def test_enobufs_past_the_deadline_is_refused_and_says_how_often_it_tried():
     assert bus.sent == []
 
 
-def test_one_attempt_without_a_deadline():
-    bus = QueueFullFor(1)
+def test_one_attempt_without_a_deadline(fake_bus):
+    bus = fake_bus(full_for=1)
     with pytest.raises(TxQueueFull):
         send_before(bus, MSG, 0.0)
     assert bus.attempts == 1
 
 
-def test_other_errors_are_not_retried():
-    bus = QueueFullFor(1, code=errno.ENETDOWN)
+def test_other_errors_are_not_retried(fake_bus):
+    bus = fake_bus(full_for=1, code=errno.ENETDOWN)
     with pytest.raises(can.CanOperationError) as ei:
         send_before(bus, MSG, time.monotonic() + 1.0)
     assert not isinstance(ei.value, TxQueueFull) and bus.attempts == 1
@@ -75,18 +56,17 @@ def test_bus_spec_keeps_colons_in_the_channel():
         "udp_multicast", "ff15:7079:7468:6f6e:6465:6d6f:6d63:6173")
 
 
-def test_a_controller_whose_send_finds_the_bus_down_holds(params):
+def test_a_controller_whose_send_finds_the_bus_down_holds(fake_bus, params, gains):
     """The socket reports a downed link on whichever call comes first; a failed send puts
     the controller in HOLD (bus_error) as a failed receive does. A full queue does not."""
-    from ddhcd_rt.control.gains import default_gains_path, load
     from ddhcd_rt.ops.simulate import make_controller
     from ddhcd_rt.runtime.node import ControllerNode
 
-    g = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
+    g = gains
     for code, state, reason, counted in ((errno.ENETDOWN, "HOLD", "bus_error",
                                           "CanOperationError"),
                                          (errno.ENOBUFS, "RUN", "none", "tx_queue_full")):
-        bus = QueueFullFor(10**9, code)
+        bus = fake_bus(full_for=10**9, code=code)
         node = ControllerNode(make_controller(params, g, None), bus, sample_period_s=0.002,
                               n_chambers=20)
         node.state = "RUN"

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from ddhcd_rt.config.params import load_params
-from ddhcd_rt.control.gains import default_gains_path, gain_set_id, load
+from ddhcd_rt.control.gains import default_gains_path, gain_set_id
 from ddhcd_rt.ops.gain_client import GainClient
 from ddhcd_rt.ops.simulate import make_controller
 from ddhcd_rt.runtime.gain_server import attach, make_check
@@ -28,18 +28,6 @@ from ddhcd_rt.wire import gain_transfer as gp
 from ddhcd_rt.wire.bus import open_bus
 
 DEFAULT = json.loads(default_gains_path().read_text())
-
-
-@pytest.fixture(scope="module")
-def soft_doc(tmp_path_factory):
-    """A set designed with other LQR weights: the same drive, so the same fingerprint."""
-    from ddhcd_rt.design.lqr import design
-
-    d = tmp_path_factory.mktemp("soft")
-    (d / "soft.toml").write_text("[control]\nr_piston = 0.3\nr_rod = 0.3\n")
-    doc = design(load_params(d / "soft.toml"))
-    assert doc["fingerprint"] == DEFAULT["fingerprint"] and doc["id"] != DEFAULT["id"]
-    return doc
 
 
 def _key(path):
@@ -98,9 +86,9 @@ class Tool:
 class Controller:
     """A controller node with its gain service on a private virtual bus, in a thread."""
 
-    def __init__(self, params, tmp_path, key_file):
+    def __init__(self, params, gains, tmp_path, key_file):
         self.channel = f"virtual:gains-{uuid.uuid4().hex[:8]}"
-        g = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
+        g = gains
         self.bus = can.Bus(interface="virtual", channel=self.channel.split(":", 1)[1])
         self.node = ControllerNode(make_controller(params, g, None), self.bus,
                                    sample_period_s=params.ddm.sample_period_s,
@@ -121,10 +109,10 @@ class Controller:
 
 
 @pytest.fixture
-def ctl(params, tmp_path):
+def ctl(params, gains, tmp_path):
     key_file = tmp_path / "key"
     key = _key(key_file)
-    with Controller(params, tmp_path, str(key_file)) as c:
+    with Controller(params, gains, tmp_path, str(key_file)) as c:
         c.key = key
         yield c
 
@@ -291,11 +279,11 @@ def test_foreign_design_model_is_refused(ctl):
              "design.Ap differs")
 
 
-def test_controller_without_a_key_refuses_all_uploads(params, tmp_path, soft_doc):
+def test_controller_without_a_key_refuses_all_uploads(params, gains, tmp_path, soft_doc):
     loose = tmp_path / "loose.key"
     loose.write_text(os.urandom(32).hex())
     loose.chmod(0o644)  # readable by others: not a secret any more
-    with Controller(params, tmp_path, str(loose)) as c:
+    with Controller(params, gains, tmp_path, str(loose)) as c:
         with GainClient(c.channel, timeout_s=10) as cl:  # no key: unsigned answers taken
             with pytest.raises(gp.Refused) as ei:
                 cl.seed()
@@ -326,12 +314,12 @@ def test_rollback_without_a_previous_set_is_refused(ctl):
              "conditions_not_correct", "no previous set")
 
 
-def test_adopt_is_bumpless(params, soft_doc):
+def test_adopt_is_bumpless(params, gains, soft_doc):
     """Swapping gains mid-run leaves the fractions at the swap state unchanged."""
     from ddhcd_rt.control.gains import validate
     from ddhcd_rt.control.law import Sample
 
-    g0 = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
+    g0 = gains
     g1 = validate(soft_doc, params.fingerprint(), params.ddm.sample_period_s)
     c = make_controller(params, g0, None)
     c.reset(Sample(0, 40e5, 40e5, 0.08))
@@ -381,67 +369,14 @@ def test_isotp_address_is_the_dbc_pair():
     assert b.get_tx_arbitration_id(isotp.TargetAddressType.Physical) == 0x700
 
 
-def test_upload_during_a_running_loopback(tmp_path, soft_doc, wait_for_command):
-    """Controller and plant emulator as two processes (udp_multicast, lock-step), the CLI
-    as a third: the upload switches at the sample it reports, without a bump or a missed
-    deadline there; ``status`` shows the new id; a restarted controller comes back with it."""
-    import random
-
-    from ddhcd_rt.ops.loopback import loopback
-
-    bus = f"udp_multicast:239.255.{random.randint(0, 255)}.{random.randint(1, 254)}"
-    key, state = tmp_path / "key", tmp_path / "state"
-    gp.write_key(key)
-    (tmp_path / "soft.json").write_text(json.dumps(soft_doc))
-    res = {}
-    t = threading.Thread(target=lambda: res.setdefault("out", loopback(
-        # lock-step runs about 2000 samples/s here: 10 000 samples leave the loop running
-        # through the upload (~1.7 s) and the status read (<= 1.5 s) after it
-        bus=bus, duration_s=20.0, lockstep=True, offline=False,
-        # SCHED_FIFO for the controller (root: CI; elsewhere it says it was not granted):
-        # the two CLI processes started below would otherwise preempt it on a 2-core
-        # machine, and an OS preemption is not what this test is about
-        extra_ctl_args=("--state-dir", str(state), "--key", str(key), "--rt-priority", "50"))))
-    t.start()
-    wait_for_command(bus, 300, timeout_s=120)  # the loop runs
-    cli = [sys.executable, "-m", "ddhcd_rt.cli"]
-    up = subprocess.run([*cli, "gains", "upload", str(tmp_path / "soft.json"), "--bus", bus,
-                         "--key", str(key), "--json"], capture_output=True, text=True)
-    assert up.returncode == 0, up.stderr
-    got = json.loads(up.stdout)
-    st = subprocess.run([*cli, "status", "--bus", bus, "--json"], capture_output=True,
-                        text=True)
-    t.join(timeout=300)
-    out = res["out"]
-    assert out["ok"], out.get("stderr")
-    status = json.loads(st.stdout)
-    assert status["controller"]["gains_id"] == soft_doc["id"]
-    assert status["controller"]["state"] == "RUN" and status["rig"]["samples"] > 0
-    c = out["controller"]
-    sw = c["gain_switches"]
-    assert [s["id"] for s in sw] == [soft_doc["id"]] and sw[0]["sample"] == \
-        got["active_from_sample"] > 300
-    assert sw[0]["bump"] < 1e-9
-    # the sample whose step made the swap kept its deadline (a miss elsewhere near it would
-    # be the platform's: this VM stalls a thread for over 1 ms about once a second)
-    assert sw[0]["sample"] - 1 not in c["miss_samples"]
-    assert out["missing_commands"] == 0 and out["rejected_frames"]["controller"] == {}
-    # after a restart the controller comes back with the uploaded set
-    again = subprocess.run([*cli, "run", "--bus", f"virtual:{uuid.uuid4().hex[:8]}",
-                            "--state-dir", str(state), "--gains", str(default_gains_path()),
-                            "--duration", "0.3", "--summary", str(tmp_path / "s.json")],
-                           capture_output=True, text=True)
-    assert again.returncode == 0, again.stderr
-    s = json.loads((tmp_path / "s.json").read_text())
-    assert s["gains_id"] == soft_doc["id"] and s["gain_service"]["source"] == "persisted"
 
 
-def test_activation_the_loop_does_not_take_is_refused(params, tmp_path, soft_doc):
+def test_activation_the_loop_does_not_take_is_refused(params, gains, tmp_path, soft_doc):
     """A loop that does not reach a sample boundary in time (stalled): the activation is
     answered with a refusal, and the running set is reported as still active."""
     from ddhcd_rt.runtime.gain_server import GainServer
 
-    g0 = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
+    g0 = gains
     key = _key(tmp_path / "key")
     svc = GainServer(None, key=key, key_problem="", store=GainStore(tmp_path / "s"),
                       check=make_check(params, g0), swap=lambda g, s: -1,
@@ -454,10 +389,10 @@ def test_activation_the_loop_does_not_take_is_refused(params, tmp_path, soft_doc
     assert svc.info()["active_id"] == g0.id and svc.accepted == 0
 
 
-def test_a_swap_the_loop_never_takes_is_withdrawn(params, soft_doc):
+def test_a_swap_the_loop_never_takes_is_withdrawn(params, gains, soft_doc):
     from ddhcd_rt.control.gains import validate
 
-    g0 = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
+    g0 = gains
     g1 = validate(soft_doc, params.fingerprint(), params.ddm.sample_period_s)
     with can.Bus(interface="virtual", channel=f"swap-{uuid.uuid4().hex[:6]}") as bus:
         node = ControllerNode(make_controller(params, g0, None), bus, sample_period_s=0.002,
@@ -470,11 +405,11 @@ def test_a_swap_the_loop_never_takes_is_withdrawn(params, soft_doc):
 
 # -- issue 11, item 3: the gain-upload protocol under a second tool and a hostile bus -------
 @pytest.fixture
-def svc(params, tmp_path):
+def svc(params, gains, tmp_path):
     """A gain service on its own (no loop): swaps are recorded, the loop takes each."""
     from ddhcd_rt.runtime.gain_server import GainServer
 
-    g0 = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
+    g0 = gains
     key = _key(tmp_path / "key")
     active = [g0]
     s = GainServer(None, key=key, key_problem="", store=GainStore(tmp_path / "s"),
@@ -553,11 +488,11 @@ def test_item3_two_tools_on_one_bus_each_get_their_own_answers(ctl, soft_doc):
     assert ctl.node.ctl.g.id == soft_doc["id"]
 
 
-def test_item3_malformed_requests_are_not_answered_and_logs_are_bounded(params, tmp_path,
+def test_item3_malformed_requests_are_not_answered_and_logs_are_bounded(params, gains, tmp_path,
                                                                          caplog):
     from ddhcd_rt.runtime.gain_server import GainServer
 
-    g0 = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
+    g0 = gains
     s = GainServer(None, key=_key(tmp_path / "key"), key_problem="", store=None,
                    check=make_check(params, g0), swap=lambda g, src: 1,
                    active=lambda: g0, source="file")
@@ -572,10 +507,10 @@ def test_item3_malformed_requests_are_not_answered_and_logs_are_bounded(params, 
     assert len(lines) <= 10, lines  # one line per kind of event per 10 s
 
 
-def test_item3_gain_frames_beyond_a_transfers_rate_are_dropped_and_counted(params):
+def test_item3_gain_frames_beyond_a_transfers_rate_are_dropped_and_counted(params, gains):
     from ddhcd_rt.runtime.gain_server import RATE_BURST, GainServer
 
-    g0 = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
+    g0 = gains
     channel = f"flood-{uuid.uuid4().hex[:6]}"
     with can.Bus(interface="virtual", channel=channel) as mine, \
             can.Bus(interface="virtual", channel=channel) as other:

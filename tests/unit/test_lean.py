@@ -12,7 +12,7 @@ import uuid
 
 import numpy as np
 
-from ddhcd_rt.control.gains import default_gains_path, load
+from ddhcd_rt.control.gains import default_gains_path
 
 HEAVY = ("plant_emulator", "matplotlib", "control", "numba", "ddhcd_rt.design",
          "ddhcd_rt.ops", "ddhcd_rt.ops.faults")
@@ -62,10 +62,10 @@ def test_the_rig_loads_no_design_tools_and_no_controller(tmp_path):
     assert json.loads(out.stdout) == []
 
 
-def test_shipped_gains_fit_the_defaults(params):
+def test_shipped_gains_fit_the_defaults(params, gains):
     from ddhcd_rt.design.lqr import design
 
-    g = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
+    g = gains
     fresh = design(params, "full")
     assert g.n_states == fresh["model"]["states"]
     assert np.allclose(g.K_s, np.array(fresh["gains"]["K_s"]), rtol=1e-6, atol=1e-9)

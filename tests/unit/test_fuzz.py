@@ -9,7 +9,7 @@ frames through (the counts are asserted at the end of the module, ``test_zz_...`
 from __future__ import annotations
 
 import math
-from collections import Counter, deque
+from collections import Counter
 
 import can
 import pytest
@@ -17,7 +17,6 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ddhcd_rt.control.gains import default_gains_path, load
 from ddhcd_rt.ops.simulate import make_controller
 from ddhcd_rt.runtime.gain_server import GainServer, make_check
 from ddhcd_rt.runtime.node import ControllerNode
@@ -102,24 +101,6 @@ def test_e2e_receiver_counts_every_frame(frames, accept):
     assert set(rx.rejected) <= set(P.REJECT_CLASSES)
 
 
-class Sink(can.BusABC):
-    """A bus that keeps what is sent and receives what was put in ``inbox``."""
-
-    def __init__(self) -> None:
-        self.sent: list[can.Message] = []
-        self.inbox: deque[can.Message] = deque()
-        super().__init__(channel="sink")
-
-    def send(self, msg, timeout=None):
-        self.sent.append(msg)
-
-    def _recv_internal(self, timeout):
-        return (self.inbox.popleft() if self.inbox else None), False
-
-
-@pytest.fixture(scope="module")
-def gains(params):
-    return load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
 
 
 def _stream(k: int, counters: P.AliveCounters) -> list[can.Message]:
@@ -132,11 +113,11 @@ def _stream(k: int, counters: P.AliveCounters) -> list[can.Message]:
 @FUZZ
 @given(st.lists(st.one_of(frame(), st.just(None)), min_size=50, max_size=150))
 def test_controller_node_takes_any_frames_and_only_decides_on_genuine_samples(
-        params, gains, items):
+        params, gains, fake_bus, items):
     """Random frames between the genuine samples (``None`` marks where a genuine sample
     goes): no exception; each frame is accepted, rejected and counted, ignored, or an
     error frame; every command sent is idle or a decision on a complete sample."""
-    node = ControllerNode(make_controller(params, gains, None), Sink(),
+    node = ControllerNode(make_controller(params, gains, None), fake_bus(),
                           sample_period_s=params.ddm.sample_period_s,
                           n_chambers=params.ddm.chambers_per_bank, timeout_samples=1e9)
     c = P.AliveCounters()
@@ -167,8 +148,8 @@ def test_controller_node_takes_any_frames_and_only_decides_on_genuine_samples(
 
 @FUZZ
 @given(batches)
-def test_rig_takes_any_frames_and_applies_only_valid_commands(params, frames):
-    rig = RigNode(params, Sink(), realtime=False, duration_s=0.01)
+def test_rig_takes_any_frames_and_applies_only_valid_commands(params, fake_bus, frames):
+    rig = RigNode(params, fake_bus(), realtime=False, duration_s=0.01)
     for i, m in enumerate(frames):
         FRAMES["rig"] += 1
         rig._on_frame(m, k_next=i // 10)
@@ -182,9 +163,9 @@ def test_rig_takes_any_frames_and_applies_only_valid_commands(params, frames):
 
 
 @pytest.fixture(scope="module")
-def service(params, gains):
+def service(params, gains, fake_bus):
     swaps = []
-    svc = GainServer(Sink(), key=KEY, key_problem="", store=None,
+    svc = GainServer(fake_bus(), key=KEY, key_problem="", store=None,
                       check=make_check(params, gains),
                       swap=lambda g, src: swaps.append(g) or 1, active=lambda: gains,
                       source="test", rate_frames_s=1e12)

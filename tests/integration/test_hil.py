@@ -10,7 +10,6 @@ import can
 import numpy as np
 import pytest
 
-from ddhcd_rt.control.gains import default_gains_path, load
 from ddhcd_rt.ops.loopback import loopback
 from ddhcd_rt.ops.simulate import make_controller, simulate
 from ddhcd_rt.runtime.node import ControllerNode
@@ -19,39 +18,14 @@ from ddhcd_rt.wire.bus import open_bus
 from plant_emulator.rig import RigNode
 
 
-@pytest.fixture(scope="module")
-def gains(params):
-    return load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
-
-
-class Tamper(can.BusABC):
-    """Wraps the rig's bus and changes chosen outgoing frames: the fault injector."""
-
-    def __init__(self, inner: can.BusABC, edit) -> None:
-        self.inner, self.edit, self.sent = inner, edit, 0
-        super().__init__(channel="tamper")
-
-    def send(self, msg, timeout=None):
-        self.sent += 1
-        for m in self.edit(msg, self.sent):
-            self.inner.send(m, timeout)
-
-    def _recv_internal(self, timeout):
-        return self.inner.recv(timeout), False
-
-    def shutdown(self):
-        self.inner.shutdown()
-        super().shutdown()
-
-
-def run_pair(params, gains, seconds=1.0, edit=None, record=None):
+def run_pair(params, gains, seconds=1.0, edit=None, record=None, fake_bus=None):
     # no digits at the end: python-can's BLF writer takes them as the channel number
     # (a 16-bit field; a random hex name ending in 65536 or more failed the .blf test)
     ch = f"ddhcd-{uuid.uuid4().hex[:8]}-bus"
     rig_bus = open_bus(f"virtual:{ch}")
     ctl_bus = open_bus(f"virtual:{ch}")
     if edit is not None:
-        rig_bus = Tamper(rig_bus, edit)
+        rig_bus = fake_bus(inner=rig_bus, edit=edit)
     rig = RigNode(params, rig_bus, realtime=False, duration_s=seconds, lockstep_timeout_s=2.0)
     node = ControllerNode(make_controller(params, gains, None), ctl_bus,
                           sample_period_s=params.ddm.sample_period_s,
@@ -100,8 +74,9 @@ def _flip_pressure_of_sample(target):
     return edit
 
 
-def test_bad_crc_is_counted_never_used_and_the_loop_recovers(params, gains):
-    r, c, node = run_pair(params, gains, 1.0, edit=_flip_pressure_of_sample(300))
+def test_bad_crc_is_counted_never_used_and_the_loop_recovers(params, gains, fake_bus):
+    r, c, node = run_pair(params, gains, 1.0, edit=_flip_pressure_of_sample(300),
+                          fake_bus=fake_bus)
     assert c["rejected_frames"].get("bad_crc") == 1
     states = [(k, s, why) for k, s, why in c["transitions"]]
     hold = [t for t in states if t[1] == "HOLD"]
@@ -116,7 +91,7 @@ def test_bad_crc_is_counted_never_used_and_the_loop_recovers(params, gains):
     assert r["missing_commands"] == 0  # the rig got a command for every sample
 
 
-def test_foreign_frames_and_wrong_sample_are_rejected(params, gains):
+def test_foreign_frames_and_wrong_sample_are_rejected(params, gains, fake_bus):
     codec = P.Codec()
 
     def edit(msg, n):
@@ -130,7 +105,7 @@ def test_foreign_frames_and_wrong_sample_are_rejected(params, gains):
             out = [codec.position(d.signals["SampleLow"] + 7, 0.1, d.counter)]
         return out
 
-    r, c, node = run_pair(params, gains, 1.0, edit=edit)
+    r, c, node = run_pair(params, gains, 1.0, edit=edit, fake_bus=fake_bus)
     rej = c["rejected_frames"]
     assert rej.get("unknown_id") == 1 and rej.get("bad_dlc") == 1
     assert rej.get("wrong_sample", 0) + rej.get("stale", 0) >= 1

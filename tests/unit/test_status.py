@@ -49,31 +49,19 @@ def test_listener_assembles_both_nodes_from_their_frames():
     assert "51aecccc85fc" in table({"controller": ctl, "rig": rig})
 
 
-def test_both_nodes_send_their_rejections_by_class(params):
+def test_both_nodes_send_their_rejections_by_class(params, gains, fake_bus):
     """What the nodes really send: every class counter reaches ``ddhcd status``."""
     from collections import Counter
 
-    from ddhcd_rt.control.gains import default_gains_path, load
     from ddhcd_rt.ops.simulate import make_controller
     from ddhcd_rt.runtime.node import ControllerNode
     from plant_emulator.rig import RigNode
 
-    class Sink(can.BusABC):
-        def __init__(self):
-            self.sent = []
-            super().__init__(channel="sink")
-
-        def send(self, msg, timeout=None):
-            self.sent.append(msg)
-
-        def _recv_internal(self, timeout):
-            return None, False
-
-    g = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
-    node = ControllerNode(make_controller(params, g, None), Sink(),
+    g = gains
+    node = ControllerNode(make_controller(params, g, None), fake_bus(),
                           sample_period_s=params.ddm.sample_period_s,
                           n_chambers=params.ddm.chambers_per_bank)
-    rig = RigNode(params, Sink(), realtime=False, duration_s=0.01)
+    rig = RigNode(params, fake_bus(), realtime=False, duration_s=0.01)
     want = Counter({c: i + 1 for i, c in enumerate(P.REJECT_SIGNALS)})
     node.rx.rejected.update(want)
     rig.rx.rejected.update(want)

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 import subprocess
 import sys
 import threading
@@ -35,11 +34,6 @@ CLI = [sys.executable, "-m", "ddhcd_rt.cli"]
 EMU = [sys.executable, "-m", "plant_emulator.cli"]
 GAINS = str(default_gains_path())
 DEFAULT = json.loads(default_gains_path().read_text())
-
-
-@pytest.fixture(scope="module")
-def gains(params):
-    return load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
 
 
 def _doc(**edits):
@@ -235,10 +229,23 @@ EXISTING = Path(__file__)  # a file that exists
     ([*CLI, "config", "--config", "/"], 2, "is a directory"),
     ([*CLI, "config", "--config", sys.executable], 2, "not a text file"),
 ], ids=lambda v: " ".join(v[2:6]) if isinstance(v, list) else None)
-def test_item2_clis_refuse_bad_arguments_in_one_line(argv, code, words, tmp_path):
-    p = subprocess.run(argv, capture_output=True, text=True, timeout=60, cwd=tmp_path)
-    line = _one_line_error(p)
-    assert p.returncode == code and words in line, (p.returncode, line)
+def test_item2_clis_refuse_bad_arguments_in_one_line(argv, code, words, tmp_path, capsys,
+                                                     monkeypatch):
+    """In process (the same code path as the console scripts, without a Python start per
+    case): an argparse refusal is SystemExit(2), any other one a returned exit code; no
+    traceback either way, and the last line says what is wrong."""
+    from ddhcd_rt.cli import main as ddhcd_main
+    from plant_emulator.cli import main as emulator_main
+
+    monkeypatch.chdir(tmp_path)
+    main = emulator_main if argv[:3] == EMU else ddhcd_main
+    try:
+        rc = main(argv[3:])
+    except SystemExit as exc:
+        rc = exc.code
+    err = capsys.readouterr().err
+    line = _one_line_error(subprocess.CompletedProcess(argv, rc, "", err))
+    assert rc == code and words in line, (rc, line)
 
 
 @pytest.mark.skipif(Path("/proc/net/can").exists(), reason="this kernel has CAN")
@@ -316,30 +323,6 @@ def test_item4_value_tables_are_the_dbcs():
     assert set(table("VALVE_CMD", "ModePiston").values()) == {P.MODE_WIRE[m] for m in (1, 0, -1)}
 
 
-def test_item4_a_malformed_datagram_is_one_rejected_frame_not_a_bus_outage(params, gains):
-    """On udp_multicast, datagrams that are not packed frames: each is one rejected frame
-    (``malformed``), the loop does not hold for a bus error nor sleep."""
-    import random
-
-    group = f"239.255.{random.randint(0, 255)}.{random.randint(1, 254)}"
-    bus = open_bus(f"udp_multicast:{group}", receive_ids=P.CTRL_RECEIVES)
-    node = ControllerNode(Controller(gains, 20, lambda t: 0.1, 40e5, 0.002), bus,
-                          sample_period_s=0.002, n_chambers=20, duration_s=1.5)
-    out = {}
-    t = threading.Thread(target=lambda: out.setdefault("c", node.run()))
-    t.start()
-    port = bus._multicast.port  # python-can's default udp_multicast port
-    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
-    time.sleep(0.3)  # the loop runs by itself; the datagrams may come at any time
-    for _ in range(5000):
-        tx.sendto(b"\xc1 not msgpack", (group, port))
-    tx.close()
-    t.join(timeout=30)
-    bus.shutdown()
-    c = out["c"]
-    assert c["rejected_frames"].get("malformed", 0) >= 4000
-    assert not [tr for tr in c["transitions"] if tr[2] == "bus_error"]
 
 
 # -- item 5: files and the service ---------------------------------------------------------------
@@ -394,25 +377,6 @@ def test_item6_the_rod_pressure_reference_is_drawn_at_its_value(params, gains, m
     assert params.control.rod_pressure_reference_pa == 40e5
 
 
-def test_item6_a_fault_run_whose_rig_does_not_start_leaves_nothing_running(monkeypatch):
-    from ddhcd_rt.ops import faults, loopback
-
-    started = []
-    real = loopback.Nodes.start_controller
-
-    def start_controller(self):
-        p = real(self)
-        started.append(p)
-        return p
-
-    def start_rig(self, duration_s):
-        raise RuntimeError("rig did not start (on purpose)")
-
-    monkeypatch.setattr(loopback.Nodes, "start_controller", start_controller)
-    monkeypatch.setattr(loopback.Nodes, "start_rig", start_rig)
-    with pytest.raises(RuntimeError, match="on purpose"):
-        faults.run_fault(faults.Fault("drop"), duration_s=1.0)
-    assert started and all(p.poll() is not None for p in started)
 
 
 def test_item6_transitions_keep_the_last_ones(params, gains):
@@ -466,46 +430,11 @@ def test_item6_ready_comes_on_its_own_descriptor_not_on_stdout(tmp_path):
     assert not ok and time.monotonic() - t0 < 5
 
 
-def test_item6_a_loopback_at_1200_rpm_keeps_the_dbc_cycles(tmp_path):
-    """Speed-bound constants are gone: at 1200 rpm (T_s = 2.5 ms) the loop runs, the rig
-    sends its status frames every 100 ms (40 samples) and the accumulator every 10 ms."""
-    from ddhcd_rt.ops.loopback import loopback
-
-    cfg = tmp_path / "slow.toml"
-    cfg.write_text("[ddm]\nspeed_rpm = 1200.0\n")
-    params = load_params(cfg)
-    codec = P.Codec()
-    assert codec.every_samples(P.RIG_STATUS, params.ddm.sample_period_s) == 40
-    assert codec.every_samples(P.ACCUMULATOR, params.ddm.sample_period_s) == 4
-    import random
-
-    bus = f"udp_multicast:239.255.{random.randint(0, 255)}.{random.randint(1, 254)}"
-    res = {}
-    t = threading.Thread(target=lambda: res.setdefault("o", loopback(
-        bus=bus, duration_s=1.0, lockstep=True, config=str(cfg))))
-    got: list[int] = []
-    last_k = -1
-    t.start()
-    with open_bus(bus, receive_ids=(P.RIG_STATUS, P.SHAFT)) as watch:
-        while t.is_alive() or len(got) < 2:
-            m = watch.recv(timeout=5)
-            if m is None:
-                break
-            if m.arbitration_id == P.RIG_STATUS:
-                got.append(last_k)
-            elif m.arbitration_id == P.SHAFT:
-                last_k = int(codec.decode(m).signals["Sample"])
-    t.join(timeout=300)
-    out = res["o"]
-    assert out["ok"], out.get("stderr")
-    assert out["samples"] == 400 and out["missing_commands"] == 0
-    assert abs(out["rms_position_error_m"] - out["offline_rms_position_error_m"]) < 1e-9
-    assert len(got) >= 5 and all(b - a == 40 for a, b in zip(got, got[1:], strict=False))
 
 
 def test_item1_the_vcan_unit_needs_no_modprobe():
     """`ip link add ... type vcan` loads the module through the kernel's autoloader; the
     unit's modprobe is optional ('-'), so a machine without kmod verifies it."""
-    text = (Path(__file__).resolve().parents[1] / "deploy" / "ddhcd-vcan.service").read_text()
+    text = (Path(__file__).resolve().parents[2] / "deploy" / "ddhcd-vcan.service").read_text()
     pre = [ln for ln in text.splitlines() if ln.startswith("ExecStartPre=")]
     assert pre and all(ln.startswith("ExecStartPre=-") for ln in pre)

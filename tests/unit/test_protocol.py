@@ -22,7 +22,7 @@ from ddhcd_rt.wire.protocol import (
     frame_bits_worst_case,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CODEC = Codec()
 
 

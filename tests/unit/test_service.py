@@ -3,24 +3,19 @@ READY=1 and the watchdog pings come from the loop, and stop when the loop is sta
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
-import signal
-import socket
 import subprocess
 import sys
-import time
 import uuid
 from pathlib import Path
 
 import pytest
 
 from ddhcd_rt.config.params import ConfigError
-from ddhcd_rt.control.gains import default_gains_path
 from ddhcd_rt.runtime.systemd import read_settings
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 UNITS = ("ddhcd-controller.service", "ddhcd-plant-emulator.service", "ddhcd-vcan.service")
 
 
@@ -36,7 +31,7 @@ def test_units_verify(tmp_path):
     assert p.returncode == 0 and not p.stderr.strip(), p.stderr
 
 
-SANDBOX = Path(__file__).with_name("unit_sandbox.py")
+SANDBOX = ROOT / "tests" / "integration" / "unit_sandbox.py"
 
 
 def _exposure(unit: Path) -> float:
@@ -54,33 +49,6 @@ def test_item5_units_expose_at_most_2_5(tmp_path, name):
     assert _exposure(ROOT / "deploy" / name) <= 2.5
 
 
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None or os.geteuid() != 0,
-                    reason="needs systemd-analyze (the filter tables) and root (SCHED_FIFO)")
-@pytest.mark.parametrize("name, argv, grants", [
-    ("ddhcd-controller.service",
-     ["-m", "ddhcd_rt.cli", "run", "--bus", "virtual:sbx", "--gains",
-      str(default_gains_path()), "--duration", "0.5", "--rt-priority", "50", "--cpu", "0"],
-     "SCHED_FIFO 50, pinned to CPU 0, memory locked"),
-    ("ddhcd-plant-emulator.service",
-     ["-m", "plant_emulator.cli", "run", "--bus", "virtual:sbx", "--duration", "0.2",
-      "--rt-priority", "49", "--cpu", "0"], "SCHED_FIFO 49, pinned to CPU 0, memory locked"),
-])
-def test_item5_sched_fifo_and_mlock_work_under_the_units_system_call_filter(tmp_path, name,
-                                                                           argv, grants):
-    """Each node runs under its unit's sandbox (SystemCallFilter=, RestrictAddressFamilies=,
-    MemoryDenyWriteExecute=, NoNewPrivileges= as systemd applies them, tests/unit_sandbox.py)
-    and still gets its real-time settings; the sandbox bites (a UDP socket is refused)."""
-    unit = str(ROOT / "deploy" / name)
-    p = subprocess.run([sys.executable, str(SANDBOX), unit, "--", sys.executable, *argv,
-                        "--summary", str(tmp_path / "s.json")], capture_output=True, text=True,
-                       timeout=300)
-    assert p.returncode == 0, p.stderr
-    assert grants in p.stderr, p.stderr
-    assert json.loads((tmp_path / "s.json").read_text())["node"] in ("controller", "rig")
-    udp = subprocess.run([sys.executable, str(SANDBOX), unit, "--", sys.executable, "-c",
-                          "import socket; socket.socket(socket.AF_INET, socket.SOCK_DGRAM)"],
-                         capture_output=True, text=True, timeout=60)
-    assert udp.returncode != 0 and "Operation not permitted" in udp.stderr
 
 
 @pytest.mark.skipif(os.geteuid() != 0 or shutil.which("useradd") is None,
@@ -150,65 +118,19 @@ def test_settings_file_is_strict(tmp_path):
         read_settings(tmp_path)
 
 
-def _notify_socket(tmp_path):
-    path = str(tmp_path / "notify.sock")
-    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    s.bind(path)
-    return s, path
 
 
-def _next(sock, want, timeout):
-    """The next datagram containing ``want`` within ``timeout`` s, else None."""
-    t_end = time.monotonic() + timeout
-    while (rem := t_end - time.monotonic()) > 0:
-        sock.settimeout(rem)
-        try:
-            msg = sock.recv(4096).decode()
-        except TimeoutError:
-            return None
-        if want in msg:
-            return msg
-    return None
 
 
-def test_ready_and_watchdog_pings_stop_while_the_loop_is_stalled(tmp_path):
-    sock, path = _notify_socket(tmp_path)
-    env = dict(os.environ, NOTIFY_SOCKET=path, WATCHDOG_USEC="400000")  # ping every 0.2 s
-    proc = subprocess.Popen([sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus",
-                             f"virtual:wd-{uuid.uuid4().hex[:6]}", "--gains",
-                             str(default_gains_path()), "--duration", "120"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
-    try:
-        assert _next(sock, "READY=1", 60) is not None
-        assert _next(sock, "WATCHDOG=1", 2.0) is not None  # the loop pings
-        assert _next(sock, "WATCHDOG=1", 2.0) is not None
-        proc.send_signal(signal.SIGSTOP)
-        try:
-            sock.settimeout(0.3)  # a ping already in flight may still come
-            try:
-                while True:
-                    sock.recv(4096)
-            except TimeoutError:
-                pass
-            # stalled: five ping intervals without a ping (systemd would restart it)
-            assert _next(sock, "WATCHDOG=1", 1.0) is None
-        finally:
-            proc.send_signal(signal.SIGCONT)
-        assert _next(sock, "WATCHDOG=1", 2.0) is not None  # going again
-    finally:
-        proc.terminate()
-        proc.wait(timeout=30)
-        sock.close()
 
 
-def test_watchdog_pings_only_while_deadlines_are_kept(params):
+def test_watchdog_pings_only_while_deadlines_are_kept(params, gains):
     import can
 
-    from ddhcd_rt.control.gains import load
     from ddhcd_rt.ops.simulate import make_controller
     from ddhcd_rt.runtime.node import ControllerNode
 
-    g = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
+    g = gains
     sent = []
     with can.Bus(interface="virtual", channel=f"wd-{uuid.uuid4().hex[:6]}") as bus:
         node = ControllerNode(make_controller(params, g, None), bus, sample_period_s=0.002,

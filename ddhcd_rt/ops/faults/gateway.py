@@ -1,0 +1,234 @@
+"""The fault gateway: joins the controller's bus and the rig's, forwards each node's
+frames to the other (as a CAN gateway with filters would), follows the rig's sample and
+position, opens the fault window at the rig's ``start_sample`` and hands each frame and
+sample in it to the fault kind (``kinds``). With both nodes on one bus (the floods) it
+only watches. All times are ``time.monotonic()``, which every process shares.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import heapq
+import os
+import select
+import threading
+import time
+from collections import Counter, deque
+from typing import Any
+
+import can
+
+from ddhcd_rt.ops.faults.kinds import FaultKind
+from ddhcd_rt.wire import protocol as proto
+from ddhcd_rt.wire.bus import MalformedFrame, open_bus
+
+SETTLE_S = 0.1  # s: the strokes latched before a fault run out (half a revolution is 20 ms)
+FORWARD_TO_RIG = frozenset({proto.VALVE_CMD, proto.CTRL_STATUS})  # what the rig takes
+# the rig's frames, and its INFO frames for ``ddhcd status`` on the controller's bus
+FORWARD_TO_CTL = frozenset({proto.SHAFT, proto.PRESSURE, proto.POSITION, proto.ACCUMULATOR,
+                            proto.RIG_STATUS, proto.RIG_INFO})
+
+
+class Gateway(threading.Thread):
+    """Forwards between ``ctl_bus`` and ``rig_bus`` and applies ``kind`` in the window
+    (from the rig's ``start_sample`` for ``window_s``). ``on_start``/``on_end`` are called
+    from this thread when the window opens and closes."""
+
+    def __init__(self, ctl_bus: str, rig_bus: str, kind: FaultKind | None, *,
+                 sample_period_s: float = 2e-3, on_start: Any = None, on_end: Any = None
+                 ) -> None:
+        super().__init__(name="fault-gateway", daemon=True)
+        self.ts = sample_period_s
+        self.specs = (ctl_bus, rig_bus)
+        self.kind = kind
+        self.on_start, self.on_end = on_start, on_end
+        self.ready = threading.Event()
+        self._halt = threading.Event()
+        self.error: str | None = None
+        self.k = -1                      # the rig's latest sample (SHAFT tag)
+        self.t_start: float | None = None
+        self.t_end: float | None = None
+        self.k_start: int | None = None
+        self.ended = False
+        self.first_hit: dict[str, tuple[float, int] | None] = {"to_ctl": None, "to_rig": None}
+        self.hits: Counter[str] = Counter()       # "to_ctl:drop", ...
+        self.forwarded: Counter[str] = Counter()
+        self.send_errors: Counter[str] = Counter()
+        self.x_mm: float | None = None            # last position seen (mm)
+        self.x0_mm: float | None = None
+        self.trace: list[tuple[float, float]] = []  # (t, x mm) while nobody drives
+        self._drifting = False
+        self._delayed: list[tuple[float, int, str, can.Message]] = []
+        self._seq = 0
+        self._history = {"to_ctl": deque(maxlen=2000), "to_rig": deque(maxlen=2000)}
+        self.codec = proto.Codec()
+
+    # -- what a fault kind may use ---------------------------------------------------------
+    def hit(self, direction: str, what: str, fid: int) -> None:
+        """Count a frame the fault touched; the first one each way starts the clock of that
+        side's detection (towards the rig only a valve command counts: the rig rejects a
+        bad heartbeat, and has nothing to idle for it)."""
+        self.hits[f"{direction}:{what}"] += 1
+        if self.first_hit[direction] is None and (direction == "to_ctl"
+                                                  or fid == proto.VALVE_CMD):
+            self.first_hit[direction] = (time.monotonic(), self.k)
+
+    def inject(self, direction: str, what: str, m: can.Message) -> None:
+        self.hit(direction, what, m.arbitration_id)
+        self._send(direction, m)
+
+    def later(self, direction: str, m: can.Message, delay_s: float) -> None:
+        """Forward ``m`` ``delay_s`` from now."""
+        self._seq += 1
+        heapq.heappush(self._delayed, (time.monotonic() + delay_s, self._seq, direction, m))
+
+    def recorded(self, direction: str, ids: tuple[int, ...], k_max: int) -> can.Message | None:
+        """The newest frame forwarded that way with one of ``ids`` at rig sample <= k_max."""
+        return next((m for k, m in reversed(self._history[direction])
+                     if k <= k_max and m.arbitration_id in ids), None)
+
+    # -- the loop -------------------------------------------------------------------------
+    def stop(self) -> None:
+        self._halt.set()
+
+    def run(self) -> None:
+        try:
+            self._run()
+        except Exception as exc:  # reported by the runner; the loopback then fails
+            self.error = f"{type(exc).__name__}: {exc}"
+            self.ready.set()
+
+    def _run(self) -> None:
+        if self.specs[0] == self.specs[1]:
+            return self._watch()
+        with contextlib.suppress(OSError):  # the gateway is the bus: let it preempt others
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+        a, b = open_bus(self.specs[0]), open_bus(self.specs[1])
+        self.bus = {"to_rig": b, "to_ctl": a}
+        side = {a.fileno(): (a, "to_rig"), b.fileno(): (b, "to_ctl")}
+        self.ready.set()
+        try:
+            while not self._halt.is_set():
+                now = time.monotonic()
+                due = [now + 0.01]
+                if self._delayed:
+                    due.append(self._delayed[0][0])
+                if self.t_end is not None and not self.ended:
+                    due.append(self.t_end)
+                ready, _, _ = select.select(list(side), [], [], max(0.0, min(due) - now))
+                for fd in ready:
+                    bus, direction = side[fd]
+                    while True:
+                        try:
+                            m = bus.recv(timeout=0)
+                        except MalformedFrame:  # not a frame: nothing to forward
+                            self.hits[f"{direction}:malformed_dropped"] += 1
+                            continue
+                        if m is None:
+                            break
+                        self._on(m, direction)
+                self._tick(time.monotonic())
+        finally:
+            a.shutdown()
+            b.shutdown()
+
+    def _watch(self) -> None:
+        """Both nodes on one bus: forward nothing, only follow the rig's samples and
+        position to open and close the window, at normal priority, as any listener."""
+        with open_bus(self.specs[0], receive_ids=(proto.SHAFT, proto.POSITION)) as bus:
+            self.ready.set()
+            while not self._halt.is_set():
+                try:
+                    m = bus.recv(timeout=0.01)
+                except MalformedFrame:
+                    continue
+                if m is not None:
+                    self._track(m)
+                self._tick(time.monotonic())
+
+    def _active(self) -> bool:
+        return self.t_start is not None and not self.ended
+
+    def _tick(self, now: float) -> None:
+        while self._delayed and self._delayed[0][0] <= now:
+            _, _, direction, m = heapq.heappop(self._delayed)
+            self._send(direction, m)
+        if self.t_end is not None and not self.ended and now >= self.t_end:
+            self.ended = True
+            if self.on_end:
+                self.on_end()
+
+    # -- frames ---------------------------------------------------------------------------
+    def _send(self, direction: str, m: can.Message) -> None:
+        try:
+            self.bus[direction].send(m)
+            self.forwarded[direction] += 1
+        except can.CanError as exc:
+            self.send_errors[f"{direction}:{type(exc).__name__}"] += 1
+
+    def _on(self, m: can.Message, direction: str) -> None:
+        if m.is_error_frame or m.is_extended_id or m.is_remote_frame:
+            return
+        fid = m.arbitration_id
+        if fid not in (FORWARD_TO_RIG if direction == "to_rig" else FORWARD_TO_CTL):
+            return  # the other side's frames echoed back, or nobody's
+        out: can.Message | None = can.Message(arbitration_id=fid, data=bytes(m.data),
+                                              is_extended_id=False, dlc=m.dlc)
+        if direction == "to_ctl":
+            self._track(out)
+        elif self._drifting and self.ended and fid == proto.VALVE_CMD:
+            self._drifting = False  # somebody drives the cylinder again
+        self._history[direction].append((self.k, out))
+        active = self.kind is not None and self._active()
+        if active:
+            out = self.kind.transform(self, direction, out)
+            if out is None:
+                return
+        self._send(direction, out)
+        if active and direction == "to_ctl" and fid == proto.SHAFT:
+            self.kind.per_sample(self)
+
+    def _track(self, m: can.Message) -> None:
+        """The rig's sample and position from its frames; opens the fault window."""
+        try:
+            d = self.codec.decode(m)
+        except proto.FrameError:
+            return
+        now = time.monotonic()
+        if m.arbitration_id == proto.SHAFT:
+            self.k = int(d.signals["Sample"])
+            if self.kind is not None and self.t_start is None and \
+                    self.k >= self.kind.f.start_sample:
+                self.t_start = now
+                self.t_end = now + self.kind.f.window_s
+                self.k_start = self.k
+                self.x0_mm = self.x_mm
+                self._drifting = True
+                self.kind.opened(self)
+                if self.on_start:
+                    self.on_start()
+        elif m.arbitration_id == proto.POSITION:
+            self.x_mm = float(d.signals["Position"])
+            if self._drifting and self.x0_mm is not None:
+                self.trace.append((now, self.x_mm))
+        if self.kind is not None:
+            self.kind.observe(self, m.arbitration_id, now)
+
+    def drift(self, settle_s: float = SETTLE_S) -> dict[str, float | None]:
+        """How far the cylinder moved while nobody drove it (mm): ``drift_mm`` from the
+        start, which includes the strokes already latched (up to half a revolution) and
+        the stopping of the moving mass; ``creep_mm`` after ``settle_s``: no oil moves
+        then (zero strokes), what is left is the friction law's creep (docs/model.md,
+        "Holding")."""
+        if self.x0_mm is None or not self.trace or self.t_start is None:
+            return {"drift_mm": None, "creep_mm": None}
+        drift = max(abs(x - self.x0_mm) for _, x in self.trace)
+        late = [x for t, x in self.trace if t >= self.t_start + settle_s]
+        creep = max(abs(x - late[0]) for x in late) if late else None
+        return {"drift_mm": drift, "creep_mm": creep}
+
+    def report(self) -> dict[str, Any]:
+        return {"start_sample": self.k_start, "t_start": self.t_start, "t_end": self.t_end,
+                "first_hit": self.first_hit, "injected": dict(self.hits),
+                "forwarded": dict(self.forwarded), "send_errors": dict(self.send_errors),
+                **self.drift(), "error": self.error}

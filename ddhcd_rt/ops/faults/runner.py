@@ -1,0 +1,284 @@
+"""The fault runner (``ddhcd loopback --fault KIND``): one real-time loopback with the
+nodes on two buses joined by the gateway (or on one bus, for the floods), the fault of
+one kind in one window, and the row that says who noticed it and how fast, the state it
+led to, what was rejected, how far the cylinder moved while nobody drove it, and whether
+the run recovered (docs/operations.md, "Fault injection")."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import queue
+import random
+import signal
+import subprocess
+import tempfile
+import threading
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from ddhcd_rt.core.errors import UsageError
+from ddhcd_rt.ops.faults.gateway import SETTLE_S, Gateway
+from ddhcd_rt.ops.faults.kinds import REGISTRY, Fault, FaultKind
+from ddhcd_rt.wire.bus import default_bus, parse, vcan_available
+
+log = logging.getLogger(__name__)
+
+
+def bus_pair(bus: str | None) -> tuple[str, str, str]:
+    """(controller's bus, rig's bus, why): two buses the gateway joins. udp_multicast:G
+    pairs with the next group; socketcan:vcanN with vcanN+1, which must be up."""
+    why = "given"
+    if bus is None:
+        if vcan_available("vcan0") and vcan_available("vcan1"):
+            bus, why = "socketcan:vcan0", "vcan0 and vcan1 are up"
+        else:
+            bus, why = default_bus()
+            if bus.startswith("socketcan"):
+                bus, why = default_bus_udp()
+    interface, channel = parse(bus)
+    if interface == "udp_multicast":
+        parts = channel.split(".")
+        parts[-1] = str(int(parts[-1]) % 254 + 1)
+        return bus, f"udp_multicast:{'.'.join(parts)}", why
+    if interface == "socketcan" and channel.rstrip("0123456789") != channel:
+        stem = channel.rstrip("0123456789")
+        other = f"{stem}{int(channel[len(stem):]) + 1}"
+        if not vcan_available(other):
+            raise UsageError(f"--fault on {bus} needs a second bus {other} for the rig side "
+                             f"(ip link add dev {other} type vcan && ip link set up {other})")
+        return bus, f"socketcan:{other}", why
+    raise UsageError(f"--fault: cannot pair {bus!r} with a second bus; use udp_multicast:GROUP "
+                     "or socketcan:vcanN")
+
+
+def default_bus_udp() -> tuple[str, str]:
+    group = f"239.255.{random.randint(0, 255)}.{random.randint(1, 253)}"
+    return f"udp_multicast:{group}", "fault runs need two buses: udp multicast on loopback"
+
+
+class Run:
+    """What a fault kind acts on while the run goes: the node processes (signals, a restart
+    as systemd's ``Restart=`` would do one), extra processes to clean up, the gateway."""
+
+    def __init__(self, nodes: Any, ctl_bus: str, rig_bus: str) -> None:
+        self.nodes, self.ctl_bus, self.rig_bus = nodes, ctl_bus, rig_bus
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.extra: list[subprocess.Popen] = []
+        self.killed: set[int] = set()
+        self.events: queue.Queue[tuple[str, Any]] = queue.Queue()
+        self.gateway: Gateway | None = None
+
+    def kill(self, who: str, sig: int) -> None:
+        if sig == signal.SIGKILL:
+            self.killed.add(self.procs[who].pid)
+        os.kill(self.procs[who].pid, sig)
+
+    def restart(self, who: str) -> None:
+        self.events.put(("restart", who))
+
+    def track(self, proc: subprocess.Popen) -> None:
+        self.extra.append(proc)
+
+    def watch(self, p: subprocess.Popen) -> None:
+        threading.Thread(target=lambda: self.events.put(("exit", (p, p.wait()))),
+                         daemon=True).start()
+
+    def cleanup(self) -> None:
+        """Nothing left running, whatever failed: a SCHED_FIFO controller would otherwise
+        wait out its time limit."""
+        from ddhcd_rt.ops.loopback import finish
+
+        for p in [*self.procs.values(), *self.extra]:
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(p.pid, signal.SIGCONT)  # a stopped one cannot take SIGTERM
+                finish(p, 5, terminate=True)
+
+
+def run_fault(fault: Fault, bus: str | None = None, duration_s: float = 3.0,
+              gains_path: str | None = None, config: str | None = None,
+              startup_timeout_s: float = 900.0) -> dict[str, Any]:
+    """One real-time loopback with ``fault``; its row of the table."""
+    from ddhcd_rt.config.params import load_params
+    from ddhcd_rt.ops.loopback import Nodes, _resolve_gains, finish
+
+    kind: FaultKind = REGISTRY[fault.kind](fault)
+    if kind.one_bus:  # nothing to change on the way: one bus, a watching gateway
+        ctl_bus, why = (bus, "given") if bus else default_bus_udp()
+        if not bus and vcan_available("vcan0"):
+            ctl_bus, why = "socketcan:vcan0", "vcan0 is up"
+        rig_bus = ctl_bus
+    else:
+        ctl_bus, rig_bus, why = bus_pair(bus)
+    ts = load_params(config).ddm.sample_period_s
+    log.info("fault %s: controller on %s, rig on %s (%s)", fault.kind, ctl_bus, rig_bus, why)
+    with tempfile.TemporaryDirectory(prefix="ddhcd-fault-") as td:
+        tmp = Path(td)
+        gains = _resolve_gains(gains_path, config, tmp)
+        nodes = Nodes(tmp, ctl_bus=ctl_bus, rig_bus=rig_bus, lockstep=False, gains=gains,
+                      config=config, reference=None,
+                      ctl_limit_s=3 * duration_s + startup_timeout_s + 60,
+                      end_after_silence_s=3 * duration_s + startup_timeout_s,
+                      extra_rig_args=("--strokes",), startup_timeout_s=startup_timeout_s)
+        run = Run(nodes, ctl_bus, rig_bus)
+        gw = run.gateway = Gateway(ctl_bus, rig_bus, kind, sample_period_s=ts,
+                                   on_start=lambda: kind.start(run),
+                                   on_end=lambda: kind.end(run))
+        gw.start()
+        try:
+            gw.ready.wait(30)
+            if gw.error:
+                raise RuntimeError(f"fault gateway: {gw.error}")
+            kind.prepare(run)
+            t0 = time.monotonic()
+            run.procs["ctl"] = nodes.start_controller()
+            run.procs["rig"] = nodes.start_rig(duration_s)
+            run.watch(run.procs["rig"])
+            rig_rc = None
+            limit = time.monotonic() + 3 * duration_s + startup_timeout_s + 60
+            while rig_rc is None:
+                try:
+                    what, arg = run.events.get(timeout=max(0.0, limit - time.monotonic()))
+                except queue.Empty:
+                    break
+                if what == "restart" and arg == "rig":
+                    # the restarted emulator runs what is left of the run, from its sample 0
+                    left = duration_s - (fault.start_sample * ts + fault.window_s)
+                    run.procs["rig"] = nodes.start_rig(max(left, 0.5))
+                    run.watch(run.procs["rig"])
+                elif what == "restart":
+                    run.procs["ctl"] = nodes.start_controller()
+                elif what == "exit" and arg[0] is run.procs["rig"] and \
+                        arg[0].pid not in run.killed:
+                    rig_rc = arg[1]
+            gw.stop()
+            gw.join(10)
+            kind.finish(run, gw)
+            if rig_rc is None:
+                rig_rc = finish(run.procs["rig"], 1)
+            ctl_rc = finish(run.procs["ctl"], 30, terminate=True)
+            wall = time.monotonic() - t0
+        finally:
+            gw.stop()
+            run.cleanup()
+        rs, cs = nodes.summaries()
+        errs = {"rig": nodes.stderr("rig"), "controller": nodes.stderr("controller")}
+    return row(kind, gw.report(), rs, cs, ts=ts, rig_exit=rig_rc, controller_exit=ctl_rc,
+               stderr=errs, wall_s=wall, buses=(ctl_bus, rig_bus))
+
+
+def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, Any], *,
+        ts: float, rig_exit: int, controller_exit: int, stderr: dict[str, str], wall_s: float,
+        buses: tuple[str, str]) -> dict[str, Any]:
+    """The fault's row: detection (the first reaction of a node whose input the fault
+    took, after the first frame it hit), state, rejections, drift, recovery."""
+    quiet = {"none", "shutdown", "waiting_for_stream"}
+    trans = [(k, st, why, t) for (k, st, why), t in zip(cs["transitions"], cs["transition_t"],
+                                                          strict=False)]
+    reaction: dict[str, tuple[float, str] | None] = {"controller": None, "rig": None}
+    fault = kind.f
+    who = kind.detected_by
+    hit_ctl, hit_rig = gw["first_hit"]["to_ctl"], gw["first_hit"]["to_rig"]
+    # a reaction counts if it came in the window (or just after it: a fault in the last
+    # sample); what happens later is not this fault's doing
+    until = (gw["t_end"] or 0.0) + 2 * ts
+    if "controller" in who and hit_ctl is not None:
+        reaction["controller"] = next(
+            ((t - hit_ctl[0], f"{st} ({why})") for _, st, why, t in trans
+             if hit_ctl[0] <= t <= until and st in ("HOLD", "READY") and why not in quiet),
+            None)
+    if "rig" in who and hit_rig is not None:
+        reaction["rig"] = next(((t - hit_rig[0], f"idle ({kind} command)")
+                                for _, kind, t in rs["command_events"]
+                                if hit_rig[0] <= t <= until), None)
+    got = [(r[0], node, r[1]) for node, r in reaction.items() if r is not None]
+    first = min(got) if got else None
+    from ddhcd_rt.ops.loopback import state_at_stream_end
+
+    end_state = state_at_stream_end(cs)
+    # recovered: both ran to the end, and the controller was running again when the
+    # stream ended (its last state change before then was back to RUN, or none)
+    recovered = rig_exit == 0 and controller_exit == 0 and end_state == "RUN"
+
+    t0 = gw["t_start"] or 0.0
+    timeline = sorted(
+        [(round((t - t0) * 1e3, 3), "controller", k, f"{st} ({why})")
+         for k, st, why, t in trans if -10e-3 <= t - t0 <= 50e-3]
+        + [(round((t - t0) * 1e3, 3), "rig", k, f"{kind} command")
+           for k, kind, t in rs["command_events"] if -10e-3 <= t - t0 <= 50e-3])[:40]
+
+    # nobody drives: from half a revolution and more after the start (the strokes latched
+    # before it run out) to the end of the window, no chamber may pump or motor
+    strokes_idle = None
+    if kind.nobody_drives and gw["start_sample"] is not None and "strokes" in rs:
+        k0 = gw["start_sample"] + int(round(SETTLE_S / ts))
+        k1 = min(gw["start_sample"] + int(fault.window_s / ts), len(rs["strokes"])) - 1
+        strokes_idle = rs["strokes"][k1] - rs["strokes"][k0] if k1 > k0 else None
+
+    def ms(node: str) -> float | None:
+        r = reaction[node]
+        return None if r is None else round(r[0] * 1e3, 3)
+
+    crashed = [w for w, text in stderr.items() if "Traceback" in text]
+    return {
+        "fault": fault.kind, "start_sample": gw["start_sample"],
+        "detected_by": first[1] if first else None,
+        "controller_detection_ms": ms("controller"), "rig_detection_ms": ms("rig"),
+        "controller_detection_samples": None if ms("controller") is None
+        else round(ms("controller") / (ts * 1e3), 2),
+        "rig_detection_samples": None if ms("rig") is None
+        else round(ms("rig") / (ts * 1e3), 2),
+        "detection_ms": round(first[0] * 1e3, 3) if first else None,
+        "detection_samples": round(first[0] / ts, 2) if first else None,
+        "state": first[2] if first else f"{end_state} (no state change)",
+        "injected": gw["injected"],
+        "rejected": {"controller": cs["rejected_frames"], "rig": rs["rejected_frames"]},
+        "rejected_total": sum(cs["rejected_frames"].values()) + sum(rs["rejected_frames"].values()),
+        "drift_mm": None if not kind.nobody_drives or gw["drift_mm"] is None
+        else round(gw["drift_mm"], 4),
+        "creep_mm": None if not kind.nobody_drives or gw["creep_mm"] is None
+        else round(gw["creep_mm"], 4),
+        "strokes_while_nobody_drives": strokes_idle,
+        "max_position_error_mm": round(cs["max_position_error_m"] * 1e3, 3),
+        "recovered": recovered, "end_state": end_state, "resyncs": cs.get("resyncs", 0),
+        "holds": cs["holds"], "resumes": cs.get("resumes", 0),
+        # bumpless: the first command of each return to RUN (|u| of the fractions, 0..1)
+        "resume_u_max": cs.get("resume_u_max", 0.0),
+        "missing_commands": rs["missing_commands"],
+        "deadline_misses": rs["missing_commands"] + cs["deadline_misses"],
+        # commands the rig had to idle for while the fault lasted (the rest: the platform's)
+        "missed_in_window": sum(1 for _, kind, t in rs["command_events"]
+                                if kind in ("missing", "late")
+                                and (gw["t_start"] or 0) <= t <= (gw["t_end"] or 0)),
+        "controller_compute_us": cs["compute_us"],
+        "gain_requests": {k: (cs.get("gain_service") or {}).get(k) for k in
+                          ("dropped_frames", "malformed", "transfer_errors", "refused")},
+        "late_commands": rs["late_commands"], "bad_commands": rs["bad_commands"],
+        "rig_samples": rs["samples"], "samples_run": cs["samples_run"],
+        "exits": {"rig": rig_exit, "controller": controller_exit}, "crashed": crashed,
+        "log_lines": {w: len(text.splitlines()) for w, text in stderr.items()},
+        "gain_log_lines": sum(1 for line in stderr["controller"].splitlines()
+                              if "ddhcd_rt.runtime.gain_server:" in line),
+        "gateway_error": gw["error"], "wall_s": round(wall_s, 2), "buses": list(buses),
+        "params": asdict(fault),
+        "timeline_ms": timeline,  # reactions from 10 ms before to 50 ms after the start
+        **({"stderr": {k: v[-3000:] for k, v in stderr.items()}} if crashed or not recovered
+           else {}),
+    }
+
+
+TABLE = (("fault", 17), ("detected_by", 11), ("detection_samples", 9), ("detection_ms", 9),
+         ("state", 30), ("rejected_total", 8), ("drift_mm", 8), ("recovered", 9))
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    head = {"detection_samples": "samples", "detection_ms": "ms", "rejected_total": "rejected",
+            "detected_by": "detected"}
+    lines = ["  ".join(f"{head.get(k, k):<{w}}" for k, w in TABLE)]
+    for r in rows:
+        lines.append("  ".join(f"{'-' if r[k] is None else r[k]!s:<{w}}" for k, w in TABLE))
+    return "\n".join(lines)

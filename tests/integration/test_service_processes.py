@@ -1,0 +1,104 @@
+"""The controller as a service, as processes: READY=1 and the watchdog pings come from the
+loop and stop while it is stalled; each node keeps SCHED_FIFO and mlock under its unit's
+system-call sandbox."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+from ddhcd_rt.control.gains import default_gains_path
+
+ROOT = Path(__file__).resolve().parents[2]
+UNITS = ("ddhcd-controller.service", "ddhcd-plant-emulator.service", "ddhcd-vcan.service")
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None or os.geteuid() != 0,
+                    reason="needs systemd-analyze (the filter tables) and root (SCHED_FIFO)")
+@pytest.mark.parametrize("name, argv, grants", [
+    ("ddhcd-controller.service",
+     ["-m", "ddhcd_rt.cli", "run", "--bus", "virtual:sbx", "--gains",
+      str(default_gains_path()), "--duration", "0.5", "--rt-priority", "50", "--cpu", "0"],
+     "SCHED_FIFO 50, pinned to CPU 0, memory locked"),
+    ("ddhcd-plant-emulator.service",
+     ["-m", "plant_emulator.cli", "run", "--bus", "virtual:sbx", "--duration", "0.2",
+      "--rt-priority", "49", "--cpu", "0"], "SCHED_FIFO 49, pinned to CPU 0, memory locked"),
+])
+def test_item5_sched_fifo_and_mlock_work_under_the_units_system_call_filter(tmp_path, name,
+                                                                           argv, grants):
+    """Each node runs under its unit's sandbox (SystemCallFilter=, RestrictAddressFamilies=,
+    MemoryDenyWriteExecute=, NoNewPrivileges= as systemd applies them, tests/unit_sandbox.py)
+    and still gets its real-time settings; the sandbox bites (a UDP socket is refused)."""
+    unit = str(ROOT / "deploy" / name)
+    p = subprocess.run([sys.executable, str(SANDBOX), unit, "--", sys.executable, *argv,
+                        "--summary", str(tmp_path / "s.json")], capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert grants in p.stderr, p.stderr
+    assert json.loads((tmp_path / "s.json").read_text())["node"] in ("controller", "rig")
+    udp = subprocess.run([sys.executable, str(SANDBOX), unit, "--", sys.executable, "-c",
+                          "import socket; socket.socket(socket.AF_INET, socket.SOCK_DGRAM)"],
+                         capture_output=True, text=True, timeout=60)
+    assert udp.returncode != 0 and "Operation not permitted" in udp.stderr
+
+SANDBOX = ROOT / "tests" / "integration" / "unit_sandbox.py"
+
+
+def _notify_socket(tmp_path):
+    path = str(tmp_path / "notify.sock")
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    s.bind(path)
+    return s, path
+
+def _next(sock, want, timeout):
+    """The next datagram containing ``want`` within ``timeout`` s, else None."""
+    t_end = time.monotonic() + timeout
+    while (rem := t_end - time.monotonic()) > 0:
+        sock.settimeout(rem)
+        try:
+            msg = sock.recv(4096).decode()
+        except TimeoutError:
+            return None
+        if want in msg:
+            return msg
+    return None
+
+
+def test_ready_and_watchdog_pings_stop_while_the_loop_is_stalled(tmp_path):
+    sock, path = _notify_socket(tmp_path)
+    env = dict(os.environ, NOTIFY_SOCKET=path, WATCHDOG_USEC="400000")  # ping every 0.2 s
+    proc = subprocess.Popen([sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus",
+                             f"virtual:wd-{uuid.uuid4().hex[:6]}", "--gains",
+                             str(default_gains_path()), "--duration", "120"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    try:
+        assert _next(sock, "READY=1", 60) is not None
+        assert _next(sock, "WATCHDOG=1", 2.0) is not None  # the loop pings
+        assert _next(sock, "WATCHDOG=1", 2.0) is not None
+        proc.send_signal(signal.SIGSTOP)
+        try:
+            sock.settimeout(0.3)  # a ping already in flight may still come
+            try:
+                while True:
+                    sock.recv(4096)
+            except TimeoutError:
+                pass
+            # stalled: five ping intervals without a ping (systemd would restart it)
+            assert _next(sock, "WATCHDOG=1", 1.0) is None
+        finally:
+            proc.send_signal(signal.SIGCONT)
+        assert _next(sock, "WATCHDOG=1", 2.0) is not None  # going again
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+        sock.close()
