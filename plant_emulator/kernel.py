@@ -46,7 +46,7 @@ X, V, PP, PR, VOP, VOR = range(6)
 # --- chamber float state: float64[2, N, 3]
 CP, LS, HS = range(3)  # pressure (Pa), LPV progress, HPV progress (0 closed .. 1 open)
 
-# --- chamber int state: int8[2, N, 10]
+# --- chamber int state: int8[2, N, N_INT]
 LDIR, HDIR, LHOLD, HHOLD, PARM, PACT, MACT, PPEND, MPEND = range(9)
 N_INT = 9
 

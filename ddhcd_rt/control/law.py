@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ddhcd_rt.control.gains import C_MEAS, GainSet
+from ddhcd_rt.control.gains import GainSet
 from ddhcd_rt.core.timing import IDLE, MOTOR, PUMP, decision_chamber, motor_slot
 
 
@@ -101,7 +101,6 @@ class Controller:
         self._Ap, self._Bp, self._L = gains.Ap, gains.Bp, gains.L
         self._K = gains.K_s
         self._norm = gains.norm
-        self._C = np.hstack([C_MEAS, np.zeros((3, gains.n_p - 4))])
         n_p, p = gains.n_p, gains.p
         self._sl_p = slice(n_p, n_p + p)
         self._sl_r = slice(n_p + p, n_p + 2 * p)
@@ -156,11 +155,6 @@ class Controller:
             self.x_prior = self.x_hat.copy()
             self.xs[: g.n_p] = self.x_hat
             self.xs[-2:] = self.bumpless_integral()
-
-    @property
-    def xi(self) -> np.ndarray:
-        """Integral states (normalised)."""
-        return self.xs[-2:]
 
     def bumpless_integral(self) -> np.ndarray:
         """Integral states that make u = 0 at the present state (everything else as is).

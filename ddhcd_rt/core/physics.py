@@ -32,7 +32,8 @@ def orifice_dflow(g: float, dp: float, dp_lam2: float) -> float:
 def bulk_modulus(p: float, beta_f: float, eps: float, p0: float, kappa: float) -> float:
     """Effective bulk modulus (Pa) of oil with entrained air at ABSOLUTE pressure ``p``.
 
-    The Andersen & Hansen (2003) form cited in shared/notes/model-notes.md::
+    The form commonly cited from Andersen & Hansen (2003) (docs/model.md, "Effective bulk
+    modulus")::
 
         beta = [(1-eps) e^{(p0-p)/bF} + eps (p0/p)^{1/k}]
                / [((1-eps)/bF) e^{(p0-p)/bF} + eps/(k p0) (p0/p)^{(k+1)/k}]
@@ -81,16 +82,6 @@ def accumulator_pressure(v_oil: float, v_acc: float, p_pre: float, kappa: float,
     """
     vo = np.maximum(v_oil, 0.0)
     return (p_pre + p_atm) * (v_acc / (v_acc - vo)) ** kappa - p_atm
-
-
-def chamber_volume(theta: float, v_d: float) -> float:
-    """DDM chamber volume (m^3) at local angle ``theta`` (rad), Eq. 8 with V_0 = V_d."""
-    return 0.5 * v_d * (1.0 - np.cos(theta)) + v_d
-
-
-def chamber_volume_rate(theta: float, v_d: float, omega: float) -> float:
-    """dV/dt (m^3/s) of a chamber at local angle ``theta`` and shaft speed ``omega``."""
-    return 0.5 * v_d * omega * np.sin(theta)
 
 
 def poppet_position(s: float) -> float:

@@ -196,9 +196,7 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
 def state_at_stream_end(cs: dict[str, Any]) -> str:
     """The controller's state when the rig's stream ended. The end of a stream is a
     silence, so the controller's last change before its shutdown is a hold on the sample
-    timeout, as it must be; that one is not the run's result and is passed over. (It used
-    to be told by its sample number, within 2 of the rig's last, which failed when a
-    stall near the end made the controller log it a few samples earlier.)"""
+    timeout; that one is not the run's result and is passed over."""
     during = [st_why for _, *st_why in cs["transitions"] if st_why[1] != "shutdown"]
     if during and during[-1][1] == "sample_timeout":
         during.pop()

@@ -50,12 +50,9 @@ def open_bus(spec: str, receive_ids: tuple[int, ...] | None = None) -> can.BusAB
     error frames are reported (python-can's SocketcanBus sets CAN_RAW_ERR_FILTER to all
     classes by default and delivers them as is_error_frame messages).
 
-    python-can binds the socket before it sets the kernel filter, so frames that came in
-    between sit unfiltered in the receive queue (a peer's heartbeat was read as a valve
-    command: a vcan test failed on it in CI), and a frame that another CPU was delivering
-    while the filter changed can land just after. So every frame is also checked against
-    the filters in Python (python-can's own check, which it skips once the kernel
-    filters); error frames always pass.
+    python-can binds the socket before it sets the kernel filter, so a frame that came in
+    between can sit unfiltered in the receive queue: every frame is also checked against
+    the filters in Python (python-can's own check, ~1 us); error frames always pass.
     """
     interface, channel = parse(spec)
     kw: dict = {}

@@ -1,28 +1,20 @@
-"""Issue 11, "Hardening": bad input, a hostile bus and smaller defects found by trying the
-product as a new user and an attacker would. Each test names the item of the issue it
-covers; each failed on main before the fix (6f3e72e)."""
+"""Issue 11 items that need the nodes running (threads, processes, a udp bus): a malformed
+datagram in a running loop, a fault run whose rig does not start, a loopback at 1200 rpm.
+The rest of the issue's tests are in tests/unit/test_hardening.py."""
 
 from __future__ import annotations
 
-import json
 import socket
-import sys
 import threading
 import time
 
 import pytest
 
 from ddhcd_rt.config.params import load_params
-from ddhcd_rt.control.gains import default_gains_path
 from ddhcd_rt.control.law import Controller
 from ddhcd_rt.runtime.node import ControllerNode
 from ddhcd_rt.wire import protocol as P
 from ddhcd_rt.wire.bus import open_bus
-
-CLI = [sys.executable, "-m", "ddhcd_rt.cli"]
-EMU = [sys.executable, "-m", "plant_emulator.cli"]
-GAINS = str(default_gains_path())
-DEFAULT = json.loads(default_gains_path().read_text())
 
 
 def test_item4_a_malformed_datagram_is_one_rejected_frame_not_a_bus_outage(params, gains):

@@ -1,0 +1,95 @@
+"""Sample assembly as a pure class: frames in, a complete sample or a rejection out."""
+
+from __future__ import annotations
+
+from ddhcd_rt.runtime import assembly as A
+from ddhcd_rt.wire import protocol as P
+
+CODEC = P.Codec()
+
+
+def frames(k: int, counter: int = 0) -> list[P.Decoded]:
+    return [CODEC.decode(m) for m in (CODEC.shaft(k, 0.0, 157.0, counter),
+                                      CODEC.pressure(k, 47e5, 40e5, counter),
+                                      CODEC.position(k, 0.1, counter))]
+
+
+def feed(asm: A.SampleAssembler, ds, age: float = 0.0) -> list:
+    out = []
+    for d in ds:
+        out += asm.frame(d, age)
+    return out
+
+
+def test_three_frames_make_a_sample_in_any_order():
+    asm = A.SampleAssembler(timeout_s=0.004)
+    f = frames(0)
+    out = feed(asm, [f[2], f[0], f[1]])
+    assert len(out) == 1 and isinstance(out[0], A.Complete)
+    assert out[0].k == 0 and out[0].consecutive and set(out[0].frames) == set(P.SAMPLE_FRAMES)
+    assert asm.k_last == 0
+    out = feed(asm, frames(2))
+    assert out[-1].k == 2 and not out[-1].consecutive  # one was skipped: out of order
+
+
+def test_numbers_unwrap_past_the_8_and_16_bit_fields():
+    asm = A.SampleAssembler(timeout_s=1.0)
+    for k in range(0, 70_000, 97):  # SampleLow wraps every 256, Sample every 65536
+        asm.k_last = k - 1
+        out = feed(asm, frames(k))
+        assert isinstance(out[-1], A.Complete) and out[-1].k == k
+
+
+def test_a_second_frame_of_a_kind_and_an_old_sample_are_rejected():
+    asm = A.SampleAssembler(timeout_s=1.0)
+    f = frames(5)
+    asm.k_last = 4
+    assert feed(asm, [f[0]]) == []
+    out = feed(asm, [f[0]])
+    assert out == [A.Reject("wrong_sample", "second SHAFT for sample 5")]
+    feed(asm, f[1:])
+    out = feed(asm, frames(5)[:1])  # sample 5 was decided: stale
+    assert len(out) == 1 and out[0].kind == "stale"
+
+
+def test_a_newer_sample_gives_up_the_incomplete_one_and_holds():
+    asm = A.SampleAssembler(timeout_s=1.0)
+    asm.k_last = 9
+    feed(asm, frames(10)[:2])
+    out = feed(asm, frames(11)[:1])
+    assert A.Reject("wrong_sample", "sample 10 incomplete when 11 began") in out
+    assert A.Hold("incomplete_sample") in out and 10 not in asm.parts
+
+
+def test_frames_received_longer_ago_than_the_timeout_are_never_decided_on():
+    asm = A.SampleAssembler(timeout_s=0.004)
+    out = feed(asm, frames(0), age=0.010)
+    assert all(not isinstance(e, A.Complete) for e in out)
+    assert A.Hold("late_sample") in out and [e.kind for e in out if isinstance(e, A.Reject)]
+
+
+def test_an_e2e_failure_gives_up_the_sample_in_progress_or_the_next_one():
+    asm = A.SampleAssembler(timeout_s=1.0)
+    asm.k_last = 2
+    feed(asm, frames(3)[:1])
+    assert asm.e2e_failure() == [A.Hold("e2e_error"), A.GiveUp(3)]
+    # between samples: the next one seen is given up (poisoned)
+    assert asm.e2e_failure() == [A.Hold("e2e_error")] and asm.poison
+    out = feed(asm, frames(4))
+    assert out[0] == A.GiveUp(4) and not any(isinstance(e, A.Complete) for e in out)
+
+
+def test_after_a_silence_a_stream_that_begins_again_is_followed():
+    asm = A.SampleAssembler(timeout_s=1.0)
+    asm.k_last = 1000
+    assert feed(asm, frames(0)[:1])[0].kind == "stale"  # numbers went back: not without
+    asm.silence()
+    out = feed(asm, frames(0))
+    assert out[0] == A.Resync(1000, 0) and isinstance(out[-1], A.Complete)
+    assert out[-1].k == 0 and asm.resyncs == 1 and not asm.silent
+
+
+def test_frames_that_are_not_part_of_a_sample_are_ignored():
+    asm = A.SampleAssembler(timeout_s=1.0)
+    d = CODEC.decode(CODEC.accumulator(0, 40e5, 25e5, 0))
+    assert asm.frame(d) == [] and asm.parts == {}
