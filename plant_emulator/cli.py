@@ -7,6 +7,7 @@ accuracy of the plant core), ``run`` (the rig on a CAN bus).
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from typing import Any
 
@@ -19,6 +20,8 @@ from ddhcd_rt.config.args import (
     positive_float,
 )
 from ddhcd_rt.config.params import load_params
+
+log = logging.getLogger(__name__)
 
 
 def _fraction(text: str) -> float:
@@ -53,7 +56,7 @@ def cmd_openloop(args: argparse.Namespace) -> int:
         from plant_emulator.plots import plot_openloop
 
         plot_openloop(args.plot, stroke_sequence_trace(params), res, params)
-        print(f"plot written to {args.plot}", file=sys.stderr)
+        log.info("plot written to %s", args.plot)
     return 0
 
 
@@ -78,8 +81,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.rt_priority or args.cpu is not None:
         from ddhcd_rt.core.rt import realtime_setup
 
-        print("plant-emulator: real-time: " + realtime_setup(args.rt_priority or None,
-                                                             args.cpu), file=sys.stderr)
+        log.info("real-time: %s", realtime_setup(args.rt_priority or None, args.cpu))
     try:
         node = RigNode(params, bus, realtime=not args.lockstep, duration_s=args.duration,
                        lockstep_timeout_s=args.lockstep_timeout,

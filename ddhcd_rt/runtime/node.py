@@ -29,7 +29,7 @@ from ddhcd_rt.core.timing import IDLE, motor_slot
 from ddhcd_rt.runtime import assembly as A
 from ddhcd_rt.wire import protocol as proto
 from ddhcd_rt.wire.node import Node
-from ddhcd_rt.wire.protocol import Codec
+from ddhcd_rt.wire.protocol import Codec, Reason, State
 
 log = logging.getLogger(__name__)
 
@@ -60,8 +60,8 @@ class ControllerNode(Node):
         self.end_after_silence = end_after_silence_s
         self.status_cycle_s = self.codec.cycle_s(proto.CTRL_STATUS)
         self.asm = A.SampleAssembler(self.timeout_s)
-        self.state = "INIT"
-        self.reason = "none"
+        self.state = State.INIT
+        self.reason = Reason.none
         # the last TRANSITIONS state changes (sample, state, reason) and their monotonic
         # times (the fault runner measures detection latency with them)
         self.transitions: deque[tuple[int, str, str]] = deque(maxlen=TRANSITIONS)
@@ -98,22 +98,26 @@ class ControllerNode(Node):
         return self.asm.k_last
 
     # -- state ---------------------------------------------------------------------------
-    def _set(self, state: str, reason: str, k: int) -> None:
-        if state == "HOLD" and self.state != "HOLD":
+    def _set(self, state: State, reason: Reason, k: int) -> None:
+        if state == State.HOLD and self.state != State.HOLD:
             self.holds += 1
-        if reason == "sample_timeout" and self.reason != "sample_timeout":
+        if reason == Reason.sample_timeout and self.reason != Reason.sample_timeout:
             self.sample_timeouts += 1
-        if state == "RUN" and self.first_run_sample is None:
+        if state == State.RUN and self.first_run_sample is None:
             self.first_run_sample = k
         if state != self.state or reason != self.reason:
-            self.transitions.append((k, state, reason))
+            self.transitions.append((k, state.name, reason.name))
             self.transition_t.append(time.monotonic())
-            log.info("sample %d: %s -> %s (%s)", k, self.state, state, reason)
+            log.info("sample %d: %s -> %s (%s)", k, self.state.name, state.name, reason.name)
         self.state, self.reason = state, reason
 
-    def _hold(self, reason: str) -> None:
-        if self.state in ("RUN", "READY", "HOLD"):
-            self._set("HOLD" if self.state != "READY" else "READY", reason, self.k_last)
+    def _hold(self, reason: Reason | str) -> None:
+        """HOLD (all idle) with ``reason`` (a Reason, or its DBC name); in READY, stay
+        READY with it."""
+        reason = Reason[reason] if isinstance(reason, str) else reason
+        if self.state in (State.RUN, State.READY, State.HOLD):
+            self._set(State.READY if self.state == State.READY else State.HOLD, reason,
+                      self.k_last)
         self.good_run = 0
 
     # -- frames out ----------------------------------------------------------------------
@@ -129,10 +133,10 @@ class ControllerNode(Node):
     def on_send_error(self, exc: can.CanError) -> None:
         # not a full queue: the bus is down (the socket reports it on whichever call comes
         # first, a send or a receive): hold, as a failed receive does
-        self._hold("bus_error")
+        self._hold(Reason.bus_error)
 
     def on_bus_error(self, exc: can.CanError, timeout: float) -> None:
-        self._hold("bus_error")
+        self._hold(Reason.bus_error)
         time.sleep(self.ts)  # a bus that went down: poll, do not spin
 
     def _cmd(self, k: int, ch_p: int, m_p: int, ch_r: int, m_r: int, u_p: float, u_r: float
@@ -149,7 +153,7 @@ class ControllerNode(Node):
         self._cmd(k, ch, IDLE, ch, IDLE, 0.0, 0.0)
 
     def status_signals(self) -> dict[str, Any]:
-        return {"State": proto.STATE[self.state], "Reason": proto.REASON[self.reason],
+        return {"State": int(self.state), "Reason": int(self.reason),
                 "GainsId": int(self.ctl.g.id[:2], 16), "Rejected": self.rx.total_rejected,
                 "DeadlineMisses": self.deadline_misses}
 
@@ -262,7 +266,7 @@ class ControllerNode(Node):
         counters from the next frames (a restarted peer counts from 0)."""
         self.asm.silence()
         self.rx.last_counter.clear()
-        self._hold("sample_timeout")
+        self._hold(Reason.sample_timeout)
 
     # -- a sample --------------------------------------------------------------------------
     def _decide(self, s: Sample) -> None:
@@ -286,16 +290,16 @@ class ControllerNode(Node):
         x = f[proto.POSITION].signals["Position"] * 1e-3
         s = Sample(k, p["PressurePiston"] * 1e5, p["PressureRod"] * 1e5, x)
         if not consecutive:
-            self._hold("out_of_order")
+            self._hold(Reason.out_of_order)
         if self._swap is not None:  # the sample boundary: the decision for k+1 on is new
             self._apply_swap(k + 1)
-        if self.state == "RUN":
+        if self.state == State.RUN:
             self._decide(s)
         else:
             self.good_run += 1
             if self.good_run >= self.resume_samples:
                 self.ctl.reset(s)  # estimate from this sample, bumpless integral states
-                self._set("RUN", "none", k)
+                self._set(State.RUN, Reason.none, k)
                 self._decide(s)
                 if len(self.resume_u) < 1000:  # the first command of each resume: ~0
                     self.resume_u.append(max(abs(self.ctl.u[0]), abs(self.ctl.u[1])))
@@ -321,7 +325,7 @@ class ControllerNode(Node):
         self.ctl.reset()
 
     def on_ready(self) -> None:
-        self._set("READY", "waiting_for_stream", -1)
+        self._set(State.READY, Reason.waiting_for_stream, -1)
         if self.service is not None:
             self.service.start()
         if self.notify is not None:
@@ -333,7 +337,7 @@ class ControllerNode(Node):
             self.service.stop()
         if self.notify is not None:
             self.notify("STOPPING=1")
-        self._set(self.state, "shutdown", self.k_last)
+        self._set(self.state, Reason.shutdown, self.k_last)
         if self.recorder:
             self.recorder.stop()
 
@@ -353,7 +357,7 @@ class ControllerNode(Node):
                     self._on_silence()
                 else:
                     wait = min(wait, -late)  # wake exactly at the timeout
-            if self._swap is not None and self.state != "RUN":
+            if self._swap is not None and self.state != State.RUN:
                 self._apply_swap(self.k_last + 1)  # no decisions running: swap now
             self._periodic(now)
             msg = self.receive(wait)
@@ -365,7 +369,7 @@ class ControllerNode(Node):
         pe = np.asarray(self.pressure_errors)
         cu = np.asarray(self.compute_us) if self.compute_us else np.array([math.nan])
         return {
-            "node": "controller", "gains_id": self.ctl.g.id, "state": self.state,
+            "node": "controller", "gains_id": self.ctl.g.id, "state": self.state.name,
             "samples_run": self.samples_run, "last_sample": self.k_last,
             "deadline_misses": self.deadline_misses, "miss_samples": self.miss_samples,
             "rejected_frames": dict(self.rx.rejected), "error_frames": self.error_frames,

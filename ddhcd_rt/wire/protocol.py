@@ -8,6 +8,7 @@ and from SI (Pa, m, rad, rad/s) at its boundary.
 
 from __future__ import annotations
 
+import enum
 import functools
 import math
 from collections import Counter
@@ -62,6 +63,10 @@ def value_table(frame_id: int, signal: str) -> dict[str, int]:
 STATE = value_table(CTRL_STATUS, "State")          # INIT READY RUN HOLD FAULT
 REASON = value_table(CTRL_STATUS, "Reason")        # why the controller is in its state
 RIG_STATE = value_table(RIG_STATUS, "State")       # INIT RUN NO_COMMANDS
+# the controller's states and reasons as enums of those tables (names and numbers the
+# DBC's: State.RUN == 2, Reason.e2e_error == 4)
+State = enum.IntEnum("State", STATE)
+Reason = enum.IntEnum("Reason", REASON)
 MODE_WIRE = {mode: value_table(VALVE_CMD, "ModePiston")[name]   # IDLE, PUMP, MOTOR -> wire
              for mode, name in MODE_NAMES.items()}
 WIRE_MODE = {v: k for k, v in MODE_WIRE.items()}

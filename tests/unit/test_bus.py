@@ -61,6 +61,7 @@ def test_a_controller_whose_send_finds_the_bus_down_holds(fake_bus, params, gain
     the controller in HOLD (bus_error) as a failed receive does. A full queue does not."""
     from ddhcd_rt.ops.simulate import make_controller
     from ddhcd_rt.runtime.node import ControllerNode
+    from ddhcd_rt.wire import protocol as P
 
     g = gains
     for code, state, reason, counted in ((errno.ENETDOWN, "HOLD", "bus_error",
@@ -69,10 +70,10 @@ def test_a_controller_whose_send_finds_the_bus_down_holds(fake_bus, params, gain
         bus = fake_bus(full_for=10**9, code=code)
         node = ControllerNode(make_controller(params, g, None), bus, sample_period_s=0.002,
                               n_chambers=20)
-        node.state = "RUN"
+        node.state = P.State.RUN
         node.heartbeat()
         bus.shutdown()
-        assert (node.state, node.reason) == (state, reason)
+        assert (node.state.name, node.reason.name) == (state, reason)
         assert node.send_errors == {counted: 1}
 
 

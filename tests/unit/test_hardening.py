@@ -385,9 +385,10 @@ def test_item6_transitions_keep_the_last_ones(params, gains):
     with can.Bus(interface="virtual", channel=uuid.uuid4().hex) as bus:
         node = ControllerNode(Controller(gains, 20, lambda t: 0.1, 40e5, 0.002), bus,
                               sample_period_s=0.002, n_chambers=20)
-        node._set("RUN", "none", 3)
+        S, R = P.State, P.Reason
+        node._set(S.RUN, R.none, 3)
         for k in range(4, 4 + 3 * TRANSITIONS):
-            node._set("HOLD" if k % 2 else "RUN", "sample_timeout" if k % 2 else "none", k)
+            node._set(S.HOLD if k % 2 else S.RUN, R.sample_timeout if k % 2 else R.none, k)
         s = node.summary()
     assert len(s["transitions"]) == len(s["transition_t"]) == TRANSITIONS
     assert s["transitions"][-1][0] == 3 + 3 * TRANSITIONS   # the last, not the first

@@ -69,3 +69,19 @@ def test_shipped_gains_fit_the_defaults(params, gains):
     fresh = design(params, "full")
     assert g.n_states == fresh["model"]["states"]
     assert np.allclose(g.K_s, np.array(fresh["gains"]["K_s"]), rtol=1e-6, atol=1e-9)
+
+
+def test_a_missing_design_extra_is_said_with_what_to_install(tmp_path):
+    """python-control hidden (as on a runtime-only install): ``ddhcd design`` says what to
+    install and exits 4; ``ddhcd run --help`` still works."""
+    code = ("import sys; sys.modules['control'] = None\n"
+            "from ddhcd_rt.cli import main\n"
+            f"sys.exit(main(['design', '-o', {str(tmp_path / 'g.json')!r}]))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert p.returncode == 4, p.stderr
+    assert p.stderr.strip().splitlines()[-1] == \
+        "ddhcd design: needs control: pip install 'ddhcd[design]'"
+    ok = subprocess.run([sys.executable, "-c", code.replace(
+        f"['design', '-o', {str(tmp_path / 'g.json')!r}]", "['run', '--help']")],
+        capture_output=True, text=True)
+    assert ok.returncode == 0 and "--bus" in ok.stdout
