@@ -77,18 +77,16 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     overrides = {"ddm": {"speed_rpm": args.speed_rpm}} if args.speed_rpm else None
     params = load_params(args.config, overrides)
-    bus = open_bus(args.bus, receive_ids=CTRL_TO_RIG)
     if args.rt_priority or args.cpu is not None:
         from ddhcd_rt.core.rt import realtime_setup
 
         log.info("real-time: %s", realtime_setup(args.rt_priority or None, args.cpu))
-    try:
-        node = RigNode(params, bus, realtime=not args.lockstep, duration_s=args.duration,
-                       lockstep_timeout_s=args.lockstep_timeout,
-                       record_strokes=args.strokes, ready_fd=args.ready_fd)
-        summary = node.run()
-    finally:
-        bus.shutdown()
+    # the bus opens after the warm-up (the compiled kernel loaded)
+    node = RigNode(params, lambda: open_bus(args.bus, receive_ids=CTRL_TO_RIG),
+                   realtime=not args.lockstep, duration_s=args.duration,
+                   lockstep_timeout_s=args.lockstep_timeout,
+                   record_strokes=args.strokes, ready_fd=args.ready_fd)
+    summary = node.run()
     summary["bus"] = args.bus
     write_summary(summary, args.summary)
     return 0

@@ -39,9 +39,12 @@ HISTORY = 1 << 20
 class RigStats:
     samples: int = 0
     commands_ok: int = 0
-    late: int = 0
-    missing: int = 0
-    bad: int = 0
+    late: int = 0        # commands that came after their sample's deadline
+    missing: int = 0     # samples without a fresh command (a plan covered it, or idle)
+    bad: int = 0         # a command's entry with an invalid mode
+    fresh: int = 0       # what was applied, by source: the sample's own command, ...
+    planned: Counter[int] = field(default_factory=Counter)  # ... a plan, by its age ...
+    idled: int = 0       # ... or nothing valid: every chamber of that sample idle
     # per-sample records, bounded: a rig service runs for days (the last HISTORY samples,
     # 35 min at 2 ms; the figures of a run are over those)
     lateness_us: deque[float] = field(default_factory=lambda: deque(maxlen=HISTORY))
@@ -49,8 +52,9 @@ class RigStats:
     bad_reasons: Counter[str] = field(default_factory=Counter)
     phase_us: deque[tuple[float, float]] = field(  # publish, step
         default_factory=lambda: deque(maxlen=HISTORY))
-    # (sample, "missing" | "late" | "bad", monotonic s) of each command the rig did not
-    # apply, the first EVENTS of them (the fault runner times the rig's reaction with it)
+    # (sample, "planned" | "idled" | "late" | "bad", monotonic s): each sample without a
+    # fresh command (what the rig fell back to), each late command and each bad entry, the
+    # first EVENTS of them (the fault runner times the rig's reaction with it)
     events: list[tuple[int, str, float]] = field(default_factory=list)
 
 
@@ -103,6 +107,8 @@ class RigNode(Node):
         self.recv_errors: Counter[str] = Counter()  # receive errors by kind
         self._t_pub = 0.0
         self._last_ok = -1
+        self.applied: tuple[int, int, str, int] = (IDLE, IDLE, "none", 0)  # at the sample
+        #                                                  before: reported in POSITION
         self._k = 0
         self.record_strokes = record_strokes
         self.strokes: list[int] = []  # pump + motor strokes completed by each sample's end
@@ -125,7 +131,7 @@ class RigNode(Node):
         self._send(c.shaft(k, m.shaft_angle_rad, m.shaft_speed_rad_s, self.alive.next(proto.SHAFT)))
         self._send(c.pressure(k, m.pressure_piston_pa, m.pressure_rod_pa,
                               self.alive.next(proto.PRESSURE)))
-        self._send(c.position(k, m.position_m, self.alive.next(proto.POSITION)))
+        self._send(c.position(k, m.position_m, self.alive.next(proto.POSITION), self.applied))
         self._t_pub = time.time()
         if k % self.acc_every == 0:
             self._send(c.accumulator(k, m.pressure_acc_piston_pa, m.pressure_acc_rod_pa,
@@ -148,13 +154,19 @@ class RigNode(Node):
             return {"Samples": s.samples & 0xFFFFFFFF, "MissingCommands": s.missing}
         if mux == 2:
             return {"LateCommands": s.late, "BadCommands": s.bad}
-        return {"LatenessMaxUs": int(max(islice(reversed(s.lateness_us), 5000), default=0.0)),
-                "SendErrors": sum(self.send_errors.values())}
+        if mux == 3:
+            return {"LatenessMaxUs": int(max(islice(reversed(s.lateness_us), 5000),
+                                             default=0.0)),
+                    "SendErrors": sum(self.send_errors.values())}
+        if mux == 7:
+            return {"FreshCommands": s.fresh & 0xFFFFFFFF, "IdledSamples": s.idled}
+        ages = range(1, 4) if mux == 8 else range(4, 8)
+        return {f"PlannedAge{a}": s.planned[a] for a in ages}
 
     def info_frame(self) -> can.Message:
         """The next RIG_INFO frame, not sent (for tests of the status listener)."""
         mux = self._info_mux
-        self._info_mux = (mux + 1) % proto.INFO_GROUPS
+        self._info_mux = (mux + 1) % self.info_groups
         by_class = proto.reject_group(mux, self.rx.rejected)
         sig = by_class if by_class is not None else self.info_signals(mux)
         return self.codec.encode(proto.RIG_INFO, {
@@ -168,46 +180,65 @@ class RigNode(Node):
         # unwrap the 16-bit sample tag against the sample the rig expects
         full = k_next + ((s - k_next + 0x8000) & 0xFFFF) - 0x8000
         if full < k_next:
+            # too late for its own sample; its plan may still cover the ones after it
             self.stats.late += 1
             self._event(full, "late")
-            return
-        t_rx = msg.timestamp if msg.timestamp else time.time()
-        if full == k_next:
+        elif full == k_next:
+            t_rx = msg.timestamp if msg.timestamp else time.time()
             self.stats.latency_us.append((t_rx - self._t_pub) * 1e6)
         self.pending[full] = d
 
+    def _choose(self, k: int) -> tuple[proto.Decoded | None, int, str]:
+        """The latch rule: the fresh command of sample k if it came in time; else the
+        newest command whose plan covers k; else nothing. (command, entry, source)."""
+        d = self.pending.get(k)
+        if d is not None:
+            return d, 0, "fresh"
+        for s in sorted((s for s in self.pending if s < k), reverse=True):
+            c = self.pending[s]
+            if k - s < int(c.signals["PlanLength"]):
+                return c, k - s, "planned"
+            break  # the newest older command does not reach k: nothing newer does
+        return None, 0, "idled"
+
     def _latch(self, k: int) -> None:
-        """Apply the command for sample k, or idle, and count why."""
-        d = self.pending.pop(k, None)
-        for old in [s for s in self.pending if s < k]:
+        """Apply what the latch rule gives for sample k, count its source, and keep what
+        was applied for the report in the frames of k + 1."""
+        d, j, source = self._choose(k)
+        for old in [s for s in self.pending if s < k - proto.PLAN_MAX]:
             del self.pending[old]
-        if d is None:
-            if k > 0:
-                self.stats.missing += 1
-                self._event(k, "missing")
-            return
-        sig = d.signals
-        ok = True
-        for bank, ch_key, mode_key in ((0, "ChamberPiston", "ModePiston"),
-                                       (1, "ChamberRod", "ModeRod")):
-            mode = proto.WIRE_MODE.get(int(sig[mode_key]))
-            ch = int(sig[ch_key])
-            want = pump_slot(k, self.n) if mode == PUMP else motor_slot(k, self.n)
-            if mode is None or ch != want:
-                ok = False
-                self.stats.bad_reasons["wrong_chamber" if mode is not None else "bad_mode"] += 1
-                continue
-            if mode in (PUMP, MOTOR):
-                self.plant.set_decision(bank, ch, mode)
+        if source != "fresh" and k > 0:
+            self.stats.missing += 1
+            self._event(k, source)
+        modes = [IDLE, IDLE]
+        if d is not None:
+            for bank, key in ((0, f"ModePiston{j}"), (1, f"ModeRod{j}")):
+                mode = proto.WIRE_MODE.get(int(d.signals[key]))
+                if mode is None:  # an invalid entry: that bank idles
+                    self.stats.bad += 1
+                    self.stats.bad_reasons["bad_mode"] += 1
+                    self._event(k, "bad")
+                    continue
+                modes[bank] = mode
+            self._last_ok = k
+            self.stats.commands_ok += source == "fresh"
+        for bank, mode in enumerate(modes):
+            if mode == PUMP:
+                self.plant.set_decision(bank, pump_slot(k, self.n), PUMP)
+            elif mode == MOTOR:
+                self.plant.set_decision(bank, motor_slot(k, self.n), MOTOR)
             else:
                 self.plant.set_decision(bank, motor_slot(k, self.n), IDLE)
                 self.plant.set_decision(bank, pump_slot(k, self.n), IDLE)
-        if ok:
-            self.stats.commands_ok += 1
-            self._last_ok = k
+        if k == 0 and d is None:
+            source = "none"  # before the first sample no command can exist
+        elif source == "fresh":
+            self.stats.fresh += 1
+        elif source == "planned":
+            self.stats.planned[j] += 1
         else:
-            self.stats.bad += 1
-            self._event(k, "bad")
+            self.stats.idled += 1
+        self.applied = (modes[0], modes[1], source, j)
 
     def _event(self, k: int, kind: str) -> None:
         if len(self.stats.events) < EVENTS:
@@ -259,6 +290,9 @@ class RigNode(Node):
             "node": "rig", "mode": "realtime" if self.realtime else "lockstep",
             "samples": s.samples, "commands_ok": s.commands_ok, "late_commands": s.late,
             "missing_commands": s.missing, "bad_commands": s.bad,
+            "applied": {"fresh": s.fresh, "planned": sum(s.planned.values()),
+                        "planned_by_age": {str(a): n for a, n in sorted(s.planned.items())},
+                        "idled": s.idled},
             "bad_reasons": dict(s.bad_reasons),
             "rejected_frames": dict(self.rx.rejected),
             "lateness_us": _pct(s.lateness_us), "command_latency_us": _pct(s.latency_us),

@@ -6,9 +6,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 
 from ddhcd_rt.config.args import bus_spec, positive_float, print_result
 from ddhcd_rt.core.errors import UsageError
+
+log = logging.getLogger(__name__)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -26,7 +29,11 @@ def run(args: argparse.Namespace) -> int:
         print_result(out, True)
     else:
         print_result({k: v for k, v in out.items() if k not in ("controller", "rig")}, False)
-    return 0 if out["ok"] else 1
+    if out.get("targets_missed"):
+        log.warning("the loop ran, and missed these targets on this machine: %s "
+                    "(docs/protocol.md, \"Figures\")", ", ".join(out["targets_missed"]))
+    # the exit code says the loop ran; ``ok`` in the result says it also met its targets
+    return 0 if out["worked"] else 1
 
 
 def _faults(args: argparse.Namespace) -> int:

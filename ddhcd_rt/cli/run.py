@@ -18,6 +18,8 @@ from ddhcd_rt.control.gains import GainError, read_bytes
 
 log = logging.getLogger(__name__)
 
+LOCKSTEP_TIMEOUT_S = 2.0  # s: a lock-step rig integrates between samples, at its own pace
+
 
 def _pick(cli, settings: dict, key: str, default=None):
     return cli if cli is not None else settings.get(key, default)
@@ -38,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
                           "controller.toml")
     params = load_params(_pick(args.config, settings, "config"))
     ts = params.ddm.sample_period_s
-    from ddhcd_rt.runtime.gain_server import attach, make_check
+    from ddhcd_rt.runtime.gain_server import attach, loop_receive_ids, make_check
 
     # the gain set: the persisted active one (a restart comes back with the last upload),
     # else the previous one, else the configured file; each passes the full check
@@ -66,29 +68,33 @@ def run(args: argparse.Namespace) -> int:
     ctl = Controller(gains, params.ddm.chambers_per_bank, ref,
                      params.control.rod_pressure_reference_pa, ts)
     notify, wd_interval = notifier()
-    bus = open_bus(bus_spec, receive_ids=CTRL_RECEIVES)
     prio, cpu = _pick(args.rt_priority, settings, "rt_priority", 0), _pick(args.cpu, settings,
                                                                           "cpu")
     from ddhcd_rt.core.rt import current_scheduling, realtime_setup
 
     log.info("real-time: %s", realtime_setup(prio or None, cpu) if prio or cpu is not None
              else current_scheduling())
-    try:
-        hil = params.hil
-        node = ControllerNode(ctl, bus, sample_period_s=ts,
-                              n_chambers=params.ddm.chambers_per_bank,
-                              duration_s=args.duration, end_after_silence_s=args.end_after_silence,
-                              timeout_samples=(args.sample_timeout / ts if args.sample_timeout
-                                               else hil.sample_timeout_samples),
-                              resume_samples=hil.resume_samples,
-                              valve_margin_s=hil.valve_margin_s,
-                              record=args.record, notify=notify,
-                              watchdog_interval_s=wd_interval, ready_fd=args.ready_fd)
-        attach(node, check, store, key_path(args.key, settings), source, bus_spec)
-        log.info("gains %s (%s), bus %s", gains.id, source, bus_spec)
-        summary = node.run()
-    finally:
-        bus.shutdown()
+    hil = params.hil
+    # the bus opens after the warm-up: no frames queue up (to be rejected as stale) while
+    # the law and the codec warm
+    receive_ids = loop_receive_ids(bus_spec, CTRL_RECEIVES)
+    node = ControllerNode(ctl, lambda: open_bus(bus_spec, receive_ids=receive_ids),
+                          sample_period_s=ts,
+                          n_chambers=params.ddm.chambers_per_bank,
+                          duration_s=args.duration, end_after_silence_s=args.end_after_silence,
+                          timeout_samples=(args.sample_timeout / ts if args.sample_timeout
+                                           else LOCKSTEP_TIMEOUT_S / ts if args.lockstep
+                                           else hil.sample_timeout_samples),
+                          realtime=not args.lockstep,
+                          resume_samples=hil.resume_samples,
+                          valve_margin_s=hil.valve_margin_s,
+                          plan_horizon=hil.plan_horizon, idled_hold=hil.idled_hold,
+                          spin_s=hil.spin_s,
+                          record=args.record, notify=notify,
+                          watchdog_interval_s=wd_interval, ready_fd=args.ready_fd)
+    attach(node, check, store, key_path(args.key, settings), source, bus_spec)
+    log.info("gains %s (%s), bus %s", gains.id, source, bus_spec)
+    summary = node.run()
     summary["bus"] = bus_spec
     write_summary(summary, args.summary)
     return 0 if summary["state"] != "FAULT" else 1
@@ -116,8 +122,13 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--summary", metavar="FILE.json", type=out_file,
                    help="write the summary here")
     p.add_argument("--sample-timeout", type=positive_float, default=None, metavar="S",
-                   help="HOLD when no complete sample came for S seconds (default: two "
-                        "sample periods; a lock-step rig needs longer)")
+                   help="HOLD when no complete sample came for S seconds (default: "
+                        "hil.sample_timeout_samples periods, the reach of the plans; 2 s "
+                        "with --lockstep)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="the rig runs in lock-step (plant-emulator --lockstep: it waits for "
+                        "each command): no deadlines, so no sample is ever too old to "
+                        "decide on")
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="SCHED_FIFO priority of the loop (0: leave the scheduler alone)")
     p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")

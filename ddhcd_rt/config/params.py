@@ -211,7 +211,13 @@ class Hil:
     sample_timeout_samples: float = _pos()   # controller: HOLD after this many periods
     #                                          without a complete sample
     resume_samples: int = _pos()             # controller: good samples before RUN again
-
+    plan_horizon: int = _pos()               # modes per bank in a command: the decision
+    #                                          and the plan for the samples after it
+    idled_hold: int = _pos()                 # controller: HOLD when the rig idled this
+    #                                          many of the last 50 samples
+    spin_s: float = _nonneg()                # controller: poll the bus from this long
+    #                                          before a sample is due until it is in
+    #                                          (0: sleep in the receive call)
 
 @dataclass(frozen=True)
 class Params:
@@ -264,6 +270,9 @@ class Params:
             raise ConfigError("simulation.initial_position_m: must lie within [0, stroke_m]")
         if s.step_s > d.sample_period_s:
             raise ConfigError("simulation.step_s: larger than the sample period")
+        if self.hil.spin_s >= d.sample_period_s:
+            raise ConfigError(f"hil.spin_s: must be less than the sample period "
+                              f"({d.sample_period_s * 1e3:g} ms at this speed)")
         if self.hil.valve_margin_s >= d.sample_period_s / 2:
             raise ConfigError(f"hil.valve_margin_s: must be less than half the sample period "
                               f"({d.sample_period_s * 1e3:g} ms at this speed)")
@@ -280,8 +289,8 @@ class Params:
         w = wire_limits()
         c, d = self.cylinder, self.ddm
         checks = (
-            ("ddm.chambers_per_bank", d.chambers_per_bank <= w.max_chambers,
-             f"{d.chambers_per_bank}: VALVE_CMD carries chambers 0..{w.max_chambers - 1}"),
+            ("hil.plan_horizon", self.hil.plan_horizon <= w.max_plan,
+             f"{self.hil.plan_horizon}: VALVE_CMD carries {w.max_plan} modes per bank"),
             ("ddm.speed_rpm", d.speed_rpm <= w.max_speed_rpm,
              f"{d.speed_rpm:g}: SHAFT carries up to {w.max_speed_rpm:g} rpm"),
             ("ddm.speed_rpm", d.sample_period_s <= w.max_sample_period_s,

@@ -1,5 +1,6 @@
 """The control law at run time: estimator -> LQR with integral action -> delta-sigma
-modulators -> one decision per bank. Called once per sample; numpy only.
+modulators -> one decision per bank. Called once per sample; plain floats in the loop,
+numpy only for the rare linear solves (a start, a gain swap).
 
 Timing (docs/protocol.md): ``step`` takes the measurement of sample k and returns the
 decisions for sample k+1, the chambers that reach their decision angle then.
@@ -15,7 +16,7 @@ x_d.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -23,8 +24,7 @@ from ddhcd_rt.control.gains import GainSet
 from ddhcd_rt.core.timing import IDLE, MOTOR, PUMP, decision_chamber, motor_slot
 
 
-@dataclass(frozen=True)
-class Sample:
+class Sample(NamedTuple):
     """One sample's measurement (SI, gauge pressures)."""
 
     k: int
@@ -33,8 +33,7 @@ class Sample:
     position_m: float
 
 
-@dataclass(frozen=True)
-class Decisions:
+class Decisions(NamedTuple):
     """The decisions for sample ``k``: per bank the chamber and its mode, and the
     displacement fractions u that produced them (for logs)."""
 
@@ -79,9 +78,19 @@ class DeltaSigma:
 class Controller:
     """``step(sample) -> Decisions`` every T_s.
 
-    The augmented state lives in one vector ``xs`` laid out as the design model's
-    (Eq. 31): [x_p | ubar_p(k-1..k-p) | ubar_r(k-1..k-p) | v_p, v_r | x_i]; the decision
-    history is shifted in place, so a step allocates almost nothing.
+    One step is one matrix-vector product. The state lives in a work vector
+    ``w = [x_prior | ubar_p(k-1..k-p) | ubar_r(k-1..k-p) | v_p, v_r | x_i | y | ubar(k)]``
+    (normalised; the histories newest first), and ``M`` maps it to
+    ``[x_p(k|k) | -K x_s | w(k+1), its linear part]``: the current-form Kalman update
+    ``x = (I - M C) x_prior + M y``, the LQR fractions on the augmented state of Eq. 31
+    (with ``x``, the histories, the modulators' integrators, Eq. 27, and the integral
+    states), and of the next work vector everything that is linear: the prediction
+    ``A_p x + B_p (taps . [ubar(k), history])``, the histories shifted, ``v - ubar(k)``,
+    the integral states. What is not linear is scalar: saturation, integral action with
+    anti-windup, the modulators' ``+ u`` and quantiser (the two-bit delta-sigma modulator
+    of ``DeltaSigma``, inline). A step costs a few microseconds, so that the plan
+    (``plan``: the same step, run forward on the predicted measurements) fits the
+    sample's budget too.
     """
 
     def __init__(self, gains: GainSet, n_chambers: int, reference, p_rod_ref_pa: float,
@@ -98,16 +107,83 @@ class Controller:
     def _load(self, gains: GainSet) -> None:
         self.g = gains
         self.full = gains.kind == "full"
-        self._Ap, self._Bp, self._L = gains.Ap, gains.Bp, gains.L
+        n_p, p = gains.n_p, gains.p
+        self._n_p, self._p = n_p, p
         self._K = gains.K_s
         self._norm = gains.norm
-        n_p, p = gains.n_p, gains.p
-        self._sl_p = slice(n_p, n_p + p)
-        self._sl_r = slice(n_p + p, n_p + 2 * p)
-        self._i_v = n_p + 2 * p        # modulator integrators (full design)
-        self._tp0, self._tr0 = float(gains.taps_p[0]), float(gains.taps_r[0])
-        self._tp, self._tr = gains.taps_p[1:].copy(), gains.taps_r[1:].copy()
-        self._bp0, self._bp1 = gains.Bp[:, 0].copy(), gains.Bp[:, 1].copy()
+        self._nm = tuple(float(v) for v in gains.norm)
+        # the work vector's layout
+        self._ihp = slice(n_p, n_p + p)
+        self._ihr = slice(n_p + p, n_p + 2 * p)
+        self._iv = n_p + 2 * p
+        self._ixi = self._iv + 2
+        self._iy = self._ixi + 2
+        self._iub = self._iy + 3
+        n_w = self._iub + 2
+        C = np.zeros((3, n_p))
+        C[0, 0] = C[1, 1] = C[2, 3] = 1.0
+        L = gains.L
+        # x_p(k|k) = (I - L C) x_prior + L y
+        X = np.zeros((n_p, n_w))
+        X[:, :n_p] = np.eye(n_p) - L @ C
+        X[:, self._iy:self._iy + 3] = L
+        # the augmented state x_s as a map of w (Eq. 31 layout)
+        n_t = self._K.shape[1] - 2
+        S = np.zeros((n_t + 2, n_w))
+        S[:n_p] = X
+        if self.full:
+            S[n_p:n_p + 2 * p, n_p:n_p + 2 * p] = np.eye(2 * p)
+            S[n_p + 2 * p:n_t, self._iv:self._iv + 2] = np.eye(2)
+        S[n_t:, self._ixi:self._ixi + 2] = np.eye(2)
+        # the flows of [k, k+1] (Eq. 24): tap 0 on ubar(k), the rest on the histories
+        T = np.zeros((2, n_w))
+        T[0, self._iub], T[1, self._iub + 1] = gains.taps_p[0], gains.taps_r[0]
+        T[0, self._ihp], T[1, self._ihr] = gains.taps_p[1:], gains.taps_r[1:]
+        # the linear part of w(k+1)
+        F = np.zeros((n_w, n_w))
+        F[:n_p] = gains.Ap @ X + gains.Bp @ T
+        for bank, hist in enumerate((self._ihp, self._ihr)):
+            a, b = hist.start, hist.stop
+            if b > a:
+                F[a, self._iub + bank] = 1.0                   # ubar(k) becomes ubar(k-1)
+                F[a + 1:b, a:b - 1] = np.eye(b - a - 1)       # the rest move one back
+            iv = self._iv + bank
+            F[iv, iv], F[iv, self._iub + bank] = 1.0, -1.0     # v(k) - ubar(k) (+ u(k))
+            F[self._ixi + bank, self._ixi + bank] = 1.0        # x_i (+ the error)
+        self._M = np.vstack([X, -(self._K @ S), F])
+        self._io = n_p + 2                                     # w(k+1) in M's output
+        self._bq = (gains.Bp[:, 0] * gains.taps_p[0], gains.Bp[:, 1] * gains.taps_r[0])
+
+    # -- the augmented state as one vector (design model layout, Eq. 31) -------------------
+    @property
+    def xs(self) -> np.ndarray:
+        """x_s = [x_p | ubar_p(k-1..k-p) | ubar_r(k-1..k-p) | v_p, v_r | x_i] (full), or
+        [x_p | x_i] (reduced), normalised, at the present estimate: a copy."""
+        w = self.w
+        parts = [self.xp]
+        if self.full:
+            parts += [w[self._ihp], w[self._ihr], w[self._iv:self._iv + 2]]
+        return np.concatenate(parts + [w[self._ixi:self._ixi + 2]])
+
+    @property
+    def x_hat(self) -> np.ndarray:
+        """The plant estimate x_p(k|k), normalised."""
+        return self.xp
+
+    @property
+    def x_prior(self) -> np.ndarray | None:
+        """x_p(k+1|k), normalised (None before the first step or after a refusal)."""
+        return None if not self._started else self.w[:self._n_p]
+
+    @property
+    def ub(self) -> tuple[int, int]:
+        """ubar(k+1), the decisions of the last step (piston, rod)."""
+        return int(self.w[self._iub]), int(self.w[self._iub + 1])
+
+    @property
+    def v(self) -> tuple[float, float]:
+        """The modulators' integrators v(k+1) (piston, rod)."""
+        return float(self.w[self._iv]), float(self.w[self._iv + 1])
 
     def adopt(self, gains: GainSet) -> tuple[np.ndarray, np.ndarray]:
         """Swap to ``gains`` between two steps, bumpless; return (u_old, u_new) at the
@@ -124,37 +200,36 @@ class Controller:
             raise ValueError("adopt: the new gain set has another state layout")
         if not np.allclose(gains.norm, g.norm):
             raise ValueError("adopt: the new gain set has another normalisation")
-        if self.x_prior is None:
+        if not self._started:
             self._load(gains)
             self.reset()
             return np.zeros(2), np.zeros(2)
         u_old = -(self._K @ self.xs)
         self._load(gains)
         n_t = self._K.shape[1] - 2
-        self.xs[-2:] = np.linalg.solve(self._K[:, n_t:], -u_old - self._K[:, :n_t] @ self.xs[:n_t])
+        self.w[self._ixi:self._ixi + 2] = np.linalg.solve(
+            self._K[:, n_t:], -u_old - self._K[:, :n_t] @ self.xs[:n_t])
         return u_old, -(self._K @ self.xs)
 
     # -- state ------------------------------------------------------------------------
     def reset(self, sample: Sample | None = None) -> None:
         """Start from rest at ``sample`` (or zeros): estimate = measurement, no history."""
         g = self.g
-        n_hist = 2 * g.p + 2 if self.full else 0
-        self.xs = np.zeros(g.n_p + n_hist + 2)
-        self.hist_p = np.zeros(g.p)        # used by the reduced design for the flow model
-        self.hist_r = np.zeros(g.p)
-        self.mod = (DeltaSigma(), DeltaSigma())
-        self.ub = [IDLE, IDLE]             # ubar(k): the decisions latched at this sample
+        self.w = np.zeros(self._iub + 2)   # histories, v, ubar: idle, zero
+        self.xp = np.zeros(g.n_p)          # x_p(k|k), normalised
         self.u = [0.0, 0.0]
-        self.x_hat = np.zeros(g.n_p)
-        self.x_prior: np.ndarray | None = None
+        self.r = 0.0                       # the position reference of the last step (m)
+        self._started = False
+        self.k = -1                        # the sample of the last step
+        self.hist0 = (IDLE, IDLE)          # ubar latched at that sample, as assumed
         if sample is not None:
             x = [sample.pressure_piston_pa, sample.pressure_rod_pa, 0.0, sample.position_m]
             # at rest the accumulators sit at their line pressures
             x += [sample.pressure_piston_pa, sample.pressure_rod_pa][: g.n_p - 4]
-            self.x_hat = np.array(x) / self._norm
-            self.x_prior = self.x_hat.copy()
-            self.xs[: g.n_p] = self.x_hat
-            self.xs[-2:] = self.bumpless_integral()
+            self.xp = np.array(x) / self._norm
+            self.w[:g.n_p] = self.xp
+            self._started = True
+            self.w[self._ixi:self._ixi + 2] = self.bumpless_integral()
 
     def bumpless_integral(self) -> np.ndarray:
         """Integral states that make u = 0 at the present state (everything else as is).
@@ -166,11 +241,6 @@ class Controller:
         n_t = self._K.shape[1] - 2
         return np.linalg.solve(self._K[:, n_t:], -self._K[:, :n_t] @ self.xs[:n_t])
 
-    def _history(self) -> tuple[np.ndarray, np.ndarray]:
-        if self.full:
-            return self.xs[self._sl_p], self.xs[self._sl_r]
-        return self.hist_p, self.hist_r
-
     # -- the law ----------------------------------------------------------------------
     def step(self, s: Sample, x_true: np.ndarray | None = None) -> Decisions:
         """Decisions for sample s.k + 1 from the measurement of sample s.k.
@@ -178,66 +248,118 @@ class Controller:
         ``x_true`` (normalised plant state) replaces the estimate: the paper's full-state
         case, for offline comparison only.
         """
-        if self.x_prior is None:
+        if not self._started:
             self.reset(s)
-        t = s.k * self.ts
-        r = self.ref(t)
-        if not (math.isfinite(s.pressure_piston_pa) and math.isfinite(s.pressure_rod_pa)
-                and math.isfinite(s.position_m) and math.isfinite(r)):
+        if x_true is not None:  # the estimate replaced: prior and measurement the true state
+            nm = self._nm
+            self.w[:self._n_p] = x_true
+            s = Sample(s.k, x_true[0] * nm[0], x_true[1] * nm[1], x_true[3] * nm[3])
+        got = self._core(s.k, s.pressure_piston_pa, s.pressure_rod_pa, s.position_m)
+        if got is None:
             return self._refuse(s, "non_finite")
-        nm = self._norm
-        xpr = self.x_prior
-        # 1. estimate x_p(k|k): current-form Kalman update with y = [p_p, p_r, x]
-        innov = np.array([s.pressure_piston_pa / nm[0] - xpr[0],
-                          s.pressure_rod_pa / nm[1] - xpr[1],
-                          s.position_m / nm[3] - xpr[3]])
-        xp = xpr + self._L @ innov if x_true is None else np.asarray(x_true, dtype=float)
-        self.x_hat = xp
-        n_p = xp.shape[0]
-        xs = self.xs
-        xs[:n_p] = xp
-        if self.full:
-            # Eq. 27: x_d(k+1) = u(k) - n(k) with n(k) = ubar(k) - x_d(k) is the modulator's
-            # own recursion, so x_d(k) is its integrator v(k)
-            xs[self._i_v] = self.mod[0].v
-            xs[self._i_v + 1] = self.mod[1].v
-        # 2. LQR on the augmented state, saturated to the displacement range
-        u_raw = -(self._K @ xs)
-        if not (math.isfinite(u_raw[0]) and math.isfinite(u_raw[1])):
-            return self._refuse(s, "non_finite")
-        u0 = min(1.0, max(-1.0, float(u_raw[0])))
-        u1 = min(1.0, max(-1.0, float(u_raw[1])))
-        sat = u0 != u_raw[0] or u1 != u_raw[1]
-        # 3. integral action, with anti-windup: frozen while a fraction saturates
-        if sat:
-            self.saturated += 1
-        else:
-            xs[-2] += r / nm[3] - xp[3]
-            xs[-1] += self.p_rod_ref / nm[1] - xp[1]
-        self.u = [u0, u1]
-        # 4. modulators: ubar(k+1) from u(k)
-        ub0, ub1 = self.mod[0].step(u0), self.mod[1].step(u1)
-        # 5. predict x_p(k+1|k) with the flow of the interval [k, k+1]
-        hp, hr = self._history()
-        qp = self._tp0 * self.ub[0] + float(self._tp @ hp)
-        qr = self._tr0 * self.ub[1] + float(self._tr @ hr)
-        self.x_prior = self._Ap @ xp + self._bp0 * qp + self._bp1 * qr
-        # 6. shift the decision history: ubar(k) becomes ubar(k-1) of the next sample
-        if hp.size:
-            hp[1:] = hp[:-1]
-            hp[0] = self.ub[0]
-            hr[1:] = hr[:-1]
-            hr[0] = self.ub[1]
-        self.ub = [ub0, ub1]
+        ub0, ub1, u0, u1 = got
         k1 = s.k + 1
         return Decisions(k1, decision_chamber(k1, self.n, ub0), ub0,
                          decision_chamber(k1, self.n, ub1), ub1, u0, u1)
+
+    def _core(self, k: int, p_pa: float, pr_pa: float, x_m: float
+              ) -> tuple[int, int, float, float] | None:
+        """One step of the law on the measurement of sample k: (ubar(k+1) per bank, u(k)
+        per bank), or None for a non-finite value (nothing changed then)."""
+        r = self.ref(k * self.ts)
+        isfinite = math.isfinite
+        if not (isfinite(p_pa) and isfinite(pr_pa) and isfinite(x_m) and isfinite(r)):
+            return None
+        nm, w, iy = self._nm, self.w, self._iy
+        w[iy] = p_pa / nm[0]
+        w[iy + 1] = pr_pa / nm[1]
+        w[iy + 2] = x_m / nm[3]
+        out = self._M @ w     # [x_p(k|k) | -K x_s | w(k+1), linear part]
+        n_p = self._n_p
+        r0, r1 = float(out[n_p]), float(out[n_p + 1])
+        if not (isfinite(r0) and isfinite(r1)):
+            return None
+        u0 = 1.0 if r0 > 1.0 else (-1.0 if r0 < -1.0 else r0)
+        u1 = 1.0 if r1 > 1.0 else (-1.0 if r1 < -1.0 else r1)
+        wn = out[self._io:]
+        iv, ixi, iub = self._iv, self._ixi, self._iub
+        # integral action, with anti-windup: frozen while a fraction saturates
+        if u0 != r0 or u1 != r1:
+            self.saturated += 1
+        else:
+            wn[ixi] += r / nm[3] - float(out[3])
+            wn[ixi + 1] += self.p_rod_ref / nm[1] - float(out[1])
+        # the modulators (DeltaSigma): v(k+1) = v(k) + u(k) - ubar(k), ubar(k+1) = Q(v)
+        v0 = float(wn[iv]) + u0
+        v1 = float(wn[iv + 1]) + u1
+        ub0 = PUMP if v0 >= 0.5 else (MOTOR if v0 <= -0.5 else IDLE)
+        ub1 = PUMP if v1 >= 0.5 else (MOTOR if v1 <= -0.5 else IDLE)
+        wn[iv], wn[iv + 1] = v0, v1
+        wn[iub], wn[iub + 1] = ub0, ub1
+        self.hist0 = (int(w[iub]), int(w[iub + 1]))  # what this controller assumes latched at k
+        self.xp = out[:n_p]
+        self.w = wn
+        self.u = [u0, u1]
+        self.r = r
+        self.k = k
+        return ub0, ub1, u0, u1
+
+    # -- plans and what was applied ---------------------------------------------------------
+    def predicted_sample(self) -> Sample:
+        """The measurement of sample k + 1 the model predicts after ``step`` of sample k
+        (SI units, from the prior estimate)."""
+        w, nm = self.w, self._nm
+        return Sample(self.k + 1, float(w[0]) * nm[0], float(w[1]) * nm[1],
+                      float(w[3]) * nm[3])
+
+    def plan(self, horizon: int) -> list[tuple[int, int]]:
+        """After ``step`` of sample k: the decisions (piston, rod) for samples k + 2 ...
+        k + horizon that the controller itself would make if every measurement from k + 1
+        on came out as its model predicts: the prior estimate run forward, the LQR law,
+        the modulators and integral states stepped, exactly as ``step`` does (the same
+        step, on ``predicted_sample``). The controller's state is left as it was. Sent
+        with the command, the rig falls back to it when a command comes late."""
+        if horizon <= 1 or not self._started:
+            return []
+        snap = (self.w.copy(), self.xp, self.u, self.r, self.saturated, self.k, self.hist0)
+        out = []
+        core, nm0, nm1, nm3 = self._core, self._nm[0], self._nm[1], self._nm[3]
+        try:
+            for _ in range(horizon - 1):
+                w = self.w
+                got = core(self.k + 1, float(w[0]) * nm0, float(w[1]) * nm1,
+                           float(w[3]) * nm3)
+                if got is None:
+                    break  # no plan past a value the law refuses
+                out.append((got[0], got[1]))
+        finally:
+            self.w, self.xp, self.u, self.r, self.saturated, self.k, self.hist0 = snap
+        return out
+
+    def applied(self, k: int, modes: tuple[int, int]) -> None:
+        """What the rig applied at sample k (it says so in its frames of k + 1), before
+        ``step`` of sample k + 1. Where it differs from what this controller assumed (a
+        plan entry, or idle: the rig had no fresh command in time), the decision history,
+        the prediction of sample k + 1 and the modulators follow what was applied: a
+        planned or idled sample leaves neither the estimate nor the modulator wrong."""
+        if not self._started or k != self.k or modes == self.hist0:
+            return  # not the sample this controller last decided on, or as assumed
+        dp, dr = modes[0] - self.hist0[0], modes[1] - self.hist0[1]
+        # the flow of [k, k+1] enters through tap 0 (Eq. 24); the prediction is linear in it
+        w = self.w
+        w[:self._n_p] += self._bq[0] * dp + self._bq[1] * dr
+        if self._p:
+            w[self._ihp.start], w[self._ihr.start] = modes
+        self.hist0 = modes
+        # the modulator's integrator v(k+1) = v(k) + u(k) - ubar(k): with ubar(k) applied
+        w[self._iv] -= dp
+        w[self._iv + 1] -= dr
 
     def _refuse(self, s: Sample, why: str) -> Decisions:
         """Idle both banks for sample s.k + 1 instead of deciding on a non-finite value (a
         measurement, the reference, or the law's own output). The state is not advanced;
         the next step starts again from its measurement (``reset``), bumpless."""
-        self.x_prior = None
+        self._started = False
         self.u = [0.0, 0.0]
         self.faults += 1
         k1 = s.k + 1

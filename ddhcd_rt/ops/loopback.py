@@ -72,7 +72,7 @@ class Nodes:
                         "--end-after-silence", str(end_after_silence_s),
                         "--duration", str(ctl_limit_s), *common, *ref,
                         *rt_args(lockstep, cpu=1),
-                        *(["--sample-timeout", "2.0"] if lockstep else []), *extra_ctl_args]
+                        *(["--lockstep"] if lockstep else []), *extra_ctl_args]
         self.rig_cmd = [sys.executable, "-m", "plant_emulator.cli", "run", "--bus", rig_bus,
                         "--lockstep" if lockstep else "--realtime",
                         "--summary", str(tmp / "rig.json"), *common,
@@ -190,7 +190,7 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
         if offline:  # with the same gains (a design made for the config lives in tmp)
             out["offline_rms_position_error_m"] = offline_rms(
                 config, gains, reference, duration_s, cs["first_run_sample"])
-    return out
+    return judge(out)
 
 
 def state_at_stream_end(cs: dict[str, Any]) -> str:
@@ -203,23 +203,32 @@ def state_at_stream_end(cs: dict[str, Any]) -> str:
     return during[-1][0] if during else cs["state"]
 
 
+# the targets of a real-time run (issue 13): what the controller can hold through the
+# platform's stalls, measured on the nodes' own clocks
+TARGETS = {"idled_samples": 0, "command_latency_p99_us": 250.0,
+           "controller_time_p99_us": 100.0, "rms_vs_offline": 0.02}
+
+
 def report(rs: dict[str, Any], cs: dict[str, Any], *, bus: str, why: str, lockstep: bool,
            duration_s: float, wall_s: float, stderr: dict[str, str], rig_exit: int,
            controller_exit: int) -> dict[str, Any]:
     """One summary of a loopback from the two nodes' own summaries."""
     bl = bus_load(Codec())
+    applied = rs.get("applied", {})
     out: dict[str, Any] = {
         "bus": bus, "bus_choice": why, "mode": "lockstep" if lockstep else "realtime",
         "duration_s": duration_s, "wall_s": wall_s,
         "samples": rs["samples"],
-        # a command not at the rig when its chamber's decision angle came (late ones are
-        # counted there too), plus the controller's own compute overruns
-        "deadline_misses": rs["missing_commands"] + cs["deadline_misses"],
+        # a sample at which the rig had neither a fresh command nor a plan covering it:
+        # every chamber of it idled
+        "deadline_misses": applied.get("idled", 0),
+        "applied": applied,
         "late_commands": rs["late_commands"], "missing_commands": rs["missing_commands"],
         "bad_commands": rs["bad_commands"],
         "command_latency_us": rs["command_latency_us"],
         "rig_lateness_us": rs["lateness_us"],
         "controller_compute_us": cs["compute_us"],
+        "controller_compute_overruns": cs.get("compute_overruns", 0),
         "bus_load": {k: float(v) for k, v in bl["load"].items()},
         "rms_position_error_m": cs["rms_position_error_m"],
         "max_position_error_m": cs["max_position_error_m"],
@@ -234,10 +243,35 @@ def report(rs: dict[str, Any], cs: dict[str, Any], *, bus: str, why: str, lockst
         "rig_exit": rig_exit, "controller_exit": controller_exit,
         "controller": cs, "rig": rs,
     }
-    out["ok"] = (rig_exit == 0 and controller_exit == 0 and rs["samples"] > 0
-                 and cs["samples_run"] > 0 and not math.isnan(cs["rms_position_error_m"]))
-    if not out["ok"]:
+    out["worked"] = (rig_exit == 0 and controller_exit == 0 and rs["samples"] > 0
+                     and cs["samples_run"] > 0 and not math.isnan(cs["rms_position_error_m"]))
+    out["ok"] = out["worked"]
+    if not out["worked"]:
         out["stderr"] = {k: v[-2000:] for k, v in stderr.items()}
+    return out
+
+
+def judge(out: dict[str, Any]) -> dict[str, Any]:
+    """The targets of a real-time run, each with its figure and whether it was met;
+    ``ok`` becomes false when one was not (``targets_missed`` says which)."""
+    if out["mode"] != "realtime":
+        return out
+    rel = math.nan
+    off = out.get("offline_rms_position_error_m")
+    if off:
+        rel = abs(out["rms_position_error_m"] - off) / off
+    figures = {"idled_samples": out["deadline_misses"],
+               "command_latency_p99_us": out["command_latency_us"]["p99"],
+               "controller_time_p99_us": out["controller_compute_us"]["p99"],
+               "rms_vs_offline": rel}
+    targets = {}
+    for name, limit in TARGETS.items():
+        v = figures[name]
+        met = v <= limit if not (isinstance(v, float) and math.isnan(v)) else None
+        targets[name] = {"value": v, "target": limit, "met": met}
+    out["targets"] = targets
+    out["targets_missed"] = [n for n, t in targets.items() if t["met"] is False]
+    out["ok"] = out["worked"] and not out["targets_missed"]
     return out
 
 

@@ -19,8 +19,10 @@ RIG_STATE_NAME = {v: k for k, v in proto.RIG_STATE.items()}
 REJECTED = tuple(f"rejected.{c}" for c in proto.REJECT_SIGNALS)  # by class
 CTRL_FIELDS = ("state", "reason", "uptime_s", "samples", "deadline_misses", "e2e_rejected",
                "sample_timeouts", "holds", "send_errors", "gains_id", *REJECTED)
+PLANNED = tuple(f"planned_age_{a}" for a in range(1, 8))
 RIG_FIELDS = ("state", "uptime_s", "samples", "missing_commands", "late_commands",
-              "bad_commands", "rejected_frames", "lateness_max_us", "send_errors", *REJECTED)
+              "bad_commands", "fresh_commands", *PLANNED, "idled_samples", "rejected_frames",
+              "lateness_max_us", "send_errors", *REJECTED)
 
 
 # info-frame signal -> status field
@@ -31,7 +33,9 @@ INFO_FIELDS = {
     proto.RIG_INFO: {"UptimeS": "uptime_s", "RejectedFrames": "rejected_frames",
                      "Samples": "samples", "MissingCommands": "missing_commands",
                      "LateCommands": "late_commands", "BadCommands": "bad_commands",
-                     "LatenessMaxUs": "lateness_max_us", "SendErrors": "send_errors"},
+                     "LatenessMaxUs": "lateness_max_us", "SendErrors": "send_errors",
+                     "FreshCommands": "fresh_commands", "IdledSamples": "idled_samples",
+                     **{f"PlannedAge{a}": f"planned_age_{a}" for a in range(1, 8)}},
 }
 for _fields in INFO_FIELDS.values():
     _fields.update({sig: f"rejected.{c}" for c, sig in proto.REJECT_SIGNALS.items()})

@@ -18,11 +18,14 @@ from ddhcd_rt.wire import protocol as proto
 
 @dataclass(frozen=True)
 class Complete:
-    """Sample ``k`` is complete; ``consecutive``: it follows the last one directly."""
+    """Sample ``k`` is complete; ``consecutive``: it follows the last one directly;
+    ``age_s``: how long ago its last frame was received (s; > 0 when frames queued while
+    the loop was away)."""
 
     k: int
     frames: dict[int, proto.Decoded]
     consecutive: bool
+    age_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -59,24 +62,30 @@ Event = Complete | GiveUp | Reject | Hold | Resync
 
 
 class SampleAssembler:
-    """Frames -> samples for one stream. ``timeout_s``: a frame received longer ago than
-    this (the loop was stalled) is never decided on."""
+    """Frames -> samples for one stream. ``stale_s``: a frame received longer ago than
+    this (the loop was stalled for longer than the command plans reach) is never used;
+    a younger one is, and the sample says its age (the node catches up on it)."""
 
-    def __init__(self, timeout_s: float) -> None:
-        self.timeout_s = timeout_s
+    def __init__(self, stale_s: float) -> None:
+        self.stale_s = stale_s
         self.parts: dict[int, dict[int, proto.Decoded]] = {}
         self.k_last = -1        # the last sample completed or given up (full index)
         self.poison = False     # an E2E failure came between samples: give up the next
         self.silent = False     # no sample for the timeout: a stream may begin again
         self.resyncs = 0
+        self.k_shaft = -1       # the sample of the newest SHAFT frame taken
 
     def full_index(self, d: proto.Decoded) -> int:
-        """Full sample index of a frame: SHAFT carries 16 bits, the others 8."""
+        """Full sample index of a frame: SHAFT carries 16 bits, unwrapped against the
+        sample expected next; the others 8, unwrapped against the newest SHAFT's sample if
+        that is ahead (a node that joins a running stream: its first SHAFT says where the
+        stream is, long before a sample completes)."""
         ref = self.k_last + 1
         if "Sample" in d.signals:
             tag, mod = int(d.signals["Sample"]), 0x10000
         else:
             tag, mod = int(d.signals["SampleLow"]), 0x100
+            ref = max(ref, self.k_shaft)
         return ref + ((tag - ref + mod // 2) % mod) - mod // 2
 
     def e2e_failure(self) -> list[Event]:
@@ -106,10 +115,10 @@ class SampleAssembler:
             out.append(Resync(self.k_last, tag))
             self.resyncs += 1
             self.parts.clear()
-            k, self.k_last = tag, tag - 1
-        if age_s > self.timeout_s:
-            # received longer ago than the timeout (frames queued while the loop stalled):
-            # a command from it would come too late
+            k, self.k_last, self.k_shaft = tag, tag - 1, tag
+        if age_s > self.stale_s:
+            # received longer ago than the plans reach (frames queued while the loop
+            # stalled): the rig has idled since, the law's state is gone
             self.parts.pop(k, None)
             self.k_last = max(self.k_last, k)
             return [*out, Reject("stale", f"{d.name} for sample {k} received "
@@ -120,12 +129,16 @@ class SampleAssembler:
         if k <= self.k_last:
             return [*out, Reject("stale", f"{d.name} for sample {k}, already past "
                                           f"{self.k_last}")]
-        for older in sorted(s for s in self.parts if s < k):
-            # a newer sample began while an older one is incomplete: never decide on it
-            del self.parts[older]
-            out += [Reject("wrong_sample", f"sample {older} incomplete when {k} began"),
-                    Hold("incomplete_sample")]
-        got = self.parts.setdefault(k, {})
+        if d.frame_id == proto.SHAFT and k > self.k_shaft:
+            self.k_shaft = k
+        got = self.parts.get(k)
+        if got is None:
+            for older in sorted(s for s in self.parts if s < k):
+                # a newer sample began while an older one is incomplete: never decide on it
+                del self.parts[older]
+                out += [Reject("wrong_sample", f"sample {older} incomplete when {k} began"),
+                        Hold("incomplete_sample")]
+            got = self.parts[k] = {}
         if d.frame_id in got:
             return [*out, Reject("wrong_sample", f"second {d.name} for sample {k}")]
         got[d.frame_id] = d
@@ -134,7 +147,7 @@ class SampleAssembler:
             consecutive = k == self.k_last + 1
             self.k_last = k
             self.silent = False
-            out.append(Complete(k, got, consecutive))
+            out.append(Complete(k, got, consecutive, age_s))
         return out
 
     def _give_up(self, k: int) -> GiveUp:

@@ -1,7 +1,12 @@
 """The controller's side of the gain transfer: an ISO-TP server (can-isotp) that runs in
 its own thread beside the control loop.
 
-The loop hands it the GAIN_REQ frames it receives (``feed``) and never waits for it. A
+Its frames: on SocketCAN a socket of its own whose kernel filter passes GAIN_REQ only (a
+flood on that id never reaches the loop's socket); on a bus without kernel filters
+(udp_multicast, virtual) every socket receives every frame, so a second one would only
+double the work and wake this thread for each frame of the loop: there the loop hands the
+GAIN_REQ frames it receives to ``feed`` (rate-limited, never waiting) and answers go out
+on the loop's bus. A
 write is checked here, off the loop: the MAC, the payload, then every check of
 ``gains.validate`` and ``gains.check_model`` (schema, version, shapes, finite numbers,
 fingerprint, the closed loop with the controller's own design model stable). Activation
@@ -18,6 +23,7 @@ import json
 import logging
 import math
 import os
+import queue
 import sys
 import threading
 import time
@@ -31,7 +37,7 @@ import isotp
 from ddhcd_rt.control.gains import GainError, GainSet
 from ddhcd_rt.runtime.gain_store import GainStore
 from ddhcd_rt.wire import gain_transfer as gp
-from ddhcd_rt.wire.bus import MalformedFrame, open_bus, send_before
+from ddhcd_rt.wire.bus import MalformedFrame, filters_in_kernel, open_bus, send_before
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +46,7 @@ MAX_CLIENTS = 16            # tools with a seed or a staged set at one time (old
 RATE_FRAMES_S = 2000.0      # GAIN_REQ frames/s the loop hands on (ISO-TP at STmin 1 ms
 RATE_BURST = 64             #  sends <= 1000/s); a flood beyond is dropped and counted
 LOG_EVERY_S = 10.0          # per kind of event, one log line per this many seconds
+INBOX = 256                 # GAIN_REQ frames the loop may have handed on, not yet read
 
 # can-isotp logs every protocol error as a warning: a flood of stray frames would write
 # thousands of lines (journald then drops the state-change lines too). They are counted
@@ -117,9 +124,14 @@ class GainServer:
                  store: GainStore | None, check: Callable[[bytes], GainSet],
                  swap: Callable[[GainSet, str], int], active: Callable[[], GainSet],
                  source: str, switches: list[dict[str, Any]] | None = None,
-                 rate_frames_s: float = RATE_FRAMES_S, own_bus: bool = False) -> None:
+                 rate_frames_s: float = RATE_FRAMES_S, own_bus: bool = False,
+                 shared: bool = False) -> None:
         self.bus = bus              # the service's own socket: GAIN_REQ in, GAIN_RESP out
         self.own_bus = own_bus      # opened for it (attach): shut down with it
+        # shared: no socket of its own; the loop feeds the GAIN_REQ frames it receives,
+        # answers go out on the loop's bus (given to ``start``)
+        self.shared = shared
+        self._inbox: queue.Queue[can.Message] = queue.Queue(maxsize=INBOX)
         self.key, self.key_problem = key, key_problem
         self.store = store
         self.check = check          # JSON bytes -> GainSet, raises GainError
@@ -158,6 +170,12 @@ class GainServer:
         to the transfer in progress."""
         t_end = time.monotonic() + timeout
         while True:
+            if self.shared:
+                try:
+                    m = self._inbox.get(timeout=max(0.0, t_end - time.monotonic()))
+                except queue.Empty:
+                    return None
+                return self._admit(m)
             try:
                 m = self.bus.recv(timeout=max(0.0, t_end - time.monotonic()))
             except MalformedFrame:
@@ -174,11 +192,32 @@ class GainServer:
             if not self.bucket.take():
                 self.dropped["rate"] += 1
                 continue
-            data = bytes(m.data)
-            if self.guard.admit(data, time.monotonic()):
-                return isotp.CanMessage(arbitration_id=m.arbitration_id, data=data,
-                                        dlc=len(data), extended_id=m.is_extended_id)
-            self.dropped["stray"] += 1
+            got = self._admit(m)
+            if got is not None:
+                return got
+
+    def _admit(self, m: can.Message) -> isotp.CanMessage | None:
+        """A GAIN_REQ frame for the ISO-TP receiver, or None: dropped (counted) by the
+        guard as one that cannot belong to the transfer in progress."""
+        data = bytes(m.data)
+        if self.guard.admit(data, time.monotonic()):
+            return isotp.CanMessage(arbitration_id=m.arbitration_id, data=data,
+                                    dlc=len(data), extended_id=m.is_extended_id)
+        self.dropped["stray"] += 1
+        return None
+
+    def feed(self, m: can.Message) -> None:
+        """From the loop (shared mode): a GAIN_REQ frame it received. Beyond the rate a
+        transfer can have, or with the inbox full, dropped and counted; never waits."""
+        if m.is_extended_id or m.is_error_frame:
+            return
+        if not self.bucket.take():
+            self.dropped["rate"] += 1
+            return
+        try:
+            self._inbox.put_nowait(m)
+        except queue.Full:
+            self.dropped["queue"] += 1
 
     def _tx(self, m: isotp.CanMessage) -> None:
         try:
@@ -201,7 +240,10 @@ class GainServer:
         self.limited(kind, f"gain transfer: {kind} ({exc})")
 
     # -- the server thread -------------------------------------------------------------------
-    def start(self) -> None:
+    def start(self, loop_bus: can.BusABC | None = None) -> None:
+        """Start serving; ``loop_bus``: the loop's bus, which answers go out on (shared)."""
+        if self.shared:
+            self.bus = loop_bus
         # the loop thread must get the GIL back within 0.1 ms when this thread is busy
         # (JSON, numpy): CPython's default hand-over interval is 5 ms, over two deadlines
         sys.setswitchinterval(1e-4)
@@ -509,9 +551,11 @@ def make_check(params: Any, running: GainSet | None = None) -> Callable[[bytes],
 
 def attach(node: Any, check: Callable[[bytes], GainSet], store: GainStore | None,
            key_file: str | None, source: str, bus_spec: str) -> GainServer:
-    """A gain service for a ControllerNode on a socket of its own on ``bus_spec`` (receive
-    filter: GAIN_REQ only), with the key from ``key_file`` (a key that cannot be used is
-    said in the log, and uploads are refused with that reason)."""
+    """A gain service for a ControllerNode: on a socket of its own on ``bus_spec`` where
+    the kernel filters (receive filter: GAIN_REQ only), else fed by the loop (the loop's
+    receive filter must pass GAIN_REQ then: ``loop_receive_ids``); with the key from
+    ``key_file`` (a key that cannot be used is said in the log, and uploads are refused
+    with that reason)."""
     key, problem = None, "no key file configured"
     if key_file:
         try:
@@ -520,8 +564,18 @@ def attach(node: Any, check: Callable[[bytes], GainSet], store: GainStore | None
             problem = str(exc)
     if key is None:
         log.warning("gain uploads refused: %s", problem)
-    bus = open_bus(bus_spec, receive_ids=(gp.GAIN_REQ,))
+    own = filters_in_kernel(bus_spec)
+    bus = open_bus(bus_spec, receive_ids=(gp.GAIN_REQ,)) if own else None
     node.service = GainServer(bus, key=key, key_problem=problem, store=store,
                                check=check, swap=node.request_swap, active=lambda: node.ctl.g,
-                               source=source, switches=node.gain_switches, own_bus=True)
+                               source=source, switches=node.gain_switches, own_bus=own,
+                               shared=not own)
+    if not own:
+        node.gain_inbox = node.service.feed
     return node.service
+
+
+def loop_receive_ids(bus_spec: str, ids: tuple[int, ...]) -> tuple[int, ...]:
+    """The loop's receive filter on ``bus_spec`` with a gain service: ``ids``, and GAIN_REQ
+    where the service has no socket of its own (no kernel filters: the loop feeds it)."""
+    return ids if filters_in_kernel(bus_spec) else (*ids, gp.GAIN_REQ)

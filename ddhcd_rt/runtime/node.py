@@ -16,7 +16,7 @@ import logging
 import math
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable
 from typing import Any
 
@@ -25,7 +25,7 @@ import numpy as np
 
 from ddhcd_rt.control.law import Controller, Sample
 from ddhcd_rt.core.errors import GainError
-from ddhcd_rt.core.timing import IDLE, motor_slot
+from ddhcd_rt.core.timing import IDLE
 from ddhcd_rt.runtime import assembly as A
 from ddhcd_rt.wire import protocol as proto
 from ddhcd_rt.wire.node import Node
@@ -43,13 +43,28 @@ class ControllerNode(Node):
 
     def __init__(self, controller: Controller, bus: can.BusABC, *, sample_period_s: float,
                  n_chambers: int, duration_s: float | None = None,
-                 resume_samples: int = 3, timeout_samples: float = 2.0,
+                 resume_samples: int = 3, timeout_samples: float = 6.0,
                  valve_margin_s: float = 0.3e-3,
                  end_after_silence_s: float | None = None, record: str | None = None,
                  codec: Codec | None = None,
                  notify: Callable[[str], None] | None = None,
-                 watchdog_interval_s: float = 0.5, ready_fd: int | None = None) -> None:
+                 watchdog_interval_s: float = 0.5, ready_fd: int | None = None,
+                 plan_horizon: int = 6, idled_hold: int = 5, spin_s: float = 0.0,
+                 realtime: bool = True) -> None:
         super().__init__(bus, accept_ids=proto.RIG_TO_CTRL, codec=codec, ready_fd=ready_fd)
+        self.plan_horizon = plan_horizon   # modes per bank in a command (decision + plan)
+        self.idled_hold = idled_hold       # HOLD when the rig idled this many of the last 50
+        # poll mode: from spin_s before a sample is due until it is in, the loop polls the
+        # bus instead of sleeping in it: a process that slept is slow for the first
+        # ~100 us after its wake-up on this class of machine (docs/protocol.md, "Profile")
+        self.spin_s = spin_s
+        self.spins = 0                     # polls that found nothing (the cost of poll mode)
+        self.log_every = self.codec.every_samples(proto.CTRL_LOG, sample_period_s)
+        # what the rig says it applied at each sample: by source, and the recent idled ones
+        self.applied_sources: Counter[str] = Counter()
+        self.idled_samples: deque[int] = deque(maxlen=1000)
+        self._run_from = 0   # the first sample commanded by the law in the present RUN
+        self.compute_overruns = 0
         self.ctl = controller
         self.ts = sample_period_s
         self.n = n_chambers
@@ -59,7 +74,13 @@ class ControllerNode(Node):
         self.valve_margin_s = valve_margin_s
         self.end_after_silence = end_after_silence_s
         self.status_cycle_s = self.codec.cycle_s(proto.CTRL_STATUS)
-        self.asm = A.SampleAssembler(self.timeout_s)
+        # frames older than the plans reach are never used; younger late ones are caught
+        # up on (the law steps, no command: the rig is on the plan). A rig in lock-step
+        # has no deadlines: nothing is too old then.
+        self.realtime = realtime
+        self.asm = A.SampleAssembler(max(self.timeout_s, plan_horizon * sample_period_s)
+                                     if realtime else math.inf)
+        self.caught_up = 0
         self.state = State.INIT
         self.reason = Reason.none
         # the last TRANSITIONS state changes (sample, state, reason) and their monotonic
@@ -77,6 +98,9 @@ class ControllerNode(Node):
         self.pressure_errors: deque[float] = deque(maxlen=HISTORY)
         self.decisions: deque[tuple[int, int, int]] = deque(maxlen=HISTORY)
         self.service: Any = None       # the GainServer, when uploads are served
+        # where GAIN_REQ frames this loop receives go (a gain service without a socket of
+        # its own: a bus without kernel filters); None: not received here
+        self.gain_inbox: Callable[[can.Message], None] | None = None
         self.gain_switches: list[dict[str, Any]] = []
         self._swap: list[Any] | None = None   # [gain set, source, done, sample, error]
         self._swap_lock = threading.Lock()
@@ -91,6 +115,8 @@ class ControllerNode(Node):
         self._hb_last = 0.0
         self._last_rx = time.monotonic()
         self._last_sample_t: float | None = None
+        self._t_frame = 0.0   # perf_counter s: the frame being taken in
+        self._t_out = 0.0     # perf_counter s: the last command out
 
     @property
     def k_last(self) -> int:
@@ -103,6 +129,8 @@ class ControllerNode(Node):
             self.holds += 1
         if reason == Reason.sample_timeout and self.reason != Reason.sample_timeout:
             self.sample_timeouts += 1
+        if state == State.RUN and self.state != State.RUN:
+            self._run_from = k + 1  # the first sample the law commands in this run
         if state == State.RUN and self.first_run_sample is None:
             self.first_run_sample = k
         if state != self.state or reason != self.reason:
@@ -139,18 +167,22 @@ class ControllerNode(Node):
         self._hold(Reason.bus_error)
         time.sleep(self.ts)  # a bus that went down: poll, do not spin
 
-    def _cmd(self, k: int, ch_p: int, m_p: int, ch_r: int, m_r: int, u_p: float, u_r: float
-             ) -> None:
+    def _cmd(self, k: int, modes_p: list[int], modes_r: list[int]) -> None:
+        """The command for sample k: per bank the decision and the plan after it."""
         c = self.alive.next(proto.VALVE_CMD)
         # the command must be on the bus before the rig's latch: one sample period after
         # the measurement came, less the valve margin
         t = self._last_sample_t or time.monotonic()
-        self.send(self.codec.valve_cmd(k, ch_p, m_p, ch_r, m_r, u_p, u_r, c),
+        self.send(self.codec.valve_cmd(k, modes_p, modes_r, c),
                   deadline=t + self.ts - self.valve_margin_s)
+        self._t_out = time.perf_counter()  # the command is out: the controller's time ends
 
     def _idle(self, k: int) -> None:
-        ch = motor_slot(k, self.n)
-        self._cmd(k, ch, IDLE, ch, IDLE, 0.0, 0.0)
+        """Idle for sample k and, as its plan, for the samples after it (the horizon): a
+        rig that misses the next command keeps every chamber idle by the plan, as this
+        controller asked, rather than for want of one."""
+        idle = [IDLE] * self.plan_horizon
+        self._cmd(k, idle, idle)
 
     def status_signals(self) -> dict[str, Any]:
         return {"State": int(self.state), "Reason": int(self.reason),
@@ -228,26 +260,34 @@ class ControllerNode(Node):
 
     # -- frames in -----------------------------------------------------------------------
     def on_frame(self, msg: can.Message) -> None:
+        self._t_frame = time.perf_counter()  # the controller's time starts at the frame
         if self.recorder:
             self.recorder.on_message_received(msg)
         if msg.is_error_frame:
             self.error_frames += 1
             return
-        before = self.rx.total_rejected
+        if msg.arbitration_id == proto.GAIN_REQ and self.gain_inbox is not None:
+            self.gain_inbox(msg)
+            return
         d = self.rx.accept(msg)
         if d is None:
-            if self.rx.total_rejected > before and self.rx.last_kind in proto.E2E_FAILURES:
+            if self.rx.failed in proto.E2E_FAILURES:
                 self._handle(self.asm.e2e_failure())
             return
         self._last_rx = time.monotonic()
-        age = time.time() - msg.timestamp if msg.timestamp else 0.0
-        self._handle(self.asm.frame(d, age))
+        self._handle(self.asm.frame(d, self._age(msg)))
+
+    @staticmethod
+    def _age(msg: can.Message) -> float:
+        """How long ago ``msg`` was received (s), from its receive timestamp (wall clock,
+        as python-can's interfaces stamp it); 0 without one."""
+        return max(0.0, time.time() - msg.timestamp) if msg.timestamp else 0.0
 
     def _handle(self, events: list[A.Event]) -> None:
         """What the assembler found, as actions."""
         for e in events:
             if isinstance(e, A.Complete):
-                self.on_sample(e.k, e.frames, e.consecutive)
+                self.on_sample(e.k, e.frames, e.consecutive, e.age_s, self._t_frame)
             elif isinstance(e, A.GiveUp):
                 self._idle(e.k + 1)
             elif isinstance(e, A.Reject):
@@ -269,31 +309,88 @@ class ControllerNode(Node):
         self._hold(Reason.sample_timeout)
 
     # -- a sample --------------------------------------------------------------------------
+    def _rig_applied(self, k: int, pos: dict[str, Any], consecutive: bool) -> None:
+        """The rig's report of what it applied at sample k (in the POSITION frame of k + 1):
+        counted by source; the law follows it (``Controller.applied``); an idled sample
+        of this run (no valid command or plan at the rig) is a deadline miss, and too many
+        of them in the last 50 samples hold the controller (``rig_idled``)."""
+        source = proto.SOURCE_NAME.get(int(pos["AppliedSource"]), "none")
+        self.applied_sources[source] += 1
+        if source == "none":
+            return
+        if consecutive and self.state == State.RUN:
+            self.ctl.applied(k, (proto.WIRE_MODE[int(pos["AppliedPiston"])],
+                                 proto.WIRE_MODE[int(pos["AppliedRod"])]))
+        if source == "idled" and self.state == State.RUN and k >= self._run_from:
+            # a sample this run commanded (with its plan) that the rig had nothing for;
+            # idled samples of a hold, or before this run's first command, are not misses
+            self.deadline_misses += 1
+            self.idled_samples.append(k)
+            if len(self.miss_samples) < 100:
+                self.miss_samples.append(k)
+            recent = sum(1 for i in self.idled_samples if i > k - 50 and i >= self._run_from)
+            if recent >= self.idled_hold and self.state == State.RUN:
+                self._hold(Reason.rig_idled)
+
     def _decide(self, s: Sample) -> None:
         """Run the law on sample s, send the command for s.k + 1, book the tracking. A law
         that refused (a non-finite value) has decided idle: hold, with its reason."""
         d = self.ctl.step(s)
-        self._cmd(d.k, d.chamber_piston, d.mode_piston, d.chamber_rod, d.mode_rod,
-                  d.u_piston, d.u_rod)
+        if d.fault:
+            self._idle(d.k)
+            self._hold(d.fault)
+            return
+        plan = self.ctl.plan(self.plan_horizon)
+        self._cmd(d.k, [d.mode_piston, *(m[0] for m in plan)],
+                  [d.mode_rod, *(m[1] for m in plan)])
+        # what follows is after the command: the log frame and the books
+        r = self.ctl.r
+        if d.k % self.log_every == 0:
+            self.send(self.codec.ctrl_log(d.k, d.u_piston, d.u_rod, r,
+                                          float(self.ctl.x_hat[2]) * self.ctl.g.norm[2]))
+        self.samples_run += 1
+        self.errors.append(s.position_m - r)
+        self.pressure_errors.append(s.pressure_rod_pa - self.ctl.p_rod_ref)
+        self.decisions.append((d.k, d.mode_piston, d.mode_rod))
+
+    def _catch_up(self, s: Sample) -> None:
+        """A sample that came out of the queue after the next one was due (the loop was
+        away, shorter than the plans reach): the law steps on it, so the estimate and
+        the modulators follow what the rig measured and applied, but no command goes: the
+        rig is on the plan for sample s.k + 1 already."""
+        d = self.ctl.step(s)
+        self.caught_up += 1
         if d.fault:
             self._hold(d.fault)
             return
         self.samples_run += 1
-        self.errors.append(s.position_m - self.ctl.ref(s.k * self.ts))
+        self.errors.append(s.position_m - self.ctl.r)
         self.pressure_errors.append(s.pressure_rod_pa - self.ctl.p_rod_ref)
-        self.decisions.append((d.k, d.mode_piston, d.mode_rod))
 
-    def on_sample(self, k: int, f: dict[int, proto.Decoded], consecutive: bool = True) -> None:
-        t_in = time.perf_counter()
-        self._last_sample_t = time.monotonic()
+    def on_sample(self, k: int, f: dict[int, proto.Decoded], consecutive: bool = True,
+                  age_s: float = 0.0, t_in: float | None = None) -> None:
+        """Sample k complete (its last frame received ``age_s`` ago, taken in at
+        ``t_in``, perf_counter s): decide and command sample k + 1 with its plan; or catch
+        up on it, when the next sample was out already (``age_s`` over a sample period).
+        The controller's time is from ``t_in`` to the command out."""
+        if t_in is None:
+            t_in = time.perf_counter()
+        self._t_out = 0.0
+        self._last_sample_t = time.monotonic() - age_s
         p = f[proto.PRESSURE].signals
-        x = f[proto.POSITION].signals["Position"] * 1e-3
-        s = Sample(k, p["PressurePiston"] * 1e5, p["PressureRod"] * 1e5, x)
+        pos = f[proto.POSITION].signals
+        s = Sample(k, p["PressurePiston"] * 1e5, p["PressureRod"] * 1e5, pos["Position"] * 1e-3)
+        self._rig_applied(k - 1, pos, consecutive)
         if not consecutive:
             self._hold(Reason.out_of_order)
         if self._swap is not None:  # the sample boundary: the decision for k+1 on is new
             self._apply_swap(k + 1)
-        if self.state == State.RUN:
+        behind = self.realtime and age_s > self.ts
+        if behind and self.state == State.RUN:
+            self._catch_up(s)
+        elif behind:
+            pass  # holding: a sample this old is no ground to resume on, nor to command
+        elif self.state == State.RUN:
             self._decide(s)
         else:
             self.good_run += 1
@@ -305,12 +402,14 @@ class ControllerNode(Node):
                     self.resume_u.append(max(abs(self.ctl.u[0]), abs(self.ctl.u[1])))
             else:
                 self._idle(k + 1)
-        dt = (time.perf_counter() - t_in) * 1e6
+        if not self._t_out:
+            return  # caught up on, or given up: no command from this sample
+        dt = (self._t_out - t_in) * 1e6
         self.compute_us.append(dt)
         if dt > (self.ts - self.valve_margin_s) * 1e6:
-            self.deadline_misses += 1
-            if len(self.miss_samples) < 100:
-                self.miss_samples.append(k)
+            # the loop's own time over the sample's budget: the rig then applies the plan
+            # (or idles, which its report says: a deadline miss)
+            self.compute_overruns += 1
 
     # -- lifecycle ---------------------------------------------------------------------------
     def warm_up(self) -> None:
@@ -321,13 +420,15 @@ class ControllerNode(Node):
         self.ctl.reset(s)
         for k in range(3):
             self.ctl.step(Sample(k, 40e5, 40e5, 0.1))
-        self.codec.decode(self.codec.valve_cmd(1, 0, IDLE, 0, IDLE, 0.0, 0.0, 0))
+        self.ctl.plan(self.plan_horizon)
+        self.codec.decode(self.codec.valve_cmd(1, [IDLE] * self.plan_horizon,
+                                               [IDLE] * self.plan_horizon, 0))
         self.ctl.reset()
 
     def on_ready(self) -> None:
         self._set(State.READY, Reason.waiting_for_stream, -1)
         if self.service is not None:
-            self.service.start()
+            self.service.start(self.bus)
         if self.notify is not None:
             self.notify("READY=1")
             self.notify(f"STATUS=READY, gains {self.ctl.g.id}")
@@ -352,17 +453,33 @@ class ControllerNode(Node):
                 return
             wait = WAKE_S  # heartbeat and watchdog keep their cycle while no frames come
             if self._last_sample_t is not None and not self.asm.silent:
-                late = now - self._last_sample_t - self.timeout_s
-                if late > 0:
+                due = self._last_sample_t + self.timeout_s
+                if now > due:
+                    # the timeout passed; but this loop may have been away (a stall): the
+                    # frames it received before the timeout come first, by their receive
+                    # times. Silence is no sample *received* within the timeout.
+                    if self.queued():
+                        msg = self.receive(0.0)
+                        if msg is None:
+                            continue  # a frame the filters dropped: look again
+                        if now - self._age(msg) > due:
+                            self._on_silence()  # received after the timeout
+                        self.on_frame(msg)
+                        continue
                     self._on_silence()
-                else:
-                    wait = min(wait, -late)  # wake exactly at the timeout
+                    continue
+                wait = min(wait, due - now)  # wake exactly at the timeout
+                if self.spin_s:
+                    poll_from = self._last_sample_t + self.ts - self.spin_s
+                    wait = 0.0 if now >= poll_from else min(wait, poll_from - now)
             if self._swap is not None and self.state != State.RUN:
                 self._apply_swap(self.k_last + 1)  # no decisions running: swap now
             self._periodic(now)
             msg = self.receive(wait)
             if msg is not None:
                 self.on_frame(msg)
+            elif not wait:
+                self.spins += 1
 
     def summary(self) -> dict[str, Any]:
         e = np.asarray(self.errors)
@@ -384,6 +501,9 @@ class ControllerNode(Node):
             "first_run_sample": self.first_run_sample,
             "gain_switches": self.gain_switches, "holds": self.holds,
             "resume_u_max": max(self.resume_u, default=0.0), "resumes": len(self.resume_u),
+            "applied_sources": dict(self.applied_sources),
+            "compute_overruns": self.compute_overruns, "plan_horizon": self.plan_horizon,
+            "caught_up": self.caught_up, "spins": self.spins,
             "sample_timeouts": self.sample_timeouts, "watchdog_pings": self.watchdog_pings,
             "gain_service": self.service.info() if self.service is not None else None,
         }

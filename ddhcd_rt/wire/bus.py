@@ -133,6 +133,13 @@ def _udp_socket_options(bus: can.BusABC) -> None:
         sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
 
 
+def filters_in_kernel(spec: str) -> bool:
+    """Whether the bus ``spec`` filters received frames in the kernel (SocketCAN's
+    CAN_RAW_FILTER): a socket then wakes only for its ids. python-can filters every other
+    interface here in software, after each frame reached every socket."""
+    return parse(spec)[0] == "socketcan"
+
+
 def vcan_available(name: str = "vcan0") -> bool:
     try:
         with open(f"/sys/class/net/{name}/operstate") as fh:

@@ -16,10 +16,12 @@ from __future__ import annotations
 
 import gc
 import logging
+import select
 import signal
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from typing import Any
 
 import can
@@ -38,9 +40,15 @@ class Node:
     status_id: int
     info_id: int
 
-    def __init__(self, bus: can.BusABC, *, accept_ids: tuple[int, ...],
-                 codec: Codec | None = None, ready_fd: int | None = None) -> None:
-        self.bus = bus
+    def __init__(self, bus: can.BusABC | Callable[[], can.BusABC], *,
+                 accept_ids: tuple[int, ...], codec: Codec | None = None,
+                 ready_fd: int | None = None) -> None:
+        # a bus, or how to open one: then ``run`` opens it after the warm-up (nothing
+        # queues up while the node is not listening yet) and shuts it down at the end
+        if isinstance(bus, can.BusABC):
+            self.bus, self._open_bus = bus, None
+        else:
+            self.bus, self._open_bus = None, bus  # type: ignore[assignment]
         self.codec = codec or Codec()
         self.rx = E2EReceiver(self.codec, accept_ids)
         self.alive = AliveCounters()
@@ -49,6 +57,7 @@ class Node:
         self.tx_retries = 0                           # ENOBUFS retries that then got through
         self.error_frames = 0
         self._info_mux = 0
+        self.info_groups = self.codec.info_groups(self.info_id)
         self._t_boot = time.monotonic()
         self._stop = False
 
@@ -57,19 +66,26 @@ class Node:
         self._stop = True
 
     def run(self) -> dict[str, Any]:
-        """Warm up, say READY, run the loop with the collector off; the summary."""
+        """Warm up, open the bus (if given as a callable), say READY, run the loop with the
+        collector off; the summary."""
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, self.stop)
         self.warm_up()
-        self.on_ready()
-        announce_ready(self.ready_fd)  # the supervisor waits for this, not for a sleep
-        gc.collect()
-        gc.disable()  # no collector pauses in the loop; the loop makes no reference cycles
+        gc.collect()  # before the bus opens: nothing queues up while it runs
+        if self._open_bus is not None:
+            self.bus = self._open_bus()
         try:
-            self.loop()
+            self.on_ready()
+            announce_ready(self.ready_fd)  # the supervisor waits for this, not for a sleep
+            gc.disable()  # no collector pauses in the loop; the loop makes no reference cycles
+            try:
+                self.loop()
+            finally:
+                gc.enable()
+                self.on_stop()
         finally:
-            gc.enable()
-            self.on_stop()
+            if self._open_bus is not None:
+                self.bus.shutdown()
         return self.summary()
 
     def warm_up(self) -> None:
@@ -104,6 +120,19 @@ class Node:
             self.error_frames += 1
             return None
         return msg
+
+    def queued(self) -> bool:
+        """Whether a frame waits in the receive queue now (the bus's file descriptor is
+        readable). A bus without one (python-can's ``virtual``) says no. Unlike
+        ``receive(0)``, which returns None also when the first queued frame is one the
+        receive filters drop."""
+        try:
+            fd = self.bus.fileno()
+        except (NotImplementedError, AttributeError, OSError):
+            return False
+        if fd < 0:
+            return False
+        return bool(select.select([fd], [], [], 0.0)[0])
 
     def on_bus_error(self, exc: can.CanError, timeout: float) -> None:
         """A receive failed (the bus went down): by default poll it, do not spin."""
@@ -145,7 +174,7 @@ class Node:
         """One INFO frame, the next multiplexed group (monitoring only: no decision
         depends on it). Groups 4-6 are the rejected frames by class."""
         mux = self._info_mux
-        self._info_mux = (mux + 1) % proto.INFO_GROUPS
+        self._info_mux = (mux + 1) % self.info_groups
         by_class = proto.reject_group(mux, self.rx.rejected)
         sig = by_class if by_class is not None else self.info_signals(mux)
         self.send(self.codec.encode(self.info_id, {

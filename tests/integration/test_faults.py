@@ -1,9 +1,10 @@
 """Fault injection on the real-time loopback (``ddhcd loopback --fault KIND``): the two
 nodes as processes on two udp_multicast buses, the gateway between them injecting one
 fault from sample 500 for 0.5 s. Each fault must be noticed within 2 sample periods by
-the node whose input it takes, lead to the safe state (controller HOLD: all idle; rig:
-the late, missing or invalid command's chambers idle), be counted by class, crash
-nothing, and the run must recover."""
+the node whose input it takes (a silent rig: within the sample timeout, the reach of the
+plans), lead to the safe state (controller HOLD: all idle; rig: its plan while one covers
+the sample, then every chamber idle), be counted by class, crash nothing, and the run must
+recover."""
 
 from __future__ import annotations
 
@@ -13,10 +14,12 @@ import sys
 
 import pytest
 
+from ddhcd_rt.config.params import default_params
 from ddhcd_rt.ops.faults import KINDS, Fault, run_fault
 from ddhcd_rt.wire import protocol as P
 
 WITHIN = 2.0  # sample periods
+HIL = default_params().hil
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +43,8 @@ def _run(kind: str) -> dict:
 def test_kill_plant_holds_on_the_timeout_and_follows_the_restarted_rig():
     r = _run("kill-plant")
     assert r["detected_by"] == "controller"
-    assert r["controller_detection_samples"] <= WITHIN
+    # the controller holds when the plans it sent have run out: the sample timeout
+    assert r["controller_detection_samples"] <= HIL.sample_timeout_samples + 1
     assert r["state"] == "HOLD (sample_timeout)"
     assert r["resyncs"] >= 1  # the restarted emulator counts from sample 0 again
 
@@ -48,15 +52,35 @@ def test_kill_plant_holds_on_the_timeout_and_follows_the_restarted_rig():
 @pytest.mark.parametrize("kind", ["kill-controller", "stall-controller"])
 def test_a_dead_or_stalled_controller_leaves_every_chamber_idle(kind):
     r = _run(kind)
+    # the rig notices the first sample without a fresh command and falls back to the
+    # last plan; when it runs out (the horizon), every chamber idles
     assert r["detected_by"] == "rig" and r["rig_detection_samples"] <= WITHIN
-    assert r["state"] == "idle (missing command)"
+    assert r["state"].startswith("plan (")
+    assert 1 <= r["planned_before_idle"] <= HIL.plan_horizon
     # from half a revolution after the start (the strokes already latched) to the end of
     # the window, not one chamber pumped or motored: the load is held by closed valves
     assert r["strokes_while_nobody_drives"] == 0
-    assert r["missing_commands"] >= 200  # 0.5 s of samples went by without commands
+    assert r["idled_in_window"] >= 200  # 0.5 s of samples went by without commands
     if kind == "stall-controller":
-        # after SIGCONT the queued samples are old: never decided on, counted as stale
+        # after SIGCONT the queued samples are older than the plans reach: never decided
+        # on, counted as stale; the controller holds, and comes back bumpless (_run)
         assert r["rejected"]["controller"].get("stale", 0) > 100
+        assert r["holds"] >= 1
+
+
+def test_a_stall_shorter_than_the_plans_reach_costs_nothing():
+    """SIGSTOP of the controller for 3 samples (6 ms; the plans reach 6): the rig applies
+    the plan of the last command for each sample it missed, idles none; the controller,
+    continued, catches up on the samples it was too late for and does not hold."""
+    window = 3 * default_params().ddm.sample_period_s
+    r = run_fault(Fault("stall-controller", window_s=window), duration_s=3.0)
+    print(json.dumps({k: v for k, v in r.items() if k not in ("stderr",)}))
+    assert r["crashed"] == [] and r["exits"] == {"rig": 0, "controller": 0}, r.get("stderr")
+    assert r["planned_in_window"] >= 2 and r["idled_in_window"] == 0, r["timeline_ms"]
+    stall_ms = window * 1e3
+    assert not [e for e in r["timeline_ms"] if e[1] == "controller" and "HOLD" in e[3]
+                and 0 <= e[0] <= stall_ms + 20], r["timeline_ms"]
+    assert r["recovered"]
 
 
 def test_dropped_frames_are_noticed_by_both_nodes():
@@ -86,10 +110,13 @@ def test_replayed_frames_are_rejected():
                 + rej.get("stale", 0)) >= r["injected"][f"{way}:replay"]
 
 
-def test_delayed_frames_make_the_rig_idle_the_late_commands():
+def test_delayed_frames_are_bridged_by_the_plans():
+    """Every frame 3 ms late each way: each command comes after its own sample, and the
+    rig applies the plans the late commands carry (about 3 samples old), not idle."""
     r = _run("delay")
     assert r["rig_detection_samples"] <= WITHIN
-    assert r["late_commands"] + r["missing_commands"] >= 100
+    assert r["late_commands"] >= 100 and r["planned_in_window"] >= 100
+    assert r["idled_in_window"] <= 5  # the window's edges
 
 
 def test_foreign_frames_are_rejected_and_counted_without_a_hold():

@@ -30,7 +30,8 @@ def run_pair(params, gains, seconds=1.0, edit=None, record=None, fake_bus=None):
     node = ControllerNode(make_controller(params, gains, None), ctl_bus,
                           sample_period_s=params.ddm.sample_period_s,
                           n_chambers=params.ddm.chambers_per_bank, end_after_silence_s=5.0,
-                          timeout_samples=1000, record=record)  # lock-step: no deadline
+                          timeout_samples=1000, record=record,
+                          realtime=False)  # lock-step: no deadlines
     out = {}
     t = threading.Thread(target=lambda: out.setdefault("ctl", node.run()))
     t.start()
@@ -125,7 +126,7 @@ def test_two_processes_over_udp_multicast_lockstep(params):
 
 def test_two_processes_real_time(params):
     out = loopback(duration_s=2.0, lockstep=False, offline=False)
-    assert out["ok"], out.get("stderr")
+    assert out["worked"], out.get("stderr")  # the targets are the benchmark's (machine's)
     assert out["samples"] == 1000
     assert out["command_latency_us"]["n"] > 900
     assert out["rms_position_error_m"] < 0.01

@@ -22,7 +22,7 @@ def feed(asm: A.SampleAssembler, ds, age: float = 0.0) -> list:
 
 
 def test_three_frames_make_a_sample_in_any_order():
-    asm = A.SampleAssembler(timeout_s=0.004)
+    asm = A.SampleAssembler(stale_s=0.004)
     f = frames(0)
     out = feed(asm, [f[2], f[0], f[1]])
     assert len(out) == 1 and isinstance(out[0], A.Complete)
@@ -33,15 +33,26 @@ def test_three_frames_make_a_sample_in_any_order():
 
 
 def test_numbers_unwrap_past_the_8_and_16_bit_fields():
-    asm = A.SampleAssembler(timeout_s=1.0)
+    asm = A.SampleAssembler(stale_s=1.0)
     for k in range(0, 70_000, 97):  # SampleLow wraps every 256, Sample every 65536
         asm.k_last = k - 1
         out = feed(asm, frames(k))
         assert isinstance(out[-1], A.Complete) and out[-1].k == k
 
 
+def test_a_node_that_joins_a_running_stream_follows_it_from_its_first_shaft():
+    """A controller (re)started while the rig is at sample 750: the 8-bit tags of the
+    first frames cannot say where the stream is; the first SHAFT does, and the next
+    sample completes (it used to unwrap PRESSURE and POSITION against sample 0 forever)."""
+    asm = A.SampleAssembler(stale_s=1.0)
+    f750, f751, f752 = frames(750), frames(751), frames(752)
+    out = feed(asm, f750[1:]) + feed(asm, f751) + feed(asm, f752)
+    done = [e.k for e in out if isinstance(e, A.Complete)]
+    assert done == [751, 752] and asm.k_last == 752
+
+
 def test_a_second_frame_of_a_kind_and_an_old_sample_are_rejected():
-    asm = A.SampleAssembler(timeout_s=1.0)
+    asm = A.SampleAssembler(stale_s=1.0)
     f = frames(5)
     asm.k_last = 4
     assert feed(asm, [f[0]]) == []
@@ -53,7 +64,7 @@ def test_a_second_frame_of_a_kind_and_an_old_sample_are_rejected():
 
 
 def test_a_newer_sample_gives_up_the_incomplete_one_and_holds():
-    asm = A.SampleAssembler(timeout_s=1.0)
+    asm = A.SampleAssembler(stale_s=1.0)
     asm.k_last = 9
     feed(asm, frames(10)[:2])
     out = feed(asm, frames(11)[:1])
@@ -61,15 +72,17 @@ def test_a_newer_sample_gives_up_the_incomplete_one_and_holds():
     assert A.Hold("incomplete_sample") in out and 10 not in asm.parts
 
 
-def test_frames_received_longer_ago_than_the_timeout_are_never_decided_on():
-    asm = A.SampleAssembler(timeout_s=0.004)
-    out = feed(asm, frames(0), age=0.010)
+def test_frames_older_than_the_plans_reach_are_never_used_younger_ones_say_their_age():
+    asm = A.SampleAssembler(stale_s=0.012)
+    out = feed(asm, frames(0), age=0.013)
     assert all(not isinstance(e, A.Complete) for e in out)
     assert A.Hold("late_sample") in out and [e.kind for e in out if isinstance(e, A.Reject)]
+    out = feed(asm, frames(1), age=0.005)  # queued while the loop was away: caught up on
+    assert isinstance(out[-1], A.Complete) and out[-1].age_s == 0.005
 
 
 def test_an_e2e_failure_gives_up_the_sample_in_progress_or_the_next_one():
-    asm = A.SampleAssembler(timeout_s=1.0)
+    asm = A.SampleAssembler(stale_s=1.0)
     asm.k_last = 2
     feed(asm, frames(3)[:1])
     assert asm.e2e_failure() == [A.Hold("e2e_error"), A.GiveUp(3)]
@@ -80,7 +93,7 @@ def test_an_e2e_failure_gives_up_the_sample_in_progress_or_the_next_one():
 
 
 def test_after_a_silence_a_stream_that_begins_again_is_followed():
-    asm = A.SampleAssembler(timeout_s=1.0)
+    asm = A.SampleAssembler(stale_s=1.0)
     asm.k_last = 1000
     assert feed(asm, frames(0)[:1])[0].kind == "stale"  # numbers went back: not without
     asm.silence()
@@ -90,6 +103,6 @@ def test_after_a_silence_a_stream_that_begins_again_is_followed():
 
 
 def test_frames_that_are_not_part_of_a_sample_are_ignored():
-    asm = A.SampleAssembler(timeout_s=1.0)
+    asm = A.SampleAssembler(stale_s=1.0)
     d = CODEC.decode(CODEC.accumulator(0, 40e5, 25e5, 0))
     assert asm.frame(d) == [] and asm.parts == {}

@@ -140,7 +140,9 @@ def test_controller_node_takes_any_frames_and_only_decides_on_genuine_samples(
     assert rx.ignored >= gain_frames
     for m in node.bus.sent:
         d = CODEC.decode(m)  # every frame it sent is valid
-        if d.frame_id == P.VALVE_CMD and (d.signals["ModePiston"] or d.signals["ModeRod"]):
+        if d.frame_id == P.VALVE_CMD and any(
+                d.signals[f"Mode{b}{j}"] for b in ("Piston", "Rod")
+                for j in range(int(d.signals["PlanLength"]))):
             # a pump or motor command only follows a genuine sample (k - 1 decided on)
             assert 0 <= d.signals["Sample"] - 1 < k
     node.bus.shutdown()

@@ -88,7 +88,7 @@ def test_item2_the_law_decides_idle_on_a_non_finite_value_and_the_node_holds(par
     ctl = Controller(gains, params.ddm.chambers_per_bank, ref, 40e5, params.ddm.sample_period_s)
     node = ControllerNode(ctl, ctl_bus, sample_period_s=params.ddm.sample_period_s,
                           n_chambers=params.ddm.chambers_per_bank, end_after_silence_s=3.0,
-                          timeout_samples=1000)
+                          timeout_samples=1000, realtime=False)
     out = {}
     t = threading.Thread(target=lambda: out.setdefault("c", node.run()))
     t.start()
@@ -99,7 +99,7 @@ def test_item2_the_law_decides_idle_on_a_non_finite_value_and_the_node_holds(par
     while (m := watch.recv(timeout=0)) is not None:
         if m.arbitration_id == P.VALVE_CMD:
             s = codec.decode(m).signals
-            modes[int(s["Sample"])] = (int(s["ModePiston"]), int(s["ModeRod"]))
+            modes[int(s["Sample"])] = (int(s["ModePiston0"]), int(s["ModeRod0"]))
     for b in (rig_bus, ctl_bus, watch):
         b.shutdown()
     c = out["c"]
@@ -127,7 +127,7 @@ def test_item2_metrics_and_results_are_strict_json(tmp_path):
 
 
 @pytest.mark.parametrize("text, key, words", [
-    ("[ddm]\nchambers_per_bank = 40\n", "ddm.chambers_per_bank", "VALVE_CMD carries"),
+    ("[hil]\nplan_horizon = 9\n", "hil.plan_horizon", "VALVE_CMD carries 8 modes"),
     ("[ddm]\nspeed_rpm = 7000\n", "ddm.speed_rpm", "SHAFT carries up to 6000"),
     ("[relief]\npressure_pa = 700e5\n", "relief.pressure_pa", "transducer range"),
     ("[cylinder]\nstroke_m = 0.32\ndead_volume_rod_m3 = 1e-3\n", "cylinder.stroke_m",
@@ -320,7 +320,9 @@ def test_item4_value_tables_are_the_dbcs():
     assert table("CTRL_STATUS", "State") == P.STATE
     assert table("CTRL_STATUS", "Reason") == P.REASON and "non_finite" in P.REASON
     assert table("RIG_STATUS", "State") == P.RIG_STATE
-    assert set(table("VALVE_CMD", "ModePiston").values()) == {P.MODE_WIRE[m] for m in (1, 0, -1)}
+    assert set(table("VALVE_CMD", "ModePiston0").values()) == \
+        {P.MODE_WIRE[m] for m in (1, 0, -1)}
+    assert table("POSITION", "AppliedSource") == P.SOURCE
 
 
 

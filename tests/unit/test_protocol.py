@@ -13,6 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from ddhcd_rt.core.timing import IDLE, MOTOR, PUMP
 from ddhcd_rt.wire import protocol as P
 from ddhcd_rt.wire.protocol import (
     Codec,
@@ -40,7 +41,8 @@ def test_dbc_loads_in_cantools_and_dumps_cleanly():
                    "POSITION": P.POSITION, "ACCUMULATOR": P.ACCUMULATOR,
                    "CTRL_STATUS": P.CTRL_STATUS, "RIG_STATUS": P.RIG_STATUS,
                    "GAIN_REQ": P.GAIN_REQ, "GAIN_RESP": P.GAIN_RESP,
-                   "CTRL_INFO": P.CTRL_INFO, "RIG_INFO": P.RIG_INFO}
+                   "CTRL_INFO": P.CTRL_INFO, "RIG_INFO": P.RIG_INFO,
+                   "CTRL_LOG": P.CTRL_LOG}
     # every frame a decision depends on is E2E protected
     for fid in (P.VALVE_CMD, P.SHAFT, P.PRESSURE, P.POSITION):
         assert fid in CODEC.e2e_ids
@@ -50,10 +52,11 @@ def _signal_values(msg: cantools.database.Message):
     """A strategy of raw-integer-exact signal values over each signal's whole range."""
     parts = {}
     for s in msg.signals:
-        if s.name in ("E2E_CRC", "E2E_Counter") or s.length > 32:
+        if s.name in ("E2E_CRC", "E2E_Counter"):
             continue
         lo = math.ceil((s.minimum - s.offset) / s.scale - 1e-9)
         hi = math.floor((s.maximum - s.offset) / s.scale + 1e-9)
+        hi = min(hi, (1 << (s.length - 1)) - 1 if s.is_signed else (1 << s.length) - 1)
         parts[s.name] = st.integers(lo, hi).map(lambda r, s=s: r * s.scale + s.offset)
     return st.fixed_dictionaries(parts)
 
@@ -85,7 +88,7 @@ def _mux_groups(msg: cantools.database.Message):
 def test_multiplexed_info_frames_round_trip_every_group(fid, data):
     msg = CODEC.message(fid)
     groups = _mux_groups(msg)
-    assert sorted(groups) == list(range(P.INFO_GROUPS))
+    assert sorted(groups) == list(range(CODEC.info_groups(fid)))
     mux = data.draw(st.sampled_from(sorted(groups)))
     values = {s.name: data.draw(st.integers(int(s.minimum), int(s.maximum)))
               for s in groups[mux]}
@@ -96,10 +99,20 @@ def test_multiplexed_info_frames_round_trip_every_group(fid, data):
 def test_out_of_range_values_are_refused_on_encode():
     with pytest.raises(cantools.database.EncodeError):
         CODEC.encode(P.PRESSURE, {"SampleLow": 1, "PressurePiston": 700.0, "PressureRod": 30.0})
-    with pytest.raises(cantools.database.EncodeError):
-        CODEC.encode(P.VALVE_CMD, {"Sample": 1, "ChamberPiston": 25, "ModePiston": 0,
-                                   "ChamberRod": 0, "ModeRod": 0, "FractionPiston": 0,
-                                   "FractionRod": 0})
+    sig = {"PlanLength": 1, "Sample": 1, **{f"Mode{b}{j}": 0 for b in ("Piston", "Rod")
+                                            for j in range(P.PLAN_MAX)}}
+    CODEC.encode(P.VALVE_CMD, sig)
+    for name, bad in (("PlanLength", 9), ("PlanLength", 0), ("ModeRod3", 3), ("Sample", -1)):
+        with pytest.raises(cantools.database.EncodeError, match=name):
+            CODEC.encode(P.VALVE_CMD, {**sig, name: bad})
+    with pytest.raises(cantools.database.EncodeError, match="missing"):
+        CODEC.encode(P.VALVE_CMD, {k: v for k, v in sig.items() if k != "ModeRod3"})
+    with pytest.raises(cantools.database.EncodeError, match="does not fit"):
+        CODEC.encode(P.GAIN_REQ, {"IsoTpData": 2 ** 64})   # within the DBC's float maximum
+    with pytest.raises(ValueError, match="not a mode"):
+        CODEC.valve_cmd(1, [5], [0], 0)
+    with pytest.raises(ValueError, match="modes per bank"):
+        CODEC.valve_cmd(1, [0] * 9, [0] * 9, 0)
 
 
 def _stream(n, fid=P.PRESSURE):
@@ -152,3 +165,96 @@ def test_status_counters_saturate_at_their_field():
     assert hb == {"Rejected": 65535, "DeadlineMisses": 12}
     with pytest.raises(cantools.database.EncodeError):  # encode itself stays strict
         CODEC.encode(P.RIG_INFO, {"Mux": 2, **big})
+
+
+# -- the fast path against cantools --------------------------------------------------------
+FAST = sorted(CODEC.compiled_ids)
+
+
+def _reference_encode(fid, values, counter):
+    """cantools' strict encode and its AUTOSAR E2E profile 2 helper."""
+    from cantools.autosar.end_to_end import compute_profile2_crc
+
+    msg = CODEC.message(fid)
+    sig = dict(values)
+    if fid in CODEC.e2e_ids:
+        sig |= {"E2E_Counter": counter, "E2E_CRC": 0}
+    data = bytearray(msg.encode(sig, scaling=True, strict=True))
+    if fid in CODEC.e2e_ids:
+        data[0] = compute_profile2_crc(bytes(data), P.data_id(fid, counter))
+    return bytes(data)
+
+
+def _reference_decode(fid, data):
+    """(class, None) of a refused frame, or (None, signals): cantools' decode, its E2E
+    check and the receiver's range check."""
+    from cantools.autosar.end_to_end import check_profile2_crc
+
+    msg = CODEC.message(fid)
+    if fid in CODEC.e2e_ids and not check_profile2_crc(data, P.data_id(fid, data[1] & 0xF)):
+        return "bad_crc", None
+    sig = msg.decode(data, decode_choices=False, scaling=True)
+    for s in msg.signals:
+        if not s.minimum - 1e-9 <= sig[s.name] <= s.maximum + 1e-9:
+            return "decode_error", None
+    return None, sig
+
+
+def _ours(fid, data):
+    try:
+        return None, CODEC.decode(can.Message(arbitration_id=fid, data=data,
+                                              is_extended_id=False)).signals
+    except FrameError as exc:
+        return exc.kind, None
+
+
+def test_the_fast_path_covers_every_frame_a_node_decides_with():
+    assert {P.VALVE_CMD, P.SHAFT, P.PRESSURE, P.POSITION, P.ACCUMULATOR, P.CTRL_STATUS,
+            P.RIG_STATUS, P.CTRL_LOG} <= set(FAST)
+
+
+@pytest.mark.parametrize("fid", FAST)
+@settings(max_examples=200, deadline=None)
+@given(data=st.data(), counter=st.integers(0, 15))
+def test_the_fast_encoder_gives_cantools_bytes(fid, data, counter):
+    values = data.draw(_signal_values(CODEC.message(fid)))
+    assert bytes(CODEC.encode(fid, values, counter).data) == _reference_encode(fid, values,
+                                                                              counter)
+
+
+@settings(max_examples=300, deadline=None)
+@given(sample=st.integers(0, 0xFFFF), counter=st.integers(0, 15),
+       modes=st.lists(st.tuples(st.sampled_from([IDLE, PUMP, MOTOR]),
+                                st.sampled_from([IDLE, PUMP, MOTOR])), min_size=1,
+                      max_size=P.PLAN_MAX))
+def test_the_valve_command_fast_path_is_the_dbc_encoding(sample, counter, modes):
+    mp, mr = [m[0] for m in modes], [m[1] for m in modes]
+    sig = {"PlanLength": len(modes), "Sample": sample}
+    for j in range(P.PLAN_MAX):
+        sig[f"ModePiston{j}"] = P.MODE_WIRE[mp[j]] if j < len(modes) else 0
+        sig[f"ModeRod{j}"] = P.MODE_WIRE[mr[j]] if j < len(modes) else 0
+    fast = CODEC.valve_cmd(sample, mp, mr, counter)
+    assert bytes(fast.data) == _reference_encode(P.VALVE_CMD, sig, counter)
+    assert fast.dlc == 8 and fast.arbitration_id == P.VALVE_CMD and not fast.is_extended_id
+
+
+@pytest.mark.parametrize("fid", FAST)
+@settings(max_examples=300, deadline=None)
+@given(raw=st.binary(min_size=8, max_size=8), counter=st.integers(0, 15),
+       corrupt=st.one_of(st.none(), st.integers(0, 63)))
+def test_the_fast_decoder_decides_as_cantools_on_valid_and_corrupt_frames(fid, raw, counter,
+                                                                          corrupt):
+    """Any payload, made E2E-valid (a CRC over it) and then, perhaps, one bit flipped: the
+    fast path accepts it with cantools' values, or refuses it with the same class."""
+    length = CODEC.message(fid).length
+    data = bytearray(raw[:length])
+    if fid in CODEC.e2e_ids:
+        data[1] = (data[1] & 0xF0) | counter
+        data[0] = P.profile2_crc(data, P.data_id(fid, counter))
+    if corrupt is not None:
+        data[(corrupt // 8) % length] ^= 1 << (corrupt % 8)
+    want_kind, want = _reference_decode(fid, bytes(data))
+    got_kind, got = _ours(fid, bytes(data))
+    assert got_kind == want_kind
+    if want is not None:
+        assert got == want

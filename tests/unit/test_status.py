@@ -28,6 +28,10 @@ def test_listener_assembles_both_nodes_from_their_frames():
           for m in (4, 5, 6)),
         *(c.encode(P.RIG_INFO, {"Mux": m, **P.reject_group(m, {"bad_dlc": 2})})
           for m in (4, 5, 6)),
+        c.encode(P.RIG_INFO, {"Mux": 7, "FreshCommands": 6080, "IdledSamples": 3}),
+        c.encode(P.RIG_INFO, {"Mux": 8, "PlannedAge1": 11, "PlannedAge2": 4, "PlannedAge3": 1}),
+        c.encode(P.RIG_INFO, {"Mux": 9, "PlannedAge4": 1, "PlannedAge5": 0, "PlannedAge6": 0,
+                              "PlannedAge7": 0}),
     ]
     li = StatusListener(bus=None)
     for i, m in enumerate(frames):
@@ -45,7 +49,10 @@ def test_listener_assembles_both_nodes_from_their_frames():
                    "sample_timeouts": 2, "send_errors": 0, "gains_id": "51aecccc85fc"}
     assert rig == {"state": "RUN", "uptime_s": 13, "rejected_frames": 0, "samples": 6100,
                    "missing_commands": 2, "late_commands": 0, "bad_commands": 0,
-                   "lateness_max_us": 250, "send_errors": 5}
+                   "lateness_max_us": 250, "send_errors": 5, "fresh_commands": 6080,
+                   "idled_samples": 3, "planned_age_1": 11, "planned_age_2": 4,
+                   "planned_age_3": 1, "planned_age_4": 1, "planned_age_5": 0,
+                   "planned_age_6": 0, "planned_age_7": 0}
     assert "51aecccc85fc" in table({"controller": ctl, "rig": rig})
 
 
@@ -66,7 +73,7 @@ def test_both_nodes_send_their_rejections_by_class(params, gains, fake_bus):
     node.rx.rejected.update(want)
     rig.rx.rejected.update(want)
     li = StatusListener(bus=None)
-    for _ in range(P.INFO_GROUPS):
+    for _ in range(max(node.info_groups, rig.info_groups)):
         node.info()
         li.feed(rig.info_frame())
     for m in node.bus.sent:

@@ -192,9 +192,17 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
              if hit_ctl[0] <= t <= until and st in ("HOLD", "READY") and why not in quiet),
             None)
     if "rig" in who and hit_rig is not None:
-        reaction["rig"] = next(((t - hit_rig[0], f"idle ({kind} command)")
+        # the rig's reaction: the first sample it latched without a fresh command (its
+        # plan, or idle), or a command it refused as late or bad
+        reaction["rig"] = next(((t - hit_rig[0], RIG_REACTION[kind])
                                 for _, kind, t in rs["command_events"]
                                 if hit_rig[0] <= t <= until), None)
+    # from the first sample without a fresh command, how many the plans covered before
+    # the rig idled (the horizon, for a controller that is gone)
+    t_s, t_e = gw["t_start"] or 0.0, gw["t_end"] or 0.0
+    window = [(k, kind) for k, kind, t in rs["command_events"] if t_s <= t <= t_e + 2 * ts]
+    first_gap = next((k for k, kind in window if kind in ("planned", "idled")), None)
+    first_idle = next((k for k, kind in window if kind == "idled"), None)
     got = [(r[0], node, r[1]) for node, r in reaction.items() if r is not None]
     first = min(got) if got else None
     from ddhcd_rt.ops.loopback import state_at_stream_end
@@ -208,7 +216,7 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
     timeline = sorted(
         [(round((t - t0) * 1e3, 3), "controller", k, f"{st} ({why})")
          for k, st, why, t in trans if -10e-3 <= t - t0 <= 50e-3]
-        + [(round((t - t0) * 1e3, 3), "rig", k, f"{kind} command")
+        + [(round((t - t0) * 1e3, 3), "rig", k, RIG_REACTION[kind])
            for k, kind, t in rs["command_events"] if -10e-3 <= t - t0 <= 50e-3])[:40]
 
     # nobody drives: from half a revolution and more after the start (the strokes latched
@@ -243,17 +251,21 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
         "creep_mm": None if not kind.nobody_drives or gw["creep_mm"] is None
         else round(gw["creep_mm"], 4),
         "strokes_while_nobody_drives": strokes_idle,
-        "max_position_error_mm": round(cs["max_position_error_m"] * 1e3, 3),
+        "max_position_error_mm": None if cs["max_position_error_m"] is None
+        else round(cs["max_position_error_m"] * 1e3, 3),
         "recovered": recovered, "end_state": end_state, "resyncs": cs.get("resyncs", 0),
         "holds": cs["holds"], "resumes": cs.get("resumes", 0),
         # bumpless: the first command of each return to RUN (|u| of the fractions, 0..1)
         "resume_u_max": cs.get("resume_u_max", 0.0),
         "missing_commands": rs["missing_commands"],
-        "deadline_misses": rs["missing_commands"] + cs["deadline_misses"],
-        # commands the rig had to idle for while the fault lasted (the rest: the platform's)
-        "missed_in_window": sum(1 for _, kind, t in rs["command_events"]
-                                if kind in ("missing", "late")
-                                and (gw["t_start"] or 0) <= t <= (gw["t_end"] or 0)),
+        "applied": rs["applied"],
+        # the samples the rig idled (no command, no plan): the loop's deadline misses
+        "deadline_misses": rs["applied"]["idled"],
+        # in the window: samples the plans covered, samples idled (the rest: the platform's)
+        "planned_in_window": sum(1 for _, kind in window if kind == "planned"),
+        "idled_in_window": sum(1 for _, kind in window if kind == "idled"),
+        "planned_before_idle": None if first_gap is None or first_idle is None
+        else first_idle - first_gap,
         "controller_compute_us": cs["compute_us"],
         "gain_requests": {k: (cs.get("gain_service") or {}).get(k) for k in
                           ("dropped_frames", "malformed", "transfer_errors", "refused")},
@@ -270,6 +282,9 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
            else {}),
     }
 
+
+RIG_REACTION = {"planned": "plan (no fresh command)", "idled": "idle (no valid command)",
+                "late": "plan (late command)", "bad": "idle (bad command)"}
 
 TABLE = (("fault", 17), ("detected_by", 11), ("detection_samples", 9), ("detection_ms", 9),
          ("state", 30), ("rejected_total", 8), ("drift_mm", 8), ("recovered", 9))

@@ -1,0 +1,314 @@
+"""Command plans (issue 13): the plan a command carries is what the controller itself
+would decide on the predicted measurements; the rig latches fresh > newest covering plan >
+idle and says what it applied; the controller's state follows what was applied; the node
+catches up on samples it was too late for, and holds when the rig idled."""
+
+from __future__ import annotations
+
+import copy
+import time
+
+import numpy as np
+import pytest
+
+from ddhcd_rt.control.law import DeltaSigma, Sample
+from ddhcd_rt.core.timing import IDLE, MOTOR, PUMP, motor_slot, pump_slot
+from ddhcd_rt.ops.simulate import make_controller
+from ddhcd_rt.runtime.node import ControllerNode
+from ddhcd_rt.wire import protocol as P
+from plant_emulator.model import Plant
+from plant_emulator.rig import RigNode
+
+H = 6
+
+
+@pytest.fixture(scope="module")
+def trajectory(params, gains):
+    """A controller in closed loop with the plant for 400 samples, and its measurements
+    (through the wire's resolution, as the node sees them)."""
+    ctl = make_controller(params, gains, None)
+    plant = Plant(params)
+    codec = P.Codec()
+    samples = []
+    for k in range(400):
+        m = plant.measure()
+        d = {f.frame_id: f for f in (codec.decode(codec.pressure(k, m.pressure_piston_pa,
+                                                                 m.pressure_rod_pa, 0)),
+                                     codec.decode(codec.position(k, m.position_m, 0)))}
+        s = Sample(k, d[P.PRESSURE].signals["PressurePiston"] * 1e5,
+                   d[P.PRESSURE].signals["PressureRod"] * 1e5,
+                   d[P.POSITION].signals["Position"] * 1e-3)
+        samples.append(s)
+        dec = ctl.step(s)
+        plant.set_decision(0, dec.chamber_piston, dec.mode_piston)
+        plant.set_decision(1, dec.chamber_rod, dec.mode_rod)
+        plant.advance_samples(1)
+    return samples
+
+
+def _run_to(params, gains, samples, k):
+    ctl = make_controller(params, gains, None)
+    for s in samples[:k + 1]:
+        ctl.step(s)
+    return ctl
+
+
+def test_the_plan_is_what_the_controller_decides_when_the_measurements_are_as_predicted(
+        params, gains, trajectory):
+    ctl = make_controller(params, gains, None)
+    twin = make_controller(params, gains, None)   # never asked for a plan
+    agree = active = 0
+    for s in trajectory[:300]:
+        d, d_twin = ctl.step(s), twin.step(s)
+        assert d == d_twin                          # planning leaves the state as it was
+        if s.k < 20:
+            continue
+        plan = ctl.plan(H)
+        assert len(plan) == H - 1
+        ahead = copy.deepcopy(ctl)
+        for j, entry in enumerate(plan, start=2):   # the plan's entry for sample k + j
+            dj = ahead.step(ahead.predicted_sample())  # ... the measurement as predicted
+            assert dj.k == s.k + j
+            assert (dj.mode_piston, dj.mode_rod) == entry, (s.k, j)
+            agree += 1
+            active += entry != (IDLE, IDLE)
+    # not a plan of idles: the chambers pump and motor in it
+    assert agree == 280 * (H - 1) and active > agree / 4
+    assert np.array_equal(ctl.w, twin.w) and ctl.saturated == twin.saturated
+
+
+def test_a_plan_is_not_the_last_decision_repeated(params, gains, trajectory):
+    ctl = _run_to(params, gains, trajectory, 200)
+    plans = []
+    for s in trajectory[201:260]:
+        d = ctl.step(s)
+        plans.append([(d.mode_piston, d.mode_rod), *ctl.plan(H)])
+    assert any(len(set(p)) > 1 for p in plans)
+
+
+def test_the_state_follows_the_modes_the_rig_applied(params, gains, trajectory):
+    """At sample k the controller assumed its own decision latched; the rig reports
+    another (a plan entry, or idle). After ``applied`` the prediction, the decision
+    history and the modulators' integrators are those of a controller that had decided
+    what was applied."""
+    k = 250
+    for applied in [(IDLE, IDLE), (PUMP, MOTOR), (MOTOR, PUMP)]:
+        ctl = _run_to(params, gains, trajectory, k - 1)
+        if tuple(int(x) for x in ctl.ub) == applied:
+            continue
+        twin = copy.deepcopy(ctl)                       # as if it had decided `applied`
+        twin.w[twin._iub], twin.w[twin._iub + 1] = applied
+        ctl.step(trajectory[k])
+        twin.step(trajectory[k])
+        # what went out for k + 1 (fresh, so applied as sent) is the controller's decision
+        twin.w[twin._iub], twin.w[twin._iub + 1] = ctl.w[ctl._iub], ctl.w[ctl._iub + 1]
+        wrong = np.abs(ctl.w - twin.w).max()
+        assert wrong > 0.5                                  # history and v were wrong ...
+        ctl.applied(k, applied)
+        np.testing.assert_allclose(ctl.w, twin.w, rtol=0, atol=1e-12)   # ... now follow
+        assert ctl.hist0 == applied
+        ctl.applied(k, applied)                         # said twice: changes nothing more
+        np.testing.assert_allclose(ctl.w, twin.w, rtol=0, atol=1e-12)
+        for s in trajectory[k + 1:k + 30]:              # and from there on, one controller
+            assert ctl.step(s) == twin.step(s)
+        np.testing.assert_allclose(ctl.w, twin.w, rtol=0, atol=1e-12)
+
+
+def test_the_inline_modulator_is_the_delta_sigma_modulator(params, gains, trajectory):
+    ctl = make_controller(params, gains, None)
+    ref = (DeltaSigma(), DeltaSigma())
+    for s in trajectory[:300]:
+        d = ctl.step(s)
+        if s.k == 0:
+            continue
+        assert (d.mode_piston, d.mode_rod) == (ref[0].step(d.u_piston),
+                                               ref[1].step(d.u_rod))
+
+
+# -- the rig's latch ------------------------------------------------------------------------
+def _rig(params, fake_bus):
+    rig = RigNode(params, fake_bus(), realtime=False, duration_s=1.0)
+    calls = []
+    real = rig.plant.set_decision
+    rig.plant.set_decision = lambda b, ch, m: (calls.append((b, ch, m)), real(b, ch, m))
+    return rig, calls
+
+
+def _cmd(codec, k, mp, mr, counter):
+    return codec.valve_cmd(k, mp, mr, counter)
+
+
+def test_the_rig_latches_fresh_then_the_newest_covering_plan_then_idle(params, fake_bus):
+    rig, calls = _rig(params, fake_bus)
+    c, n = rig.codec, rig.n
+    # a command for sample 10 with a plan for 11..13, then a fresh one for 12 only
+    rig._on_frame(_cmd(c, 10, [PUMP, MOTOR, IDLE, PUMP], [IDLE, PUMP, MOTOR, IDLE], 0), 10)
+    rig._latch(10)
+    assert rig.applied == (PUMP, IDLE, "fresh", 0)
+    assert (0, pump_slot(10, n), PUMP) in calls
+    rig._latch(11)                                   # no fresh command: entry 1 of 10
+    assert rig.applied == (MOTOR, PUMP, "planned", 1)
+    assert (0, motor_slot(11, n), MOTOR) in calls and (1, pump_slot(11, n), PUMP) in calls
+    rig._on_frame(_cmd(c, 12, [MOTOR, PUMP], [MOTOR, PUMP], 1), 12)
+    rig._latch(12)                                   # fresh beats 10's entry 2
+    assert rig.applied == (MOTOR, MOTOR, "fresh", 0)
+    rig._latch(13)                                   # the newest (12) covers 13: entry 1
+    assert rig.applied == (PUMP, PUMP, "planned", 1)
+    rig._latch(14)                                   # 12 ends at 13, and it is the newest:
+    assert rig.applied == (IDLE, IDLE, "idled", 0)   # 10's plan does not reach 14 either
+    s = rig.stats
+    assert (s.fresh, dict(s.planned), s.idled, s.missing) == (2, {1: 2}, 1, 3)
+    # the report in the next POSITION frame says what was applied
+    d = c.decode(c.position(15, 0.1, 0, rig.applied))
+    assert P.SOURCE_NAME[int(d.signals["AppliedSource"])] == "idled"
+
+
+def test_the_newest_command_supersedes_an_older_longer_plan(params, fake_bus):
+    rig, _ = _rig(params, fake_bus)
+    c = rig.codec
+    rig._on_frame(_cmd(c, 20, [PUMP] * 6, [PUMP] * 6, 0), 20)
+    rig._latch(20)
+    rig._on_frame(_cmd(c, 21, [IDLE], [IDLE], 1), 21)   # no plan after it
+    rig._latch(21)
+    rig._latch(22)   # 20's plan would cover 22, but 21 (idle, no plan) is newer
+    assert rig.applied == (IDLE, IDLE, "idled", 0)
+
+
+def test_a_late_command_is_counted_late_and_its_plan_still_used(params, fake_bus):
+    rig, _ = _rig(params, fake_bus)
+    c = rig.codec
+    rig._latch(30)                                       # nothing for 30
+    rig._on_frame(_cmd(c, 30, [PUMP, MOTOR, PUMP], [IDLE, IDLE, MOTOR], 0), 31)  # late
+    assert rig.stats.late == 1
+    rig._latch(31)
+    assert rig.applied == (MOTOR, IDLE, "planned", 1)
+    rig._latch(32)
+    assert rig.applied == (PUMP, MOTOR, "planned", 2)
+    assert rig.stats.planned == {1: 1, 2: 1} and rig.stats.idled == 1
+
+
+def test_a_command_with_a_mode_outside_the_table_is_rejected_whole(params, fake_bus):
+    rig, _ = _rig(params, fake_bus)
+    c = rig.codec
+    good = _cmd(c, 40, [PUMP, PUMP], [PUMP, PUMP], 0)
+    start = c.message(P.VALVE_CMD).get_signal_by_name("ModeRod1").start
+    word = int.from_bytes(good.data, "little") | (3 << start)    # mode 3: no such mode
+    data = bytearray(word.to_bytes(8, "little"))
+    data[0] = P.profile2_crc(data, P.data_id(P.VALVE_CMD, 0))     # a valid CRC over it
+    bad = good.__class__(arbitration_id=P.VALVE_CMD, data=bytes(data), is_extended_id=False)
+    rig._on_frame(bad, 40)
+    assert rig.rx.rejected["decode_error"] == 1 and 40 not in rig.pending
+    rig._latch(40)
+    assert rig.applied == (IDLE, IDLE, "idled", 0)
+
+
+# -- the controller node's reactions -----------------------------------------------------
+class _Stream:
+    """The rig's frames of each sample, with what it applied at the sample before."""
+
+    def __init__(self) -> None:
+        self.codec = P.Codec()
+        self.alive = P.AliveCounters()
+
+    def frames(self, k, applied=(IDLE, IDLE, "fresh", 0), x=0.1, rx_time=None):
+        c, a = self.codec, self.alive
+        out = [c.shaft(k, 0.0, 157.0, a.next(P.SHAFT)),
+               c.pressure(k, 46.8e5, 30e5, a.next(P.PRESSURE)),
+               c.position(k, x, a.next(P.POSITION), applied)]
+        for m in out:
+            m.timestamp = time.time() if rx_time is None else rx_time
+        return out
+
+
+def _node(params, gains, fake_bus, **kw):
+    node = ControllerNode(make_controller(params, gains, None), fake_bus(),
+                          sample_period_s=params.ddm.sample_period_s,
+                          n_chambers=params.ddm.chambers_per_bank, plan_horizon=H, **kw)
+    node.on_ready()
+    return node
+
+
+def _commands(node):
+    return [node.codec.decode(m) for m in node.bus.sent if m.arbitration_id == P.VALVE_CMD]
+
+
+def test_every_command_carries_the_decision_and_the_plan(params, gains, fake_bus):
+    node, st = _node(params, gains, fake_bus), _Stream()
+    for k in range(40):
+        for m in st.frames(k):
+            node.on_frame(m)
+    cmds = _commands(node)
+    assert all(d.signals["PlanLength"] == H for d in cmds)   # idle ones too: an idle plan
+    assert len(cmds) == 40 and all(int(d.signals["Sample"]) == i + 1
+                                   for i, d in enumerate(cmds))
+    held = [d for d in cmds if int(d.signals["Sample"]) <= node.first_run_sample]
+    assert held and all(d.signals[f"Mode{b}{j}"] == P.MODE_WIRE[IDLE] for d in held
+                        for b in ("Piston", "Rod") for j in range(H))
+    assert any(d.signals["ModePiston3"] != P.MODE_WIRE[IDLE] for d in cmds)
+    assert node.summary()["compute_us"]["p50"] > 0
+
+
+def test_idled_samples_are_deadline_misses_and_past_the_threshold_a_hold(params, gains,
+                                                                        fake_bus):
+    node, st = _node(params, gains, fake_bus, idled_hold=3), _Stream()
+    for k in range(30):
+        for m in st.frames(k):
+            node.on_frame(m)
+    assert node.state == P.State.RUN
+    for k in range(30, 33):   # the rig reports it had nothing valid for 29, 30, 31
+        for m in st.frames(k, applied=(IDLE, IDLE, "idled", 0)):
+            node.on_frame(m)
+    assert node.deadline_misses == 3 and node.applied_sources["idled"] == 3
+    assert node.state == P.State.HOLD and node.reason == P.Reason.rig_idled
+    # a planned sample is fine: no miss
+    node2, st2 = _node(params, gains, fake_bus), _Stream()
+    for k in range(40):
+        for m in st2.frames(k, applied=(IDLE, IDLE, "planned" if k % 3 else "fresh", 1)):
+            node2.on_frame(m)
+    assert node2.deadline_misses == 0 and node2.state == P.State.RUN
+
+
+def test_samples_queued_while_the_loop_was_away_are_caught_up_on_without_commands(
+        params, gains, fake_bus):
+    """A stall shorter than the plans reach: the frames that waited in the queue are
+    stepped on (the estimate follows them) with no command for the samples already
+    past; the newest one is commanded; no hold."""
+    node, st = _node(params, gains, fake_bus), _Stream()
+    ts = params.ddm.sample_period_s
+    for k in range(30):
+        for m in st.frames(k):
+            node.on_frame(m)
+    sent = len(_commands(node))
+    now = time.time()
+    for j, k in enumerate(range(30, 34)):    # received 6, 4, 2, 0 ms ago
+        for m in st.frames(k, applied=(IDLE, IDLE, "planned", j + 1),
+                           rx_time=now - (3 - j) * ts):
+            node.on_frame(m)
+    cmds = _commands(node)[sent:]
+    assert [int(d.signals["Sample"]) for d in cmds] == [34]
+    assert node.caught_up == 3 and node.state == P.State.RUN and node.holds == 0
+    assert node.ctl.k == 33
+
+
+def test_frames_older_than_the_plans_reach_hold_the_controller(params, gains, fake_bus):
+    node, st = _node(params, gains, fake_bus), _Stream()
+    ts = params.ddm.sample_period_s
+    for k in range(30):
+        for m in st.frames(k):
+            node.on_frame(m)
+    for m in st.frames(30, rx_time=time.time() - (H + 1) * ts):
+        node.on_frame(m)
+    assert node.state == P.State.HOLD and node.reason == P.Reason.late_sample
+    assert node.rx.rejected["stale"] >= 1
+
+
+def test_the_bus_opens_after_the_warm_up(params, gains, fake_bus):
+    order = []
+    node = ControllerNode(make_controller(params, gains, None),
+                          lambda: (order.append("open"), fake_bus())[1],
+                          sample_period_s=params.ddm.sample_period_s,
+                          n_chambers=params.ddm.chambers_per_bank, duration_s=0.0)
+    real = node.warm_up
+    node.warm_up = lambda: (order.append("warm"), real())[1]
+    node.run()
+    assert order == ["warm", "open"] and node.bus is not None
