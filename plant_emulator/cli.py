@@ -18,6 +18,7 @@ from ddhcd_rt.config.args import (
     dispatch,
     out_file,
     positive_float,
+    positive_int,
 )
 from ddhcd_rt.config.params import load_params
 
@@ -85,7 +86,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     node = RigNode(params, lambda: open_bus(args.bus, receive_ids=CTRL_TO_RIG),
                    realtime=not args.lockstep, duration_s=args.duration,
                    lockstep_timeout_s=args.lockstep_timeout,
-                   record_strokes=args.strokes, ready_fd=args.ready_fd)
+                   record_strokes=args.strokes, ready_fd=args.ready_fd,
+                   bitrate=args.bitrate)
     summary = node.run()
     summary["bus"] = args.bus
     write_summary(summary, args.summary)
@@ -133,6 +135,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="SCHED_FIFO priority (0: leave the scheduler alone)")
     r.add_argument("--cpu", type=int, default=None, help="pin to this CPU")
+    r.add_argument("--bitrate", type=positive_int, default=None, metavar="BIT_S",
+                   help="play a classic CAN bus at this bit rate too: this node's frames and "
+                        "the controller's through one wire, each for its worst-case bit "
+                        "time, the lowest id first (docs/protocol.md, \"Wire time\")")
     add_ready_fd(r)
     _add_config(r)
     r.set_defaults(func=cmd_run)

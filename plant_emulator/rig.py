@@ -3,13 +3,19 @@
 Per sample k (docs/protocol.md, "Timing"):
 
 1. at the sample instant (``--realtime``: the absolute deadline t0 + k T_s) publish
-   SHAFT, PRESSURE, POSITION for sample k (ACCUMULATOR, RIG_STATUS and RIG_INFO at their
-   DBC cycle times: every 5 and 50 samples at 1500 rpm);
-2. latch the command for sample k, received before its deadline; a late, missing or bad
-   command idles both banks' slots and is counted;
+   SHAFT, PRESSURE, POSITION for sample k (POSITION says what was applied at k - 1;
+   ACCUMULATOR, RIG_STATUS and RIG_INFO at their DBC cycle times: every 5 and 50 samples
+   at 1500 rpm);
+2. latch sample k by the rule: the fresh command for k if it came before its deadline,
+   else the newest command whose plan covers k, else idle; count which;
 3. integrate the plant over [k, k+1];
-4. receive commands until the deadline of sample k+1 minus the valve margin
-   (``--lockstep``: until the command for k+1 arrives, or a timeout).
+4. receive commands until the deadline of sample k+1 minus the valve margin (a late one
+   is kept: its plan may cover the samples after it); ``--lockstep``: until the command
+   for k+1 arrives, or a timeout.
+
+``--bitrate N`` runs this node's frames and the controller's through a model of one
+classic CAN bus (``wire.wiretime.CanWire``): a frame goes onto the bus, or to the latch,
+when the model has it off the wire.
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ from __future__ import annotations
 import math
 import time
 from collections import Counter, deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from itertools import islice
 from typing import Any
@@ -30,6 +36,7 @@ from ddhcd_rt.core.timing import IDLE, MOTOR, PUMP, motor_slot, pump_slot
 from ddhcd_rt.wire import protocol as proto
 from ddhcd_rt.wire.node import Node
 from ddhcd_rt.wire.protocol import Codec
+from ddhcd_rt.wire.wiretime import CanWire
 from plant_emulator.model import Plant
 
 HISTORY = 1 << 20
@@ -45,6 +52,8 @@ class RigStats:
     fresh: int = 0       # what was applied, by source: the sample's own command, ...
     planned: Counter[int] = field(default_factory=Counter)  # ... a plan, by its age ...
     idled: int = 0       # ... or nothing valid: every chamber of that sample idle
+    idled_late: int = 0  # of those, latched with this node itself over a period late (its
+    #                      own stall: a real rig is hardware, the emulator's platform is not)
     # per-sample records, bounded: a rig service runs for days (the last HISTORY samples,
     # 35 min at 2 ms; the figures of a run are over those)
     lateness_us: deque[float] = field(default_factory=lambda: deque(maxlen=HISTORY))
@@ -86,10 +95,11 @@ class RigNode(Node):
 
     status_id, info_id = proto.RIG_STATUS, proto.RIG_INFO
 
-    def __init__(self, params: Params, bus: can.BusABC, *, realtime: bool = True,
+    def __init__(self, params: Params, bus: can.BusABC | Callable[[], can.BusABC], *,
+                 realtime: bool = True,
                  duration_s: float = 10.0, lockstep_timeout_s: float = 1.0,
                  codec: Codec | None = None, record_strokes: bool = False,
-                 ready_fd: int | None = None) -> None:
+                 ready_fd: int | None = None, bitrate: float | None = None) -> None:
         super().__init__(bus, accept_ids=proto.CTRL_TO_RIG, codec=codec, ready_fd=ready_fd)
         self.params = params
         self.realtime = realtime
@@ -110,10 +120,36 @@ class RigNode(Node):
         self.applied: tuple[int, int, str, int] = (IDLE, IDLE, "none", 0)  # at the sample
         #                                                  before: reported in POSITION
         self._k = 0
+        self._t0 = 0.0   # monotonic s: sample 0's instant
+        self._heard = False   # a valid command came (a controller is there)
+        self._late_s = 0.0    # how late this node was at the present sample (s)
         self.record_strokes = record_strokes
         self.strokes: list[int] = []  # pump + motor strokes completed by each sample's end
+        # a real bus's time (--bitrate): this node's frames and the controller's through one
+        # modelled CAN wire; a frame goes on (or is taken from) the bus when it is off it
+        self.wire = CanWire(bitrate) if bitrate else None
 
     # -- frames ---------------------------------------------------------------------------
+    def send(self, msg: can.Message, deadline: float = 0.0) -> bool:
+        """With a wire model: queued on the wire now, onto the bus when it is off it
+        (``_wire``); else the base's send."""
+        if self.wire is not None:
+            self.wire.submit(msg, time.monotonic(), "rig")
+            return True
+        return super().send(msg, deadline)
+
+    def _wire(self, k_next: int) -> None:
+        """The frames the wire model has carried by now: the rig's onto the bus, the
+        controller's to the latch (as received then)."""
+        assert self.wire is not None
+        for msg, origin, t in self.wire.done(time.monotonic()):
+            if origin == "rig":
+                super().send(msg, t + self.ts / 4)
+                if msg.arbitration_id == proto.POSITION:
+                    self._t_pub = t
+            else:
+                self._on_frame(msg, k_next, t_rx=t)
+
     def _send(self, msg: can.Message) -> None:
         """Send; a full transmit queue is retried for up to a quarter sample period (the
         controller needs the frames before it can decide), then the frame is counted and
@@ -132,7 +168,8 @@ class RigNode(Node):
         self._send(c.pressure(k, m.pressure_piston_pa, m.pressure_rod_pa,
                               self.alive.next(proto.PRESSURE)))
         self._send(c.position(k, m.position_m, self.alive.next(proto.POSITION), self.applied))
-        self._t_pub = time.time()
+        if self.wire is None:
+            self._t_pub = time.monotonic()  # with a wire: when POSITION is off it (_wire)
         if k % self.acc_every == 0:
             self._send(c.accumulator(k, m.pressure_acc_piston_pa, m.pressure_acc_rod_pa,
                                      self.alive.next(proto.ACCUMULATOR)))
@@ -172,10 +209,13 @@ class RigNode(Node):
         return self.codec.encode(proto.RIG_INFO, {
             "Mux": mux, **self.codec.saturate(proto.RIG_INFO, sig)})
 
-    def _on_frame(self, msg: can.Message, k_next: int) -> None:
+    def _on_frame(self, msg: can.Message, k_next: int, t_rx: float | None = None) -> None:
+        """A frame from the controller, taken at ``t_rx`` (monotonic s; default: its
+        receive timestamp), for the latch of sample ``k_next`` on."""
         d = self.rx.accept(msg)
         if d is None or d.frame_id != proto.VALVE_CMD:
             return
+        self._heard = True
         s = d.signals["Sample"]
         # unwrap the 16-bit sample tag against the sample the rig expects
         full = k_next + ((s - k_next + 0x8000) & 0xFFFF) - 0x8000
@@ -184,7 +224,9 @@ class RigNode(Node):
             self.stats.late += 1
             self._event(full, "late")
         elif full == k_next:
-            t_rx = msg.timestamp if msg.timestamp else time.time()
+            if t_rx is None:
+                age = time.time() - msg.timestamp if msg.timestamp else 0.0
+                t_rx = time.monotonic() - max(0.0, age)
             self.stats.latency_us.append((t_rx - self._t_pub) * 1e6)
         self.pending[full] = d
 
@@ -207,7 +249,7 @@ class RigNode(Node):
         d, j, source = self._choose(k)
         for old in [s for s in self.pending if s < k - proto.PLAN_MAX]:
             del self.pending[old]
-        if source != "fresh" and k > 0:
+        if source != "fresh" and (d is not None or self._heard):
             self.stats.missing += 1
             self._event(k, source)
         modes = [IDLE, IDLE]
@@ -230,14 +272,15 @@ class RigNode(Node):
             else:
                 self.plant.set_decision(bank, motor_slot(k, self.n), IDLE)
                 self.plant.set_decision(bank, pump_slot(k, self.n), IDLE)
-        if k == 0 and d is None:
-            source = "none"  # before the first sample no command can exist
+        if d is None and not self._heard:
+            source = "none"  # no controller has commanded yet: nobody to have missed
         elif source == "fresh":
             self.stats.fresh += 1
         elif source == "planned":
             self.stats.planned[j] += 1
         else:
             self.stats.idled += 1
+            self.stats.idled_late += self._late_s > self.ts
         self.applied = (modes[0], modes[1], source, j)
 
     def _event(self, k: int, kind: str) -> None:
@@ -249,14 +292,15 @@ class RigNode(Node):
         self.plant.advance_samples(0)  # load the compiled kernel before the clock starts
 
     def loop(self) -> None:
-        t0 = time.monotonic() + 0.05
+        t0 = self._t0 = time.monotonic() + 0.05
         k = 0
         while k < self.n_samples and not self._stop:
             self._k = k
             if self.realtime:
                 deadline = t0 + k * self.ts
                 _wait_until(deadline)
-                self.stats.lateness_us.append((time.monotonic() - deadline) * 1e6)
+                self._late_s = time.monotonic() - deadline
+                self.stats.lateness_us.append(self._late_s * 1e6)
             ta = time.perf_counter()
             self.publish(k)
             tb = time.perf_counter()
@@ -273,15 +317,44 @@ class RigNode(Node):
                 self._receive(k, t0 + k * self.ts - self.margin, until_command=False)
             else:  # lock-step: until the command for k is here (or the timeout)
                 self._receive(k, time.monotonic() + self.lockstep_timeout, until_command=True)
+        if self.wire is not None:  # what this node still had on the wire goes out
+            for msg, origin, _ in self.wire.done(math.inf):
+                if origin == "rig":
+                    super().send(msg)
 
     def _receive(self, k: int, until: float, until_command: bool) -> None:
         while not (until_command and (k in self.pending or self._stop)):
-            rem = until - time.monotonic()
-            if rem <= 0:
+            now = time.monotonic()
+            rem = until - now
+            if self.wire is not None:
+                # what came in meanwhile onto the wire at its time first, then the wire:
+                # a frame learnt of late still wins the arbitration it would have won
+                while self.queued():
+                    m = self.receive(0.0)
+                    if m is not None:
+                        self._to_wire(m)
+                self._wire(k)
+                due = self.wire.due()
+                if due is not None:
+                    rem = min(rem, max(0.0, due - now))
+                if rem <= 0 and until - now <= 0:
+                    return
+            elif rem <= 0:
                 return
             msg = self.receive(rem)
-            if msg is not None:
+            if msg is None:
+                continue
+            if self.wire is not None:
+                self._to_wire(msg)
+            else:
                 self._on_frame(msg, k)
+
+    def _to_wire(self, msg: can.Message) -> None:
+        """A frame of the controller's onto the wire when it was sent (received, here;
+        not before this loop began: the wire began then)."""
+        assert self.wire is not None
+        age = time.time() - msg.timestamp if msg.timestamp else 0.0
+        self.wire.submit(msg, max(self._t0, time.monotonic() - max(0.0, age)), "ctl")
 
     def summary(self) -> dict[str, Any]:
         s = self.stats
@@ -292,7 +365,7 @@ class RigNode(Node):
             "missing_commands": s.missing, "bad_commands": s.bad,
             "applied": {"fresh": s.fresh, "planned": sum(s.planned.values()),
                         "planned_by_age": {str(a): n for a, n in sorted(s.planned.items())},
-                        "idled": s.idled},
+                        "idled": s.idled, "idled_while_the_rig_was_late": s.idled_late},
             "bad_reasons": dict(s.bad_reasons),
             "rejected_frames": dict(self.rx.rejected),
             "lateness_us": _pct(s.lateness_us), "command_latency_us": _pct(s.latency_us),
@@ -304,4 +377,5 @@ class RigNode(Node):
             **({"strokes": self.strokes} if self.record_strokes else {}),
             "tx_retries": self.tx_retries,
             "final_position_m": m.position_m, "totals": self.plant.totals(),
+            "wire": self.wire.report(time.monotonic()) if self.wire is not None else None,
         }

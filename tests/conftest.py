@@ -2,7 +2,8 @@
 designed with other weights, a fake bus, and waiting for a running loop.
 
 Tiers: ``tests/unit`` (one component, in process), ``tests/integration`` (nodes over a
-bus, processes, real time: marked ``integration``), ``tests/vcan`` (over SocketCAN, in a
+bus, processes, real time, and the long checks: the fuzzers, the stiff reference
+agreement; marked ``integration``), ``tests/vcan`` (over SocketCAN, in a
 kernel with CAN: ``bash tests/vcan/run``). ``pytest -m "not integration"`` is the fast
 tier.
 """

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import argparse
 import gc
+import logging
 import time
 
 import numpy as np
 
 from ddhcd_rt.config.args import positive_int, print_result
 from ddhcd_rt.config.params import load_params
+
+log = logging.getLogger(__name__)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -40,17 +43,39 @@ def run(args: argparse.Namespace) -> int:
     finally:
         gc.enable()
     us = dts / 1e3
-    print_result({"steps": n, "states": g.n_states,
-                  "step_us": {"p50": float(np.percentile(us, 50)),
-                              "p99": float(np.percentile(us, 99)),
-                              "max": float(us.max()), "mean": float(us.mean())},
-                  "design_s": design_s}, args.json)
+    from ddhcd_rt.ops import nodebench
+
+    out = {"steps": n, "states": g.n_states,
+           "step_us": {"p50": float(np.percentile(us, 50)),
+                       "p99": float(np.percentile(us, 99)),
+                       "max": float(us.max()), "mean": float(us.mean())},
+           "design_s": design_s}
+    gc.disable()
+    try:
+        out["law"] = nodebench.law_time(params, g)
+        # the node's own time, last frame in -> command out, in process (no sockets):
+        # back to back, and with a sleep between samples as the real loop has
+        out["node_us"] = {
+            "hot": nodebench.node_time(params, g, args.node_samples),
+            "after_sleep": nodebench.node_time(params, g, args.node_samples // 5,
+                                               sleep_s=params.ddm.sample_period_s * 0.9)}
+    finally:
+        gc.enable()
+    if args.profile:
+        log.info("profile of the node path (cProfile, by own time):\n%s",
+                 nodebench.profile(params, g, args.node_samples))
+    print_result(out, args.json)
     return 0
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="controller step cost (p50/p99) and design time")
+    p = sub.add_parser("bench", help="controller step, plan and node path cost (p50/p99), "
+                                     "design time")
     p.add_argument("--config", metavar="FILE")
     p.add_argument("--steps", type=positive_int, default=100_000, metavar="N")
+    p.add_argument("--node-samples", type=positive_int, default=5000, metavar="N",
+                   help="samples through the controller node (in process) for node_us")
+    p.add_argument("--profile", action="store_true",
+                   help="log a cProfile of the node path (docs/protocol.md, \"Profile\")")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run)

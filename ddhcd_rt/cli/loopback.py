@@ -8,7 +8,7 @@ import argparse
 import json
 import logging
 
-from ddhcd_rt.config.args import bus_spec, positive_float, print_result
+from ddhcd_rt.config.args import bus_spec, positive_float, positive_int, print_result
 from ddhcd_rt.core.errors import UsageError
 
 log = logging.getLogger(__name__)
@@ -22,7 +22,9 @@ def run(args: argparse.Namespace) -> int:
     with _stress(args.stress) as burner:
         out = loopback(bus=args.bus, duration_s=args.duration or 10.0,
                        reference=args.reference, lockstep=args.lockstep,
-                       gains_path=args.gains, config=args.config, offline=not args.no_offline)
+                       gains_path=args.gains, config=args.config, offline=not args.no_offline,
+                       extra_rig_args=(("--bitrate", str(args.bitrate)) if args.bitrate
+                                       else ()))
     if burner is not None:
         out["stress"] = burner
     if args.json:
@@ -120,6 +122,10 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="the rig's sample at which the fault begins (default 500)")
     p.add_argument("--fault-window", type=positive_float, default=0.5, metavar="S",
                    help="how long the fault lasts, s (default 0.5)")
+    p.add_argument("--bitrate", type=positive_int, default=None, metavar="BIT_S",
+                   help="the time of a real CAN bus at this bit rate: every frame serialised "
+                        "for its worst-case bit time, the lowest id first (played by the "
+                        "emulator: plant-emulator run --bitrate)")
     p.add_argument("--stress", action="store_true",
                    help="load the other core with a CPU-bound process during the run")
     p.add_argument("--json", action="store_true")

@@ -229,6 +229,9 @@ def report(rs: dict[str, Any], cs: dict[str, Any], *, bus: str, why: str, lockst
         "rig_lateness_us": rs["lateness_us"],
         "controller_compute_us": cs["compute_us"],
         "controller_compute_overruns": cs.get("compute_overruns", 0),
+        "caught_up": cs.get("caught_up", 0),
+        # the modelled CAN bus (--bitrate): its load and each id's wait for the wire
+        "wire": rs.get("wire"),
         "bus_load": {k: float(v) for k, v in bl["load"].items()},
         "rms_position_error_m": cs["rms_position_error_m"],
         "max_position_error_m": cs["max_position_error_m"],

@@ -133,21 +133,30 @@ class SampleAssembler:
             self.k_shaft = k
         got = self.parts.get(k)
         if got is None:
-            for older in sorted(s for s in self.parts if s < k):
-                # a newer sample began while an older one is incomplete: never decide on it
-                del self.parts[older]
-                out += [Reject("wrong_sample", f"sample {older} incomplete when {k} began"),
-                        Hold("incomplete_sample")]
+            # a newer sample began while older ones are incomplete. The one just before may
+            # still complete: a CAN bus carries the first frames of sample k (lower ids)
+            # ahead of the last of k - 1 when both wait for the wire. Older ones never do.
+            out += self._give_up_older(k - 1, f"when {k} began")
             got = self.parts[k] = {}
         if d.frame_id in got:
             return [*out, Reject("wrong_sample", f"second {d.name} for sample {k}")]
         got[d.frame_id] = d
         if len(got) == len(proto.SAMPLE_FRAMES):
             del self.parts[k]
+            out += self._give_up_older(k, f"when {k} was complete")
             consecutive = k == self.k_last + 1
             self.k_last = k
             self.silent = False
             out.append(Complete(k, got, consecutive, age_s))
+        return out
+
+    def _give_up_older(self, k: int, when: str) -> list[Event]:
+        """Drop the samples in progress before ``k``: never decided on, and a hold."""
+        out: list[Event] = []
+        for older in sorted(s for s in self.parts if s < k):
+            del self.parts[older]
+            out += [Reject("wrong_sample", f"sample {older} incomplete {when}"),
+                    Hold("incomplete_sample")]
         return out
 
     def _give_up(self, k: int) -> GiveUp:

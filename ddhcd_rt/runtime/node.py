@@ -1,13 +1,16 @@
 """The controller as a CAN node: frames in -> sample assembly and checks -> control law ->
-command frame out, once per sample (docs/protocol.md).
+command frame out, with the plan for the samples after it, once per sample
+(docs/protocol.md). The rig's report of what it applied keeps the law's state right; a
+sample that queued while the loop was away is caught up on without a command.
 
-States (the DBC's value table): INIT (opening the bus, loading gains) -> READY (bus up,
-gains valid, waiting for a consistent stream) -> RUN; HOLD (a sample missing, incomplete,
-out of order, failing E2E, received too long ago, or a non-finite value in the law: all
-idle, the load holds) back to RUN after ``resume_samples`` consistent samples, with a
-bumpless restart; FAULT (unrecoverable). Every state change has a reason, sent in the
-heartbeat and logged. The lifecycle, the receive and send paths and the telemetry are the
-base's (``wire.node.Node``); sample assembly is ``runtime.assembly``.
+States (the DBC's value table): INIT (loading gains, warming up) -> READY (bus up, gains
+valid, waiting for a consistent stream) -> RUN; HOLD (no sample for the plans reach, a
+sample incomplete, out of order, failing E2E or older than the plans reach, the rig idling
+samples of the run, or a non-finite value in the law: all idle, the load holds) back to
+RUN after ``resume_samples`` consistent samples, with a bumpless restart; FAULT
+(unrecoverable). Every state change has a reason, sent in the heartbeat and logged. The
+lifecycle, the receive and send paths and the telemetry are the base's
+(``wire.node.Node``); sample assembly is ``runtime.assembly``.
 """
 
 from __future__ import annotations
@@ -41,8 +44,8 @@ WAKE_S = 0.05       # the loop wakes at least this often (heartbeat, watchdog)
 class ControllerNode(Node):
     status_id, info_id = proto.CTRL_STATUS, proto.CTRL_INFO
 
-    def __init__(self, controller: Controller, bus: can.BusABC, *, sample_period_s: float,
-                 n_chambers: int, duration_s: float | None = None,
+    def __init__(self, controller: Controller, bus: can.BusABC | Callable[[], can.BusABC],
+                 *, sample_period_s: float, n_chambers: int, duration_s: float | None = None,
                  resume_samples: int = 3, timeout_samples: float = 6.0,
                  valve_margin_s: float = 0.3e-3,
                  end_after_silence_s: float | None = None, record: str | None = None,

@@ -4,7 +4,10 @@ The rest of the issue's tests are in tests/unit/test_hardening.py."""
 
 from __future__ import annotations
 
+import json
 import socket
+import subprocess
+import sys
 import threading
 import time
 
@@ -97,3 +100,25 @@ def test_item6_a_loopback_at_1200_rpm_keeps_the_dbc_cycles(tmp_path):
     assert out["samples"] == 400 and out["missing_commands"] == 0
     assert abs(out["rms_position_error_m"] - out["offline_rms_position_error_m"]) < 1e-9
     assert len(got) >= 5 and all(b - a == 40 for a, b in zip(got, got[1:], strict=False))
+
+
+def test_a_loopback_on_the_wire_time_of_a_500k_bus():
+    """``--bitrate 500000``: the emulator serialises every frame for its worst-case bit
+    time (270 us), the lowest id first: POSITION is off the wire two frames after SHAFT,
+    the command waits at most for the frame on the wire; the loop still runs, the late
+    commands bridged by their plans."""
+    out = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "loopback", "--duration",
+                          "3", "--bitrate", "500000", "--json", "--no-offline"],
+                         capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    r = json.loads(out.stdout)
+    w = r["wire"]
+    assert w["bitrate"] == 500000 and r["worked"]
+    d = w["queue_delay_us"]
+    assert 500 <= d["0x102"]["p50"] <= 560            # behind SHAFT and PRESSURE
+    assert d["0x100"]["p50"] <= 20                    # first of its sample
+    assert d["0x080"]["p50"] <= 270                   # at most the frame on the wire
+    # the DBC's cyclic frames at 500 kbit/s, worst-case stuffing: ~0.57
+    assert 0.45 <= w["load"] <= 0.70, w
+    a = r["applied"]
+    assert a["fresh"] + a["planned"] >= 0.95 * r["samples"]

@@ -67,9 +67,29 @@ def test_a_newer_sample_gives_up_the_incomplete_one_and_holds():
     asm = A.SampleAssembler(stale_s=1.0)
     asm.k_last = 9
     feed(asm, frames(10)[:2])
-    out = feed(asm, frames(11)[:1])
-    assert A.Reject("wrong_sample", "sample 10 incomplete when 11 began") in out
+    assert feed(asm, frames(11)[:1]) == []   # 10 may still complete (next test)
+    out = feed(asm, frames(12)[:1])
+    assert A.Reject("wrong_sample", "sample 10 incomplete when 12 began") in out
     assert A.Hold("incomplete_sample") in out and 10 not in asm.parts
+    out = feed(asm, frames(11)[1:])          # 11 complete: 12 may still come
+    assert isinstance(out[-1], A.Complete) and out[-1].k == 11 and 12 in asm.parts
+    asm2 = A.SampleAssembler(stale_s=1.0)
+    asm2.k_last = 9
+    feed(asm2, frames(10)[:2])
+    out = feed(asm2, frames(11))             # 11 complete before 10: 10 never will be
+    assert A.Reject("wrong_sample", "sample 10 incomplete when 11 was complete") in out
+    assert isinstance(out[-1], A.Complete) and out[-1].k == 11 and asm2.parts == {}
+
+
+def test_the_last_frame_of_a_sample_may_come_after_the_first_of_the_next():
+    """On a CAN bus that is behind, SHAFT and PRESSURE of sample k + 1 (ids 0x100, 0x101)
+    win the arbitration over POSITION of k (0x102): both samples still complete."""
+    asm = A.SampleAssembler(stale_s=1.0)
+    asm.k_last = 9
+    f10, f11 = frames(10), frames(11)
+    out = feed(asm, [f10[0], f10[1], f11[0], f11[1], f10[2], f11[2]])
+    assert [e.k for e in out if isinstance(e, A.Complete)] == [10, 11]
+    assert not [e for e in out if isinstance(e, (A.Reject, A.Hold))]
 
 
 def test_frames_older_than_the_plans_reach_are_never_used_younger_ones_say_their_age():

@@ -177,24 +177,28 @@ def test_the_newest_command_supersedes_an_older_longer_plan(params, fake_bus):
 def test_a_late_command_is_counted_late_and_its_plan_still_used(params, fake_bus):
     rig, _ = _rig(params, fake_bus)
     c = rig.codec
-    rig._latch(30)                                       # nothing for 30
+    rig._latch(30)                  # nothing for 30, and no controller heard from yet:
+    assert rig.applied == (IDLE, IDLE, "none", 0)   # nobody missed it
     rig._on_frame(_cmd(c, 30, [PUMP, MOTOR, PUMP], [IDLE, IDLE, MOTOR], 0), 31)  # late
     assert rig.stats.late == 1
     rig._latch(31)
     assert rig.applied == (MOTOR, IDLE, "planned", 1)
     rig._latch(32)
     assert rig.applied == (PUMP, MOTOR, "planned", 2)
+    rig._latch(33)                  # past its plan: now a controller is there, and missed
+    assert rig.applied == (IDLE, IDLE, "idled", 0)
     assert rig.stats.planned == {1: 1, 2: 1} and rig.stats.idled == 1
 
 
 def test_a_command_with_a_mode_outside_the_table_is_rejected_whole(params, fake_bus):
     rig, _ = _rig(params, fake_bus)
     c = rig.codec
-    good = _cmd(c, 40, [PUMP, PUMP], [PUMP, PUMP], 0)
+    rig._on_frame(_cmd(c, 38, [PUMP], [PUMP], 0), 38)    # a controller is there
+    good = _cmd(c, 40, [PUMP, PUMP], [PUMP, PUMP], 1)
     start = c.message(P.VALVE_CMD).get_signal_by_name("ModeRod1").start
     word = int.from_bytes(good.data, "little") | (3 << start)    # mode 3: no such mode
     data = bytearray(word.to_bytes(8, "little"))
-    data[0] = P.profile2_crc(data, P.data_id(P.VALVE_CMD, 0))     # a valid CRC over it
+    data[0] = P.profile2_crc(data, P.data_id(P.VALVE_CMD, 1))     # a valid CRC over it
     bad = good.__class__(arbitration_id=P.VALVE_CMD, data=bytes(data), is_extended_id=False)
     rig._on_frame(bad, 40)
     assert rig.rx.rejected["decode_error"] == 1 and 40 not in rig.pending

@@ -15,10 +15,12 @@ from ddhcd_rt.wire import protocol as P
 from ddhcd_rt.wire.bus import open_bus
 
 BUS = "socketcan:vcan0"
-# a controller fed frames by hand, in a guest about 14 times slower than real time: a 2 s
-# sample timeout, as lock-step runs have (with the default two periods, a frame read 4 ms
-# after it came is stale and never decided on: a CI run failed on it)
-BY_HAND = ("--sample-timeout", "2.0")
+# a controller fed frames by hand, in a guest about 14 times slower than real time: frames
+# sent by hand have no deadlines, and the guest wakes a process later than a sample period
+# (a sample read that late is, in real time, caught up on without a command: a CI run
+# failed on it). So the controller runs as against a lock-step rig: no sample is too old
+# to answer, and a 2 s sample timeout.
+BY_HAND = ("--lockstep",)
 
 
 def test_socketcan_round_trip_through_the_codec():
@@ -83,6 +85,58 @@ def test_controller_and_plant_over_vcan_lockstep():
     assert out["rejected_frames"] == {"controller": {}, "rig": {}}
     assert out["rms_position_error_m"] == pytest.approx(out["offline_rms_position_error_m"],
                                                         rel=1e-9)
+
+
+def test_a_loop_over_socketcan_falls_back_to_the_plans(params, gains, fake_bus):
+    """Both nodes on vcan0, the rig in lock-step with a short wait: every 10th valve
+    command is kept from the bus, and the rig, whose wait for it runs out, latches that
+    sample from the plan the command before carried, over real SocketCAN frames; the
+    controller reads the reports and never idles or holds for it."""
+    import threading
+
+    from ddhcd_rt.ops.simulate import make_controller
+    from ddhcd_rt.runtime.node import ControllerNode
+    from plant_emulator.rig import RigNode
+
+    kept = {"commands": 0, "dropped": []}
+
+    def every_tenth_command_lost(m, _n):
+        if m.arbitration_id != P.VALVE_CMD:
+            return [m]
+        kept["commands"] += 1
+        if kept["commands"] > 20 and kept["commands"] % 10 == 0:
+            kept["dropped"].append(int(P.Codec().decode(m).signals["Sample"]))
+            return []
+        return [m]
+
+    rig_bus = open_bus(BUS, receive_ids=P.CTRL_TO_RIG)
+    ctl_bus = fake_bus(inner=open_bus(BUS, receive_ids=P.CTRL_RECEIVES),
+                       edit=every_tenth_command_lost)
+    rig = RigNode(params, rig_bus, realtime=False, duration_s=0.6, lockstep_timeout_s=0.1)
+    node = ControllerNode(make_controller(params, gains, None), ctl_bus,
+                          sample_period_s=params.ddm.sample_period_s,
+                          n_chambers=params.ddm.chambers_per_bank, end_after_silence_s=3.0,
+                          timeout_samples=1000, realtime=False)
+    out = {}
+    t = threading.Thread(target=lambda: out.setdefault("ctl", node.run()))
+    t.start()
+    try:
+        rs = rig.run()
+    finally:
+        t.join(timeout=60)
+        rig_bus.shutdown()
+        ctl_bus.shutdown()
+    cs = out["ctl"]
+    lost = sum(1 for k in kept["dropped"] if k < rs["samples"] - 1)  # latched by the end
+    assert lost >= 20
+    # the command after a lost one fails its E2E counter (a skip) and is not used either:
+    # the plan of the one before covers both samples, at ages 1 and 2
+    assert rs["applied"]["planned_by_age"] == {"1": lost, "2": lost}, (rs["applied"], lost)
+    assert rs["applied"]["idled"] == 0 and rs["rejected_frames"] == {"counter_skip": lost}
+    assert cs["applied_sources"]["planned"] == 2 * lost and cs["deadline_misses"] == 0
+    holds = [(k, why) for k, st, why in cs["transitions"] if st == "HOLD"]
+    assert all(k == 299 for k, _ in holds), holds   # none but at the stream's end
+    assert cs["rms_position_error_m"] < 0.006
 
 
 def _wait_in_file(path, needle, proc, timeout=60.0):

@@ -1,0 +1,35 @@
+"""The fixed-step kernel against the stiff reference solver (scipy's Radau through the
+angle events): the same 0.2 s of all 40 chambers pumping and motoring, integrated both
+ways. About 20 s, so in the integration tier; the valve law at the events has one source
+(``kernel.angle_event``), so this checks the integration (docs/model.md).
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from plant_emulator import kernel as K
+from plant_emulator.model import Plant
+
+
+def test_fixed_step_agrees_with_reference_solver(params):
+    """0.2 s with all 40 chambers active through both integrators (about 20 s)."""
+    from plant_emulator.openloop import alternating_decisions
+    from plant_emulator.stiff_reference import ReferenceSolver
+
+    pl = Plant(params)
+    n = round(0.2 / pl.sample_period_s)
+    for k in range(n):
+        pl.apply_sample_decisions(k + 1, *alternating_decisions(k + 1))
+        pl.advance_samples(1)
+    ref = ReferenceSolver(params).run(n * pl.sample_period_s, alternating_decisions)
+    t = pl.totals()
+    assert t["pump_strokes"] > 90 and t["motor_strokes"] > 90  # one of each per sample
+    for key in ("volume_piston_bank_m3", "volume_rod_bank_m3"):
+        assert t[key] == pytest.approx(ref[key], rel=0.005), key
+    # energy: 3 %. Known open defect (docs/model.md, "Known limits"): the reference gives
+    # motor strokes after the first revolution 0.8 % less energy; the kernel is invariant
+    assert t["shaft_energy_j"] == pytest.approx(ref["shaft_energy_j"], rel=0.03)
+    assert pl.mech[K.X] == pytest.approx(ref["position_m"], abs=1e-4)
+    assert pl.mech[K.PP] == pytest.approx(ref["pressure_piston_pa"], abs=0.5e5)
+    assert pl.mech[K.PR] == pytest.approx(ref["pressure_rod_pa"], abs=0.5e5)
