@@ -138,7 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--bitrate", type=positive_int, default=None, metavar="BIT_S",
                    help="play a classic CAN bus at this bit rate too: this node's frames and "
                         "the controller's through one wire, each for its worst-case bit "
-                        "time, the lowest id first (docs/protocol.md, \"Wire time\")")
+                        "time, arbitration by id (docs/protocol.md, \"Wire time\")")
     add_ready_fd(r)
     _add_config(r)
     r.set_defaults(func=cmd_run)

@@ -124,7 +124,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="how long the fault lasts, s (default 0.5)")
     p.add_argument("--bitrate", type=positive_int, default=None, metavar="BIT_S",
                    help="the time of a real CAN bus at this bit rate: every frame serialised "
-                        "for its worst-case bit time, the lowest id first (played by the "
+                        "for its worst-case bit time, arbitration by id (played by the "
                         "emulator: plant-emulator run --bitrate)")
     p.add_argument("--stress", action="store_true",
                    help="load the other core with a CPU-bound process during the run")
