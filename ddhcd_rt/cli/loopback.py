@@ -8,7 +8,7 @@ import argparse
 import json
 import logging
 
-from ddhcd_rt.config.args import bus_spec, positive_float, positive_int, print_result
+from ddhcd_rt.config.args import bus_spec, log_file, positive_float, positive_int, print_result
 from ddhcd_rt.core.errors import UsageError
 
 log = logging.getLogger(__name__)
@@ -24,7 +24,8 @@ def run(args: argparse.Namespace) -> int:
                        reference=args.reference, lockstep=args.lockstep,
                        gains_path=args.gains, config=args.config, offline=not args.no_offline,
                        extra_rig_args=(("--bitrate", str(args.bitrate)) if args.bitrate
-                                       else ()))
+                                       else ()),
+                       extra_ctl_args=(("--record", args.record) if args.record else ()))
     if burner is not None:
         out["stress"] = burner
     if args.json:
@@ -126,6 +127,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="the time of a real CAN bus at this bit rate: every frame serialised "
                         "for its worst-case bit time, arbitration by id (played by the "
                         "emulator: plant-emulator run --bitrate)")
+    p.add_argument("--record", metavar="LOG", type=log_file,
+                   help="keep the run's frames, both directions, as the controller hears "
+                        "them (.asc, .blf, .log by the extension; ddhcd plot LOG draws it)")
     p.add_argument("--stress", action="store_true",
                    help="load the other core with a CPU-bound process during the run")
     p.add_argument("--json", action="store_true")

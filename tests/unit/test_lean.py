@@ -15,7 +15,7 @@ import numpy as np
 from ddhcd_rt.control.gains import default_gains_path
 
 HEAVY = ("plant_emulator", "matplotlib", "control", "numba", "ddhcd_rt.design",
-         "ddhcd_rt.ops", "ddhcd_rt.ops.faults")
+         "ddhcd_rt.ops", "ddhcd_rt.ops.faults", "foxglove")
 
 PROBE = r"""
 import json, sys

@@ -1,0 +1,77 @@
+"""``ddhcd plot``: a recorded run (any log python-can reads: .asc, .blf, .log / candump -L
+text, .csv; .mf4 with asammdf installed) decoded by the DBC into one figure: position and
+reference, the tracking error, the pressures, and what the rig applied with the
+controller's state, over time. The frames go through the live view's decoder
+(``ops.live.LiveDecoder``), so a plot shows what ``ddhcd live`` would have shown."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import can
+
+from ddhcd_rt.ops.live import LiveDecoder
+from ddhcd_rt.wire import protocol as proto
+
+SOURCE_Y = {"none": -1, "fresh": 0, "planned": 1, "idled": 2}  # none: before any command
+
+
+def read_run(path: str | Path) -> dict[str, list[tuple[float, dict[str, Any]]]]:
+    """Every topic the live view publishes, from the log at ``path``: topic -> [(time s
+    from the first frame, message)]. Frames that do not decode are counted under
+    ``/ddhcd/rejected``, as live."""
+    series: dict[str, list[tuple[int, dict[str, Any]]]] = defaultdict(list)
+    dec = LiveDecoder(lambda topic, msg, t_ns: series[topic].append((t_ns, dict(msg))))
+    with can.LogReader(str(path)) as reader:
+        for m in reader:
+            dec.feed(m)
+    t0 = min((v[0][0] for v in series.values() if v), default=0)
+    return {k: [((t - t0) / 1e9, m) for t, m in v] for k, v in series.items()}
+
+
+def plot_run(path: str | Path, out: str | Path) -> dict[str, int]:
+    """The figure of the run in ``path`` to ``out`` (.png at 150 dpi, or .svg/.pdf); how
+    many points each panel drew."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run = read_run(path)
+    fig, ax = plt.subplots(5, 1, figsize=(9, 10), sharex=True, constrained_layout=True,
+                           height_ratios=[3, 2, 2, 1, 1])
+    pos, track = run.get("/ddhcd/POSITION", []), run.get("/ddhcd/tracking", [])
+    ax[0].plot([t for t, _ in pos], [m["Position"] for _, m in pos], lw=1, label="position $x$")
+    ax[0].plot([t for t, _ in track], [m["reference_mm"] for _, m in track], "--", lw=1,
+               label="reference $x_{ref}$")
+    ax[0].set_ylabel("$x$ / mm")
+    ax[1].plot([t for t, _ in track], [m["error_mm"] for _, m in track], lw=1)
+    ax[1].set_ylabel(r"$x - x_{ref}$ / mm")
+    pr = run.get("/ddhcd/PRESSURE", [])
+    ax[2].plot([t for t, _ in pr], [m["PressurePiston"] for _, m in pr], lw=1,
+               label="piston side $p_p$")
+    ax[2].plot([t for t, _ in pr], [m["PressureRod"] for _, m in pr], lw=1,
+               label="rod side $p_r$")
+    ax[2].set_ylabel("$p$ / bar")
+    ap = run.get("/ddhcd/applied", [])
+    ax[3].plot([t for t, _ in ap], [SOURCE_Y.get(m["source"], -1) for _, m in ap], ".",
+               ms=2)
+    ax[3].set_yticks(list(SOURCE_Y.values()), list(SOURCE_Y))
+    ax[3].set_ylabel("rig applied")
+    st = run.get("/ddhcd/CTRL_STATUS", [])
+    ax[4].step([t for t, _ in st], [int(m["State"]) for _, m in st], where="post", lw=1)
+    ax[4].set_yticks(sorted(proto.STATE.values()),
+                     [n for n, _ in sorted(proto.STATE.items(), key=lambda kv: kv[1])])
+    ax[4].set_ylabel("controller")
+    ax[4].set_xlabel("$t$ / s")
+    for a in ax:
+        a.grid(True, alpha=0.3)
+        if a.get_legend_handles_labels()[0]:
+            a.legend(loc="upper right", fontsize=8)
+    fig.suptitle(f"{Path(path).name}: {len(pos)} samples")
+    fig.savefig(out, dpi=150)
+    plt.close(fig)
+    return {"position": len(pos), "tracking": len(track), "pressure": len(pr),
+            "applied": len(ap), "states": len(st)}

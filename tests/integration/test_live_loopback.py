@@ -1,0 +1,152 @@
+"""``ddhcd live`` against a running loopback, through the Foxglove WebSocket protocol
+(subprotocol ``foxglove.sdk.v1``: serverInfo and advertise as JSON, a subscribe, then
+binary messages of opcode 1: subscription id u32, log time u64, payload). The values a
+subscriber gets equal what the nodes sent, as the DBC decodes the frames heard on the
+bus by this test (cantools, not the project's codec)."""
+
+from __future__ import annotations
+
+import json
+import random
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+
+import cantools
+import pytest
+
+from ddhcd_rt.ops.loopback import finish, spawn_ready
+from ddhcd_rt.wire.bus import open_bus
+from ddhcd_rt.wire.protocol import dbc_path
+
+pytest.importorskip("foxglove")
+ws_client = pytest.importorskip("websockets.sync.client")
+
+TOPICS = ("/ddhcd/POSITION", "/ddhcd/CTRL_LOG", "/ddhcd/tracking", "/ddhcd/CTRL_STATUS")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _Heard(threading.Thread):
+    """Every frame on the bus, as this test hears it, until stopped."""
+
+    def __init__(self, group: str) -> None:
+        super().__init__(daemon=True)
+        self.bus = open_bus(f"udp_multicast:{group}")  # this group only, every frame
+        self.frames: list = []
+        self.halt = threading.Event()
+
+    def run(self) -> None:
+        while not self.halt.is_set():
+            m = self.bus.recv(0.1)
+            if m is not None:
+                self.frames.append(m)
+
+
+def test_live_serves_what_the_nodes_sent_and_records_mcap(tmp_path):
+    group = f"239.255.{random.randint(0, 255)}.{random.randint(1, 254)}"
+    port, mcap = _free_port(), tmp_path / "run.mcap"
+    live, ready = spawn_ready([sys.executable, "-m", "ddhcd_rt.cli", "live", "--bus",
+                               f"udp_multicast:{group}", "--port", str(port),
+                               "--mcap", str(mcap)], timeout_s=60)
+    heard = _Heard(group)
+    heard.start()
+    try:
+        assert ready, "ddhcd live did not say READY"
+        with ws_client.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"],
+                               open_timeout=10) as ws:
+            info = json.loads(ws.recv(timeout=10))
+            assert info["op"] == "serverInfo"
+            channels: dict[str, dict] = {}
+            while not all(t in channels for t in TOPICS):
+                msg = json.loads(ws.recv(timeout=10))
+                if msg["op"] == "advertise":
+                    channels.update({c["topic"]: c for c in msg["channels"]})
+            for t in TOPICS:  # a JSON schema a Plot panel reads fields from
+                assert channels[t]["encoding"] == "json"
+                assert "properties" in json.loads(channels[t]["schema"])
+            subs = {i: t for i, t in enumerate(TOPICS, start=1)}
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": i, "channelId": channels[t]["id"]} for i, t in subs.items()]}))
+            lb = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "loopback", "--bus",
+                                 f"udp_multicast:{group}", "--lockstep", "--duration", "1",
+                                 "--json", "--no-offline"], capture_output=True, text=True,
+                                timeout=600)
+            assert lb.returncode == 0, lb.stderr[-2000:]
+            samples = json.loads(lb.stdout)["samples"]
+            got: dict[str, list[tuple[int, dict]]] = {t: [] for t in TOPICS}
+            t_end = time.monotonic() + 60
+            def behind() -> bool:  # frames heard on the bus not served yet
+                heard_now = list(heard.frames)
+                return any(len(got[f"/ddhcd/{name}"]) < sum(f.arbitration_id == fid
+                                                              for f in heard_now)
+                           for name, fid in (("POSITION", 0x102), ("CTRL_LOG", 0x212)))
+
+            while ((len(got["/ddhcd/POSITION"]) < samples or behind())
+                   and time.monotonic() < t_end):
+                m = ws.recv(timeout=max(0.1, t_end - time.monotonic()))
+                if isinstance(m, bytes) and m[0] == 1:
+                    sub, t_ns = struct.unpack_from("<IQ", m, 1)
+                    got[subs[sub]].append((t_ns, json.loads(m[13:])))
+    finally:
+        heard.halt.set()
+        heard.join(timeout=10)
+        heard.bus.shutdown()
+        finish(live, 30, terminate=True)
+    db = cantools.database.load_file(str(dbc_path()))
+
+    def sent(name: str) -> list[tuple[int, dict]]:
+        m = db.get_message_by_name(name)
+        return [(int(f.timestamp * 1e9), m.decode(bytes(f.data), decode_choices=False))
+                for f in heard.frames if f.arbitration_id == m.frame_id]
+
+    pos, log = sent("POSITION"), sent("CTRL_LOG")
+    assert samples == 500 and len(pos) >= samples  # the rig's last report comes after
+    assert len(got["/ddhcd/POSITION"]) == len(pos)
+    for (t_bus, s), (t_ns, g) in zip(pos, got["/ddhcd/POSITION"], strict=True):
+        assert t_ns == pytest.approx(t_bus, abs=1e6)  # the frame's receive time, ns
+        for k in ("SampleLow", "Position", "AppliedPiston", "AppliedRod", "AppliedSource"):
+            assert g[k] == pytest.approx(s[k], abs=1e-9), (k, g, s)
+    served_log = {g["Sample"]: g for _, g in got["/ddhcd/CTRL_LOG"]}
+    assert len(log) >= 99 and len(served_log) >= len(log)  # one every 5 samples
+    for _, s in log:  # every log frame on the bus was served, with its values
+        g = served_log[s["Sample"]]
+        for k in ("PositionRef", "VelocityEst", "FractionPiston", "FractionRod"):
+            assert g[k] == pytest.approx(s[k], abs=1e-9), (k, g, s)
+    # tracking: the position of sample k against the reference logged with k + 1
+    by_low = {s["SampleLow"]: s["Position"] for _, s in pos[-200:]}
+    tracked = got["/ddhcd/tracking"][-5:]
+    assert tracked
+    for _, g in tracked:
+        assert g["position_mm"] == pytest.approx(by_low[g["sample"] & 0xFF])
+        assert g["error_mm"] == pytest.approx(g["position_mm"] - g["reference_mm"])
+    states = {g["State_name"] for _, g in got["/ddhcd/CTRL_STATUS"]}
+    assert "RUN" in states, states
+    data = mcap.read_bytes()
+    assert data.startswith(b"\x89MCAP0\r\n") and data.endswith(b"\x89MCAP0\r\n")
+    assert b"/ddhcd/POSITION" in data and b"/ddhcd/tracking" in data
+
+
+def test_a_loopback_recorded_and_plotted(tmp_path):
+    """``ddhcd loopback --record LOG`` keeps the run's frames (the controller's log of both
+    directions), and ``ddhcd plot`` reads every sample of it back."""
+    pytest.importorskip("matplotlib")
+    from ddhcd_rt.ops.plot import plot_run
+
+    log = tmp_path / "run.log"
+    lb = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "loopback", "--lockstep",
+                         "--duration", "0.4", "--record", str(log), "--json", "--no-offline"],
+                        capture_output=True, text=True, timeout=600)
+    assert lb.returncode == 0, lb.stderr[-2000:]
+    out = json.loads(lb.stdout)
+    counts = plot_run(log, tmp_path / "run.png")
+    assert counts["position"] >= out["samples"] == 200
+    assert counts["tracking"] >= 39  # CTRL_LOG every 5 samples
+    assert (tmp_path / "run.png").stat().st_size > 10_000

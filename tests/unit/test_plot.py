@@ -1,0 +1,69 @@
+"""``ddhcd plot``: a recorded run in any of python-can's log formats, decoded by the DBC
+into the figure's series; the values are the ones that were sent."""
+
+from __future__ import annotations
+
+import math
+
+import can
+import pytest
+
+from ddhcd_rt.cli import main
+from ddhcd_rt.core.timing import IDLE, PUMP
+from ddhcd_rt.ops.plot import plot_run, read_run
+from ddhcd_rt.wire import protocol as P
+
+pytest.importorskip("matplotlib")
+
+
+def _record(path, n=50):
+    """n samples of a made-up run, 2 ms apart: position 100 + k/10 mm, reference 100 mm."""
+    c, a = P.Codec(), P.AliveCounters()
+    with can.Logger(str(path)) as logger:
+        for k in range(n):
+            t = 1000.0 + k * 0.002
+            frames = [c.shaft(k, 0.1 * k, 157.0, a.next(P.SHAFT)),
+                      c.pressure(k, 47e5, 40e5 + 1e4 * k, a.next(P.PRESSURE)),
+                      c.position(k, 0.1 + k * 1e-4, a.next(P.POSITION),
+                                 (PUMP if k % 2 else IDLE, IDLE, "planned" if k % 5 == 0
+                                  else "fresh", 1 if k % 5 == 0 else 0)),
+                      c.ctrl_log(k + 1, 0.3, -0.1, 0.1, 0.0)]
+            for m in frames:
+                m.timestamp = t
+                logger.on_message_received(m)
+    return n
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".log", ".blf"])
+def test_a_recorded_run_is_read_back_with_the_values_sent(tmp_path, suffix):
+    n = _record(tmp_path / f"run{suffix}")
+    run = read_run(tmp_path / f"run{suffix}")
+    pos = run["/ddhcd/POSITION"]
+    assert len(pos) == n and pos[0][0] == pytest.approx(0.0)
+    assert pos[-1][0] == pytest.approx((n - 1) * 0.002, abs=1e-5)  # s from the first frame
+    assert [m["Position"] for _, m in pos] == pytest.approx([100 + k / 10 for k in range(n)],
+                                                            abs=0.01)
+    track = run["/ddhcd/tracking"]
+    assert len(track) == n
+    assert all(math.isclose(m["error_mm"], m["sample"] / 10, abs_tol=0.01) for _, m in track)
+    sources = [m["source"] for _, m in run["/ddhcd/applied"]]
+    assert sources.count("planned") == len([k for k in range(n) if k % 5 == 0])
+
+
+def test_the_cli_draws_the_figure_and_says_how_many_points(tmp_path, capsys):
+    _record(tmp_path / "run.asc")
+    assert main(["plot", str(tmp_path / "run.asc"), "--out", str(tmp_path / "run.svg"),
+                 "--json"]) == 0
+    assert '"position": 50' in capsys.readouterr().out
+    assert (tmp_path / "run.svg").read_text().lstrip().startswith("<?xml")
+    counts = plot_run(tmp_path / "run.asc", tmp_path / "run.png")
+    assert counts["tracking"] == 50
+    assert (tmp_path / "run.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_file_that_is_no_can_log_is_one_line_exit_2(tmp_path, capsys):
+    (tmp_path / "x.txt").write_text("hello")
+    assert main(["plot", str(tmp_path / "x.txt")]) == 2
+    assert main(["plot", str(tmp_path / "missing.asc")]) == 2
+    err = capsys.readouterr().err
+    assert "cannot read it as a CAN log" in err and "no such file" in err
