@@ -281,9 +281,10 @@ class Params:
                               "revolution at this speed")
 
     def _check_wire(self) -> None:
-        """What the wire protocol (the DBC) must be able to carry: chamber numbers, the
+        """What the wire protocol (the DBC) must be able to carry: the plan's length, the
         shaft speed, positions over the whole stroke, pressures up to the relief setting
-        (the transducer range), one status frame per cycle."""
+        (the transducer range), one status frame per cycle. (Chamber numbers are not on
+        the wire since the commands carry modes: the chamber follows from the sample.)"""
         from ddhcd_rt.wire.protocol import wire_limits
 
         w = wire_limits()

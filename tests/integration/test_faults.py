@@ -131,12 +131,13 @@ def test_a_flood_crashes_nothing_and_the_run_recovers():
     assert r["injected"]["bus:flood"] > 1000
 
 
-def test_item3_a_gain_request_flood_is_dropped_counted_and_costs_no_deadline():
+def test_item3_a_gain_request_flood_is_dropped_counted_and_quiet():
     """Random frames on the gain-request id at the flooder's full rate (issue 11, item 3:
     they used to take the loop's GIL for 33-40 ms and write a log line each): the gain
-    service (its own socket) hands on at most a transfer's rate, answers nothing malformed
-    and logs a few lines. (What udp_multicast's delivery of every datagram to every socket
-    costs the loop is the transport's; the benchmark figures are in docs/operations.md.)"""
+    service hands on at most a transfer's rate, answers nothing malformed
+    and logs a few lines. (What the flood costs the loop's deadlines on udp_multicast,
+    where every datagram reaches every socket, is a benchmark figure, not asserted here:
+    docs/operations.md, "Fault injection".)"""
     r = _run("gain-flood")
     sent = r["injected"]["bus:gain_flood"]
     assert sent > 2000

@@ -125,3 +125,21 @@ def test_a_loopback_on_the_wire_time_of_a_500k_bus():
     a = r["applied"]
     covered = a["fresh"] + a["planned"] + a["idled_while_the_rig_was_late"]
     assert covered >= 0.8 * r["samples"], a
+
+
+def test_item2_a_40_chamber_drive_runs_now_that_commands_carry_modes(tmp_path):
+    """Issue 11 item 2 found `chambers_per_bank = 40` passing `ddhcd config` and the
+    controller dying on its first encode (the chamber number did not fit VALVE_CMD). The
+    commands now carry modes (the chamber follows from the sample), so such a drive is
+    carried: designed for, run in lock-step over a bus, equal to its offline run."""
+    cfg = tmp_path / "c40.toml"
+    cfg.write_text("[ddm]\nchambers_per_bank = 40\n")
+    out = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "loopback", "--config",
+                          str(cfg), "--lockstep", "--duration", "0.5", "--json"],
+                         capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    r = json.loads(out.stdout)
+    assert r["samples"] == 500  # 1 ms samples: 40 chambers a bank at 1500 rpm
+    assert r["controller_state_at_stream_end"] == "RUN"
+    assert r["rms_position_error_m"] == pytest.approx(r["offline_rms_position_error_m"],
+                                                      rel=1e-9)
