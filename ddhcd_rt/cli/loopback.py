@@ -8,7 +8,14 @@ import argparse
 import json
 import logging
 
-from ddhcd_rt.config.args import bus_spec, log_file, positive_float, positive_int, print_result
+from ddhcd_rt.config.args import (
+    bus_spec,
+    log_file,
+    positive_float,
+    positive_int,
+    print_result,
+    progress,
+)
 from ddhcd_rt.core.errors import UsageError
 
 log = logging.getLogger(__name__)
@@ -53,7 +60,8 @@ def _faults(args: argparse.Namespace) -> int:
     faults = [Fault(k, start_sample=args.fault_start, window_s=args.fault_window)
               for k in kinds]  # all checked before the first run
     rows = [run_fault(f, bus=args.bus, duration_s=args.duration or 3.0,
-                      gains_path=args.gains, config=args.config) for f in faults]
+                      gains_path=args.gains, config=args.config)
+            for f in progress(faults, desc="faults", unit="fault", quiet=args.json)]
     if args.json:
         print(json.dumps(rows if args.fault == "all" else rows[0], indent=2, sort_keys=True))
     else:

@@ -109,6 +109,18 @@ def add_ready_fd(p: argparse.ArgumentParser) -> None:
                         "that starts the process; systemd gets READY=1 instead)")
 
 
+# -- progress --------------------------------------------------------------------------------
+def progress(items: Any, *, desc: str, unit: str = "it", quiet: bool = False) -> Any:
+    """``items`` with a progress bar on stderr (tqdm) for a long command; the items as they
+    are with ``quiet`` (``--json``) or when stderr is not a terminal (a service, a pipe,
+    CI), so nothing but the result is ever written there."""
+    if quiet or not sys.stderr.isatty():
+        return items
+    from tqdm import tqdm
+
+    return tqdm(items, desc=desc, unit=unit, leave=False)
+
+
 # -- results ---------------------------------------------------------------------------------
 def json_safe(obj: Any) -> Any:
     """``obj`` with every non-finite float replaced by None: strict JSON (RFC 8259) has no

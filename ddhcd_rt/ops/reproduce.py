@@ -96,7 +96,7 @@ def reproduce(params: Params, out: Path, duration_s: float = 10.0,
         doc = design(params, kind)
         dump(doc, out / f"gains_{kind}.json")
         g = validate(doc, params.fingerprint(), ts)
-        res = simulate(params, g, reference, duration_s)
+        res = simulate(params, g, reference, duration_s, progress=True)  # a bar on a tty
         label = "without" if kind == "reduced" else "with"
         plot(res, str(out / f"{fig}.png"),
              f"{fig.capitalize()}: {label} the DDM dynamics in the control design "

@@ -150,3 +150,22 @@ def test_a_loopback_recorded_and_plotted(tmp_path):
     assert counts["position"] >= out["samples"] == 200
     assert counts["tracking"] >= 39  # CTRL_LOG every 5 samples
     assert (tmp_path / "run.png").stat().st_size > 10_000
+    # cantools' own tools read the same log (python-can's .log is candump -L text):
+    # `cantools decode` gives the positions ddhcd plot drew, `cantools plot` draws them
+    from ddhcd_rt.ops.plot import read_run
+    from ddhcd_rt.wire.protocol import dbc_path
+
+    dec = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line",
+                          str(dbc_path())], stdin=log.open(), capture_output=True, text=True,
+                         timeout=120)
+    assert dec.returncode == 0, dec.stderr
+    theirs = [float(line.split("Position: ")[1].split(" mm")[0])
+              for line in dec.stdout.splitlines() if ":: POSITION(" in line]
+    ours = [m["Position"] for _, m in read_run(log)["/ddhcd/POSITION"]]
+    assert theirs == pytest.approx(ours) and len(ours) >= 200
+    cplot = subprocess.run([sys.executable, "-m", "cantools", "plot", str(dbc_path()),
+                            "POSITION.Position", "PRESSURE.Pressure*", "-o",
+                            str(tmp_path / "cantools.png")], stdin=log.open(),
+                           capture_output=True, text=True, timeout=120)
+    assert cplot.returncode == 0, cplot.stderr
+    assert (tmp_path / "cantools.png").read_bytes()[:4] == b"\x89PNG"

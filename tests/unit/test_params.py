@@ -75,3 +75,27 @@ def test_cli_refuses_bad_config(tmp_path, capsys):
                str(write(tmp_path, "[ddm]\nvalve_time_s = 0\n"))])
     assert rc == 2
     assert "ddm.valve_time_s" in capsys.readouterr().err
+
+
+def test_progress_bars_only_on_a_terminal_and_never_with_json(monkeypatch):
+    """Long commands show a tqdm bar on stderr when it is a terminal; with --json or
+    without a terminal (a service, a pipe, CI) the items pass through untouched."""
+    import io
+    import sys
+
+    from ddhcd_rt.config.args import progress
+
+    items = [1, 2, 3]
+    monkeypatch.setattr(sys, "stderr", io.StringIO())  # not a terminal
+    assert progress(items, desc="x") is items
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    tty = Tty()
+    monkeypatch.setattr(sys, "stderr", tty)
+    assert progress(items, desc="x", quiet=True) is items
+    bar = progress(items, desc="faults")
+    assert list(bar) == items and bar is not items
+    assert "faults" in tty.getvalue()

@@ -173,6 +173,13 @@ def test_candump_recording_decodes_with_the_dbc(tmp_path):
         names[d.name] = names.get(d.name, 0) + 1
     assert names["SHAFT"] == names["PRESSURE"] == names["POSITION"] == out["samples"] == 200
     assert names["VALVE_CMD"] >= 199
+    # cantools' own plot reads candump's log of the run with the project's DBC
+    plot = subprocess.run([sys.executable, "-m", "cantools", "plot", str(P.dbc_path()),
+                           "POSITION.Position", "PRESSURE.Pressure*", "-o",
+                           str(tmp_path / "cantools.png")], stdin=log.open(),
+                          capture_output=True, text=True, timeout=600)
+    assert plot.returncode == 0, plot.stderr
+    assert (tmp_path / "cantools.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def _cansend(frame):
