@@ -251,7 +251,10 @@ class RigNode(Node):
             del self.pending[old]
         if source != "fresh" and (d is not None or self._heard):
             self.stats.missing += 1
-            self._event(k, source)
+            # an idle while this node itself was over a period late is the platform's
+            # stall of the rig, not a command the controller failed to deliver
+            late = source == "idled" and self._late_s > self.ts
+            self._event(k, "idled_late" if late else source)
         modes = [IDLE, IDLE]
         if d is not None:
             for bank, key in ((0, f"ModePiston{j}"), (1, f"ModeRod{j}")):

@@ -60,7 +60,8 @@ def test_a_dead_or_stalled_controller_leaves_every_chamber_idle(kind):
     # from half a revolution after the start (the strokes already latched) to the end of
     # the window, not one chamber pumped or motored: the load is held by closed valves
     assert r["strokes_while_nobody_drives"] == 0
-    assert r["idled_in_window"] >= 200  # 0.5 s of samples went by without commands
+    # 0.5 s of samples went by without commands (some maybe while the rig itself stalled)
+    assert r["idled_in_window"] + r["idled_late_in_window"] >= 200
     if kind == "stall-controller":
         # after SIGCONT the queued samples are older than the plans reach: never decided
         # on, counted as stale; the controller holds, and comes back bumpless (_run)
@@ -116,7 +117,9 @@ def test_delayed_frames_are_bridged_by_the_plans():
     r = _run("delay")
     assert r["rig_detection_samples"] <= WITHIN
     assert r["late_commands"] >= 100 and r["planned_in_window"] >= 100
-    assert r["idled_in_window"] <= 5  # the window's edges
+    # the window's edges; samples the rig idled while it was itself late (the machine
+    # took it away for longer than the plans reach: a CI run saw 42) are not the delay's
+    assert r["idled_in_window"] <= 5, r["idled_late_in_window"]
 
 
 def test_foreign_frames_are_rejected_and_counted_without_a_hold():

@@ -201,8 +201,9 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
     # the rig idled (the horizon, for a controller that is gone)
     t_s, t_e = gw["t_start"] or 0.0, gw["t_end"] or 0.0
     window = [(k, kind) for k, kind, t in rs["command_events"] if t_s <= t <= t_e + 2 * ts]
-    first_gap = next((k for k, kind in window if kind in ("planned", "idled")), None)
-    first_idle = next((k for k, kind in window if kind == "idled"), None)
+    first_gap = next((k for k, kind in window if kind in ("planned", "idled", "idled_late")),
+                     None)
+    first_idle = next((k for k, kind in window if kind in ("idled", "idled_late")), None)
     got = [(r[0], node, r[1]) for node, r in reaction.items() if r is not None]
     first = min(got) if got else None
     from ddhcd_rt.ops.loopback import state_at_stream_end
@@ -264,6 +265,8 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
         # in the window: samples the plans covered, samples idled (the rest: the platform's)
         "planned_in_window": sum(1 for _, kind in window if kind == "planned"),
         "idled_in_window": sum(1 for _, kind in window if kind == "idled"),
+        # idled while the rig itself was over a period late (its own stall, the platform's)
+        "idled_late_in_window": sum(1 for _, kind in window if kind == "idled_late"),
         "planned_before_idle": None if first_gap is None or first_idle is None
         else first_idle - first_gap,
         "controller_compute_us": cs["compute_us"],
@@ -284,6 +287,7 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
 
 
 RIG_REACTION = {"planned": "plan (no fresh command)", "idled": "idle (no valid command)",
+                "idled_late": "idle (the rig itself late)",
                 "late": "plan (late command)", "bad": "idle (bad command)"}
 
 TABLE = (("fault", 17), ("detected_by", 11), ("detection_samples", 9), ("detection_ms", 9),
