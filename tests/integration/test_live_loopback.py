@@ -20,7 +20,7 @@ import pytest
 
 from ddhcd_rt.ops.loopback import finish, spawn_ready
 from ddhcd_rt.wire.bus import open_bus
-from ddhcd_rt.wire.protocol import dbc_path
+from ddhcd_rt.wire.protocol import CTRL_LOG, POSITION, dbc_path
 
 pytest.importorskip("foxglove")
 ws_client = pytest.importorskip("websockets.sync.client")
@@ -87,7 +87,7 @@ def test_live_serves_what_the_nodes_sent_and_records_mcap(tmp_path):
                 heard_now = list(heard.frames)
                 return any(len(got[f"/ddhcd/{name}"]) < sum(f.arbitration_id == fid
                                                               for f in heard_now)
-                           for name, fid in (("POSITION", 0x102), ("CTRL_LOG", 0x212)))
+                           for name, fid in (("POSITION", POSITION), ("CTRL_LOG", CTRL_LOG)))
 
             while ((len(got["/ddhcd/POSITION"]) < samples or behind())
                    and time.monotonic() < t_end):
@@ -153,7 +153,6 @@ def test_a_loopback_recorded_and_plotted(tmp_path):
     # cantools' own tools read the same log (python-can's .log is candump -L text):
     # `cantools decode` gives the positions ddhcd plot drew, `cantools plot` draws them
     from ddhcd_rt.ops.plot import read_run
-    from ddhcd_rt.wire.protocol import dbc_path
 
     dec = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line",
                           str(dbc_path())], stdin=log.open(), capture_output=True, text=True,
