@@ -87,6 +87,13 @@ def log_file(text: str) -> str:
     if suffix not in suffixes:
         raise argparse.ArgumentTypeError(f"{text!r}: python-can writes {', '.join(suffixes)} "
                                          f"logs, not {suffix or 'a file without a suffix'!r}")
+    if suffix == ".mf4":
+        from ddhcd_rt.wire.mf4 import mf4_available
+
+        if not mf4_available():
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: MF4 is written through asammdf, which is not installed here "
+                "(pip install 'ddhcd[mf4]')")
     return out_file(text)
 
 

@@ -24,6 +24,8 @@ def read_run(path: str | Path) -> dict[str, list[tuple[float, dict[str, Any]]]]:
     ``/ddhcd/rejected``, as live."""
     series: dict[str, list[tuple[int, dict[str, Any]]]] = defaultdict(list)
     dec = LiveDecoder(lambda topic, msg, t_ns: series[topic].append((t_ns, dict(msg))))
+    if Path(path).suffix.lower() == ".mf4":
+        import ddhcd_rt.wire.mf4  # noqa: F401  (python-can's MF4 reader with asammdf)
     with can.LogReader(str(path)) as reader:
         for m in reader:
             dec.feed(m)

@@ -41,6 +41,16 @@ TRANSITIONS = 5000  # the last state changes, in the summary
 WAKE_S = 0.05       # the loop wakes at least this often (heartbeat, watchdog)
 
 
+def _recorder(path: str) -> can.Listener:
+    """The recorder for ``--record PATH``: python-can's logger for its suffix; for ``.mf4``
+    the batched MF4 writer (asammdf loads only then: the loop stays lean otherwise)."""
+    if path.lower().endswith(".mf4"):
+        from ddhcd_rt.wire.mf4 import BatchedMF4Writer
+
+        return BatchedMF4Writer(path)
+    return can.Logger(path)
+
+
 class ControllerNode(Node):
     status_id, info_id = proto.CTRL_STATUS, proto.CTRL_INFO
 
@@ -91,7 +101,8 @@ class ControllerNode(Node):
         self.transitions: deque[tuple[int, str, str]] = deque(maxlen=TRANSITIONS)
         self.transition_t: deque[float] = deque(maxlen=TRANSITIONS)
         self.first_run_sample: int | None = None
-        self.recorder = can.Logger(record) if record else None
+        self.recorder = _recorder(record) if record else None
+        self._flush_due = getattr(self.recorder, "flush_due", None)
         self.good_run = 0
         self.samples_run = 0
         self.deadline_misses = 0
@@ -179,6 +190,8 @@ class ControllerNode(Node):
         self.send(self.codec.valve_cmd(k, modes_p, modes_r, c),
                   deadline=t + self.ts - self.valve_margin_s)
         self._t_out = time.perf_counter()  # the command is out: the controller's time ends
+        if self._flush_due is not None:  # an MF4 recording writes its batch in the slack
+            self._flush_due()
 
     def _idle(self, k: int) -> None:
         """Idle for sample k and, as its plan, for the samples after it (the horizon): a

@@ -132,7 +132,7 @@ def test_two_processes_real_time(params):
     assert out["rms_position_error_m"] < 0.01
 
 
-@pytest.mark.parametrize("ext", [".asc", ".blf", ".log"])
+@pytest.mark.parametrize("ext", [".asc", ".blf", ".log", ".mf4"])
 def test_record_writes_a_python_can_log_of_both_directions(params, gains, tmp_path, ext):
     path = tmp_path / f"run{ext}"
     r, c, _ = run_pair(params, gains, 0.2, record=str(path))

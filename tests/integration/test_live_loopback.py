@@ -168,3 +168,31 @@ def test_a_loopback_recorded_and_plotted(tmp_path):
                            capture_output=True, text=True, timeout=120)
     assert cplot.returncode == 0, cplot.stderr
     assert (tmp_path / "cantools.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_loopback_recorded_to_mf4_through_the_cli_and_plotted(tmp_path):
+    """``ddhcd run --record FILE.mf4`` (the loopback's controller): ASAM MDF 4 through
+    python-can and asammdf, written in batches after the commands. The same lock-step run
+    recorded to .log and to .mf4 reads back the same, sample by sample, and ``ddhcd plot``
+    in a fresh process draws the .mf4."""
+    pytest.importorskip("matplotlib")
+    from ddhcd_rt.ops.plot import read_run
+
+    runs = {}
+    for suffix in (".log", ".mf4"):
+        log = tmp_path / f"run{suffix}"
+        lb = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "loopback", "--lockstep",
+                             "--duration", "0.4", "--record", str(log), "--json",
+                             "--no-offline"], capture_output=True, text=True, timeout=600)
+        assert lb.returncode == 0, lb.stderr[-2000:]
+        runs[suffix] = read_run(log)
+    assert (tmp_path / "run.mf4").read_bytes()[:3] == b"MDF"
+    pos = {s: [m["Position"] for _, m in r["/ddhcd/POSITION"]] for s, r in runs.items()}
+    assert len(pos[".mf4"]) >= 200 and pos[".mf4"] == pytest.approx(pos[".log"])
+    cmds = {s: [m["Sample"] for _, m in r["/ddhcd/VALVE_CMD"]] for s, r in runs.items()}
+    assert cmds[".mf4"] == cmds[".log"]
+    out = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "plot",
+                          str(tmp_path / "run.mf4"), "--out", str(tmp_path / "mf4.png")],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "mf4.png").read_bytes()[:4] == b"\x89PNG"

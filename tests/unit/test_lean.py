@@ -14,15 +14,17 @@ import numpy as np
 
 from ddhcd_rt.control.gains import default_gains_path
 
+# asammdf and pandas: python-can loads them at `import can` where installed; ddhcd_rt defers
+# them to the processes that write or read MF4 (ddhcd_rt/__init__.py)
 HEAVY = ("plant_emulator", "matplotlib", "control", "numba", "ddhcd_rt.design",
-         "ddhcd_rt.ops", "ddhcd_rt.ops.faults", "foxglove")
+         "ddhcd_rt.ops", "ddhcd_rt.ops.faults", "foxglove", "asammdf", "pandas")
 
 PROBE = r"""
 import json, sys
 from ddhcd_rt.cli import main
 rc = main(json.loads(sys.argv[1]))
 heavy = json.loads(sys.argv[2])
-loaded = [m for m in heavy if m in sys.modules]
+loaded = [m for m in heavy if sys.modules.get(m) is not None]  # None: deferred
 with open(sys.argv[3], "w") as fh:
     json.dump({"rc": rc, "loaded": loaded}, fh)
 """
@@ -47,7 +49,7 @@ def test_ddhcd_run_loads_no_emulator_no_design_tools_no_fault_runner(tmp_path):
 
 def test_ddhcd_help_is_light(tmp_path):
     code = ("import sys, json\nfrom ddhcd_rt.cli import build_parser\nbuild_parser()\n"
-            f"print(json.dumps([m for m in {list(HEAVY)!r} if m in sys.modules]))")
+            f"print(json.dumps([m for m in {list(HEAVY)!r} if sys.modules.get(m) is not None]))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     assert json.loads(out.stdout) == []

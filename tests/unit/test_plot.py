@@ -34,7 +34,7 @@ def _record(path, n=50):
     return n
 
 
-@pytest.mark.parametrize("suffix", [".asc", ".log", ".blf"])
+@pytest.mark.parametrize("suffix", [".asc", ".log", ".blf", ".mf4"])
 def test_a_recorded_run_is_read_back_with_the_values_sent(tmp_path, suffix):
     n = _record(tmp_path / f"run{suffix}")
     run = read_run(tmp_path / f"run{suffix}")
@@ -67,3 +67,45 @@ def test_a_file_that_is_no_can_log_is_one_line_exit_2(tmp_path, capsys):
     assert main(["plot", str(tmp_path / "missing.asc")]) == 2
     err = capsys.readouterr().err
     assert "cannot read it as a CAN log" in err and "no such file" in err
+
+
+def test_the_batched_mf4_writer_writes_what_python_can_reads_back_in_order(tmp_path):
+    """The loop's MF4 writer keeps frames and writes them in batches (flush_due after a
+    command, and at stop); an error frame in between keeps its place. Every frame comes
+    back from python-can's reader with its id, data, direction and time."""
+    from ddhcd_rt.wire.mf4 import BatchedMF4Writer
+
+    path = tmp_path / "run.mf4"
+    w = BatchedMF4Writer(str(path), batch=16)
+    sent = []
+    for i in range(50):
+        if i == 20:
+            m = can.Message(is_error_frame=True, arbitration_id=0x20000004,
+                            timestamp=1e9 + i * 0.002)
+        else:
+            m = can.Message(arbitration_id=0x100 + i % 7, data=bytes([i, 255 - i, i % 3]),
+                            is_extended_id=False, is_rx=i % 2 == 0, timestamp=1e9 + i * 0.002)
+        w.on_message_received(m)
+        sent.append(m)
+        w.flush_due()
+        assert len(w._rows) < 16  # a full batch went to the file when it was due
+    w.stop()
+    back = list(can.LogReader(str(path)))
+    assert len(back) == len(sent)
+    for a, b in zip(sent, back, strict=True):
+        assert b.is_error_frame == a.is_error_frame
+        assert b.timestamp == pytest.approx(a.timestamp, abs=1e-5)
+        if not a.is_error_frame:
+            assert (b.arbitration_id, bytes(b.data), b.is_rx) == (a.arbitration_id,
+                                                                 bytes(a.data), a.is_rx)
+
+
+def test_an_mf4_record_without_asammdf_is_refused_with_the_extra_to_install(monkeypatch):
+    import argparse
+
+    from ddhcd_rt.config.args import log_file
+    from ddhcd_rt.wire import mf4
+
+    monkeypatch.setattr(mf4, "mf4_available", lambda: False)
+    with pytest.raises(argparse.ArgumentTypeError, match=r"ddhcd\[mf4\]"):
+        log_file("/tmp/run.mf4")
