@@ -87,14 +87,15 @@ def gains(params):
 
 @pytest.fixture(scope="session")
 def soft_doc(tmp_path_factory, params):
-    """A set designed with other LQR weights: the same drive, so the same fingerprint."""
+    """A set designed with other LQR weights and the paper's law (the shipped one is the
+    servo form): the same drive, so the same fingerprint; uploading it switches the law."""
     import json
 
     from ddhcd_rt.control.gains import default_gains_path
     from ddhcd_rt.design.lqr import design
 
     d = tmp_path_factory.mktemp("soft")
-    (d / "soft.toml").write_text("[control]\nr_piston = 0.3\nr_rod = 0.3\n")
+    (d / "soft.toml").write_text('[control]\nr_piston = 0.3\nr_rod = 0.3\ntracking = "paper"\n')
     from ddhcd_rt.config.params import load_params
 
     doc = design(load_params(d / "soft.toml"))

@@ -14,11 +14,12 @@ def run(args: argparse.Namespace) -> int:
 
     params = load_params(args.config)
     acc = None if args.accumulators is None else args.accumulators == "yes"
-    doc = design(params, args.model, args.timing, acc)
+    doc = design(params, args.model, args.timing, acc, args.tracking,
+                 coulomb=not args.no_coulomb)
     dump(doc, args.output)
     summary = {"output": args.output, "id": doc["id"], "states": doc["model"]["states"],
                "model": args.model, "timing": doc["model"]["timing"],
-               "accumulators": doc["model"]["accumulators"],
+               "accumulators": doc["model"]["accumulators"], "tracking": doc["tracking"],
                "spectral_radius": doc["spectral_radius"],
                "observer_spectral_radius": doc["observer_spectral_radius"],
                "stable": doc["spectral_radius"] < 1.0, "fingerprint": doc["fingerprint"],
@@ -36,6 +37,12 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="FIR timing (default: control.fir_timing)")
     p.add_argument("--accumulators", choices=("yes", "no"), default=None,
                    help="accumulators in the design model (default: control.model_accumulators)")
+    p.add_argument("--tracking", choices=("paper", "servo"), default=None,
+                   help="paper: u = -K x_s (the paper's law); servo: the same K on the error "
+                        "to the reference's state trajectory plus the model-inverse "
+                        "feedforward (docs/control.md; default: control.tracking)")
+    p.add_argument("--no-coulomb", action="store_true",
+                   help="servo: leave the Coulomb friction out of the feedforward")
     p.add_argument("-o", "--output", metavar="GAINS.json", required=True, type=out_file)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run)

@@ -32,7 +32,8 @@ def run(args: argparse.Namespace) -> int:
                        gains_path=args.gains, config=args.config, offline=not args.no_offline,
                        extra_rig_args=(("--bitrate", str(args.bitrate)) if args.bitrate
                                        else ()),
-                       extra_ctl_args=(("--record", args.record) if args.record else ()))
+                       extra_ctl_args=(("--record", args.record) if args.record else ()),
+                       shape=args.shape)
     if burner is not None:
         out["stress"] = burner
     if args.json:
@@ -117,6 +118,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=positive_float, default=None,
                    help="seconds (default 10; 3 per fault with --fault)")
     p.add_argument("--reference", default=None)
+    p.add_argument("--shape", action="store_true",
+                   help="play a reference that asks more flow than the banks deliver slower")
     p.add_argument("--lockstep", action="store_true",
                    help="the rig advances when the command arrives (deterministic)")
     p.add_argument("--gains", default=None, metavar="GAINS.json",

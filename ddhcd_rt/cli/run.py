@@ -64,7 +64,15 @@ def run(args: argparse.Namespace) -> int:
             raise GainError(f"{gains_file}: {exc}") from None
         source = f"file:{gains_file}"
     check = make_check(params, gains)  # uploads: the running set's structure
-    ref = position_reference(params, _pick(args.reference, settings, "reference"))
+    from ddhcd_rt.control.feedforward import fit_reference
+
+    ref, fit = fit_reference(params, position_reference(params, _pick(args.reference, settings,
+                                                                      "reference")),
+                             args.shape)
+    if fit["time_scale"] != 1.0:
+        log.warning("reference shaped: played %.3f times as fast (it asked %.2f of a bank's "
+                    "flow)", fit["time_scale"], max(fit["demand"]["piston"],
+                                                    fit["demand"]["rod"]))
     ctl = Controller(gains, params.ddm.chambers_per_bank, ref,
                      params.control.rod_pressure_reference_pa, ts)
     notify, wd_interval = notifier()
@@ -108,6 +116,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="gain file (used when the state directory has no active set)")
     p.add_argument("--config", metavar="FILE")
     p.add_argument("--reference", metavar="NAME|FILE.csv", default=None)
+    p.add_argument("--shape", action="store_true",
+                   help="play a reference that asks more flow than the banks deliver slower "
+                        "until it fits (default: refused at start, naming the limit)")
     p.add_argument("--etc", metavar="DIR", help="read DIR/controller.toml (the service: "
                    "/etc/ddhcd, or $CONFIGURATION_DIRECTORY)")
     p.add_argument("--state-dir", metavar="DIR", help="persist uploaded gain sets here "

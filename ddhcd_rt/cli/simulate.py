@@ -15,7 +15,8 @@ def run(args: argparse.Namespace) -> int:
 
     params = load_params(args.config)
     gains = load(args.gains, params.fingerprint(), params.ddm.sample_period_s)
-    res = simulate(params, gains, args.reference, args.duration, args.full_state, progress=True)
+    res = simulate(params, gains, args.reference, args.duration, args.full_state, progress=True,
+                   shape=args.shape)
     out = out_dir(args.out)
     m = dict(res.metrics)
     m["gains_id"] = gains.id
@@ -32,6 +33,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="closed loop against the non-linear plant (no CAN)")
     p.add_argument("--config", metavar="FILE")
     p.add_argument("--gains", metavar="GAINS.json", required=True)
+    p.add_argument("--shape", action="store_true",
+                   help="a reference that asks more flow than the banks deliver is played "
+                        "slower until it fits (default: refused, naming the limit)")
     p.add_argument("--reference", metavar="NAME|FILE.csv", default=None,
                    help="sine, trapezoid, step, hold or a CSV t_s,position_m")
     p.add_argument("--duration", type=positive_float, default=10.0, help="model seconds")

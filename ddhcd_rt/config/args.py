@@ -17,7 +17,8 @@ from typing import Any
 from ddhcd_rt.core.errors import DdhcdError
 
 # optional dependencies -> the extra that installs them
-OPTIONAL = {"control": "design", "matplotlib": "design", "foxglove": "live"}
+OPTIONAL = {"control": "design", "matplotlib": "design", "foxglove": "live",
+            "distributed": "sweep", "dask": "sweep", "asammdf": "mf4"}
 
 
 # -- argument types (argparse reports a bad value in one line, exit code 2) -----------------

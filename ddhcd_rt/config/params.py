@@ -189,6 +189,8 @@ class Control:
     q_integral_pressure: float = _nonneg()
     r_piston: float = _pos()
     r_rod: float = _pos()
+    tracking: str = field(default="servo",
+                          metadata={"check": "choice", "choices": ("paper", "servo")})
 
 
 @dataclass(frozen=True)
@@ -199,6 +201,11 @@ class Reference:
     mean_position_m: float = _nonneg()
     amplitude_m: float = _nonneg()
     frequency_hz: float = _pos()
+    fade_in_s: float = _nonneg()            # sine: the amplitude's smooth rise from 0
+    prefilter_s: float = _nonneg()          # step: the prefilter's time constant (4 poles)
+    velocity_max_m_s: float = _pos()        # move: the S-curve's limits
+    acceleration_max_m_s2: float = _pos()
+    jerk_max_m_s3: float = _pos()
 
 
 @dataclass(frozen=True)
@@ -239,7 +246,8 @@ class Params:
 
     # the LQR weights only shape the response: a gain set designed with other weights is
     # still for this drive, and an engineer must be able to upload it
-    TUNING_KEYS = ("q_integral_position", "q_integral_pressure", "r_piston", "r_rod")
+    TUNING_KEYS = ("q_integral_position", "q_integral_pressure", "r_piston", "r_rod",
+                   "tracking")
 
     def fingerprint(self) -> str:
         """SHA-256 (hex, 16 chars) over what a gain set must have been designed for: the

@@ -24,7 +24,9 @@ import numpy as np
 from ddhcd_rt.core.errors import GainError
 
 GAIN_SCHEMA = "ddhcd.gains"
-GAIN_VERSION = 1
+GAIN_VERSION = 2          # 2: the tracking form and its feedforward (1 still loads: paper)
+GAIN_VERSIONS = (1, 2)
+TRACKINGS = ("paper", "servo")   # u = -K x_s (the paper) | the servo form (docs/control.md)
 TIMINGS = ("rig", "paper")   # FIR timing of the design model (design.dlti.fir_taps)
 
 
@@ -60,6 +62,8 @@ class GainSet:
     ts: float
     spectral_radius: float
     doc: dict[str, Any]
+    tracking: str = "paper"
+    feedforward: dict[str, float] | None = None   # the servo form's (FF_KEYS, SI)
 
     @property
     def n_states(self) -> int:
@@ -82,6 +86,8 @@ SCHEMA_V1: dict[str, Any] = {
     "spectral_radius": _NUMBER, "observer_spectral_radius": _NUMBER,
     "design_time_s": _NUMBER, "riccati_S_trace": _NUMBER,
 }
+# version 2: the same, and the tracking form with the servo form's feedforward
+SCHEMA_V2: dict[str, Any] = {**SCHEMA_V1, "tracking": str, "feedforward": dict}
 OPTIONAL_V1 = frozenset({"design_time_s", "riccati_S_trace", "observer_spectral_radius",
                          "model.accumulators", "model.states", "model.x_lin_m",
                          "design.Q", "design.R"})
@@ -164,9 +170,12 @@ def validate(doc: Any, fingerprint: str, sample_period_s: float) -> GainSet:
         raise GainError("not a JSON object")
     if doc.get("schema") != GAIN_SCHEMA:
         raise GainError(f"unknown schema {doc.get('schema')!r:.60} (expected {GAIN_SCHEMA!r})")
-    if doc.get("version") != GAIN_VERSION:
-        raise GainError(f"unknown version {doc.get('version')!r:.20} (expected {GAIN_VERSION})")
-    _check_schema(doc, SCHEMA_V1, OPTIONAL_V1)
+    version = doc.get("version")
+    if version not in GAIN_VERSIONS or isinstance(version, bool):
+        raise GainError(f"unknown version {version!r:.20} (known: "
+                        f"{', '.join(map(str, GAIN_VERSIONS))})")
+    _check_schema(doc, SCHEMA_V2 if version == 2 else SCHEMA_V1,
+                  OPTIONAL_V1 | {"feedforward"})
     if doc["fingerprint"] != fingerprint:
         raise GainError(f"fingerprint {doc['fingerprint']!r:.40} is for other parameters "
                         f"(this controller: {fingerprint!r})")
@@ -214,8 +223,42 @@ def validate(doc: Any, fingerprint: str, sample_period_s: float) -> GainSet:
     rho_obs = float(np.abs(np.linalg.eigvals(Ap - L @ Cm @ Ap)).max())
     if not rho_obs < 1.0:
         raise GainError(f"unstable observer: spectral radius {rho_obs:.6f} >= 1")
+    tracking = doc.get("tracking", "paper")
+    if tracking not in TRACKINGS:
+        raise GainError(f"tracking {tracking!r:.40} unknown ({' or '.join(TRACKINGS)})")
+    ff = None
+    if tracking == "servo":
+        ff = _feedforward(doc.get("feedforward"))
+    elif "feedforward" in doc:
+        raise GainError("feedforward: only a servo gain set has one")
     return GainSet(doc["id"], kind, timing, p, n_p, K_s, L, Ap, Bp, taps_p, taps_r, norm,
-                   float(ts), rho, doc)
+                   float(ts), rho, doc, tracking, ff)
+
+
+def _feedforward(sec: Any) -> dict[str, float]:
+    """The servo form's feedforward section: every key of FF_KEYS, a finite number, the
+    physical ones positive (a zero area or mass cannot be inverted)."""
+    from ddhcd_rt.control.feedforward import FF_KEYS
+
+    if not isinstance(sec, dict):
+        raise GainError("feedforward: a servo gain set needs its feedforward section")
+    for k in sec:
+        if k not in FF_KEYS:
+            raise GainError(f"feedforward.{k}: unknown key (known: {', '.join(FF_KEYS)})")
+    out = {}
+    for k in FF_KEYS:
+        if k not in sec:
+            raise GainError(f"missing key 'feedforward.{k}'")
+        v = sec[k]
+        if not _is_number(v) or not math.isfinite(v):
+            raise GainError(f"feedforward.{k}: expected a finite number, got {v!r:.40}")
+        if v < 0 or (v == 0 and k in ("area_piston_m2", "area_rod_m2", "mass_kg",
+                                      "bulk_modulus_pa", "flow_per_fraction_piston_m3_s",
+                                      "flow_per_fraction_rod_m3_s")):
+            raise GainError(f"feedforward.{k}: must be {'positive' if v == 0 else 'non-negative'}"
+                            f", got {v!r}")
+        out[k] = float(v)
+    return out
 
 
 def check_model(g: GainSet, model: Any) -> None:

@@ -21,7 +21,11 @@ from typing import NamedTuple
 import numpy as np
 
 from ddhcd_rt.control.gains import GainSet
+from ddhcd_rt.control.references import as_trajectory
 from ddhcd_rt.core.timing import IDLE, MOTOR, PUMP, decision_chamber, motor_slot
+
+#: the servo form's bumpless start/switch: its bias decays with this many samples (0.1 s)
+BUMP_SAMPLES = 50
 
 
 class Sample(NamedTuple):
@@ -96,7 +100,7 @@ class Controller:
     def __init__(self, gains: GainSet, n_chambers: int, reference, p_rod_ref_pa: float,
                  sample_period_s: float) -> None:
         self.n = n_chambers
-        self.ref = reference
+        self.ref = as_trajectory(reference)
         self.p_rod_ref = p_rod_ref_pa
         self.ts = sample_period_s
         self.saturated = 0   # samples whose fractions were clipped to [-1, 1]
@@ -151,6 +155,17 @@ class Controller:
             F[iv, iv], F[iv, self._iub + bank] = 1.0, -1.0     # v(k) - ubar(k) (+ u(k))
             F[self._ixi + bank, self._ixi + bank] = 1.0        # x_i (+ the error)
         self._M = np.vstack([X, -(self._K @ S), F])
+        # the servo form (docs/control.md): u = u*(k) - K_t (x_t - x_t*(k)) - K_i x_i,
+        # i.e. the paper's -K x_s plus c(k) = u*(k) + K_t x_t*(k), x_t* the plant states on
+        # the reference, the decision histories the feedforward's own, the modulators' 0
+        self.ff = None
+        if gains.tracking == "servo":
+            from ddhcd_rt.control.feedforward import FeedForward
+
+            self.ff = FeedForward(gains.feedforward, self.ref, self._nm, self.p_rod_ref,
+                                  self.ts)
+            self._ccache: dict[int, np.ndarray] = {}
+            self._Kt = self._K[:, :n_t].copy()
         self._io = n_p + 2                                     # w(k+1) in M's output
         self._bq = (gains.Bp[:, 0] * gains.taps_p[0], gains.Bp[:, 1] * gains.taps_r[0])
 
@@ -204,12 +219,19 @@ class Controller:
             self._load(gains)
             self.reset()
             return np.zeros(2), np.zeros(2)
-        u_old = -(self._K @ self.xs)
+        k = self.k + 1
+        u_old = self._law_at(k) + np.array(self._bump_at(k))
+        was_servo = self.ff is not None
         self._load(gains)
-        n_t = self._K.shape[1] - 2
-        self.w[self._ixi:self._ixi + 2] = np.linalg.solve(
-            self._K[:, n_t:], -u_old - self._K[:, :n_t] @ self.xs[:n_t])
-        return u_old, -(self._K @ self.xs)
+        if self.ff is None:   # the paper's law: its integral states take the difference
+            n_t = self._K.shape[1] - 2
+            self.w[self._ixi:self._ixi + 2] = np.linalg.solve(
+                self._K[:, n_t:], -u_old - self._K[:, :n_t] @ self.xs[:n_t])
+            return u_old, self._law_at(k)
+        if not was_servo:     # from the paper's law: its integrals held the operating point
+            self.w[self._ixi:self._ixi + 2] = 0.0
+        self._bump_from(k, u_old)
+        return u_old, self._law_at(k) + np.array(self._bump_at(k))
 
     # -- state ------------------------------------------------------------------------
     def reset(self, sample: Sample | None = None) -> None:
@@ -222,6 +244,7 @@ class Controller:
         self._started = False
         self.k = -1                        # the sample of the last step
         self.hist0 = (IDLE, IDLE)          # ubar latched at that sample, as assumed
+        self._bump = (0, 0.0, 0.0)         # the servo form's decaying start bias
         if sample is not None:
             x = [sample.pressure_piston_pa, sample.pressure_rod_pa, 0.0, sample.position_m]
             # at rest the accumulators sit at their line pressures
@@ -229,17 +252,70 @@ class Controller:
             self.xp = np.array(x) / self._norm
             self.w[:g.n_p] = self.xp
             self._started = True
-            self.w[self._ixi:self._ixi + 2] = self.bumpless_integral()
+            # the paper's law: the integral states carry the operating point, solved so
+            # that the start is bumpless (u = 0); the servo form's carry only what the
+            # model leaves out, so they start at zero and a decaying bias makes the start
+            # bumpless instead (``_bump_from``)
+            if self.ff is None:
+                self.w[self._ixi:self._ixi + 2] = self.bumpless_integral(sample.k)
+            else:
+                self._bump_from(sample.k, np.zeros(2))
 
-    def bumpless_integral(self) -> np.ndarray:
-        """Integral states that make u = 0 at the present state (everything else as is).
+    def _law_at(self, k: int) -> np.ndarray:
+        """The law's fractions (before saturation, the bump aside) at the present state for
+        the step of sample k: -K x_s + c(k)."""
+        return -(self._K @ self.xs) + self.offset(k)
 
-        The design model is linear in the absolute (normalised) states, so the LQR steers
-        every state to zero; the integral states carry the operating point. Solving
-        -K_x x_t - K_i x_i = 0 for x_i starts (or re-starts) the loop without a bump.
+    def _bump_from(self, k: int, u_then: np.ndarray) -> None:
+        """Servo form: add b(j) = (u_then - u(k)) e^{-(j - k)/N} to the fractions of step j
+        >= k, N = BUMP_SAMPLES: the first step gives ``u_then`` (the fractions before a
+        start, zero, or the old law's at a switch), and the servo form takes over within a
+        few N without its integral states holding the difference."""
+        b = u_then - self._law_at(k)
+        self._bump = (k, float(b[0]), float(b[1]))
+    def bumpless_integral(self, k: int | None = None) -> np.ndarray:
+        """Integral states that make u = 0 at the present state (everything else as is),
+        for the step of sample ``k`` (default: the next).
+
+        The paper's law is linear in the absolute (normalised) states, so the LQR steers
+        every state to zero and the integral states carry the operating point; the servo
+        form adds c(k). Solving -K_x x_t - K_i x_i + c(k) = 0 for x_i starts (or
+        re-starts) the loop without a bump.
         """
         n_t = self._K.shape[1] - 2
-        return np.linalg.solve(self._K[:, n_t:], -self._K[:, :n_t] @ self.xs[:n_t])
+        c = self.offset(self.k + 1 if k is None else k)
+        return np.linalg.solve(self._K[:, n_t:], c - self._K[:, :n_t] @ self.xs[:n_t])
+
+    def _bump_at(self, k: int) -> tuple[float, float]:
+        k0, b0, b1 = self._bump
+        if k < k0 or (b0 == 0.0 and b1 == 0.0):
+            return 0.0, 0.0
+        f = math.exp(-(k - k0) / BUMP_SAMPLES) if k - k0 < 40 * BUMP_SAMPLES else 0.0
+        return b0 * f, b1 * f
+
+    def offset(self, k: int) -> np.ndarray:
+        """c(k) = u*(k) + K_t x_t*(k), what the servo form adds to -K x_s at the step of
+        sample k (zeros for the paper's law)."""
+        if self.ff is None:
+            return np.zeros(2)
+        c = self._ccache.get(k)
+        if c is not None:  # a function of k alone: a plan computed it a step ago
+            return c
+        if len(self._ccache) > 256:
+            self._ccache.clear()
+        ff, p = self.ff, self._p
+        xt = list(ff.reference_state(k))
+        if self.full:
+            # the histories hold ubar(k-1) ... ubar(k-p), each the decision of the step
+            # before it; the modulator states (Eq. 27) the feedforward of the last step
+            hist = [ff.fraction(k - 2 - j) for j in range(p)]
+            xt += [h[0] for h in hist] + [h[1] for h in hist]
+            xt += [0.0, 0.0]
+        u0, u1 = ff.fraction(k)
+        kx = self._Kt @ np.array(xt)
+        c = np.array([u0 + kx[0], u1 + kx[1]])
+        self._ccache[k] = c
+        return c
 
     # -- the law ----------------------------------------------------------------------
     def step(self, s: Sample, x_true: np.ndarray | None = None) -> Decisions:
@@ -277,6 +353,11 @@ class Controller:
         out = self._M @ w     # [x_p(k|k) | -K x_s | w(k+1), linear part]
         n_p = self._n_p
         r0, r1 = float(out[n_p]), float(out[n_p + 1])
+        if self.ff is not None:
+            c = self.offset(k)
+            b0, b1 = self._bump_at(k)
+            r0 += float(c[0]) + b0
+            r1 += float(c[1]) + b1
         if not (isfinite(r0) and isfinite(r1)):
             return None
         u0 = 1.0 if r0 > 1.0 else (-1.0 if r0 < -1.0 else r0)

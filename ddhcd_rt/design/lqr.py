@@ -54,9 +54,22 @@ def observer_gain(model: DLTIModel, params: Params) -> np.ndarray:
 
 
 def design(params: Params, kind: str = "full", timing: str | None = None,
-           accumulators: bool | None = None) -> dict[str, Any]:
-    """Design the controller and return the gain-file document."""
+           accumulators: bool | None = None, tracking: str | None = None,
+           coulomb: bool = True) -> dict[str, Any]:
+    """Design the controller and return the gain-file document.
+
+    ``tracking``: ``paper`` (u = -K x_s, the paper's law) or ``servo`` (the same K in the
+    servo form with the model-inverse feedforward, docs/control.md); default
+    ``control.tracking``. ``coulomb``: the servo feedforward includes the Coulomb term.
+    """
     import control
+
+    from ddhcd_rt.control.feedforward import feedforward_section
+    from ddhcd_rt.control.gains import TRACKINGS
+
+    tracking = params.control.tracking if tracking is None else tracking
+    if tracking not in TRACKINGS:
+        raise DesignError(f"tracking must be one of {', '.join(TRACKINGS)}, got {tracking!r}")
 
     t0 = time.perf_counter()
     model = build_model(params, kind, timing, accumulators)
@@ -94,6 +107,9 @@ def design(params: Params, kind: str = "full", timing: str | None = None,
         "observer_spectral_radius": rho_obs,
         "design_time_s": elapsed,
         "riccati_S_trace": float(np.trace(S)),
+        "tracking": tracking,
     }
+    if tracking == "servo":
+        doc["feedforward"] = feedforward_section(params, model, coulomb)
     doc["id"] = gain_set_id(doc)
     return doc

@@ -159,8 +159,10 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
              lockstep: bool = False, gains_path: str | None = None, config: str | None = None,
              offline: bool = True, extra_rig_args: tuple[str, ...] = (),
              extra_ctl_args: tuple[str, ...] = (),
-             startup_timeout_s: float = 900.0) -> dict[str, Any]:
+             startup_timeout_s: float = 900.0, shape: bool = False) -> dict[str, Any]:
     why = "given"
+    if shape:
+        extra_ctl_args = (*extra_ctl_args, "--shape")
     if bus is None:
         bus, why = default_bus()
     log.info("bus %s (%s)", bus, why)
@@ -189,7 +191,7 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
                      wall_s=wall, stderr=errs, rig_exit=rig_rc, controller_exit=ctl_rc)
         if offline:  # with the same gains (a design made for the config lives in tmp)
             out["offline_rms_position_error_m"] = offline_rms(
-                config, gains, reference, duration_s, cs["first_run_sample"])
+                config, gains, reference, duration_s, cs["first_run_sample"], shape)
     return judge(out)
 
 
@@ -279,7 +281,7 @@ def judge(out: dict[str, Any]) -> dict[str, Any]:
 
 
 def offline_rms(config: str | None, gains_path: str | Path, reference: str | None,
-                duration_s: float, start_sample: int | None) -> float:
+                duration_s: float, start_sample: int | None, shape: bool = False) -> float:
     """The same reference through ``simulate`` (lock-step, no CAN, measurements quantised
     as on the wire), scored over the samples the HIL controller ran."""
     from ddhcd_rt.ops.simulate import simulate
@@ -287,5 +289,5 @@ def offline_rms(config: str | None, gains_path: str | Path, reference: str | Non
     params = load_params(config)
     g = load(gains_path, params.fingerprint(), params.ddm.sample_period_s)
     r = simulate(params, g, reference, duration_s, start_sample=start_sample or 0,
-                 wire=True)
+                 wire=True, shape=shape)
     return r.metrics["rms_position_error_run_m"]

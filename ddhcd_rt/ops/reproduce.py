@@ -65,16 +65,42 @@ def plot_sigma(path: Path, omega: np.ndarray, fr: dict[str, np.ndarray], w_sv: f
     for kind, style in (("reduced", "--"), ("full", "-")):
         s = fr[f"sigma_{kind}"]
         lab = "without DDM dynamics" if kind == "reduced" else "with DDM and modulator"
-        ax.semilogx(omega, 20 * np.log10(s[:, 0]), style, label=f"sigma_max, {lab}")
-        ax.semilogx(omega, 20 * np.log10(s[:, 1]), style, lw=0.8, label=f"sigma_min, {lab}")
+        ax.semilogx(omega, 20 * np.log10(s[:, 0]), style, label=f"$\\bar\\sigma$, {lab}")
+        ax.semilogx(omega, 20 * np.log10(s[:, 1]), style, lw=0.8,
+                    label=f"$\\underline{{\\sigma}}$, {lab}")
     ax.axvline(w_sv, c="gray", ls=":", label=f"agree within 1 dB up to {w_sv:.1f} rad/s")
-    ax.set_xlabel("frequency (rad/s)")
-    ax.set_ylabel("singular value (dB)")
+    ax.set_xlabel("frequency $\\omega$ (rad/s)")
+    ax.set_ylabel("singular value $\\sigma$ (dB)")
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=150)
+    fig.savefig(path.with_suffix(".svg"))
+    plt.close(fig)
+
+
+def plot_errors(path: Path, errors: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+    """The three designs' position errors e = x_A - r on one axis (PNG and SVG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = {"reduced": "paper's law, without DDM dynamics (Fig. 12)",
+              "full": "paper's law, with DDM dynamics (Fig. 13)",
+              "servo": "servo form with model-inverse feedforward"}
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for key, (t, e) in errors.items():
+        ax.plot(t, e * 1e3, lw=1.0 if key == "servo" else 0.8, label=labels.get(key, key))
+    ax.set_xlabel("time $t$ (s)")
+    ax.set_ylabel("position error $x_A - r$ (mm)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=9)
+    ax.set_title("Position error of the three designs")
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    fig.savefig(path.with_suffix(".svg"))
     plt.close(fig)
 
 
@@ -92,20 +118,27 @@ def reproduce(params: Params, out: Path, duration_s: float = 10.0,
     plot_sigma(out / "figure11_paper_model.png", omega, fr_paper, w_sv_paper,
                "Figure 11, the paper's model (instantaneous valves, no accumulators)")
     runs: dict[str, dict[str, float]] = {}
-    for kind, fig in (("reduced", "figure12"), ("full", "figure13")):
-        doc = design(params, kind)
-        dump(doc, out / f"gains_{kind}.json")
+    errors: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for key, kind, tracking, fig, title in (
+            ("reduced", "reduced", "paper", "figure12",
+             "Figure 12: the paper's law, without the DDM dynamics in the design"),
+            ("full", "full", "paper", "figure13",
+             "Figure 13: the paper's law, with the DDM dynamics in the design"),
+            ("servo", "full", "servo", "servo",
+             "Servo form: the same K on the error, model-inverse feedforward")):
+        doc = design(params, kind, tracking=tracking)
+        dump(doc, out / f"gains_{key}.json")
         g = validate(doc, params.fingerprint(), ts)
         res = simulate(params, g, reference, duration_s, progress=True)  # a bar on a tty
-        label = "without" if kind == "reduced" else "with"
-        plot(res, str(out / f"{fig}.png"),
-             f"{fig.capitalize()}: {label} the DDM dynamics in the control design "
-             f"({g.n_states} states)")
-        runs[kind] = dict(res.metrics, states=g.n_states, spectral_radius=doc["spectral_radius"])
+        plot(res, str(out / f"{fig}.png"), f"{title} ({g.n_states} states)")
+        runs[key] = dict(res.metrics, states=g.n_states, spectral_radius=doc["spectral_radius"])
+        errors[key] = (res.col("t_s"), res.col("position_m") - res.col("reference_m"))
+    plot_errors(out / "errors.png", errors)
     summary = {"agreement_rad_s": {"singular_values_1db": w_sv, "response_10pct": w_resp,
                                    "paper_model_singular_values_1db": w_sv_paper,
                                    "paper_model_response_10pct": w_resp_paper},
-               "without_ddm": runs["reduced"], "with_ddm": runs["full"]}
+               "without_ddm": runs["reduced"], "with_ddm": runs["full"],
+               "servo": runs["servo"]}
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
     (out / "summary.md").write_text(summary_md(params, summary))
     return summary
@@ -113,6 +146,7 @@ def reproduce(params: Params, out: Path, duration_s: float = 10.0,
 
 def summary_md(params: Params, s: dict[str, Any]) -> str:
     a, b = s["without_ddm"], s["with_ddm"]
+    c = s.get("servo")
     f = params.reference.frequency_hz
     rows = [
         ("states of the design model", "states", "{:.0f}"),
@@ -140,10 +174,11 @@ def summary_md(params: Params, s: dict[str, Any]) -> str:
              f"about {params.reference.mean_position_m * 1e3:.0f} mm at {f:g} Hz; rod pressure "
              f"{params.control.rod_pressure_reference_pa / 1e5:g} bar; "
              f"{a['duration_s']:.0f} s on the non-linear plant, estimated state.", "",
-             "| | without DDM dynamics (Fig. 12) | with DDM dynamics (Fig. 13) |",
-             "| --- | --- | --- |"]
+             "| | without DDM dynamics (Fig. 12) | with DDM dynamics (Fig. 13) | servo form |",
+             "| --- | --- | --- | --- |"]
     for label, key, how in rows:
-        lines.append(f"| {label} | {fmt(a[key], how)} | {fmt(b[key], how)} |")
+        servo = fmt(c[key], how) if c and key in c else ""
+        lines.append(f"| {label} | {fmt(a[key], how)} | {fmt(b[key], how)} | {servo} |")
     ag = s["agreement_rad_s"]
     lag_deg = b["phase_lag_s"] * f * 360
     claims = [
@@ -181,6 +216,16 @@ def summary_md(params: Params, s: dict[str, Any]) -> str:
               "| --- | --- | --- |"]
     for text, ok, ev in claims:
         lines.append(f"| {text} | {'yes' if ok else 'no'} | {ev} |")
+    if c:
+        lines += ["", "## Beyond the paper: the servo form (docs/control.md)", "",
+                  f"The same LQR gains acting on the error to the reference's state "
+                  f"trajectory, with the model-inverse feedforward: RMS position error "
+                  f"{c['rms_position_error_m'] * 1e3:.2f} mm against "
+                  f"{b['rms_position_error_m'] * 1e3:.2f} mm "
+                  f"({b['rms_position_error_m'] / c['rms_position_error_m']:.0f}x better), "
+                  f"lag {c.get('phase_lag_s', float('nan')) * 1e3:.1f} ms against "
+                  f"{b.get('phase_lag_s', float('nan')) * 1e3:.0f} ms."]
     lines += ["", "Figures: `figure11.png`, `figure11_paper_model.png`, `figure12.png`, "
-              "`figure13.png`; gains: `gains_reduced.json`, `gains_full.json`.", ""]
+              "`figure13.png`, `servo.png`, `errors.png` (each also as .svg); gains: "
+              "`gains_reduced.json`, `gains_full.json`, `gains_servo.json`.", ""]
     return "\n".join(lines)

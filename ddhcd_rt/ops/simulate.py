@@ -38,8 +38,15 @@ class SimResult:
         return self.records[:, COLUMNS.index(name)]
 
 
-def make_controller(params: Params, gains: GainSet, reference: str | None) -> Controller:
-    return Controller(gains, params.ddm.chambers_per_bank, position_reference(params, reference),
+def make_controller(params: Params, gains: GainSet, reference: str | None,
+                    shape: bool = False) -> Controller:
+    """The runtime controller for ``reference`` (a name or CSV), which must ask no more
+    flow than the banks deliver, or with ``shape`` is played slower until it does
+    (``feedforward.fit_reference``; a refusal is a ConfigError naming the limit)."""
+    from ddhcd_rt.control.feedforward import fit_reference
+
+    ref, _ = fit_reference(params, position_reference(params, reference), shape)
+    return Controller(gains, params.ddm.chambers_per_bank, ref,
                       params.control.rod_pressure_reference_pa, params.ddm.sample_period_s)
 
 
@@ -60,16 +67,19 @@ def true_state(plant: Plant, gains: GainSet) -> np.ndarray:
 
 def simulate(params: Params, gains: GainSet, reference: str | None = None,
              duration_s: float = 10.0, full_state: bool = False, progress: bool = False,
-             start_sample: int = 0, wire: bool = False) -> SimResult:
+             start_sample: int = 0, wire: bool = False, shape: bool = False,
+             controller_params: Params | None = None) -> SimResult:
     """Run the closed loop for ``duration_s`` and compute the metrics.
 
+    ``controller_params``: what the controller believes (its reference and the flow check
+    use them; default ``params``, the plant's), for a plant that is not the design's.
     ``start_sample``: the controller idles the drive until then and starts there
     (bumpless), as the HIL node does after its first consistent samples. ``wire``: the
     measurements pass through the CAN codec (quantised to the DBC's resolution) exactly as
     the HIL controller receives them.
     """
     plant = Plant(params)
-    ctl = make_controller(params, gains, reference)
+    ctl = make_controller(controller_params or params, gains, reference, shape)
     codec = None
     if wire:
         from ddhcd_rt.wire.protocol import Codec
@@ -115,6 +125,7 @@ def simulate(params: Params, gains: GainSet, reference: str | None = None,
                     rod_pressure_reference_pa=params.control.rod_pressure_reference_pa)
     res.metrics = metrics(res, params, reference, ctl.saturated / max(n, 1))
     res.metrics["refused_samples"] = ctl.faults
+    res.metrics["reference_time_scale"] = float(getattr(ctl.ref, "s", 1.0))
     e_run = (res.col("position_m") - res.col("reference_m"))[start_sample:]
     res.metrics["rms_position_error_run_m"] = float(np.sqrt(np.mean(e_run ** 2)))
     res.decisions = rec[:, [COLUMNS.index("ubar_piston"), COLUMNS.index("ubar_rod")]]
@@ -183,37 +194,46 @@ def metrics(res: SimResult, params: Params, reference: str | None, sat_frac: flo
 
 
 def plot(res: SimResult, path: str, title: str) -> None:
-    """Figures 12-13 style: position, velocity, pressures, bank flows, decisions."""
+    """Figures 12-13 style, as a paper would print them: position and reference, the
+    position error, velocity, pressures with the rod's reference at its value, bank flows,
+    decisions (PNG at 150 dpi, and the same as SVG beside it)."""
     import matplotlib
 
     matplotlib.use("Agg")
+    from pathlib import Path
+
     import matplotlib.pyplot as plt
 
     t = res.col("t_s")
-    fig, ax = plt.subplots(5, 1, figsize=(9, 12), sharex=True)
-    ax[0].plot(t, res.col("reference_m") * 1e3, "--", label="reference")
-    ax[0].plot(t, res.col("position_m") * 1e3, label="position")
-    ax[0].set_ylabel("x_A (mm)")
-    ax[1].plot(t, res.col("velocity_m_s") * 1e3, label="velocity")
-    ax[1].plot(t, res.col("velocity_est_m_s") * 1e3, lw=0.7, label="estimate")
-    ax[1].set_ylabel("v (mm/s)")
-    ax[2].plot(t, res.col("pressure_piston_pa") / 1e5, label="piston side")
-    ax[2].plot(t, res.col("pressure_rod_pa") / 1e5, label="rod side")
-    ax[2].axhline(res.rod_pressure_reference_pa / 1e5, ls="--", c="gray", label="rod reference")
-    ax[2].set_ylabel("p (bar)")
-    ax[3].plot(t, res.col("flow_piston_m3s") * 6e4, lw=0.6, label="piston bank")
-    ax[3].plot(t, res.col("flow_rod_m3s") * 6e4, lw=0.6, label="rod bank")
-    ax[3].set_ylabel("Q (L/min)")
-    ax[4].step(t, res.col("ubar_piston"), lw=0.5, label="piston bank")
-    ax[4].step(t, res.col("ubar_rod") - 3, lw=0.5, label="rod bank (offset -3)")
-    ax[4].plot(t, res.col("u_piston"), lw=1.2, label="u piston")
-    ax[4].plot(t, res.col("u_rod") - 3, lw=1.2, label="u rod")
-    ax[4].set_ylabel("decision / u")
-    ax[4].set_xlabel("t (s)")
+    fig, ax = plt.subplots(6, 1, figsize=(9, 14), sharex=True)
+    ax[0].plot(t, res.col("reference_m") * 1e3, "--", label="reference $r$")
+    ax[0].plot(t, res.col("position_m") * 1e3, label="position $x_A$")
+    ax[0].set_ylabel("$x_A$ (mm)")
+    e = (res.col("position_m") - res.col("reference_m")) * 1e3
+    ax[1].plot(t, e, lw=0.8, c="C3", label="$x_A - r$")
+    ax[1].set_ylabel("error (mm)")
+    ax[2].plot(t, res.col("velocity_m_s") * 1e3, label="velocity $\\dot x_A$")
+    ax[2].plot(t, res.col("velocity_est_m_s") * 1e3, lw=0.7, label="estimate")
+    ax[2].set_ylabel("$\\dot x_A$ (mm/s)")
+    ax[3].plot(t, res.col("pressure_piston_pa") / 1e5, label="piston side $p_p$")
+    ax[3].plot(t, res.col("pressure_rod_pa") / 1e5, label="rod side $p_r$")
+    ax[3].axhline(res.rod_pressure_reference_pa / 1e5, ls="--", c="gray",
+                  label=f"rod reference {res.rod_pressure_reference_pa / 1e5:g} bar")
+    ax[3].set_ylabel("$p$ (bar)")
+    ax[4].plot(t, res.col("flow_piston_m3s") * 6e4, lw=0.6, label="piston bank $Q_p$")
+    ax[4].plot(t, res.col("flow_rod_m3s") * 6e4, lw=0.6, label="rod bank $Q_r$")
+    ax[4].set_ylabel("$Q$ (L/min)")
+    ax[5].step(t, res.col("ubar_piston"), lw=0.5, label="piston bank $\\bar u_p$")
+    ax[5].step(t, res.col("ubar_rod") - 3, lw=0.5, label="rod bank $\\bar u_r$ (offset -3)")
+    ax[5].plot(t, res.col("u_piston"), lw=1.2, label="$u_p$")
+    ax[5].plot(t, res.col("u_rod") - 3, lw=1.2, label="$u_r$ (offset -3)")
+    ax[5].set_ylabel("decision / $u$")
+    ax[5].set_xlabel("time $t$ (s)")
     for a in ax:
         a.grid(True, alpha=0.3)
-        a.legend(loc="upper right", fontsize=8)
+        a.legend(loc="upper right", fontsize=9, framealpha=0.8)
     ax[0].set_title(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=150)
+    fig.savefig(Path(path).with_suffix(".svg"))
     plt.close(fig)

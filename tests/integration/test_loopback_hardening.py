@@ -71,7 +71,9 @@ def test_item6_a_loopback_at_1200_rpm_keeps_the_dbc_cycles(tmp_path):
     from ddhcd_rt.ops.loopback import loopback
 
     cfg = tmp_path / "slow.toml"
-    cfg.write_text("[ddm]\nspeed_rpm = 1200.0\n")
+    # (at 1200 rpm the banks deliver 80 %: the 40 mm sine would ask 1.21 of the piston
+    # bank and be refused; 30 mm asks 0.91)
+    cfg.write_text("[ddm]\nspeed_rpm = 1200.0\n[reference]\namplitude_m = 0.03\n")
     params = load_params(cfg)
     codec = P.Codec()
     assert codec.every_samples(P.RIG_STATUS, params.ddm.sample_period_s) == 40

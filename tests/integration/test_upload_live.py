@@ -18,8 +18,9 @@ DEFAULT = json.loads(default_gains_path().read_text())
 
 def test_upload_during_a_running_loopback(tmp_path, soft_doc, wait_for_command):
     """Controller and plant emulator as two processes (udp_multicast, lock-step), the CLI
-    as a third: the upload switches at the sample it reports, without a bump or a missed
-    deadline there; ``status`` shows the new id; a restarted controller comes back with it."""
+    as a third: the upload (the paper's law over the shipped servo form) switches at the
+    sample it reports, without a bump or a missed deadline there; ``status`` shows the new
+    id; a restarted controller comes back with it."""
     import random
 
     from ddhcd_rt.ops.loopback import loopback

@@ -87,7 +87,7 @@ def test_item2_the_law_decides_idle_on_a_non_finite_value_and_the_node_holds(par
     rig = RigNode(params, rig_bus, realtime=False, duration_s=0.6, lockstep_timeout_s=2.0)
     ctl = Controller(gains, params.ddm.chambers_per_bank, ref, 40e5, params.ddm.sample_period_s)
     node = ControllerNode(ctl, ctl_bus, sample_period_s=params.ddm.sample_period_s,
-                          n_chambers=params.ddm.chambers_per_bank, end_after_silence_s=3.0,
+                          n_chambers=params.ddm.chambers_per_bank, end_after_silence_s=1.0,
                           timeout_samples=1000, realtime=False)
     out = {}
     t = threading.Thread(target=lambda: out.setdefault("c", node.run()))
@@ -375,7 +375,7 @@ def test_item6_the_rod_pressure_reference_is_drawn_at_its_value(params, gains, m
 
     monkeypatch.setattr(matplotlib.axes.Axes, "axhline", axhline)
     plot(simulate(params, gains, "hold", 0.2), str(tmp_path / "f.png"), "t")
-    assert (params.control.rod_pressure_reference_pa / 1e5, "rod reference") in lines
+    assert (params.control.rod_pressure_reference_pa / 1e5, "rod reference 40 bar") in lines
     assert params.control.rod_pressure_reference_pa == 40e5
 
 

@@ -119,8 +119,6 @@ def test_the_inline_modulator_is_the_delta_sigma_modulator(params, gains, trajec
     ref = (DeltaSigma(), DeltaSigma())
     for s in trajectory[:300]:
         d = ctl.step(s)
-        if s.k == 0:
-            continue
         assert (d.mode_piston, d.mode_rod) == (ref[0].step(d.u_piston),
                                                ref[1].step(d.u_rod))
 

@@ -1,0 +1,251 @@
+"""The servo law's reference side: the state trajectory that tracks the reference and the
+bank flows that drive the model along it (model-inverse feedforward). numpy-free floats
+per sample; the real-time process imports this.
+
+Derivation (docs/control.md, "Servo form"): the reference gives x = r, v = r', a = r'',
+j = r''' (``Trajectory.jet``), and the rod pressure has its constant reference p_r*.
+Newton's law of the design model (Eq. 19, with the optional Coulomb term of Eq. 2)
+
+    M a = A_p p_p - A_r p_r - B_v v - k x - F_c tanh(gamma v)
+
+gives the piston pressure p_p*(t) and its rate; the pressure equations (Eq. 20) with the
+accumulator lines of the design model
+
+    V_p/beta dp_p/dt = q_p - A_p v - G (p_p - p_Ap),   C_Ap dp_Ap/dt = G (p_p - p_Ap)
+    V_r/beta dp_r/dt = q_r + A_r v - G (p_r - p_Ar),   C_Ar dp_Ar/dt = G (p_r - p_Ar)
+
+give the flows q_p*, q_r* that hold them there; the accumulator pressures p_A* follow
+p* through their lines, a first-order lag (time constant C_A/G, 0.3-0.6 s here), which is
+integrated exactly per sample: the generator's only state (at a start, the lines
+settled: p_A* = p*). A bank's mean flow is its FIR
+sum times the displacement fraction, and a fraction decided at sample k flows from k+1
+on, spread over the taps: the feedforward fraction of step k is q*(t_k + lead) / sum(taps),
+lead = T_s (1.5 + the taps' centroid).
+
+``reference_state(k)`` is x_p*(t_k) in the design model's normalised coordinates,
+``fraction(k)`` the feedforward fraction per bank of step k. Both are a function of k
+only: the generator runs forward over a ring of samples and gives the same numbers to a
+step and to the plan that looked ahead.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+FF_KEYS = ("area_piston_m2", "area_rod_m2", "mass_kg", "viscous_ns_per_m",
+           "spring_n_per_m", "coulomb_n", "friction_slope_s_per_m", "dead_volume_piston_m3",
+           "dead_volume_rod_m3", "bulk_modulus_pa", "accumulator_capacity_piston_m3_per_pa",
+           "accumulator_capacity_rod_m3_per_pa", "line_conductance_m3_per_s_pa",
+           "flow_per_fraction_piston_m3_s", "flow_per_fraction_rod_m3_s", "lead_s")
+
+RING = 512   # samples the generator keeps (a plan looks ahead H, the histories back p)
+BLOCK = 64   # a (re)start begins at a block boundary, one block back (see ``_at``)
+
+
+class FeedForward:
+    """The reference trajectory of the plant states and the feedforward fractions.
+
+    ``ff``: the gain file's ``feedforward`` section (SI, ``FF_KEYS``); ``ref`` a
+    :class:`~ddhcd_rt.control.references.Trajectory`; ``norm`` the design model's
+    normalisation of the plant states (n_p = 4 or 6); ``p_rod_ref_pa`` the rod pressure's
+    reference; ``ts`` the sample period (s).
+    """
+
+    def __init__(self, ff: dict[str, Any], ref: Any, norm: tuple[float, ...],
+                 p_rod_ref_pa: float, ts: float) -> None:
+        self.ff = {k: float(ff[k]) for k in FF_KEYS}
+        self.ref, self.ts, self.pr = ref, ts, p_rod_ref_pa
+        self.nm = tuple(float(v) for v in norm)
+        self.n_p = len(self.nm)
+        f = self.ff
+        lead = f["lead_s"] / ts
+        self.L = int(math.floor(lead))           # whole samples of the lead
+        self.frac = (lead - self.L) * ts          # and the rest, s
+        g = f["line_conductance_m3_per_s_pa"]
+        self._a = [math.exp(-ts * g / c) if g > 0 and c > 0 else 0.0
+                   for c in (f["accumulator_capacity_piston_m3_per_pa"],
+                             f["accumulator_capacity_rod_m3_per_pa"])]
+        self._tau = [c / g if g > 0 else 0.0
+                     for c in (f["accumulator_capacity_piston_m3_per_pa"],
+                               f["accumulator_capacity_rod_m3_per_pa"])]
+        self._x: list[tuple[float, ...] | None] = [None] * RING  # x_p*(t_m), normalised
+        self._q: list[tuple[float, float]] = [(0.0, 0.0)] * RING  # q*(t_m + frac), m^3/s
+        self._hi = -(1 << 60)                     # the last sample generated
+        self._acc = (0.0, 0.0)                    # p_A*(t_hi), Pa
+
+    # -- the physics of one instant ---------------------------------------------------------
+    def _point(self, t: float) -> tuple[float, float, float, float, float]:
+        """(x, v, p_p*, dp_p*/dt, v) at t: the reference and Newton's law solved for p_p."""
+        f = self.ff
+        x, v, a, j = self.ref.jet(t)
+        fc, gam = f["coulomb_n"], f["friction_slope_s_per_m"]
+        th = math.tanh(gam * v) if fc else 0.0
+        force = (f["mass_kg"] * a + f["viscous_ns_per_m"] * v + f["spring_n_per_m"] * x
+                 + fc * th + f["area_rod_m2"] * self.pr)
+        dforce = (f["mass_kg"] * j + f["viscous_ns_per_m"] * a + f["spring_n_per_m"] * v
+                  + (fc * gam * (1.0 - th * th) * a if fc else 0.0))
+        ap = f["area_piston_m2"]
+        return x, v, force / ap, dforce / ap, a
+
+    def _flows(self, t: float, acc: tuple[float, float]) -> tuple[float, float, float,
+                                                                   float, float]:
+        """(q_p*, q_r*, x, v, p_p*) at t with the accumulators at ``acc`` (Pa)."""
+        f = self.ff
+        x, v, pp, dpp, _ = self._point(t)
+        beta, g = f["bulk_modulus_pa"], f["line_conductance_m3_per_s_pa"]
+        vp = f["dead_volume_piston_m3"] + f["area_piston_m2"] * x
+        vr = f["dead_volume_rod_m3"] - f["area_rod_m2"] * x
+        qp = f["area_piston_m2"] * v + vp / beta * dpp + g * (pp - acc[0])
+        qr = -f["area_rod_m2"] * v + g * (self.pr - acc[1])   # dp_r*/dt = 0
+        del vr  # the rod pressure is held: its oil term is zero
+        return qp, qr, x, v, pp
+
+    def _gen(self, m: int) -> None:
+        """Generate sample m (the one after the last, or a fresh start at m)."""
+        t = m * self.ts
+        if m != self._hi + 1:   # a start (or a jump): the lines settled, as at rest
+            _, _, pp, _, _ = self._point(t)
+            self._acc = (pp, self.pr)
+        acc = self._acc
+        x, v, pp, _, _ = self._point(t)
+        nm = self.nm
+        state = (pp / nm[0], self.pr / nm[1], v / nm[2], x / nm[3])
+        if self.n_p == 6:
+            state += (acc[0] / nm[4], acc[1] / nm[5])
+        qp, qr, *_ = self._flows(t + self.frac, acc)
+        i = m % RING
+        self._x[i] = state
+        self._q[i] = (qp, qr)
+        # the lines to the next sample: exact for p* held over the sample
+        a0, a1 = self._a
+        self._acc = (pp + (acc[0] - pp) * a0, self.pr + (acc[1] - self.pr) * a1)
+        self._hi = m
+
+    def _at(self, m: int) -> int:
+        """The ring's slot of sample m, generated if it is not kept."""
+        hi = self._hi
+        if m > hi + RING // 2 or m <= hi - RING // 2:
+            # far from what is kept: start again, at a point that depends on m alone (the
+            # block boundary one block before it), so that every caller that starts near m
+            # (a warm-up step, the first step, an offline run) gets the same numbers
+            self._gen(m - m % BLOCK - BLOCK)
+        while self._hi < m:
+            self._gen(self._hi + 1)
+        return m % RING
+
+    # -- what the law asks ------------------------------------------------------------------
+    def reference_state(self, k: int) -> tuple[float, ...]:
+        """x_p*(t_k): the plant states on the reference, normalised (n_p values)."""
+        return self._x[self._at(k)]  # type: ignore[return-value]
+
+    def fraction(self, k: int) -> tuple[float, float]:
+        """The feedforward fraction (piston, rod) of step k: the flow of t_k + lead."""
+        f = self.ff
+        qp, qr = self._q[self._at(k + self.L)]
+        return qp / f["flow_per_fraction_piston_m3_s"], qr / f["flow_per_fraction_rod_m3_s"]
+
+    def max_fractions(self, t0: float, t1: float) -> tuple[float, float, float, float]:
+        """(max |u*_p|, its time, max |u*_r|, its time) over [t0, t1]: what the reference
+        asks of the banks (``check`` refuses more than 1)."""
+        n0, n1 = int(t0 / self.ts), int(t1 / self.ts)
+        best = [0.0, t0, 0.0, t0]
+        for k in range(n0, n1 + 1):
+            up, ur = self.fraction(k)
+            if abs(up) > best[0]:
+                best[0], best[1] = abs(up), k * self.ts
+            if abs(ur) > best[2]:
+                best[2], best[3] = abs(ur), k * self.ts
+        return best[0], best[1], best[2], best[3]
+
+
+def feedforward_section(params: Any, model: Any, coulomb: bool = True) -> dict[str, float]:
+    """The gain file's ``feedforward`` section for ``params`` and the design model (the
+    same linearisation: beta at the paper's pressure, the accumulator capacities and line
+    conductance at x_lin)."""
+    from ddhcd_rt.control.model import accumulator_linearisation, cylinder_bulk_modulus
+
+    c = params.cylinder
+    taps_p, taps_r = model.taps_p, model.taps_r
+    dv = taps_p / taps_p.sum()
+    centroid = float(sum(j * w for j, w in enumerate(dv)))
+    cap_p, cap_r, g = accumulator_linearisation(params, model.x_lin)
+    acc = model.accumulators
+    return {
+        "area_piston_m2": c.area_piston_m2, "area_rod_m2": c.area_rod_m2,
+        "mass_kg": c.mass_kg, "viscous_ns_per_m": c.viscous_friction_ns_per_m,
+        "spring_n_per_m": c.spring_n_per_m,
+        "coulomb_n": c.coulomb_friction_n if coulomb else 0.0,
+        "friction_slope_s_per_m": c.friction_slope_s_per_m,
+        "dead_volume_piston_m3": c.dead_volume_piston_m3,
+        "dead_volume_rod_m3": c.dead_volume_rod_m3,
+        "bulk_modulus_pa": cylinder_bulk_modulus(params),
+        "accumulator_capacity_piston_m3_per_pa": cap_p if acc else 0.0,
+        "accumulator_capacity_rod_m3_per_pa": cap_r if acc else 0.0,
+        "line_conductance_m3_per_s_pa": g if acc else 0.0,
+        "flow_per_fraction_piston_m3_s": float(taps_p.sum()),
+        "flow_per_fraction_rod_m3_s": float(taps_r.sum()),
+        "lead_s": model.ts * (1.5 + centroid),
+    }
+
+
+#: a shaped reference leaves the feedback this much of each bank's flow
+SHAPE_MARGIN = 0.9
+
+
+def reference_span_s(ref: Any) -> float:
+    """How long a reference must be looked at to see all it asks (s): a period after its
+    fade-in where it repeats, else past its last change (a CSV's end, a step's prefilter
+    settled)."""
+    if getattr(ref, "period", None):
+        return float(getattr(ref, "fade", 0.0)) + float(ref.period)
+    if hasattr(ref, "t1"):
+        return float(ref.t1) + 0.5
+    if hasattr(ref, "t0") and hasattr(ref, "tau"):
+        return float(ref.t0) + 12.0 * float(ref.tau) + 0.1
+    return 10.0
+
+
+def demand(params: Any, ref: Any, t_end: float | None = None) -> dict[str, float]:
+    """What ``ref`` asks of the banks: the feedforward fraction's peak per bank and when
+    (the inverse of the design model: the flow into the cylinder, the oil and the
+    accumulators, the Coulomb term aside), over ``[0, t_end]`` (default
+    ``reference_span_s``)."""
+    from ddhcd_rt.control.model import Normalisation, build_model
+
+    model = build_model(params)
+    norm = Normalisation.from_params(params).P(model.n_p).diagonal()
+    # the Coulomb term left out: its pressure swing at a velocity reversal asks a short
+    # burst of line flow whatever the reference, which the feedback rides out saturated
+    ff = FeedForward(feedforward_section(params, model, coulomb=False), ref, tuple(norm),
+                     params.control.rod_pressure_reference_pa, model.ts)
+    up, tp, ur, tr = ff.max_fractions(0.0, reference_span_s(ref) if t_end is None else t_end)
+    return {"piston": up, "piston_at_s": tp, "rod": ur, "rod_at_s": tr}
+
+
+def fit_reference(params: Any, ref: Any, shape: bool = False) -> tuple[Any, dict[str, Any]]:
+    """``ref`` if the banks can deliver what it asks (each fraction's peak <= 1), else
+    with ``shape`` the same reference played slower (by the largest factor whose peak is
+    <= SHAPE_MARGIN, found by bisection), else a ConfigError with the limit it breaks."""
+    from ddhcd_rt.config.params import ConfigError
+    from ddhcd_rt.control.references import time_scaled
+
+    d = demand(params, ref)
+    peak = max(d["piston"], d["rod"])
+    info: dict[str, Any] = {"demand": d, "time_scale": 1.0}
+    if peak <= 1.0:
+        return ref, info
+    bank = "piston" if d["piston"] >= d["rod"] else "rod"
+    if not shape:
+        raise ConfigError(
+            f"reference {getattr(ref, 'name', '?')!r} asks the {bank} bank for "
+            f"{peak:.2f} of its flow at t = {d[bank + '_at_s']:.3f} s (the banks deliver "
+            f"1.00, their accumulators included): slow it down, or pass --shape")
+    lo, hi = 0.0, 1.0
+    for _ in range(24):
+        mid = 0.5 * (lo + hi)
+        dm = demand(params, time_scaled(ref, mid))
+        lo, hi = (mid, hi) if max(dm["piston"], dm["rod"]) <= SHAPE_MARGIN else (lo, mid)
+    shaped = time_scaled(ref, lo)
+    info.update(time_scale=lo, shaped_demand=demand(params, shaped))
+    return shaped, info
