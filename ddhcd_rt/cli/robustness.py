@@ -63,8 +63,8 @@ def run_sweep(args: argparse.Namespace) -> int:
                     progress=not args.json)
     files = write_sweep(res, out_dir(args.out))
     res["files"] = [str(f) for f in files]
-    print_result(res if args.json else {k: res[k] for k in ("points", "stable", "best",
-                                                             "files")}, args.json)
+    print_result(res if args.json else {k: res[k] for k in ("points", "stable", "refused",
+                                                             "best", "files")}, args.json)
     return 0
 
 

@@ -78,7 +78,7 @@ def run_point(point: dict[str, Any]) -> dict[str, Any]:
     """
     import os
 
-    from ddhcd_rt.config.params import load_params
+    from ddhcd_rt.config.params import ConfigError, load_params
     from ddhcd_rt.control.gains import validate
     from ddhcd_rt.core.errors import DesignError
     from ddhcd_rt.design.lqr import design
@@ -94,8 +94,11 @@ def run_point(point: dict[str, Any]) -> dict[str, Any]:
                      dp.ddm.sample_period_s)
     except DesignError as exc:
         return dict(row, stable=False, error=str(exc))
-    res = simulate(pp, g, point.get("reference"), point.get("duration_s", 10.0),
-                   shape=bool(point.get("shape")), controller_params=dp)
+    try:
+        res = simulate(pp, g, point.get("reference"), point.get("duration_s", 10.0),
+                       shape=bool(point.get("shape")), controller_params=dp)
+    except ConfigError as exc:   # this plant cannot give what the reference asks
+        return dict(row, stable=False, refused=str(exc))
     m = res.metrics
     t = res.col("t_s")
     e = res.col("position_m") - res.col("reference_m")
@@ -186,7 +189,8 @@ def table_md(result: dict[str, Any]) -> str:
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in result["rows"]:
         if "rms_position_error_m" not in r:
-            lines.append(f"| {r['case']} | no ({r.get('error', '')}) | | | | | |")
+            why = r.get("error") or r.get("refused", "")
+            lines.append(f"| {r['case']} | no ({why}) | | | | | |")
             continue
         lines.append(f"| {r['case']} | {'yes' if r['stable'] else 'no'} | "
                      f"{r['rms_position_error_m'] * 1e3:.2f} | "
@@ -223,7 +227,8 @@ def sweep(config: str | None = None, q_position: Iterable[float] = (1.0, 5.0, 50
         r.pop("config", None)
     stable = [r for r in rows if r.get("stable")]
     best = min(stable, key=lambda r: r["rms_position_error_m"]) if stable else None
-    return {"rows": rows, "points": len(rows), "stable": len(stable), "best": best}
+    return {"rows": rows, "points": len(rows), "stable": len(stable),
+            "refused": sum(1 for r in rows if "refused" in r), "best": best}
 
 
 def write_sweep(result: dict[str, Any], out: Path) -> list[Path]:
