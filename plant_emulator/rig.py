@@ -23,15 +23,15 @@ from __future__ import annotations
 import math
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from itertools import islice
 from typing import Any
 
 import can
-import numpy as np
 
 from ddhcd_rt.config.params import Params
+from ddhcd_rt.core.stats import percentiles
 from ddhcd_rt.core.timing import IDLE, MOTOR, PUMP, motor_slot, pump_slot
 from ddhcd_rt.wire import protocol as proto
 from ddhcd_rt.wire.node import Node
@@ -68,14 +68,6 @@ class RigStats:
 
 
 EVENTS = 20000
-
-
-def _pct(xs: Sequence[float]) -> dict[str, float]:
-    if not xs:
-        return {"p50": math.nan, "p99": math.nan, "max": math.nan, "n": 0}
-    a = np.asarray(xs)
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-            "max": float(a.max()), "n": int(a.size)}
 
 
 SPIN_S = 0.3e-3  # the last part of a wait is spent spinning: time.sleep overshoots ~80 us
@@ -371,9 +363,10 @@ class RigNode(Node):
                         "idled": s.idled, "idled_while_the_rig_was_late": s.idled_late},
             "bad_reasons": dict(s.bad_reasons),
             "rejected_frames": dict(self.rx.rejected),
-            "lateness_us": _pct(s.lateness_us), "command_latency_us": _pct(s.latency_us),
-            "publish_us": _pct([p for p, _ in s.phase_us]),
-            "plant_step_us": _pct([q for _, q in s.phase_us]),
+            "lateness_us": percentiles(s.lateness_us),
+            "command_latency_us": percentiles(s.latency_us),
+            "publish_us": percentiles([p for p, _ in s.phase_us]),
+            "plant_step_us": percentiles([q for _, q in s.phase_us]),
             "bus_errors": {**{f"send_error:{k}": v for k, v in self.send_errors.items()},
                            **{f"recv_error:{k}": v for k, v in self.recv_errors.items()}},
             "command_events": list(s.events),

@@ -11,6 +11,7 @@ import numpy as np
 
 from ddhcd_rt.config.args import positive_int, print_result
 from ddhcd_rt.config.params import load_params
+from ddhcd_rt.core.stats import percentiles
 
 log = logging.getLogger(__name__)
 
@@ -46,9 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from ddhcd_rt.ops import nodebench
 
     out = {"steps": n, "states": g.n_states,
-           "step_us": {"p50": float(np.percentile(us, 50)),
-                       "p99": float(np.percentile(us, 99)),
-                       "max": float(us.max()), "mean": float(us.mean())},
+           "step_us": dict(percentiles(us), mean=float(us.mean())),
            "design_s": design_s}
     gc.disable()
     try:

@@ -23,6 +23,7 @@ import numpy as np
 
 from ddhcd_rt.config.params import Params
 from ddhcd_rt.control.gains import GainSet
+from ddhcd_rt.core.stats import percentiles
 from ddhcd_rt.ops.simulate import make_controller
 from ddhcd_rt.runtime.node import ControllerNode
 from ddhcd_rt.wire import protocol as proto
@@ -82,12 +83,6 @@ def _run(node: ControllerNode, rig: _Rig, k0: int, n: int, sleep_s: float,
     return out
 
 
-def _pct(us: np.ndarray) -> dict[str, float]:
-    us = us[np.isfinite(us)]
-    return {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)),
-            "max": float(us.max()), "n": int(us.size)}
-
-
 def node_time(params: Params, gains: GainSet, samples: int = 5000,
               sleep_s: float = 0.0) -> dict[str, float]:
     """p50/p99/max (us) of the node's time per sample over ``samples`` samples, after 500
@@ -96,7 +91,7 @@ def node_time(params: Params, gains: GainSet, samples: int = 5000,
     rig = _Rig(np.random.default_rng(1))
     try:
         _run(node, rig, 0, 500, 0.0)
-        return _pct(_run(node, rig, 500, samples, sleep_s))
+        return percentiles(_run(node, rig, 500, samples, sleep_s))
     finally:
         bus.shutdown()
 
@@ -135,4 +130,5 @@ def law_time(params: Params, gains: GainSet, samples: int = 20000) -> dict[str, 
         ctl.plan(h)
         t2 = time.perf_counter_ns()
         step[k], plan[k] = (t1 - t0) / 1e3, (t2 - t1) / 1e3
-    return {"step_us": _pct(step[500:]), "plan_us": _pct(plan[500:]), "horizon": h}
+    return {"step_us": percentiles(step[500:]), "plan_us": percentiles(plan[500:]),
+            "horizon": h}

@@ -28,6 +28,7 @@ import numpy as np
 
 from ddhcd_rt.control.law import Controller, Sample
 from ddhcd_rt.core.errors import GainError
+from ddhcd_rt.core.stats import percentiles
 from ddhcd_rt.core.timing import IDLE
 from ddhcd_rt.runtime import assembly as A
 from ddhcd_rt.wire import protocol as proto
@@ -512,8 +513,7 @@ class ControllerNode(Node):
             "rms_position_error_m": float(np.sqrt(np.mean(e ** 2))) if e.size else math.nan,
             "max_position_error_m": float(np.abs(e).max()) if e.size else math.nan,
             "max_pressure_error_bar": float(np.abs(pe).max() / 1e5) if pe.size else math.nan,
-            "compute_us": {"p50": float(np.percentile(cu, 50)),
-                           "p99": float(np.percentile(cu, 99)), "max": float(cu.max())},
+            "compute_us": percentiles(cu),
             "first_run_sample": self.first_run_sample,
             "gain_switches": self.gain_switches, "holds": self.holds,
             "resume_u_max": max(self.resume_u, default=0.0), "resumes": len(self.resume_u),

@@ -23,6 +23,7 @@ from typing import Any
 
 import can
 
+from ddhcd_rt.core.stats import percentiles
 from ddhcd_rt.wire.protocol import frame_bits_worst_case
 
 
@@ -108,15 +109,11 @@ class CanWire:
 
     def report(self, now: float) -> dict[str, Any]:
         span = (now - self.t_first) if self.t_first is not None else 0.0
-        delays = {f"0x{fid:03x}": _pct_us(v) for fid, v in sorted(self.queue_delay_s.items())}
+        delays = {f"0x{fid:03x}": percentiles(v, 1e6)
+                  for fid, v in sorted(self.queue_delay_s.items())}
         return {"bitrate": self.bitrate, "frames": dict(self.frames),
                 "load": self.busy_s / span if span > 0 else 0.0,
                 "queue_delay_us": delays}
 
 
-def _pct_us(xs: list[float]) -> dict[str, float]:
-    s = sorted(xs)
-    if not s:
-        return {"p50": 0.0, "p99": 0.0, "max": 0.0}
-    return {"p50": s[len(s) // 2] * 1e6, "p99": s[min(len(s) - 1, int(len(s) * 0.99))] * 1e6,
-            "max": s[-1] * 1e6}
+

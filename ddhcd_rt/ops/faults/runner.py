@@ -193,10 +193,12 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
             None)
     if "rig" in who and hit_rig is not None:
         # the rig's reaction: the first sample it latched without a fresh command (its
-        # plan, or idle), or a command it refused as late or bad
+        # plan, or idle), or a command it refused as late or bad; a sample it idled while
+        # it was itself late is the machine's stall of the rig, not a reaction to the
+        # fault (a CI run saw 17 of them in the corrupt window and took one as the state)
         reaction["rig"] = next(((t - hit_rig[0], RIG_REACTION[kind])
                                 for _, kind, t in rs["command_events"]
-                                if hit_rig[0] <= t <= until), None)
+                                if hit_rig[0] <= t <= until and kind != "idled_late"), None)
     # from the first sample without a fresh command, how many the plans covered before
     # the rig idled (the horizon, for a controller that is gone)
     t_s, t_e = gw["t_start"] or 0.0, gw["t_end"] or 0.0
