@@ -51,7 +51,8 @@ def cmd_openloop(args: argparse.Namespace) -> int:
     from plant_emulator.openloop import run_openloop, stroke_sequence_trace
 
     params = load_params(args.config)
-    res = run_openloop(params, args.piston, args.rod, args.fraction, args.duration)
+    res = run_openloop(params, args.piston, args.rod, args.fraction, args.duration,
+                       hold_s=args.hold)
     _print(res.summary(), args.json)
     if args.plot:
         from plant_emulator.plots import plot_openloop
@@ -104,6 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--fraction", type=_fraction, default=0.5,
                    help="fraction of the decisions in that mode, evenly spread (0..1)")
     o.add_argument("--duration", type=positive_float, default=0.5, help="model seconds")
+    o.add_argument("--hold", metavar="S", type=positive_float, default=None,
+                   help="then S seconds with every chamber idle; reports creep_m_s, the "
+                        "mean piston speed over the last second of it (or all of a shorter "
+                        "hold)")
     o.add_argument("--json", action="store_true", help="print one JSON object")
     o.add_argument("--plot", metavar="FILE.png", type=out_file,
                    help="Figure-4-style plot (needs matplotlib)")

@@ -36,6 +36,7 @@ def _orifice(g: float, dp: float, dp_lam2: float) -> tuple[float, float]:
     r = math.sqrt(math.sqrt(dp * dp + dp_lam2))
     return g * dp / r, g * (0.5 * dp * dp + dp_lam2) / (r * r * r * r * r)
 friction_force = _jit(physics.friction_force)
+karnopp_step = _jit(physics.karnopp_step)
 end_stop_force = _jit(physics.end_stop_force)
 accumulator_pressure = _jit(physics.accumulator_pressure)
 poppet_position = _jit(physics.poppet_position)
@@ -55,9 +56,9 @@ N_INT = 9
     P_M, P_K, P_AP, P_AR, P_BC, P_FC, P_FS, P_VS, P_GAM, P_VP0, P_VR0, P_STROKE, P_KSTOP,
     P_CSTOP, P_VAP, P_VAR, P_KAP, P_PAP0, P_PAR0, P_KV, P_PATM, P_OMEGA, P_VDP, P_VDR,
     P_KF, P_TS, P_PL, P_CRACK, P_DPL2, P_PMIN, P_A_LATCH_M, P_A_LATCH_P, P_A_LP, P_A_HP,
-    P_A_HM, P_THETA0, P_KFL, P_PREL, P_GREL,
-) = range(39)
-N_PAR = 39
+    P_A_HM, P_THETA0, P_KFL, P_PREL, P_GREL, P_KARNOPP,
+) = range(40)
+N_PAR = 40
 
 # --- accumulators (integrated quantities): float64[N_ACC]
 (
@@ -299,10 +300,13 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
         x = mech[X]
         v = mech[V]
         f_p = mech[PP] * P[P_AP] - mech[PR] * P[P_AR]
-        f_fric = friction_force(v, P[P_BC], P[P_FC], P[P_FS], P[P_VS], P[P_GAM])
-        f = f_p - P[P_K] * x - f_fric + end_stop_force(x, v, P[P_STROKE], P[P_KSTOP],
-                                                        P[P_CSTOP])
-        v = v + dt * f / P[P_M]
+        f_app = f_p - P[P_K] * x + end_stop_force(x, v, P[P_STROKE], P[P_KSTOP], P[P_CSTOP])
+        if P[P_KARNOPP] > 0.0:
+            v, f_fric = karnopp_step(v, f_app, P[P_M], dt, P[P_BC], P[P_FC], P[P_FS],
+                                     P[P_VS])
+        else:
+            f_fric = friction_force(v, P[P_BC], P[P_FC], P[P_FS], P[P_VS], P[P_GAM])
+            v = v + dt * (f_app - f_fric) / P[P_M]
         x = x + dt * v
         mech[V] = v
         mech[X] = x

@@ -86,6 +86,7 @@ def pack_params(params: Params) -> np.ndarray:
         K.P_PMIN: d.cavitation_pressure_abs_pa - o.atmospheric_pressure_pa,
         K.P_KFL: d.lpv_flow_coefficient_sqrt_pa_s_per_m3,
         K.P_PREL: params.relief.pressure_pa, K.P_GREL: params.relief.conductance_m3_per_s_pa,
+        K.P_KARNOPP: 1.0 if params.simulation.friction_law == "karnopp" else 0.0,
         K.P_A_LATCH_M: phi_m,
         K.P_A_LATCH_P: (phi_m - math.pi) % two_pi,
         K.P_A_LP: (math.radians(d.angle_lpv_pump_deg) - lead) % two_pi,

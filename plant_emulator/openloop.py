@@ -38,11 +38,13 @@ class OpenLoopResult:
     totals: dict[str, float]
     final: dict[str, float]
     samples: np.ndarray  # per sample: t, x, v, p_p, p_r
+    hold: dict[str, float] | None = None   # the all-idle hold after the run (``hold_s``)
 
     def summary(self) -> dict[str, float]:
         d = self.duration_s
         t = self.totals
         return {
+            **(self.hold or {}),
             "duration_s": d,
             "mean_flow_piston_m3s": t["volume_piston_bank_m3"] / d,
             "mean_flow_rod_m3s": t["volume_rod_bank_m3"] / d,
@@ -62,8 +64,16 @@ class OpenLoopResult:
 
 
 def run_openloop(params: Params, piston: str, rod: str, fraction: float, duration_s: float,
-                 plant: Plant | None = None) -> OpenLoopResult:
-    """Run the rig with a fraction of each bank's decisions in the given mode."""
+                 plant: Plant | None = None, hold_s: float | None = None) -> OpenLoopResult:
+    """Run the rig with a fraction of each bank's decisions in the given mode; then, with
+    ``hold_s``, that long with every chamber idle (the digital valves hold the oil: the
+    load should stand), and report how fast the piston still moves at its end.
+
+    The totals and ``duration_s`` are those of the driven run; the hold adds
+    ``hold_s``, ``creep_m_s`` (mean piston speed over the last second of the hold, or the
+    whole of a shorter one), ``hold_travel_m`` and ``hold_strokes`` (pump and motor
+    strokes started from one revolution into it, when those latched before it have
+    begun: none may be)."""
     pl = plant or Plant(params)
     n = max(1, round(duration_s / pl.sample_period_s))
     spread = EvenSpread(fraction)
@@ -79,7 +89,28 @@ def run_openloop(params: Params, piston: str, rod: str, fraction: float, duratio
     final = {"position_m": meas.position_m, "velocity_m_s": meas.velocity_m_s,
              "pressure_piston_pa": meas.pressure_piston_pa,
              "pressure_rod_pa": meas.pressure_rod_pa}
-    return OpenLoopResult(n * pl.sample_period_s, pl.totals(), final, rec)
+    totals = pl.totals()
+    hold = None
+    if hold_s:
+        nh = max(1, round(hold_s / pl.sample_period_s))
+        last = min(nh, max(1, round(1.0 / pl.sample_period_s)))
+        x0 = pl.mech[K.X]
+        xs = np.empty(nh)
+        strokes0 = None
+        for k in range(nh):
+            if k == min(pl.n, nh - 1):  # one revolution on: the strokes latched before
+                t_r = pl.totals()        # the hold have all begun
+                strokes0 = t_r["pump_strokes"] + t_r["motor_strokes"]
+            pl.apply_sample_decisions(pl.sample + 1, IDLE, IDLE)
+            pl.advance_samples(1)
+            xs[k] = pl.mech[K.X]
+        t_h = pl.totals()
+        x_before = xs[nh - last - 1] if nh > last else x0
+        hold = {"hold_s": nh * pl.sample_period_s,
+                "creep_m_s": float(abs(xs[-1] - x_before) / (last * pl.sample_period_s)),
+                "hold_travel_m": float(xs[-1] - x0),
+                "hold_strokes": t_h["pump_strokes"] + t_h["motor_strokes"] - strokes0}
+    return OpenLoopResult(n * pl.sample_period_s, totals, final, rec, hold)
 
 
 def stroke_sequence_trace(params: Params, sequence: tuple[str, ...] = (

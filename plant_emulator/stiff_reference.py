@@ -26,6 +26,7 @@ from ddhcd_rt.core.physics import (
     orifice_dflow,
     orifice_flow,
     poppet_position,
+    slip_friction,
 )
 from plant_emulator import kernel as K
 from plant_emulator.model import Plant, pack_params
@@ -61,6 +62,26 @@ class ReferenceSolver:
         x = poppet_position(s)
         return x[..., 0], x[..., 1]  # LPV, HPV openings [2, N]
 
+    #: Karnopp's stick band for the continuous solver (m/s): inside it, a piston whose
+    #: other forces stay below the break-away force is pulled to rest within STICK_TAU_S
+    STICK_BAND_M_S = 1e-4
+    STICK_TAU_S = 1e-3
+
+    def _accel(self, v: float, f_app: float) -> float:
+        """dv/dt (m/s^2) under the forces ``f_app`` (N) and friction: Eq. 2 (tanh), or the
+        Karnopp model with its stick band (the kernel decides the stick per step,
+        ``physics.karnopp_step``; the two agree on slip, and both hold a stuck piston)."""
+        P = self.P
+        if P[K.P_KARNOPP] > 0.0:
+            if abs(v) < self.STICK_BAND_M_S:
+                if abs(f_app) <= P[K.P_FS]:
+                    return -v / self.STICK_TAU_S
+                return (f_app - math.copysign(P[K.P_FS], f_app)) / P[K.P_M]
+            f = slip_friction(v, P[K.P_BC], P[K.P_FC], P[K.P_FS], P[K.P_VS])
+        else:
+            f = friction_force(v, P[K.P_BC], P[K.P_FC], P[K.P_FS], P[K.P_VS], P[K.P_GAM])
+        return (f_app - f) / P[K.P_M]
+
     def _rhs(self, t: float, y: np.ndarray) -> np.ndarray:
         self.rhs_calls += 1
         P, n = self.P, self.n
@@ -85,12 +106,11 @@ class ReferenceSolver:
         # kernel clamps its state the same way)
         dpc = np.where((y[6:6 + 2 * n].reshape(2, n) <= P[K.P_PMIN]) & (dpc < 0.0), 0.0, dpc)
         f_p = pp * P[K.P_AP] - pr * P[K.P_AR]
-        f = (f_p - P[K.P_K] * x - friction_force(v, P[K.P_BC], P[K.P_FC], P[K.P_FS],
-                                                 P[K.P_VS], P[K.P_GAM])
-             + end_stop_force(x, v, P[K.P_STROKE], P[K.P_KSTOP], P[K.P_CSTOP]))
+        f_app = (f_p - P[K.P_K] * x
+                 + end_stop_force(x, v, P[K.P_STROKE], P[K.P_KSTOP], P[K.P_CSTOP]))
         out = np.empty_like(y)
         out[K.X] = v
-        out[K.V] = f / P[K.P_M]
+        out[K.V] = self._accel(v, f_app)
         qbank = -qh.sum(axis=1)
         bc = self.params.cylinder.bulk_modulus_max_pa
         for b, (man, vo, vacc, ppre, vman, qpist) in enumerate((
@@ -136,10 +156,8 @@ class ReferenceSolver:
         q = 6 + 2 * n
         J[K.X, K.V] = 1.0
         eps = 1e-6
-        fr = friction_force
-        dfr = (fr(v + eps, P[K.P_BC], P[K.P_FC], P[K.P_FS], P[K.P_VS], P[K.P_GAM])
-               - fr(v - eps, P[K.P_BC], P[K.P_FC], P[K.P_FS], P[K.P_VS], P[K.P_GAM])) / (2 * eps)
-        J[K.V, K.V] = -dfr / P[K.P_M]
+        # d(dv/dt)/dv of the friction law in use, numerically (its force part aside)
+        J[K.V, K.V] = (self._accel(v + eps, 0.0) - self._accel(v - eps, 0.0)) / (2 * eps)
         J[K.V, K.X] = -P[K.P_K] / P[K.P_M]
         if x < 0.0 or x > P[K.P_STROKE]:
             J[K.V, K.X] -= P[K.P_KSTOP] / P[K.P_M]

@@ -171,6 +171,11 @@ class Simulation:
     step_s: float = _pos()
     initial_position_m: float = _nonneg()
     initial_rod_pressure_pa: float = _pos()
+    # the rig's friction law (docs/model.md, "Holding"): tanh (Eq. 2 as printed, no
+    # stiction) or karnopp (Eq. 2 as the slip law, a true stick below the break-away
+    # force); the emulator's modelling choice, so outside the gain sets' fingerprint
+    friction_law: str = field(default="karnopp",
+                              metadata={"check": "choice", "choices": ("tanh", "karnopp")})
 
 
 @dataclass(frozen=True)

@@ -59,6 +59,36 @@ def friction_force(v: float, b_c: float, f_c: float, f_s: float, v_s: float,
     return b_c * v + (f_c + (f_s - f_c) * np.exp(-np.abs(v / v_s))) * np.tanh(gamma * v)
 
 
+def slip_friction(v: float, b_c: float, f_c: float, f_s: float, v_s: float) -> float:
+    """Friction (N) of a sliding piston, ``v != 0``: Eq. 2 (typo corrected) with the sign
+    of v for its tanh, the slip law of the Karnopp model (the stick is decided apart)."""
+    return b_c * v + (f_c + (f_s - f_c) * np.exp(-np.abs(v / v_s))) * np.sign(v)
+
+
+def karnopp_step(v: float, f_app: float, m: float, dt: float, b_c: float, f_c: float,
+                 f_s: float, v_s: float) -> tuple[float, float]:
+    """One explicit step of the Karnopp friction model: (new velocity, friction force).
+
+    ``f_app`` (N) is every force on the piston but friction. Sliding, the slip law acts;
+    at rest, or where the slip law would carry the velocity through zero within the step,
+    the friction that stops the piston within this step, f = f_app + m v / dt, is
+    static friction if |f| <= F_s (the piston sticks: v = 0 exactly), else the piston
+    breaks away against F_s. Stable at any step: a stuck piston stays put under any net
+    force below the break-away force, and no chattering about v = 0.
+    """
+    if v != 0.0:
+        # slip_friction, inline (the kernel compiles this function on its own)
+        f_slip = b_c * v + (f_c + (f_s - f_c) * np.exp(-np.abs(v / v_s))) * np.sign(v)
+        v_try = v + dt * (f_app - f_slip) / m
+        if v_try * v > 0.0:
+            return v_try, f_slip
+    f_need = f_app + m * v / dt
+    if abs(f_need) <= f_s:
+        return 0.0, f_need
+    f = f_s if f_need > 0.0 else -f_s
+    return v + dt * (f_app - f) / m, f
+
+
 def end_stop_force(x: float, v: float, stroke: float, k: float, c: float) -> float:
     """Contact force (N) of the two end stops: a stiff damped contact, push only.
 

@@ -12,11 +12,16 @@ from plant_emulator import kernel as K
 from plant_emulator.model import Plant
 
 
-def test_fixed_step_agrees_with_reference_solver(params):
-    """0.2 s with all 40 chambers active through both integrators (about 20 s)."""
+@pytest.mark.parametrize("law", ["tanh", "karnopp"])
+def test_fixed_step_agrees_with_reference_solver(law):
+    """0.2 s with all 40 chambers active through both integrators (about 20 s), with each
+    friction law (the kernel decides Karnopp's stick per step, the reference through its
+    stick band: the two must agree while the piston slides)."""
+    from ddhcd_rt.config.params import load_params
     from plant_emulator.openloop import alternating_decisions
     from plant_emulator.stiff_reference import ReferenceSolver
 
+    params = load_params(overrides={"simulation": {"friction_law": law}})
     pl = Plant(params)
     n = round(0.2 / pl.sample_period_s)
     for k in range(n):

@@ -177,18 +177,19 @@ def test_load_holds_with_all_idle(params):
     x0 = pl.mech[K.X]
     run_openloop(params, "idle", "idle", 1.0, 3.0, plant=pl)
     assert abs(pl.mech[K.X] - x0) < 1e-6
-    # after a motion, all idle: no oil passes the closed HPVs (the valves do not leak) and
-    # what remains is the slow creep of the smooth friction law towards force equilibrium
+    # after a motion, all idle: no oil passes the closed HPVs (the valves do not leak) and,
+    # with the Karnopp friction (the default rig), the piston stands where it stopped
     run_openloop(params, "pump", "motor", 0.6, 0.2, plant=pl)
     run_openloop(params, "idle", "idle", 1.0, 0.5, plant=pl)
     before = pl.totals()
-    v1 = abs(pl.mech[K.V])
+    x1 = pl.mech[K.X]
     run_openloop(params, "idle", "idle", 1.0, 2.0, plant=pl)
     after = pl.totals()
     vd = params.ddm.displacement_piston_bank_m3
     assert abs(after["volume_piston_bank_m3"] - before["volume_piston_bank_m3"]) < 1e-3 * vd
     assert abs(after["volume_rod_bank_m3"] - before["volume_rod_bank_m3"]) < 1e-3 * vd
-    assert v1 < 1e-3 and abs(pl.mech[K.V]) < v1  # creep below 1 mm/s, and decaying
+    assert params.simulation.friction_law == "karnopp"
+    assert pl.mech[K.V] == 0.0 and abs(pl.mech[K.X] - x1) < 1e-9   # it stands
 
 
 def test_decision_latched_only_at_its_slot(params):
@@ -214,3 +215,38 @@ def test_kernel_orifice_equals_the_physics_laws():
         q, dq = K._orifice(g, dp, 0.05e5 ** 2)
         assert q == pytest.approx(physics.orifice_flow(g, dp, 0.05e5 ** 2), rel=1e-12)
         assert dq == pytest.approx(physics.orifice_dflow(g, dp, 0.05e5 ** 2), rel=1e-12)
+
+
+def test_karnopp_sticks_below_break_away_and_slides_above_it():
+    """physics.karnopp_step: at rest under less than F_s the piston stays exactly at rest
+    (friction = the applied force); above it, it breaks away against F_s; sliding, the
+    slip law of Eq. 2; a step that would carry the velocity through zero stops it."""
+    from ddhcd_rt.core.physics import karnopp_step, slip_friction
+
+    m, dt, bc, fc, fs, vs = 1316.0, 2e-5, 6480.0, 1740.8, 1790.8, 0.007
+    assert karnopp_step(0.0, 1500.0, m, dt, bc, fc, fs, vs) == (0.0, 1500.0)
+    assert karnopp_step(0.0, -1790.0, m, dt, bc, fc, fs, vs) == (0.0, -1790.0)
+    v, f = karnopp_step(0.0, 2000.0, m, dt, bc, fc, fs, vs)
+    assert f == fs and v == pytest.approx(dt * (2000.0 - fs) / m)
+    v, f = karnopp_step(0.01, 500.0, m, dt, bc, fc, fs, vs)
+    assert f == pytest.approx(slip_friction(0.01, bc, fc, fs, vs))
+    assert v == pytest.approx(0.01 + dt * (500.0 - f) / m)
+    # 10 um/s, pushed back: the slip law would reverse it within the step -> it stops
+    assert karnopp_step(1e-5, 0.0, m, dt, bc, fc, fs, vs) == (0.0, m * 1e-5 / dt)
+
+
+@pytest.mark.parametrize("law,creeps", [("tanh", True), ("karnopp", False)])
+def test_a_pumped_load_stands_with_every_chamber_idle_only_with_stiction(law, creeps):
+    """The issue's check: a 0.3 s pump pulse, then 3 s with every chamber idle. The tanh
+    law gives way under the force left over (0.1-1 mm/s of creep); with the Karnopp law
+    the piston stands (creep <= 1e-6 m/s), and no stroke starts in either."""
+    from ddhcd_rt.config.params import load_params
+
+    p = load_params(overrides={"simulation": {"friction_law": law}})
+    res = run_openloop(p, "pump", "idle", 0.5, 0.3, hold_s=3.0)
+    s = res.summary()
+    assert s["hold_strokes"] == 0
+    if creeps:
+        assert s["creep_m_s"] > 1e-5
+    else:
+        assert s["creep_m_s"] <= 1e-6 and abs(s["final_velocity_m_s"]) < 0.2
