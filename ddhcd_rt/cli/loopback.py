@@ -10,7 +10,7 @@ import logging
 
 from ddhcd_rt.config.args import (
     bus_spec,
-    log_file,
+    log_file_or_dir,
     positive_float,
     positive_int,
     print_result,
@@ -36,6 +36,8 @@ def run(args: argparse.Namespace) -> int:
                        shape=args.shape)
     if burner is not None:
         out["stress"] = burner
+    if args.record:
+        out["record"] = args.record
     if args.json:
         print_result(out, True)
     else:
@@ -138,9 +140,11 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="the time of a real CAN bus at this bit rate: every frame serialised "
                         "for its worst-case bit time, arbitration by id (played by the "
                         "emulator: plant-emulator run --bitrate)")
-    p.add_argument("--record", metavar="LOG", type=log_file,
+    p.add_argument("--record", metavar="LOG|DIR", type=log_file_or_dir,
                    help="keep the run's frames, both directions, as the controller hears "
-                        "them (.asc, .blf, .log by the extension; ddhcd plot LOG draws it)")
+                        "them (.asc, .blf, .log, .mf4 by the extension; a directory: "
+                        "DIR/run-<time>.blf; the JSON's 'record' names the file; ddhcd plot "
+                        "LOG draws it)")
     p.add_argument("--stress", action="store_true",
                    help="load the other core with a CPU-bound process during the run")
     p.add_argument("--json", action="store_true")

@@ -98,6 +98,16 @@ def log_file(text: str) -> str:
     return out_file(text)
 
 
+def log_file_or_dir(text: str) -> str:
+    """A python-can log to write (``log_file``), or a directory that exists, in which the
+    run's log is kept as ``run-YYYYmmdd-HHMMSS.blf``."""
+    if Path(text).is_dir():
+        import time
+
+        return str(Path(text) / time.strftime("run-%Y%m%d-%H%M%S.blf"))
+    return log_file(text)
+
+
 def out_dir(path: str | Path) -> Path:
     """Create an output directory (and its parents), or refuse with the reason."""
     from ddhcd_rt.core.errors import UsageError

@@ -146,6 +146,7 @@ def test_a_loopback_recorded_and_plotted(tmp_path):
                         capture_output=True, text=True, timeout=600)
     assert lb.returncode == 0, lb.stderr[-2000:]
     out = json.loads(lb.stdout)
+    assert out["record"] == str(log)
     counts = plot_run(log, tmp_path / "run.png")
     assert counts["position"] >= out["samples"] == 200
     assert counts["tracking"] >= 39  # CTRL_LOG every 5 samples
@@ -170,27 +171,36 @@ def test_a_loopback_recorded_and_plotted(tmp_path):
     assert (tmp_path / "cantools.png").read_bytes()[:4] == b"\x89PNG"
 
 
-def test_a_loopback_recorded_to_mf4_through_the_cli_and_plotted(tmp_path):
+def test_a_loopback_recorded_to_mf4_or_a_directory_through_the_cli_and_plotted(tmp_path):
     """``ddhcd run --record FILE.mf4`` (the loopback's controller): ASAM MDF 4 through
-    python-can and asammdf, written in batches after the commands. The same lock-step run
-    recorded to .log and to .mf4 reads back the same, sample by sample, and ``ddhcd plot``
-    in a fresh process draws the .mf4."""
+    python-can and asammdf, written in batches after the commands; ``--record DIR`` keeps
+    the run's log in the directory. The same lock-step run recorded to .log, to .mf4 and
+    to a directory reads back the same, sample by sample, and ``ddhcd plot`` in a fresh
+    process draws the .mf4."""
     pytest.importorskip("matplotlib")
     from ddhcd_rt.ops.plot import read_run
 
     runs = {}
-    for suffix in (".log", ".mf4"):
+    for suffix in (".log", ".mf4", "DIR"):
         log = tmp_path / f"run{suffix}"
+        if suffix == "DIR":       # --record DIR: the run's log kept in it, as .blf
+            log = tmp_path / "runs"
+            log.mkdir()
         lb = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "loopback", "--lockstep",
                              "--duration", "0.4", "--record", str(log), "--json",
                              "--no-offline"], capture_output=True, text=True, timeout=600)
         assert lb.returncode == 0, lb.stderr[-2000:]
+        if suffix == "DIR":
+            (kept,) = log.iterdir()
+            assert kept.suffix == ".blf" and json.loads(lb.stdout)["record"] == str(kept)
+            log = kept
         runs[suffix] = read_run(log)
     assert (tmp_path / "run.mf4").read_bytes()[:3] == b"MDF"
     pos = {s: [m["Position"] for _, m in r["/ddhcd/POSITION"]] for s, r in runs.items()}
     assert len(pos[".mf4"]) >= 200 and pos[".mf4"] == pytest.approx(pos[".log"])
+    assert pos["DIR"] == pytest.approx(pos[".log"])
     cmds = {s: [m["Sample"] for _, m in r["/ddhcd/VALVE_CMD"]] for s, r in runs.items()}
-    assert cmds[".mf4"] == cmds[".log"]
+    assert cmds[".mf4"] == cmds[".log"] == cmds["DIR"]
     out = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "plot",
                           str(tmp_path / "run.mf4"), "--out", str(tmp_path / "mf4.png")],
                          capture_output=True, text=True, timeout=300)
