@@ -105,6 +105,27 @@ def soft_doc(tmp_path_factory, params):
 
 
 @pytest.fixture
+def cantools_plot(tmp_path):
+    """``cantools_plot(log)``: ``python -m cantools plot`` of a ``candump -L`` log of a run
+    with the project's DBC (position and both pressures); asserts it drew a PNG."""
+    import subprocess
+    import sys
+
+    from ddhcd_rt.wire.protocol import dbc_path
+
+    def plot(log, timeout=600):
+        out = tmp_path / "cantools.png"
+        with open(log) as fh:
+            p = subprocess.run([sys.executable, "-m", "cantools", "plot", str(dbc_path()),
+                                "POSITION.Position", "PRESSURE.Pressure*", "-o", str(out)],
+                               stdin=fh, capture_output=True, text=True, timeout=timeout)
+        assert p.returncode == 0, p.stderr
+        assert out.read_bytes()[:4] == b"\x89PNG"
+
+    return plot
+
+
+@pytest.fixture
 def wait_for_command():
     """``wait_for_command(bus, k, timeout_s)``: block until a valve command for sample k or
     later is on the bus (the loop runs); return the sample seen."""

@@ -128,15 +128,17 @@ def add_ready_fd(p: argparse.ArgumentParser) -> None:
 
 
 # -- progress --------------------------------------------------------------------------------
-def progress(items: Any, *, desc: str, unit: str = "it", quiet: bool = False) -> Any:
-    """``items`` with a progress bar on stderr (tqdm) for a long command; the items as they
-    are with ``quiet`` (``--json``) or when stderr is not a terminal (a service, a pipe,
-    CI), so nothing but the result is ever written there."""
+def progress(items: Any, *, desc: str, unit: str = "it", quiet: bool = False,
+             total: int | None = None) -> Any:
+    """``items`` with a progress bar on stderr (tqdm) for a long command (``total`` for an
+    iterator without a length); the items as they are with ``quiet`` (``--json``) or when
+    stderr is not a terminal (a service, a pipe, CI), so nothing but the result is ever
+    written there."""
     if quiet or not sys.stderr.isatty():
         return items
     from tqdm import tqdm
 
-    return tqdm(items, desc=desc, unit=unit, leave=False)
+    return tqdm(items, desc=desc, unit=unit, leave=False, total=total)
 
 
 # -- results ---------------------------------------------------------------------------------

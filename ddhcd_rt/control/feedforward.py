@@ -66,17 +66,14 @@ class FeedForward:
         self._a = [math.exp(-ts * g / c) if g > 0 and c > 0 else 0.0
                    for c in (f["accumulator_capacity_piston_m3_per_pa"],
                              f["accumulator_capacity_rod_m3_per_pa"])]
-        self._tau = [c / g if g > 0 else 0.0
-                     for c in (f["accumulator_capacity_piston_m3_per_pa"],
-                               f["accumulator_capacity_rod_m3_per_pa"])]
         self._x: list[tuple[float, ...] | None] = [None] * RING  # x_p*(t_m), normalised
         self._q: list[tuple[float, float]] = [(0.0, 0.0)] * RING  # q*(t_m + frac), m^3/s
         self._hi = -(1 << 60)                     # the last sample generated
         self._acc = (0.0, 0.0)                    # p_A*(t_hi), Pa
 
     # -- the physics of one instant ---------------------------------------------------------
-    def _point(self, t: float) -> tuple[float, float, float, float, float]:
-        """(x, v, p_p*, dp_p*/dt, v) at t: the reference and Newton's law solved for p_p."""
+    def _point(self, t: float) -> tuple[float, float, float, float]:
+        """(x, v, p_p*, dp_p*/dt) at t: the reference and Newton's law solved for p_p."""
         f = self.ff
         x, v, a, j = self.ref.jet(t)
         fc, gam = f["coulomb_n"], f["friction_slope_s_per_m"]
@@ -86,34 +83,31 @@ class FeedForward:
         dforce = (f["mass_kg"] * j + f["viscous_ns_per_m"] * a + f["spring_n_per_m"] * v
                   + (fc * gam * (1.0 - th * th) * a if fc else 0.0))
         ap = f["area_piston_m2"]
-        return x, v, force / ap, dforce / ap, a
+        return x, v, force / ap, dforce / ap
 
-    def _flows(self, t: float, acc: tuple[float, float]) -> tuple[float, float, float,
-                                                                   float, float]:
-        """(q_p*, q_r*, x, v, p_p*) at t with the accumulators at ``acc`` (Pa)."""
+    def _flows(self, t: float, acc: tuple[float, float]) -> tuple[float, float]:
+        """(q_p*, q_r*) at t with the accumulators at ``acc`` (Pa); the rod pressure is
+        held (dp_r*/dt = 0), so its side has no oil term."""
         f = self.ff
-        x, v, pp, dpp, _ = self._point(t)
+        x, v, pp, dpp = self._point(t)
         beta, g = f["bulk_modulus_pa"], f["line_conductance_m3_per_s_pa"]
         vp = f["dead_volume_piston_m3"] + f["area_piston_m2"] * x
-        vr = f["dead_volume_rod_m3"] - f["area_rod_m2"] * x
         qp = f["area_piston_m2"] * v + vp / beta * dpp + g * (pp - acc[0])
-        qr = -f["area_rod_m2"] * v + g * (self.pr - acc[1])   # dp_r*/dt = 0
-        del vr  # the rod pressure is held: its oil term is zero
-        return qp, qr, x, v, pp
+        qr = -f["area_rod_m2"] * v + g * (self.pr - acc[1])
+        return qp, qr
 
     def _gen(self, m: int) -> None:
         """Generate sample m (the one after the last, or a fresh start at m)."""
         t = m * self.ts
+        x, v, pp, _ = self._point(t)
         if m != self._hi + 1:   # a start (or a jump): the lines settled, as at rest
-            _, _, pp, _, _ = self._point(t)
             self._acc = (pp, self.pr)
         acc = self._acc
-        x, v, pp, _, _ = self._point(t)
         nm = self.nm
         state = (pp / nm[0], self.pr / nm[1], v / nm[2], x / nm[3])
         if self.n_p == 6:
             state += (acc[0] / nm[4], acc[1] / nm[5])
-        qp, qr, *_ = self._flows(t + self.frac, acc)
+        qp, qr = self._flows(t + self.frac, acc)
         i = m % RING
         self._x[i] = state
         self._q[i] = (qp, qr)
@@ -147,7 +141,7 @@ class FeedForward:
 
     def max_fractions(self, t0: float, t1: float) -> tuple[float, float, float, float]:
         """(max |u*_p|, its time, max |u*_r|, its time) over [t0, t1]: what the reference
-        asks of the banks (``check`` refuses more than 1)."""
+        asks of the banks (``fit_reference`` refuses more than 1)."""
         n0, n1 = int(t0 / self.ts), int(t1 / self.ts)
         best = [0.0, t0, 0.0, t0]
         for k in range(n0, n1 + 1):
@@ -193,34 +187,32 @@ def feedforward_section(params: Any, model: Any, coulomb: bool = True) -> dict[s
 SHAPE_MARGIN = 0.9
 
 
-def reference_span_s(ref: Any) -> float:
-    """How long a reference must be looked at to see all it asks (s): a period after its
-    fade-in where it repeats, else past its last change (a CSV's end, a step's prefilter
-    settled)."""
-    if getattr(ref, "period", None):
-        return float(getattr(ref, "fade", 0.0)) + float(ref.period)
-    if hasattr(ref, "t1"):
-        return float(ref.t1) + 0.5
-    if hasattr(ref, "t0") and hasattr(ref, "tau"):
-        return float(ref.t0) + 12.0 * float(ref.tau) + 0.1
-    return 10.0
+class Demand:
+    """What a reference asks of the banks, for the drive of ``params``: the feedforward
+    fraction's peak per bank and when (the inverse of the design model: the flow into the
+    cylinder, the oil and the accumulators, the Coulomb term aside). The design model is
+    built once; a shaping bisection asks for many references."""
+
+    def __init__(self, params: Any) -> None:
+        from ddhcd_rt.control.model import Normalisation, build_model
+
+        model = build_model(params)
+        # the Coulomb term left out: its pressure swing at a velocity reversal asks a
+        # short burst of line flow whatever the reference, which the feedback rides out
+        self.section = feedforward_section(params, model, coulomb=False)
+        self.norm = tuple(Normalisation.from_params(params).P(model.n_p).diagonal())
+        self.pr, self.ts = params.control.rod_pressure_reference_pa, model.ts
+
+    def __call__(self, ref: Any, t_end: float | None = None) -> dict[str, float]:
+        """The peaks over ``[0, t_end]`` (default: the reference's ``span_s``)."""
+        ff = FeedForward(self.section, ref, self.norm, self.pr, self.ts)
+        up, tp, ur, tr = ff.max_fractions(0.0, ref.span_s if t_end is None else t_end)
+        return {"piston": up, "piston_at_s": tp, "rod": ur, "rod_at_s": tr}
 
 
 def demand(params: Any, ref: Any, t_end: float | None = None) -> dict[str, float]:
-    """What ``ref`` asks of the banks: the feedforward fraction's peak per bank and when
-    (the inverse of the design model: the flow into the cylinder, the oil and the
-    accumulators, the Coulomb term aside), over ``[0, t_end]`` (default
-    ``reference_span_s``)."""
-    from ddhcd_rt.control.model import Normalisation, build_model
-
-    model = build_model(params)
-    norm = Normalisation.from_params(params).P(model.n_p).diagonal()
-    # the Coulomb term left out: its pressure swing at a velocity reversal asks a short
-    # burst of line flow whatever the reference, which the feedback rides out saturated
-    ff = FeedForward(feedforward_section(params, model, coulomb=False), ref, tuple(norm),
-                     params.control.rod_pressure_reference_pa, model.ts)
-    up, tp, ur, tr = ff.max_fractions(0.0, reference_span_s(ref) if t_end is None else t_end)
-    return {"piston": up, "piston_at_s": tp, "rod": ur, "rod_at_s": tr}
+    """What ``ref`` asks of the banks of the drive of ``params`` (``Demand``)."""
+    return Demand(params)(ref, t_end)
 
 
 def fit_reference(params: Any, ref: Any, shape: bool = False) -> tuple[Any, dict[str, Any]]:
@@ -230,7 +222,8 @@ def fit_reference(params: Any, ref: Any, shape: bool = False) -> tuple[Any, dict
     from ddhcd_rt.config.params import ConfigError
     from ddhcd_rt.control.references import time_scaled
 
-    d = demand(params, ref)
+    asks = Demand(params)
+    d = asks(ref)
     peak = max(d["piston"], d["rod"])
     info: dict[str, Any] = {"demand": d, "time_scale": 1.0}
     if peak <= 1.0:
@@ -244,8 +237,8 @@ def fit_reference(params: Any, ref: Any, shape: bool = False) -> tuple[Any, dict
     lo, hi = 0.0, 1.0
     for _ in range(24):
         mid = 0.5 * (lo + hi)
-        dm = demand(params, time_scaled(ref, mid))
+        dm = asks(time_scaled(ref, mid))
         lo, hi = (mid, hi) if max(dm["piston"], dm["rod"]) <= SHAPE_MARGIN else (lo, mid)
     shaped = time_scaled(ref, lo)
-    info.update(time_scale=lo, shaped_demand=demand(params, shaped))
+    info.update(time_scale=lo, shaped_demand=asks(shaped))
     return shaped, info

@@ -205,9 +205,11 @@ class Controller:
         present state (equal to round-off).
 
         The estimate, decision history and modulators stay (same model: the gain set has
-        passed ``check_model``); the integral states are solved again so that the new law
-        gives the old law's fractions at the present state, as ``bumpless_integral`` does
-        for a start. A controller that has not stepped yet simply starts with ``gains``.
+        passed ``check_model``). To the paper's law, its integral states are solved again
+        so that it gives the old law's fractions at the present state (``_integral_for``,
+        as for a start); to the servo form, its integral states are kept (from the paper's:
+        zeroed) and a decaying bias carries the difference (``_bump_from``). A controller
+        that has not stepped yet simply starts with ``gains``.
         """
         g = self.g
         if (gains.kind, gains.n_p, gains.p, gains.n_states) != (g.kind, g.n_p, g.p,
@@ -224,9 +226,7 @@ class Controller:
         was_servo = self.ff is not None
         self._load(gains)
         if self.ff is None:   # the paper's law: its integral states take the difference
-            n_t = self._K.shape[1] - 2
-            self.w[self._ixi:self._ixi + 2] = np.linalg.solve(
-                self._K[:, n_t:], -u_old - self._K[:, :n_t] @ self.xs[:n_t])
+            self.w[self._ixi:self._ixi + 2] = self._integral_for(u_old)
             return u_old, self._law_at(k)
         if not was_servo:     # from the paper's law: its integrals held the operating point
             self.w[self._ixi:self._ixi + 2] = 0.0
@@ -257,7 +257,7 @@ class Controller:
             # model leaves out, so they start at zero and a decaying bias makes the start
             # bumpless instead (``_bump_from``)
             if self.ff is None:
-                self.w[self._ixi:self._ixi + 2] = self.bumpless_integral(sample.k)
+                self.w[self._ixi:self._ixi + 2] = self._integral_for(np.zeros(2))
             else:
                 self._bump_from(sample.k, np.zeros(2))
 
@@ -273,18 +273,18 @@ class Controller:
         few N without its integral states holding the difference."""
         b = u_then - self._law_at(k)
         self._bump = (k, float(b[0]), float(b[1]))
-    def bumpless_integral(self, k: int | None = None) -> np.ndarray:
-        """Integral states that make u = 0 at the present state (everything else as is),
-        for the step of sample ``k`` (default: the next).
 
-        The paper's law is linear in the absolute (normalised) states, so the LQR steers
-        every state to zero and the integral states carry the operating point; the servo
-        form adds c(k). Solving -K_x x_t - K_i x_i + c(k) = 0 for x_i starts (or
-        re-starts) the loop without a bump.
+    def _integral_for(self, u: np.ndarray) -> np.ndarray:
+        """The paper's law: integral states that make its fractions ``u`` at the present
+        state (everything else as is).
+
+        The law is linear in the absolute (normalised) states, so the LQR steers every
+        state to zero and the integral states carry the operating point. Solving
+        -K_x x_t - K_i x_i = u for x_i starts (u = 0) or switches (u = the old law's)
+        the loop without a bump.
         """
         n_t = self._K.shape[1] - 2
-        c = self.offset(self.k + 1 if k is None else k)
-        return np.linalg.solve(self._K[:, n_t:], c - self._K[:, :n_t] @ self.xs[:n_t])
+        return np.linalg.solve(self._K[:, n_t:], -u - self._K[:, :n_t] @ self.xs[:n_t])
 
     def _bump_at(self, k: int) -> tuple[float, float]:
         k0, b0, b1 = self._bump

@@ -40,11 +40,13 @@ Jet = tuple[float, float, float, float]
 
 class Trajectory:
     """A position reference: ``r(t)`` (m) and ``jet(t)``; ``lo``/``hi`` its range (m),
-    ``period`` (s) if it repeats, else None."""
+    ``period`` (s) if it repeats, else None; ``span_s`` how long from t = 0 it must be
+    looked at to see all it asks (a repeating one: its start and one period)."""
 
     name = "trajectory"
     lo = hi = 0.0
     period: float | None = None
+    span_s = 10.0
 
     def __call__(self, t: float) -> float:
         return self.jet(t)[0]
@@ -63,6 +65,7 @@ class Sine(Trajectory):
     def __init__(self, mean: float, amp: float, f: float, fade_in: float = 0.0) -> None:
         self.mean, self.amp, self.w, self.fade = mean, amp, 2 * math.pi * f, fade_in
         self.lo, self.hi, self.period = mean - amp, mean + amp, 1.0 / f
+        self.span_s = fade_in + self.period
 
     def _h(self, t: float) -> tuple[float, float, float, float]:
         T = self.fade
@@ -111,6 +114,7 @@ class Trapezoid(Trajectory):
     def __init__(self, mean: float, amp: float, f: float) -> None:
         self.mean, self.amp, self.period = mean, amp, 1.0 / f
         self.lo, self.hi = mean - amp, mean + amp
+        self.span_s = self.period
 
     def jet(self, t: float) -> Jet:
         mean, amp, period = self.mean, self.amp, self.period
@@ -138,6 +142,7 @@ class PrefilteredStep(Trajectory):
     def __init__(self, base: float, height: float, t0: float, tau: float) -> None:
         self.base, self.h, self.t0, self.tau = base, height, t0, tau
         self.lo, self.hi = min(base, base + height), max(base, base + height)
+        self.span_s = t0 + 12.0 * tau + 0.1   # the prefilter settled (e^-12 of it left)
 
     def jet(self, t: float) -> Jet:
         if t < self.t0:
@@ -196,7 +201,7 @@ class Move(Trajectory):
                  j_max: float) -> None:
         from scipy.interpolate import PPoly
 
-        self.lo, self.hi, self.period = lo, hi, period
+        self.lo, self.hi, self.period, self.span_s = lo, hi, period, period
         tj, ta, tv = scurve_times(hi - lo, v_max, a_max, j_max)
         self.duration = 4 * tj + 2 * ta + tv
         if self.duration > period / 2:
@@ -212,7 +217,6 @@ class Move(Trajectory):
                 jerk.append(j)
         half = PPoly(np.array([jerk]), np.array(bps)).antiderivative(3)
         self._p = [half.derivative(m) for m in range(4)]   # position (from 0), v, a, j
-        self.v_peak = float(np.max(np.abs(self._p[1](np.linspace(0, period / 2, 2001)))))
 
     def jet(self, t: float) -> Jet:
         ph = t % self.period
@@ -234,6 +238,7 @@ class Spline(Trajectory):
         from scipy.interpolate import make_interp_spline, make_smoothing_spline
 
         self.t0, self.t1 = float(t[0]), float(t[-1])
+        self.span_s = self.t1 + 0.5
         spl = make_smoothing_spline(t, x) if len(t) >= 5 else make_interp_spline(
             t, x, k=min(3, len(t) - 1))
         self._d = [spl.derivative(m) if m else spl for m in range(4)]
@@ -340,10 +345,6 @@ def _csv_reference(path: Path) -> Trajectory:
     return Spline(np.array(ts), np.array(xs))
 
 
-def is_periodic(params: Params, name: str | None = None) -> bool:
-    return (name or params.reference.name) in ("sine", "trapezoid", "move")
-
-
 def time_scaled(ref: Trajectory, s: float) -> Trajectory:
     """``ref`` played ``1/s`` times slower (0 < s <= 1): r_s(t) = r(s t); velocities scale
     by s, accelerations by s^2, jerks by s^3 (``--shape``)."""
@@ -355,6 +356,7 @@ class _Scaled(Trajectory):
         self.ref, self.s = ref, s
         self.name, self.lo, self.hi = f"{ref.name}*{s:.3f}", ref.lo, ref.hi
         self.period = None if ref.period is None else ref.period / s
+        self.span_s = ref.span_s / s
 
     def jet(self, t: float) -> Jet:
         r, v, a, j = self.ref.jet(self.s * t)

@@ -121,35 +121,23 @@ def run_points(points: list[dict[str, Any]], workers: int = 1,
                ) -> list[dict[str, Any]]:
     """Every point through ``run_point``: in this process (workers <= 1), on local
     processes, or on ``executor``; the rows in the points' order."""
-    bar = None
-    if progress:
-        import sys
+    from ddhcd_rt.config.args import progress as bar
 
-        if sys.stderr.isatty():
-            from tqdm import tqdm
-
-            bar = tqdm(total=len(points), unit="run", leave=False)
+    quiet = not progress
     own = None
     if executor is None and workers > 1:
         own = executor = cf.ProcessPoolExecutor(workers)
     try:
         if executor is None:
-            rows = []
-            for p in points:
-                rows.append(run_point(p))
-                if bar is not None:
-                    bar.update(1)
-            return rows
+            return [run_point(p) for p in bar(points, desc="runs", unit="run", quiet=quiet)]
         futures = [executor.submit(run_point, p) for p in points]
-        for _ in cf.as_completed(futures):
-            if bar is not None:
-                bar.update(1)
+        for _ in bar(cf.as_completed(futures), desc="runs", unit="run", quiet=quiet,
+                     total=len(futures)):
+            pass
         return [f.result() for f in futures]
     finally:
         if own is not None:
             own.shutdown()
-        if bar is not None:
-            bar.close()
 
 
 def robustness(config: str | None = None, duration_s: float = 10.0,

@@ -16,7 +16,7 @@ import numpy as np
 from ddhcd_rt.config.params import Params
 from ddhcd_rt.control.gains import GainSet
 from ddhcd_rt.control.law import Controller, Decisions, Sample
-from ddhcd_rt.control.references import is_periodic, position_reference
+from ddhcd_rt.control.references import position_reference
 from plant_emulator import kernel as K
 from plant_emulator.model import Plant
 
@@ -123,7 +123,7 @@ def simulate(params: Params, gains: GainSet, reference: str | None = None,
         bar.close()
     res = SimResult(rec, {}, plant.totals(),
                     rod_pressure_reference_pa=params.control.rod_pressure_reference_pa)
-    res.metrics = metrics(res, params, reference, ctl.saturated / max(n, 1))
+    res.metrics = metrics(res, params, ctl.ref.period, ctl.saturated / max(n, 1))
     res.metrics["refused_samples"] = ctl.faults
     res.metrics["reference_time_scale"] = float(getattr(ctl.ref, "s", 1.0))
     e_run = (res.col("position_m") - res.col("reference_m"))[start_sample:]
@@ -152,7 +152,7 @@ def phase_lag_s(t: np.ndarray, r: np.ndarray, y: np.ndarray, frequency_hz: float
     return dphi / w
 
 
-def metrics(res: SimResult, params: Params, reference: str | None, sat_frac: float
+def metrics(res: SimResult, params: Params, period_s: float | None, sat_frac: float
             ) -> dict[str, float]:
     t = res.col("t_s")
     ts = t[1] - t[0] if t.size > 1 else params.ddm.sample_period_s
@@ -186,10 +186,9 @@ def metrics(res: SimResult, params: Params, reference: str | None, sat_frac: flo
         "hydraulic_energy_j": res.totals.get("hydraulic_energy_j", math.nan),
         "valve_loss_j": res.totals.get("valve_loss_j", math.nan),
     }
-    if is_periodic(params, reference):
+    if period_s:  # a repeating reference: the lag at its fundamental
         out["phase_lag_s"] = phase_lag_s(t[after], res.col("reference_m")[after],
-                                         res.col("position_m")[after],
-                                         params.reference.frequency_hz)
+                                         res.col("position_m")[after], 1.0 / period_s)
     return out
 
 

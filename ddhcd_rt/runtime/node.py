@@ -501,7 +501,6 @@ class ControllerNode(Node):
     def summary(self) -> dict[str, Any]:
         e = np.asarray(self.errors)
         pe = np.asarray(self.pressure_errors)
-        cu = np.asarray(self.compute_us) if self.compute_us else np.array([math.nan])
         return {
             "node": "controller", "gains_id": self.ctl.g.id, "state": self.state.name,
             "samples_run": self.samples_run, "last_sample": self.k_last,
@@ -513,7 +512,7 @@ class ControllerNode(Node):
             "rms_position_error_m": float(np.sqrt(np.mean(e ** 2))) if e.size else math.nan,
             "max_position_error_m": float(np.abs(e).max()) if e.size else math.nan,
             "max_pressure_error_bar": float(np.abs(pe).max() / 1e5) if pe.size else math.nan,
-            "compute_us": percentiles(cu),
+            "compute_us": percentiles(self.compute_us),
             "first_run_sample": self.first_run_sample,
             "gain_switches": self.gain_switches, "holds": self.holds,
             "resume_u_max": max(self.resume_u, default=0.0), "resumes": len(self.resume_u),

@@ -134,7 +134,7 @@ def test_live_serves_what_the_nodes_sent_and_records_mcap(tmp_path):
     assert b"/ddhcd/POSITION" in data and b"/ddhcd/tracking" in data
 
 
-def test_a_loopback_recorded_and_plotted(tmp_path):
+def test_a_loopback_recorded_and_plotted(tmp_path, cantools_plot):
     """``ddhcd loopback --record LOG`` keeps the run's frames (the controller's log of both
     directions), and ``ddhcd plot`` reads every sample of it back."""
     pytest.importorskip("matplotlib")
@@ -163,12 +163,7 @@ def test_a_loopback_recorded_and_plotted(tmp_path):
               for line in dec.stdout.splitlines() if ":: POSITION(" in line]
     ours = [m["Position"] for _, m in read_run(log)["/ddhcd/POSITION"]]
     assert theirs == pytest.approx(ours) and len(ours) >= 200
-    cplot = subprocess.run([sys.executable, "-m", "cantools", "plot", str(dbc_path()),
-                            "POSITION.Position", "PRESSURE.Pressure*", "-o",
-                            str(tmp_path / "cantools.png")], stdin=log.open(),
-                           capture_output=True, text=True, timeout=120)
-    assert cplot.returncode == 0, cplot.stderr
-    assert (tmp_path / "cantools.png").read_bytes()[:4] == b"\x89PNG"
+    cantools_plot(log, timeout=120)
 
 
 def test_a_loopback_recorded_to_mf4_or_a_directory_through_the_cli_and_plotted(tmp_path):

@@ -153,7 +153,7 @@ def _wait_in_file(path, needle, proc, timeout=60.0):
     raise AssertionError(f"{needle!r} never appeared in {path}")
 
 
-def test_candump_recording_decodes_with_the_dbc(tmp_path):
+def test_candump_recording_decodes_with_the_dbc(tmp_path, cantools_plot):
     log = tmp_path / "run.log"
     with open(log, "w") as fh:
         dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=fh)
@@ -174,12 +174,7 @@ def test_candump_recording_decodes_with_the_dbc(tmp_path):
     assert names["SHAFT"] == names["PRESSURE"] == names["POSITION"] == out["samples"] == 200
     assert names["VALVE_CMD"] >= 199
     # cantools' own plot reads candump's log of the run with the project's DBC
-    plot = subprocess.run([sys.executable, "-m", "cantools", "plot", str(P.dbc_path()),
-                           "POSITION.Position", "PRESSURE.Pressure*", "-o",
-                           str(tmp_path / "cantools.png")], stdin=log.open(),
-                          capture_output=True, text=True, timeout=600)
-    assert plot.returncode == 0, plot.stderr
-    assert (tmp_path / "cantools.png").read_bytes()[:4] == b"\x89PNG"
+    cantools_plot(log)
 
 
 def _cansend(frame):
