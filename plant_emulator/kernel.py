@@ -40,12 +40,17 @@ karnopp_step = _jit(physics.karnopp_step)
 end_stop_force = _jit(physics.end_stop_force)
 accumulator_pressure = _jit(physics.accumulator_pressure)
 poppet_position = _jit(physics.poppet_position)
+poppet_progress = _jit(physics.poppet_progress)
+poppet_opening_acceleration = _jit(physics.poppet_opening_acceleration)
 
 # --- mechanical / cylinder state: float64[6]; pressures are gauge (Pa), as in the paper
 X, V, PP, PR, VOP, VOR = range(6)
 
-# --- chamber float state: float64[2, N, 3]
-CP, LS, HS = range(3)  # pressure (Pa), LPV progress, HPV progress (0 closed .. 1 open)
+# --- chamber float state: float64[2, N, N_CHF]
+# pressure (Pa), LPV and HPV travel progress (0 closed .. 1 open), and the opening speed
+# of a poppet pushed open by its force balance (lift fractions per s)
+CP, LS, HS, LU, HU = range(5)
+N_CHF = 5
 
 # --- chamber int state: int8[2, N, N_INT]
 LDIR, HDIR, LHOLD, HHOLD, PARM, PACT, MACT, PPEND, MPEND = range(9)
@@ -56,9 +61,10 @@ N_INT = 9
     P_M, P_K, P_AP, P_AR, P_BC, P_FC, P_FS, P_VS, P_GAM, P_VP0, P_VR0, P_STROKE, P_KSTOP,
     P_CSTOP, P_VAP, P_VAR, P_KAP, P_PAP0, P_PAR0, P_KV, P_PATM, P_OMEGA, P_VDP, P_VDR,
     P_KF, P_TS, P_PL, P_CRACK, P_DPL2, P_PMIN, P_A_LATCH_M, P_A_LATCH_P, P_A_LP, P_A_HP,
-    P_A_HM, P_THETA0, P_KFL, P_PREL, P_GREL, P_KARNOPP,
-) = range(40)
-N_PAR = 40
+    P_A_HM, P_THETA0, P_KFL, P_PREL, P_GREL, P_KARNOPP, P_POPPET, P_HACC, P_LACC, P_LSPR,
+    P_LCRACK, P_DPHOLD, P_GBO,
+) = range(47)
+N_PAR = 47
 
 # --- accumulators (integrated quantities): float64[N_ACC]
 (
@@ -72,15 +78,22 @@ N_PAR = 40
     A_STROKES_P, A_STROKES_M,  # strokes started (pump, motor), both banks
     A_LATCHES,                 # decision latches
     A_RELIEF,                  # oil through the relief valves (m^3)
-) = range(13)
-N_ACC = 13
+    A_LP,                      # work given to the low-pressure supply, int p_L Q_LP (J)
+    A_OIL_CH,                  # compression work held in the chambers' oil (J)
+    A_OIL_CYL,                 # compression work held in the cylinder sides' oil (J)
+    A_GAS,                     # work stored in the accumulators' gas, int p_A Q_A (J)
+    A_RELIEF_J,                # dissipation in the relief valves (J)
+    A_STOP,                    # work absorbed by the end stops (J)
+    A_OVER,                    # highest chamber pressure above its HP manifold (Pa)
+) = range(20)
+N_ACC = 20
 
 # --- trace of one chamber per step: float64[n, N_TR]
 TR_T, TR_ANGLE, TR_P, TR_XL, TR_XH, TR_QH, TR_QL, TR_PMAN = range(8)
 N_TR = 8
 
 TWO_PI = 2.0 * math.pi
-NEWTON_TOL_PA = 10.0  # pressure correction (Pa) below which a Newton solve has converged
+NEWTON_TOL_PA = 50.0  # pressure correction (Pa) below which a Newton solve has converged
 
 
 @_jit
@@ -98,31 +111,57 @@ def _inv_beta(p: float, tab: np.ndarray, u0: float, du: float) -> float:
 
 
 @_jit
+def _hpv(g: float, held: bool, dp: float, dp_lam2: float, dp_hold: float, g_bo: float
+         ) -> tuple[float, float]:
+    """(flow into the chamber, its slope in dp = p_manifold - p_chamber) through an HPV of
+    conductance ``g``: the orifice, and for a valve the solenoid holds shut the blow-off
+    above the holding pressure (the poppet lifts as far as the flow needs; linear, stiff)."""
+    q = 0.0
+    dq = 0.0
+    if g > 0.0:
+        q, dq = _orifice(g, dp, dp_lam2)
+    if held and -dp > dp_hold:
+        q -= g_bo * (-dp - dp_hold)
+        dq += g_bo
+    return q, dq
+
+
+# a poppet's direction (LDIR/HDIR): closing (actively, t_s), opening (passively: the force
+# balance, or t_s in the paper model) or open, and opening actively (t_s; an HPV whose
+# motoring closure is reversed for a pumping stroke)
+CLOSING, OPENING, REOPENING = -1, 1, 2
+
+
+@_jit
 def _start(chf, chi, b, i, which, direction, frac, dt, ts):
-    """Start poppet travel of valve ``which`` (LS/HS) at step fraction ``frac``."""
+    """Start an active poppet travel (CLOSING or REOPENING, t_s) of valve ``which``
+    (LS/HS) at step fraction ``frac``."""
     d = LDIR if which == LS else HDIR
     chi[b, i, d] = direction
+    chf[b, i, LU if which == LS else HU] = 0.0
     # pre-compensate the part of the step before the event; the regular update adds a full step
-    chf[b, i, which] -= direction * frac * dt / ts
+    chf[b, i, which] -= (1.0 if direction > 0 else -1.0) * frac * dt / ts
 
 
 # What starts at an angle event (the return value of ``angle_event``)
-START_NONE, START_LPV_CLOSE, START_HPV_CLOSE = 0, 1, 2
+START_NONE, START_LPV_CLOSE, START_HPV_CLOSE, START_HPV_REOPEN = 0, 1, 2, 3
 STROKE_NONE, STROKE_PUMP, STROKE_MOTOR = 0, 1, 2
 
 
-def angle_event(chi, b, i, kind):
+def angle_event(chi, b, i, kind, physical):
     """The valve law at an angle event: chamber i of bank b reaches the angle of event
     ``kind`` (one of the P_A_* indices). Updates the chamber's flags in ``chi`` and returns
     (what valve travel starts, what stroke begins): START_* and STROKE_*.
 
     One source for both integrators: the fixed-step kernel compiles it with numba, the
-    stiff reference calls it as it is; the caller starts the travel (a closing, -1), at
-    its own notion of the event's time. The law (docs/model.md, "The valve logic"):
-    a decision latched at its slot arms a stroke; closings start a valve time before the
-    Table 2 angles; pump -> motor keeps the HPV open, motor -> pump keeps the LPV closed;
-    a slot without a decision releases a stale LPV hold (an idle chamber never stays
-    sealed)."""
+    stiff reference calls it as it is; the caller starts the travel (a closing, or the
+    reopening of an HPV), at its own notion of the event's time. The law (docs/model.md,
+    "The valve logic"): a decision latched at its slot arms a stroke; closings start a
+    valve time before their closed-by angles; pump -> motor keeps the HPV open, motor ->
+    pump keeps the LPV closed, and with the ``physical`` valves also keeps the HPV open
+    (its motoring closure, begun 5.5 deg before the pump latch, is reversed: no
+    over-expansion and recompression); a slot without a decision releases a stale LPV hold
+    (an idle chamber never stays sealed)."""
     start = START_NONE
     stroke = STROKE_NONE
     if kind == P_A_LATCH_M:  # motor latch, also the start of the motoring LPV closure
@@ -145,6 +184,10 @@ def angle_event(chi, b, i, kind):
         if arm and chi[b, i, LDIR] < 0:
             # motor -> pump: keep the LPV closed through BDC (paper Sec. 2.1)
             chi[b, i, LHOLD] = 1
+            if physical and chi[b, i, HDIR] < 0 and chi[b, i, HHOLD]:
+                # ... and the HPV open: its motoring closure is under way, not seated
+                chi[b, i, HHOLD] = 0
+                start = START_HPV_REOPEN
     elif kind == P_A_LP and chi[b, i, PARM]:  # pumping LPV closure
         chi[b, i, PARM] = 0
         chi[b, i, PACT] = 1
@@ -154,9 +197,14 @@ def angle_event(chi, b, i, kind):
         chi[b, i, LHOLD] = 1
     elif kind == P_A_HP and chi[b, i, PACT]:  # pumping HPV closure, unless a motor stroke follows
         chi[b, i, PACT] = 0
-        if not chi[b, i, MACT] and chi[b, i, HDIR] > 0:
-            start = START_HPV_CLOSE
-            chi[b, i, HHOLD] = 1
+        if not chi[b, i, MACT]:
+            # the LPV may open once the chamber has decompressed (its hold is released by
+            # a passive HPV opening; a reopened HPV, or a stroke that never reached the
+            # manifold, leaves it set)
+            chi[b, i, LHOLD] = 0
+            if chi[b, i, HDIR] > 0:
+                start = START_HPV_CLOSE
+                chi[b, i, HHOLD] = 1
     elif kind == P_A_HM and chi[b, i, MACT]:  # motoring HPV closure
         chi[b, i, MACT] = 0
         if chi[b, i, HDIR] > 0:
@@ -169,11 +217,11 @@ _angle_event = _jit(angle_event)
 
 
 @_jit
-def _event(chf, chi, acc, b, i, kind, f, dt, ts):
+def _event(chf, chi, acc, b, i, kind, f, dt, ts, physical):
     """Apply angle event ``kind`` to chamber i of bank b at fraction f of the step."""
     if kind == P_A_LATCH_M or kind == P_A_LATCH_P:  # noqa: SIM109 (numba: no tuple in)
         acc[A_LATCHES] += 0.5  # one latch per slot: pump + motor = 1 decision
-    start, stroke = _angle_event(chi, b, i, kind)
+    start, stroke = _angle_event(chi, b, i, kind, physical)
     if stroke == STROKE_MOTOR:
         acc[A_STROKES_M] += 1.0
     elif stroke == STROKE_PUMP:
@@ -182,6 +230,8 @@ def _event(chf, chi, acc, b, i, kind, f, dt, ts):
         _start(chf, chi, b, i, LS, -1, f, dt, ts)
     elif start == START_HPV_CLOSE:
         _start(chf, chi, b, i, HS, -1, f, dt, ts)
+    elif start == START_HPV_REOPEN:
+        _start(chf, chi, b, i, HS, REOPENING, f, dt, ts)
 
 
 EVENT_KINDS = (P_A_LATCH_M, P_A_LATCH_P, P_A_LP, P_A_HP, P_A_HM)
@@ -238,7 +288,7 @@ def _angle_events(chf, chi, acc, P, sched, ptr, theta_prev, theta, dt):
         i = int(sched[row, 1])
         kind = int(sched[row, 2])
         for b in range(2):
-            _event(chf, chi, acc, b, i, kind, f, dt, ts)
+            _event(chf, chi, acc, b, i, kind, f, dt, ts, P[P_POPPET] > 0.0)
         ptr[0] = row + 1
         if ptr[0] == m:
             ptr[0] = 0
@@ -257,7 +307,14 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
     omega = P[P_OMEGA]
     dtheta = omega * dt
     ts = P[P_TS]
-    ds = dt / ts
+    ds = dt / ts                 # an active closing, and every movement in the paper model
+    poppet = P[P_POPPET] > 0.0   # passive openings by the poppets' force balance
+    hacc = P[P_HACC]
+    lacc = P[P_LACC]
+    lspr = P[P_LSPR]
+    lcrack = P[P_LCRACK]
+    dphold = P[P_DPHOLD]
+    gbo = P[P_GBO]
     kf = P[P_KF]
     dpl2 = P[P_DPL2]
     pl = P[P_PL]
@@ -274,6 +331,9 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
     p_old = np.empty(n)
     gh = np.empty(n)
     gl = np.empty(n)
+    held = np.zeros(n, dtype=np.bool_)
+    qh_i = np.empty(n)
+    ql_i = np.empty(n)
     rr = np.empty(n)
     ss = np.empty(n)
     cos_off = np.empty(n)
@@ -290,17 +350,36 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
         _angle_events(chf, chi, acc, P, sched, ptr, theta_prev, theta, dt)
         # 2. poppet travel
         for b in range(2):
+            pman = mech[PP] if b == 0 else mech[PR]
             for i in range(n):
                 for w in range(2):
                     k = LS if w == 0 else HS
                     d = LDIR if w == 0 else HDIR
-                    s = chf[b, i, k] + chi[b, i, d] * ds
-                    chf[b, i, k] = min(1.0, max(0.0, s))
+                    if chi[b, i, d] < 0:
+                        chf[b, i, k] = max(0.0, chf[b, i, k] - ds)
+                    elif not poppet or chi[b, i, d] == REOPENING:
+                        chf[b, i, k] = min(1.0, chf[b, i, k] + ds)
+                    elif chf[b, i, k] < 1.0:
+                        # semi-implicit Euler on the poppet, the pressures of the step start
+                        u = LU if w == 0 else HU
+                        if w == 0:
+                            a = poppet_opening_acceleration(pl - chf[b, i, CP], lacc, lspr)
+                        else:
+                            a = poppet_opening_acceleration(chf[b, i, CP] - pman, hacc, 0.0)
+                        vel = max(chf[b, i, u] + dt * a, 0.0)  # the flow holds it open
+                        y = poppet_position(chf[b, i, k]) + dt * vel
+                        if y >= 1.0:
+                            chf[b, i, k] = 1.0
+                            chf[b, i, u] = 0.0
+                        else:
+                            chf[b, i, k] = poppet_progress(y)
+                            chf[b, i, u] = vel
         # 3. mechanics
         x = mech[X]
         v = mech[V]
         f_p = mech[PP] * P[P_AP] - mech[PR] * P[P_AR]
-        f_app = f_p - P[P_K] * x + end_stop_force(x, v, P[P_STROKE], P[P_KSTOP], P[P_CSTOP])
+        f_stop = end_stop_force(x, v, P[P_STROKE], P[P_KSTOP], P[P_CSTOP])
+        f_app = f_p - P[P_K] * x + f_stop
         if P[P_KARNOPP] > 0.0:
             v, f_fric = karnopp_step(v, f_app, P[P_M], dt, P[P_BC], P[P_FC], P[P_FS],
                                      P[P_VS])
@@ -312,6 +391,7 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
         mech[X] = x
         acc[A_FRIC] += dt * f_fric * v
         acc[A_PISTON] += dt * f_p * v
+        acc[A_STOP] -= dt * f_stop * v
         # 4. pressures, one bank at a time
         ct = math.cos(theta)
         st = math.sin(theta)
@@ -343,6 +423,7 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
                 cap[i] = vol * _inv_beta(p_old[i] + patm, beta_ch, tab_u0, tab_du)
                 gh[i] = poppet_position(chf[b, i, HS]) / kf
                 gl[i] = poppet_position(chf[b, i, LS]) / kfl
+                held[i] = chi[b, i, HDIR] < 0 and chi[b, i, HHOLD] != 0
             pm = pm_old
             for _newton in range(8):
                 sum_q = 0.0
@@ -351,14 +432,13 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
                 worst = 0.0
                 for i in range(n):
                     pc = chf[b, i, CP]
-                    qh = 0.0
-                    dh = 0.0
-                    if gh[i] > 0.0:
-                        qh, dh = _orifice(gh[i], pm - pc, dpl2)
+                    qh, dh = _hpv(gh[i], held[i], pm - pc, dpl2, dphold, gbo)
                     ql = 0.0
                     dl = 0.0
                     if gl[i] > 0.0:
                         ql, dl = _orifice(gl[i], pc - pl, dpl2)
+                    qh_i[i] = qh
+                    ql_i[i] = ql
                     den = cap[i] + dt * (dh + dl)
                     rr[i] = (dt * (qh - ql - vdot[i]) - cap[i] * (pc - p_old[i])) / den
                     ss[i] = dt * dh / den
@@ -388,15 +468,21 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
                 if worst < NEWTON_TOL_PA:
                     break
             mech[man] = pm
-            # 5. final flows with the converged pressures; accounting; passive valves
+            # 5. accounting with the flows of the last Newton iteration (their pressures are
+            # within NEWTON_TOL_PA of the converged ones); passive valves
             qbank = 0.0
+            acc[A_OIL_CYL] += pm * cman * (pm - pm_old)
             for i in range(n):
                 pc = chf[b, i, CP]
-                qh = orifice_flow(gh[i], pm - pc, dpl2) if gh[i] > 0.0 else 0.0
-                ql = orifice_flow(gl[i], pc - pl, dpl2) if gl[i] > 0.0 else 0.0
+                qh = qh_i[i]
+                ql = ql_i[i]
                 qbank -= qh
                 acc[A_SHAFT] -= dt * pc * vdot[i]
                 acc[A_VALVE] += dt * (qh * (pm - pc) + ql * (pc - pl))
+                acc[A_LP] += dt * ql * pl
+                acc[A_OIL_CH] += pc * cap[i] * (pc - p_old[i])
+                if pc - pm > acc[A_OVER]:
+                    acc[A_OVER] = pc - pm
                 if trace.shape[0] > 0 and b == trace_bank and i == trace_chamber:
                     r = trace[it_step]
                     r[TR_T] = step * dt
@@ -414,11 +500,14 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
                             chi[b, i, HHOLD] = 0
                     elif pc > pm + crack:
                         chi[b, i, HDIR] = 1
+                        chf[b, i, HU] = 0.0
                         chi[b, i, LHOLD] = 0
-                if chi[b, i, LDIR] < 0 and not chi[b, i, LHOLD] and pc < pl - crack:
+                if chi[b, i, LDIR] < 0 and not chi[b, i, LHOLD] and pc < pl - lcrack:
                     chi[b, i, LDIR] = 1
+                    chf[b, i, LU] = 0.0
             if pm > P[P_PREL]:
                 acc[A_RELIEF] += dt * P[P_GREL] * (pm - P[P_PREL])
+                acc[A_RELIEF_J] += dt * P[P_GREL] * (pm - P[P_PREL]) * pm
             if b == 0:
                 acc[A_VOL_P] += dt * qbank
                 acc[A_HYD_P] += dt * qbank * pm
@@ -429,4 +518,5 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
                 qa = orifice_flow(P[P_KV], pm - pacc, dpl2)
                 mech[vo] = max(mech[vo] + dt * qa, 0.0)
                 acc[A_ACCL] += dt * qa * (pm - pacc)
+                acc[A_GAS] += dt * qa * pacc
     return step

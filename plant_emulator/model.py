@@ -63,8 +63,11 @@ def beta_table(params: Params, beta_f: float) -> tuple[np.ndarray, float, float]
 
 def pack_params(params: Params) -> np.ndarray:
     """The kernel's parameter vector (see the P_* indices in :mod:`kernel`)."""
-    c, a, o, d = params.cylinder, params.accumulator, params.oil, params.ddm
+    c, a, o, d, vl = (params.cylinder, params.accumulator, params.oil, params.ddm,
+                      params.valves)
     P = np.zeros(K.N_PAR)
+    # the pumping HPV: closed by Table 2's theta_HP (paper) or by the re-timed angle
+    hpv_pump_deg = vl.hpv_pump_closed_deg if vl.physical else d.angle_hpv_pump_deg
     lead = d.valve_lead_rad
     phi_m = d.decision_angle_rad
     two_pi = 2 * math.pi
@@ -87,10 +90,20 @@ def pack_params(params: Params) -> np.ndarray:
         K.P_KFL: d.lpv_flow_coefficient_sqrt_pa_s_per_m3,
         K.P_PREL: params.relief.pressure_pa, K.P_GREL: params.relief.conductance_m3_per_s_pa,
         K.P_KARNOPP: 1.0 if params.simulation.friction_law == "karnopp" else 0.0,
+        K.P_POPPET: 1.0 if vl.physical else 0.0,
+        K.P_HACC: vl.hpv_acceleration_per_pa,
+        K.P_LACC: vl.lpv_acceleration_per_pa,
+        K.P_LSPR: vl.lpv_spring_acceleration,
+        # the LPV opens passively below p_L - this: the crack pressure, less the pressure
+        # its spring overcomes (a normally open LPV opens while the chamber is still above p_L)
+        K.P_LCRACK: (d.crack_pressure_pa - vl.lpv_spring_force_n / vl.lpv_seat_area_m2
+                     if vl.physical else d.crack_pressure_pa),
+        K.P_DPHOLD: vl.hpv_holding_pressure_pa,
+        K.P_GBO: vl.blow_off_conductance_m3_per_s_pa,
         K.P_A_LATCH_M: phi_m,
         K.P_A_LATCH_P: (phi_m - math.pi) % two_pi,
         K.P_A_LP: (math.radians(d.angle_lpv_pump_deg) - lead) % two_pi,
-        K.P_A_HP: (math.radians(d.angle_hpv_pump_deg) - lead) % two_pi,
+        K.P_A_HP: (math.radians(hpv_pump_deg) - lead) % two_pi,
         K.P_A_HM: (math.radians(d.angle_hpv_motor_deg) - lead) % two_pi,
         # chamber 0 sits at the decision angle at t = 0: sample instants are step boundaries
         K.P_THETA0: phi_m,
@@ -133,7 +146,7 @@ class Plant:
         self._tab_ch, self._u0, self._du = beta_table(params, d.bulk_modulus_max_pa)
         self._tab_cyl, _, _ = beta_table(params, params.cylinder.bulk_modulus_max_pa)
         self.mech = np.zeros(6)
-        self.chf = np.zeros((2, self.n, 3))
+        self.chf = np.zeros((2, self.n, K.N_CHF))
         self.chi = np.zeros((2, self.n, K.N_INT), dtype=np.int8)
         self.acc = np.zeros(K.N_ACC)
         self.sched = K.event_schedule(self.P, self.n)
@@ -160,12 +173,15 @@ class Plant:
         self.chf[:, :, K.CP] = p.ddm.low_pressure_pa
         self.chf[:, :, K.LS] = 1.0
         self.chf[:, :, K.HS] = 0.0
+        self.chf[:, :, K.LU] = 0.0
+        self.chf[:, :, K.HU] = 0.0
         self.chi[:] = 0
         self.chi[:, :, K.LDIR] = 1
         self.chi[:, :, K.HDIR] = -1
         self.acc[:] = 0.0
         self.ptr[:] = 0
         self.step = 0
+        self._mech0 = self.mech.copy()
 
     @property
     def sample(self) -> int:
@@ -269,4 +285,44 @@ class Plant:
             "pump_strokes": float(a[K.A_STROKES_P]),
             "motor_strokes": float(a[K.A_STROKES_M]),
             "relief_volume_m3": float(a[K.A_RELIEF]),
+            "max_overshoot_bar": float(a[K.A_OVER]) / 1e5,
+            **self.energy_balance(),
         }
+
+    #: the terms of :meth:`energy_balance` that are losses, and those that are stored
+    LOSS_TERMS = ("valve_loss_j", "accumulator_line_loss_j", "friction_loss_j",
+                  "relief_loss_j")
+    STORED_TERMS = ("oil_chambers_j", "oil_cylinder_j", "accumulator_gas_j", "kinetic_j",
+                    "spring_j", "end_stop_j")
+
+    def energy_balance(self) -> dict[str, float]:
+        """Where the shaft's work went since the last reset (J), and what is left over.
+
+        shaft + low-pressure supply = losses (the DDM's valves, the accumulator lines,
+        friction, the relief valves) + change of stored energy (compression of the oil in
+        the chambers and the cylinder sides, the accumulators' gas, the load's kinetic and
+        spring energy, the end stops). ``balance_residual_j`` is the difference, and
+        ``balance_residual`` that as a fraction of the shaft work (docs/model.md, "Energy
+        accounting"). Gauge pressures throughout: the atmosphere's work on a revolution
+        is zero.
+        """
+        a, p = self.acc, self.params.cylinder
+        m0, m = self._mech0, self.mech
+        terms = {
+            "low_pressure_supply_j": -float(a[K.A_LP]),
+            "valve_loss_j": float(a[K.A_VALVE]),
+            "accumulator_line_loss_j": float(a[K.A_ACCL]),
+            "friction_loss_j": float(a[K.A_FRIC]),
+            "relief_loss_j": float(a[K.A_RELIEF_J]),
+            "oil_chambers_j": float(a[K.A_OIL_CH]),
+            "oil_cylinder_j": float(a[K.A_OIL_CYL]),
+            "accumulator_gas_j": float(a[K.A_GAS]),
+            "kinetic_j": 0.5 * p.mass_kg * float(m[K.V] ** 2 - m0[K.V] ** 2),
+            "spring_j": 0.5 * p.spring_n_per_m * float(m[K.X] ** 2 - m0[K.X] ** 2),
+            "end_stop_j": float(a[K.A_STOP]),
+        }
+        shaft = float(a[K.A_SHAFT])
+        out = sum(terms[k] for k in self.LOSS_TERMS + self.STORED_TERMS)
+        resid = shaft + terms["low_pressure_supply_j"] - out
+        return {**terms, "balance_residual_j": resid,
+                "balance_residual": abs(resid) / abs(shaft) if shaft else 0.0}

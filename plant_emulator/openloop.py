@@ -60,6 +60,10 @@ class OpenLoopResult:
             "relief_volume_m3": t["relief_volume_m3"],
             "pump_strokes": t["pump_strokes"],
             "motor_strokes": t["motor_strokes"],
+            "max_overshoot_bar": t["max_overshoot_bar"],
+            **{k: t[k] for k in ("low_pressure_supply_j", *Plant.LOSS_TERMS,
+                                 *Plant.STORED_TERMS, "balance_residual_j",
+                                 "balance_residual")},
         }
 
 

@@ -16,6 +16,7 @@ from collections.abc import Callable
 
 import numpy as np
 from scipy.integrate import solve_ivp
+from scipy.sparse import csc_matrix
 
 from ddhcd_rt.config.params import Params
 from ddhcd_rt.core.physics import (
@@ -25,20 +26,32 @@ from ddhcd_rt.core.physics import (
     friction_force,
     orifice_dflow,
     orifice_flow,
+    poppet_opening_acceleration,
     poppet_position,
+    poppet_progress,
     slip_friction,
 )
 from plant_emulator import kernel as K
 from plant_emulator.model import Plant, pack_params
 
-# extra quadrature states after the 6 mechanical and 2N chamber pressures
+# extra quadrature states after the mechanical, chamber-pressure and poppet states
 Q_VOL_P, Q_VOL_R, Q_SHAFT = range(3)
 
 Decide = Callable[[int], tuple[int, int]]
 
+# the pressure rules (rows of ``_margins``): HPV hold release, HPV and LPV passive
+# openings, and (physical valves) an LPV or HPV poppet reaching its full lift
+R_HREL, R_HOPEN, R_LOPEN, R_LFULL, R_HFULL = range(5)
+
 
 class ReferenceSolver:
-    """Event-driven stiff integration of the drive; same inputs and outputs as Plant."""
+    """Event-driven stiff integration of the drive; same inputs and outputs as Plant.
+
+    A poppet moves in one of two ways: on a time law (an active closing or reopening, and
+    every movement of the paper's valves: the progress runs at 1/t_s), or, pushed open
+    passively with the physical valves, by its force balance as two more states of the
+    ODE (opening and its speed), until it reaches its full lift.
+    """
 
     def __init__(self, params: Params, rtol: float = 1e-7, atol_pa: float = 1.0) -> None:
         self.params = params
@@ -47,21 +60,45 @@ class ReferenceSolver:
         self.P = pack_params(params)
         self.rtol = rtol
         n = self.n
-        self.ny = 6 + 2 * n + 3
+        self.PC, self.YL, self.UL, self.YH, self.UH, self.Q = (6 + 2 * n * j for j in range(6))
+        self.ny = self.Q + 3
         atol = np.full(self.ny, atol_pa)
         atol[K.X] = 1e-10
         atol[K.V] = 1e-9
         atol[K.VOP] = atol[K.VOR] = 1e-13
-        atol[6 + 2 * n:] = [1e-13, 1e-13, 1e-6]
+        atol[self.YL:self.Q] = 1e-6       # openings (fractions of the lift) and speeds
+        atol[self.Q:] = [1e-13, 1e-13, 1e-6]
         self.atol = atol
         self.rhs_calls = 0
 
-    # -- continuous part ------------------------------------------------------------------
-    def _valves(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        s = np.clip(self.s0 + self.dir * (t - self.t0) / self.P[K.P_TS], 0.0, 1.0)
-        x = poppet_position(s)
-        return x[..., 0], x[..., 1]  # LPV, HPV openings [2, N]
+    # -- valves ---------------------------------------------------------------------------
+    def _s(self, t: float) -> np.ndarray:
+        """Travel progress [2, N, 2] (LPV, HPV) of the valves on their time law."""
+        return np.clip(self.s0 + self.rate * (t - self.t0) / self.P[K.P_TS], 0.0, 1.0)
 
+    def _openings(self, t: float, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """LPV and HPV openings [2, N]: the time law, or the poppet states."""
+        x = poppet_position(self._s(t))
+        n = self.n
+        yl = y[self.YL:self.YL + 2 * n].reshape(2, n)
+        yh = y[self.YH:self.YH + 2 * n].reshape(2, n)
+        xl = np.where(self.ode[..., 0], np.clip(yl, 0.0, 1.0), x[..., 0])
+        xh = np.where(self.ode[..., 1], np.clip(yh, 0.0, 1.0), x[..., 1])
+        return xl, xh
+
+    def _poppet_accel(self, pc: np.ndarray, pm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Force-balance accelerations [2, N] of the LPV and HPV poppets (lift fractions
+        per s^2), the kernel's law (``physics.poppet_opening_acceleration``)."""
+        P = self.P
+        al = poppet_opening_acceleration(P[K.P_PL] - pc, P[K.P_LACC], P[K.P_LSPR])
+        ah = poppet_opening_acceleration(pc - pm, P[K.P_HACC], 0.0)
+        return al, ah
+
+    def _held(self) -> np.ndarray:
+        """HPVs the solenoid holds shut [2, N] (their blow-off is live)."""
+        return (self.chi[:, :, K.HDIR] < 0) & (self.chi[:, :, K.HHOLD] != 0)
+
+    # -- continuous part ------------------------------------------------------------------
     #: Karnopp's stick band for the continuous solver (m/s): inside it, a piston whose
     #: other forces stay below the break-away force is pulled to rest within STICK_TAU_S
     STICK_BAND_M_S = 1e-4
@@ -82,6 +119,17 @@ class ReferenceSolver:
             f = friction_force(v, P[K.P_BC], P[K.P_FC], P[K.P_FS], P[K.P_VS], P[K.P_GAM])
         return (f_app - f) / P[K.P_M]
 
+    def _common(self, t: float, y: np.ndarray):
+        P, n = self.P, self.n
+        pc = np.maximum(y[self.PC:self.PC + 2 * n].reshape(2, n), P[K.P_PMIN])
+        xl, xh = self._openings(t, y)
+        theta = P[K.P_THETA0] + P[K.P_OMEGA] * t + 2 * math.pi * np.arange(n) / n
+        vd = np.array([P[K.P_VDP], P[K.P_VDR]])[:, None]
+        vol = 0.5 * vd * (1.0 - np.cos(theta)) + vd
+        vdot = 0.5 * vd * P[K.P_OMEGA] * np.sin(theta)
+        pm = np.array([y[K.PP], y[K.PR]])[:, None]
+        return pc, xl, xh, vol, vdot, pm
+
     def _rhs(self, t: float, y: np.ndarray) -> np.ndarray:
         self.rhs_calls += 1
         P, n = self.P, self.n
@@ -89,26 +137,23 @@ class ReferenceSolver:
         patm = P[K.P_PATM]
         x, v, pp, pr, vop, vor = y[:6]
         # trial points of the solver may dip below the cavitation floor; the laws see it
-        pc = np.maximum(y[6:6 + 2 * n].reshape(2, n), P[K.P_PMIN])
-        xl, xh = self._valves(t)
-        theta = P[K.P_THETA0] + P[K.P_OMEGA] * t + 2 * math.pi * np.arange(n) / n
-        vd = np.array([P[K.P_VDP], P[K.P_VDR]])[:, None]
-        vol = 0.5 * vd * (1.0 - np.cos(theta)) + vd
-        vdot = 0.5 * vd * P[K.P_OMEGA] * np.sin(theta)
-        pm = np.array([pp, pr])[:, None]
+        pc, xl, xh, vol, vdot, pm = self._common(t, y)
         dpl2 = P[K.P_DPL2]
         qh = orifice_flow(xh / P[K.P_KF], pm - pc, dpl2)
+        over = pc - pm - P[K.P_DPHOLD]
+        qh = qh - np.where(self._held() & (over > 0.0), P[K.P_GBO] * over, 0.0)  # blow-off
         ql = orifice_flow(xl / P[K.P_KFL], pc - P[K.P_PL], dpl2)
         beta_c = bulk_modulus(pc + patm, self.params.ddm.bulk_modulus_max_pa, o.air_fraction,
                               o.air_reference_pressure_pa, o.air_polytropic_exponent)
         dpc = beta_c / vol * (qh - ql - vdot)
         # a cavitating chamber holds the vapour pressure: it cannot fall below it (the
         # kernel clamps its state the same way)
-        dpc = np.where((y[6:6 + 2 * n].reshape(2, n) <= P[K.P_PMIN]) & (dpc < 0.0), 0.0, dpc)
+        raw = y[self.PC:self.PC + 2 * n].reshape(2, n)
+        dpc = np.where((raw <= P[K.P_PMIN]) & (dpc < 0.0), 0.0, dpc)
         f_p = pp * P[K.P_AP] - pr * P[K.P_AR]
         f_app = (f_p - P[K.P_K] * x
                  + end_stop_force(x, v, P[K.P_STROKE], P[K.P_KSTOP], P[K.P_CSTOP]))
-        out = np.empty_like(y)
+        out = np.zeros_like(y)
         out[K.X] = v
         out[K.V] = self._accel(v, f_app)
         qbank = -qh.sum(axis=1)
@@ -124,8 +169,15 @@ class ReferenceSolver:
             qrel = max(pmb - P[K.P_PREL], 0.0) * P[K.P_GREL]
             out[man] = beta_m / vman * (qbank[b] - qa - qrel + qpist)
             out[K.VOP + b] = qa
-        out[6:6 + 2 * n] = dpc.ravel()
-        q = 6 + 2 * n
+        out[self.PC:self.PC + 2 * n] = dpc.ravel()
+        # the poppets pushed open: semi-free masses, never pushed back (the flow holds them)
+        al, ah = self._poppet_accel(pc, pm)
+        for w, (yi, ui, a) in enumerate(((self.YL, self.UL, al), (self.YH, self.UH, ah))):
+            u = y[ui:ui + 2 * n].reshape(2, n)
+            live = self.ode[..., w]
+            out[yi:yi + 2 * n] = np.where(live, u, 0.0).ravel()
+            out[ui:ui + 2 * n] = np.where(live & ((u > 0.0) | (a > 0.0)), a, 0.0).ravel()
+        q = self.Q
         out[q + Q_VOL_P] = qbank[0]
         out[q + Q_VOL_R] = qbank[1]
         out[q + Q_SHAFT] = -(pc * vdot).sum()
@@ -138,22 +190,25 @@ class ReferenceSolver:
         o = self.params.oil
         patm = P[K.P_PATM]
         x, v = y[K.X], y[K.V]
-        pc = np.maximum(y[6:6 + 2 * n].reshape(2, n), P[K.P_PMIN])
-        xl, xh = self._valves(t)
-        theta = P[K.P_THETA0] + P[K.P_OMEGA] * t + 2 * math.pi * np.arange(n) / n
-        vd = np.array([P[K.P_VDP], P[K.P_VDR]])[:, None]
-        vol = 0.5 * vd * (1.0 - np.cos(theta)) + vd
-        pm = np.array([y[K.PP], y[K.PR]])[:, None]
+        pc, xl, xh, vol, vdot, pm = self._common(t, y)
         dpl2 = P[K.P_DPL2]
         gh = orifice_dflow(xh / P[K.P_KF], pm - pc, dpl2)
+        over = pc - pm - P[K.P_DPHOLD]
+        gh = gh + np.where(self._held() & (over > 0.0), P[K.P_GBO], 0.0)
         gl = orifice_dflow(xl / P[K.P_KFL], pc - P[K.P_PL], dpl2)
+        # flow per unit opening, for the poppet states' columns
+        fh = np.where(self.ode[..., 1], orifice_flow(1.0 / P[K.P_KF], pm - pc, dpl2), 0.0)
+        fl = np.where(self.ode[..., 0], orifice_flow(1.0 / P[K.P_KFL], pc - P[K.P_PL], dpl2),
+                      0.0)
         beta_c = bulk_modulus(pc + patm, self.params.ddm.bulk_modulus_max_pa, o.air_fraction,
                               o.air_reference_pressure_pa, o.air_polytropic_exponent)
         kc = beta_c / vol
         J = np.zeros((self.ny, self.ny))
-        idx = 6 + np.arange(2 * n)
+        idx = self.PC + np.arange(2 * n)
         J[idx, idx] = -(kc * (gh + gl)).ravel()
-        q = 6 + 2 * n
+        J[idx, self.YH + np.arange(2 * n)] = (kc * fh).ravel()
+        J[idx, self.YL + np.arange(2 * n)] = -(kc * fl).ravel()
+        q = self.Q
         J[K.X, K.V] = 1.0
         eps = 1e-6
         # d(dv/dt)/dv of the friction law in use, numerically (its force part aside)
@@ -175,42 +230,88 @@ class ReferenceSolver:
             ga = orifice_dflow(P[K.P_KV], pmb - pacc, dpl2) if (vo > 0.0 or pmb > pacc) else 0.0
             km = bulk_modulus(pmb + patm, bc, o.air_fraction, o.air_reference_pressure_pa,
                               o.air_polytropic_exponent) / vman
-            rows = 6 + b * n + np.arange(n)
+            rows = self.PC + b * n + np.arange(n)
             J[rows, man] = kc[b] * gh[b]
             J[man, rows] = km * gh[b]
             grel = P[K.P_GREL] if pmb > P[K.P_PREL] else 0.0
             J[man, man] = -km * (gh[b].sum() + ga + grel)
             J[man, K.V] = km * apist
+            J[man, self.YH + b * n + np.arange(n)] = -km * fh[b]
             J[K.VOP + b, man] = ga
             J[q + b, rows] = gh[b]
             J[q + b, man] = -gh[b].sum()
-        return J
+            J[q + b, self.YH + b * n + np.arange(n)] = -fh[b]
+        # the poppet states
+        al, ah = self._poppet_accel(pc, pm)
+        for w, (yi, ui, a) in enumerate(((self.YL, self.UL, al), (self.YH, self.UH, ah))):
+            u = y[ui:ui + 2 * n].reshape(2, n)
+            live = self.ode[..., w]
+            push = live & ((u > 0.0) | (a > 0.0))
+            for b in range(2):
+                for i in np.flatnonzero(live[b]):
+                    r = b * n + i
+                    J[yi + r, ui + r] = 1.0
+                    if not push[b, i]:
+                        continue
+                    if w == 0:
+                        J[ui + r, self.PC + r] = -P[K.P_LACC]
+                    else:
+                        J[ui + r, self.PC + r] = P[K.P_HACC]
+                        J[ui + r, K.PP + b] = -P[K.P_HACC]
+        # sparse: Radau factorises it with splu (the poppet states make it 10n + 9 wide,
+        # each chamber coupled only to its manifold)
+        return csc_matrix(J)
 
     # -- discrete part --------------------------------------------------------------------
-    def _s(self, t: float) -> np.ndarray:
-        return np.clip(self.s0 + self.dir * (t - self.t0) / self.P[K.P_TS], 0.0, 1.0)
-
-    def _set_valve(self, t: float, b: int, i: int, w: int, direction: int) -> None:
+    def _progress(self, t: float, y: np.ndarray) -> np.ndarray:
+        """Travel progress [2, N, 2] of every valve, whichever way it moves."""
         s = self._s(t)
+        n = self.n
+        for w, yi in ((0, self.YL), (1, self.YH)):
+            ys = y[yi:yi + 2 * n].reshape(2, n)
+            for b, i in np.argwhere(self.ode[..., w]):
+                s[b, i, w] = poppet_progress(float(np.clip(ys[b, i], 0.0, 1.0)))
+        return s
+
+    def _set_valve(self, t: float, y: np.ndarray, b: int, i: int, w: int, rate: int,
+                   direction: int) -> None:
+        """Put a valve on its time law from where it is now: ``rate`` -1 (closing), +1
+        (opening at 1/t_s) or 0 (at rest); ``direction`` is its new LDIR/HDIR flag."""
+        s = self._progress(t, y)
         self.s0[b, i, w] = s[b, i, w]
         self.t0[b, i, w] = t
-        self.dir[b, i, w] = direction
+        self.rate[b, i, w] = rate
+        self.ode[b, i, w] = False
         self.chi[b, i, K.LDIR if w == 0 else K.HDIR] = direction
 
-    def _angle_event(self, t: float, i: int, kind: int) -> None:
+    def _open_passively(self, t: float, y: np.ndarray, b: int, i: int, w: int) -> None:
+        """A passive opening: the poppet's force balance (physical) or the time law."""
+        if self.P[K.P_POPPET] > 0.0:
+            self._set_valve(t, y, b, i, w, 0, K.OPENING)
+            self.ode[b, i, w] = True
+            r = b * self.n + i
+            yi, ui = (self.YL, self.UL) if w == 0 else (self.YH, self.UH)
+            y[yi + r] = poppet_position(self.s0[b, i, w])
+            y[ui + r] = 0.0
+        else:
+            self._set_valve(t, y, b, i, w, 1, K.OPENING)
+
+    def _angle_event(self, t: float, y: np.ndarray, i: int, kind: int) -> None:
         """The valve law at an angle event, the kernel's own (``kernel.angle_event``);
-        a closing it starts begins at the event's exact time."""
+        a travel it starts begins at the event's exact time."""
         for b in range(2):
-            start, _ = K.angle_event(self.chi, b, i, kind)
+            start, _ = K.angle_event(self.chi, b, i, kind, self.P[K.P_POPPET] > 0.0)
             if start == K.START_LPV_CLOSE:
-                self._set_valve(t, b, i, 0, -1)
+                self._set_valve(t, y, b, i, 0, -1, K.CLOSING)
             elif start == K.START_HPV_CLOSE:
-                self._set_valve(t, b, i, 1, -1)
+                self._set_valve(t, y, b, i, 1, -1, K.CLOSING)
+            elif start == K.START_HPV_REOPEN:
+                self._set_valve(t, y, b, i, 1, 1, K.REOPENING)
 
     def _margins(self, t: float, y: np.ndarray) -> np.ndarray:
-        """Signed margins of every armed pressure rule (a rule fires when > 0)."""
+        """Signed margins of every armed rule (a rule fires when > 0), R_* rows."""
         n, P, c = self.n, self.P, self.chi
-        pc = y[6:6 + 2 * n].reshape(2, n)
+        pc = y[self.PC:self.PC + 2 * n].reshape(2, n)
         pm = np.array([y[K.PP], y[K.PR]])[:, None]
         s = self._s(t)
         hclosed = c[:, :, K.HDIR] < 0
@@ -218,8 +319,12 @@ class ReferenceSolver:
                           pm - pc, -np.inf)
         g_hopen = np.where(hclosed & (c[:, :, K.HHOLD] == 0), pc - pm - P[K.P_CRACK], -np.inf)
         g_lopen = np.where((c[:, :, K.LDIR] < 0) & (c[:, :, K.LHOLD] == 0),
-                           P[K.P_PL] - P[K.P_CRACK] - pc, -np.inf)
-        return np.stack([g_hrel, g_hopen, g_lopen])
+                           P[K.P_PL] - P[K.P_LCRACK] - pc, -np.inf)
+        g_lfull = np.where(self.ode[..., 0], y[self.YL:self.YL + 2 * n].reshape(2, n) - 1.0,
+                           -np.inf)
+        g_hfull = np.where(self.ode[..., 1], y[self.YH:self.YH + 2 * n].reshape(2, n) - 1.0,
+                           -np.inf)
+        return np.stack([g_hrel, g_hopen, g_lopen, g_lfull, g_hfull])
 
     def _apply_pressure_rules(self, t: float, y: np.ndarray) -> None:
         for _ in range(4 * self.n):
@@ -228,30 +333,37 @@ class ReferenceSolver:
             if hit.size == 0:
                 return
             for rule, b, i in hit:
-                self._fire(t, int(rule), int(b), int(i))
+                self._fire(t, y, int(rule), int(b), int(i))
 
-    def _fire(self, t: float, rule: int, b: int, i: int) -> None:
-        """Apply pressure rule ``rule`` (0: HPV hold release, 1: HPV passive opening,
-        2: LPV passive opening) to chamber i of bank b at time t."""
-        if rule == 0:
+    def _fire(self, t: float, y: np.ndarray, rule: int, b: int, i: int) -> None:
+        """Apply rule ``rule`` (R_*) to chamber i of bank b at time t."""
+        if rule == R_HREL:
             self.chi[b, i, K.HHOLD] = 0
-        elif rule == 1:
-            self._set_valve(t, b, i, 1, +1)
+        elif rule == R_HOPEN:
+            self._open_passively(t, y, b, i, 1)
             self.chi[b, i, K.LHOLD] = 0
-        else:
-            self._set_valve(t, b, i, 0, +1)
+        elif rule == R_LOPEN:
+            self._open_passively(t, y, b, i, 0)
+        else:  # a poppet at its full lift: at rest, open
+            w = 0 if rule == R_LFULL else 1
+            r = b * self.n + i
+            yi, ui = (self.YL, self.UL) if w == 0 else (self.YH, self.UH)
+            y[yi + r] = 1.0
+            y[ui + r] = 0.0
+            self._set_valve(t, y, b, i, w, 0, K.OPENING)
 
     def _next_valve_end(self, t: float) -> float:
         ts = self.P[K.P_TS]
         s = self._s(t)
-        remaining = np.where(self.dir > 0, 1.0 - s, s) * ts
+        remaining = np.where(self.rate > 0, 1.0 - s, np.where(self.rate < 0, s, 0.0)) * ts
         # a travel within a picosecond of its end has ended: snap it, so that no segment
         # of zero length is ever asked for
         done = (remaining > 0.0) & (remaining < 1e-12)
         if done.any():
-            end = np.where(self.dir > 0, 1.0, 0.0)
+            end = np.where(self.rate > 0, 1.0, 0.0)
             self.s0 = np.where(done, end, self.s0)
             self.t0 = np.where(done, t, self.t0)
+            self.rate = np.where(done, 0.0, self.rate)
             remaining = np.where(done, 0.0, remaining)
         moving = remaining > 0.0
         if not moving.any():
@@ -267,10 +379,11 @@ class ReferenceSolver:
         pl = self.plant
         pl.reset()
         self.chi = pl.chi  # the plant's own decision bookkeeping acts on this array
-        self.s0 = pl.chf[:, :, 1:3].copy()
-        self.dir = np.stack([pl.chi[:, :, K.LDIR], pl.chi[:, :, K.HDIR]], axis=-1).astype(float)
+        self.s0 = pl.chf[:, :, K.LS:K.HS + 1].copy()
+        self.rate = np.zeros((2, n, 2))   # at rest: LPVs open, HPVs closed
+        self.ode = np.zeros((2, n, 2), dtype=bool)
         self.t0 = np.zeros((2, n, 2))
-        y = np.concatenate([pl.mech, pl.chf[:, :, K.CP].ravel(), np.zeros(3)])
+        y = np.concatenate([pl.mech, pl.chf[:, :, K.CP].ravel(), np.zeros(8 * n + 3)])
         omega, ts_sample = P[K.P_OMEGA], pl.sample_period_s
         # the schedule of angle events: (time, order, chamber, kind), from the kernel's
         # own offsets of one revolution, repeated
@@ -296,7 +409,7 @@ class ReferenceSolver:
                     up, ur = decide(a + 1)
                     pl.apply_sample_decisions(a + 1, up, ur)
                 else:
-                    self._angle_event(t, a, kd)
+                    self._angle_event(t, y, a, kd)
                 ei += 1
             self._apply_pressure_rules(t, y)
             t_next = min(events[ei][0] if ei < len(events) else duration_s,
@@ -324,12 +437,12 @@ class ReferenceSolver:
                 fire = {tuple(np.unravel_index(int(np.argmax(g)), g.shape))}
                 fire |= {tuple(ix) for ix in np.argwhere(g >= -1e-3)}
                 for rule, b, i in sorted(fire):
-                    self._fire(t, int(rule), int(b), int(i))
+                    self._fire(t, y, int(rule), int(b), int(i))
             else:
                 t = t_next
                 y = sol.y[:, -1].copy()
         self.y = y
-        q = 6 + 2 * n
+        q = self.Q
         return {"volume_piston_bank_m3": float(y[q + Q_VOL_P]),
                 "volume_rod_bank_m3": float(y[q + Q_VOL_R]),
                 "shaft_energy_j": float(y[q + Q_SHAFT]),

@@ -34,6 +34,7 @@ __all__ = [
     "Control",
     "Reference",
     "Hil",
+    "Valves",
     "Params",
     "load_params",
     "default_params",
@@ -165,6 +166,76 @@ class DDM:
 
 
 @dataclass(frozen=True)
+class Valves:
+    """How the rig's poppet valves move (docs/model.md, "Valves"): the emulator's modelling
+    choice, so outside the gain sets' fingerprint (the design sees only the angles and t_s).
+
+    ``physical`` (the default): a passive opening is a constant-acceleration poppet driven
+    by a force balance (pressure across the seat, the LPV's spring) in its own opening
+    time; an active closing takes the paper's t_s; a solenoid holds an HPV shut only up to
+    its holding force (a trapped chamber relieves through it); the pumping HPV is closed
+    by ``hpv_pump_closed_deg``. ``paper``: one valve time t_s for every movement, an
+    unlimited holding force and Table 2's theta_HP (the reproduction of the paper).
+    """
+
+    model: str = field(metadata={"check": "choice", "choices": ("physical", "paper")})
+    hpv_seat_diameter_m: float = _pos()
+    hpv_lift_m: float = _pos()
+    hpv_moving_mass_kg: float = _pos()
+    hpv_holding_force_n: float = _pos()       # the solenoid's force on a closed HPV
+    hpv_pump_closed_deg: float = _angle()     # the pumping HPV is closed by this angle
+    blow_off_conductance_m3_per_s_pa: float = _pos()  # a held HPV pushed off its seat
+    lpv_seat_diameter_m: float = _pos()
+    lpv_lift_m: float = _pos()
+    lpv_moving_mass_kg: float = _pos()
+    lpv_spring_force_n: float = _nonneg()     # normally open LPV: its spring opens it
+
+    @property
+    def physical(self) -> bool:
+        return self.model == "physical"
+
+    @staticmethod
+    def poppet_time_s(lift_m: float, mass_kg: float, force_n: float) -> float:
+        """Travel time (s) of a poppet that accelerates over half its lift and brakes over
+        the other half under a constant force ``force_n`` (N): 2 sqrt(lift m / F). For
+        the documentation's figures; the rig integrates the force as it changes."""
+        return 2.0 * math.sqrt(lift_m * mass_kg / force_n)
+
+    @property
+    def hpv_seat_area_m2(self) -> float:
+        return math.pi * self.hpv_seat_diameter_m ** 2 / 4.0
+
+    @property
+    def lpv_seat_area_m2(self) -> float:
+        return math.pi * self.lpv_seat_diameter_m ** 2 / 4.0
+
+    @property
+    def hpv_acceleration_per_pa(self) -> float:
+        """Opening acceleration of the HPV (lift fractions per s^2) per Pa of chamber
+        pressure above the manifold: seat area / (moving mass x lift)."""
+        return self.hpv_seat_area_m2 / (self.hpv_moving_mass_kg * self.hpv_lift_m)
+
+    @property
+    def lpv_acceleration_per_pa(self) -> float:
+        """Opening acceleration of the LPV (lift fractions per s^2) per Pa of chamber
+        pressure below p_L."""
+        return self.lpv_seat_area_m2 / (self.lpv_moving_mass_kg * self.lpv_lift_m)
+
+    @property
+    def lpv_spring_acceleration(self) -> float:
+        """The LPV spring's opening acceleration (lift fractions per s^2)."""
+        return self.lpv_spring_force_n / (self.lpv_moving_mass_kg * self.lpv_lift_m)
+
+    @property
+    def hpv_holding_pressure_pa(self) -> float:
+        """Chamber overpressure (Pa) above which a held HPV is pushed off its seat
+        (holding force / seat area); the paper model: unlimited."""
+        if not self.physical:
+            return math.inf
+        return self.hpv_holding_force_n / self.hpv_seat_area_m2
+
+
+@dataclass(frozen=True)
 class Simulation:
     """Integration settings and the initial state."""
 
@@ -244,6 +315,7 @@ class Params:
     control: Control
     reference: Reference
     hil: Hil
+    valves: Valves
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Nested plain dict, TOML-shaped."""
@@ -258,9 +330,9 @@ class Params:
         """SHA-256 (hex, 16 chars) over what a gain set must have been designed for: the
         physical sections and the design model (control without its LQR weights).
 
-        Left out: the simulation, reference and hil sections (a gain set stays valid when
-        only the step size, the reference or the bus timing changes) and the weights
-        (``TUNING_KEYS``).
+        Left out: the simulation, reference, hil and valves sections (a gain set stays
+        valid when only the step size, the reference, the bus timing or the emulator's
+        valve model changes) and the weights (``TUNING_KEYS``).
         """
         d = {s: dataclasses.asdict(getattr(self, s))
              for s in ("cylinder", "accumulator", "relief", "oil", "ddm", "control")}
@@ -332,6 +404,7 @@ _SECTIONS: dict[str, type] = {
     "control": Control,
     "reference": Reference,
     "hil": Hil,
+    "valves": Valves,
 }
 
 

@@ -123,3 +123,19 @@ def poppet_position(s: float) -> float:
     m = np.minimum(s, 0.5)
     n = np.maximum(s - 0.5, 0.0)
     return 2.0 * m * m + 2.0 * n - 2.0 * n * n
+
+
+def poppet_progress(y: float) -> float:
+    """Inverse of :func:`poppet_position`: the travel progress s in [0, 1] at which the
+    constant-acceleration profile has the opening ``y`` in [0, 1]."""
+    if y <= 0.5:
+        return np.sqrt(0.5 * max(y, 0.0))
+    return 1.0 - np.sqrt(0.5 * max(1.0 - y, 0.0))
+
+
+def poppet_opening_acceleration(dp: float, per_pa: float, spring: float) -> float:
+    """Acceleration (lift fractions per s^2) of a poppet pushed open by ``dp`` (Pa) across
+    its seat and a spring (``spring``, lift fractions per s^2): the force balance
+    (seat area dp + spring force) / (moving mass x lift); a pressure against the opening
+    direction brakes it."""
+    return per_pa * dp + spring

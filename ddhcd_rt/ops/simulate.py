@@ -185,6 +185,12 @@ def metrics(res: SimResult, params: Params, period_s: float | None, sat_frac: fl
         "shaft_energy_j": res.totals.get("shaft_energy_j", math.nan),
         "hydraulic_energy_j": res.totals.get("hydraulic_energy_j", math.nan),
         "valve_loss_j": res.totals.get("valve_loss_j", math.nan),
+        # where the shaft's work went, and the balance's residual (Plant.energy_balance)
+        **{k: v for k, v in res.totals.items()
+           if k.endswith("_j") and k not in ("hydraulic_energy_piston_j",
+                                             "hydraulic_energy_rod_j", "piston_work_j")},
+        **{k: res.totals[k] for k in ("balance_residual", "max_overshoot_bar")
+           if k in res.totals},
     }
     if period_s:  # a repeating reference: the lag at its fundamental
         out["phase_lag_s"] = phase_lag_s(t[after], res.col("reference_m")[after],

@@ -12,16 +12,19 @@ from plant_emulator import kernel as K
 from plant_emulator.model import Plant
 
 
-@pytest.mark.parametrize("law", ["tanh", "karnopp"])
-def test_fixed_step_agrees_with_reference_solver(law):
-    """0.2 s with all 40 chambers active through both integrators (about 20 s), with each
-    friction law (the kernel decides Karnopp's stick per step, the reference through its
-    stick band: the two must agree while the piston slides)."""
+@pytest.mark.parametrize(("law", "valves"), [("karnopp", "physical"), ("tanh", "paper")])
+def test_fixed_step_agrees_with_reference_solver(law, valves):
+    """0.2 s with all 40 chambers active through both integrators (about 40 s), with the
+    default rig (Karnopp friction, the physical valves) and the paper's (tanh, one valve
+    time): the kernel decides Karnopp's stick per step and steps each poppet pushed open
+    by its force balance semi-implicitly, the reference has the stick band and the
+    poppets as states of the stiff ODE; the two must agree."""
     from ddhcd_rt.config.params import load_params
     from plant_emulator.openloop import alternating_decisions
     from plant_emulator.stiff_reference import ReferenceSolver
 
-    params = load_params(overrides={"simulation": {"friction_law": law}})
+    params = load_params(overrides={"simulation": {"friction_law": law},
+                                    "valves": {"model": valves}})
     pl = Plant(params)
     n = round(0.2 / pl.sample_period_s)
     for k in range(n):

@@ -92,14 +92,16 @@ def test_bank_delivery_scales_with_fraction(params):
     assert qm["shaft_energy_j"] < 0
 
 
-def test_energy_balance(params):
-    """Shaft work = hydraulic work delivered + valve losses (+ what the chambers store)."""
+def test_energy_balance_at_the_ddm_ports(params):
+    """The machine alone: shaft work + what the low-pressure supply gives = hydraulic work
+    delivered + valve losses + compression work held in the chambers' oil (0.1 %; the
+    whole rig's balance is tests/unit/test_valves.py)."""
     pl = Plant(params)
     run_openloop(params, "pump", "motor", 0.7, 0.3, plant=pl)
     t = pl.totals()
     assert t["valve_loss_j"] > 0
-    assert t["shaft_energy_j"] == pytest.approx(t["hydraulic_energy_j"] + t["valve_loss_j"],
-                                                rel=0.03)
+    assert t["shaft_energy_j"] + t["low_pressure_supply_j"] == pytest.approx(
+        t["hydraulic_energy_j"] + t["valve_loss_j"] + t["oil_chambers_j"], rel=1e-3)
 
 
 def test_mass_balance(params):
