@@ -62,9 +62,9 @@ N_INT = 9
     P_CSTOP, P_VAP, P_VAR, P_KAP, P_PAP0, P_PAR0, P_KV, P_PATM, P_OMEGA, P_VDP, P_VDR,
     P_KF, P_TS, P_PL, P_CRACK, P_DPL2, P_PMIN, P_A_LATCH_M, P_A_LATCH_P, P_A_LP, P_A_HP,
     P_A_HM, P_THETA0, P_KFL, P_PREL, P_GREL, P_KARNOPP, P_POPPET, P_HACC, P_LACC, P_LSPR,
-    P_LCRACK, P_DPHOLD, P_GBO,
-) = range(47)
-N_PAR = 47
+    P_LCRACK, P_DPHOLD, P_GBO, P_FLOAD,
+) = range(48)
+N_PAR = 48
 
 # --- accumulators (integrated quantities): float64[N_ACC]
 (
@@ -85,8 +85,9 @@ N_PAR = 47
     A_RELIEF_J,                # dissipation in the relief valves (J)
     A_STOP,                    # work absorbed by the end stops (J)
     A_OVER,                    # highest chamber pressure above its HP manifold (Pa)
-) = range(20)
-N_ACC = 20
+    A_VALVE_IDLE,              # the part of A_VALVE in chambers idling (HPV shut, no stroke)
+) = range(21)
+N_ACC = 21
 
 # --- trace of one chamber per step: float64[n, N_TR]
 TR_T, TR_ANGLE, TR_P, TR_XL, TR_XH, TR_QH, TR_QL, TR_PMAN = range(8)
@@ -379,7 +380,7 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
         v = mech[V]
         f_p = mech[PP] * P[P_AP] - mech[PR] * P[P_AR]
         f_stop = end_stop_force(x, v, P[P_STROKE], P[P_KSTOP], P[P_CSTOP])
-        f_app = f_p - P[P_K] * x + f_stop
+        f_app = f_p - P[P_K] * x - P[P_FLOAD] + f_stop
         if P[P_KARNOPP] > 0.0:
             v, f_fric = karnopp_step(v, f_app, P[P_M], dt, P[P_BC], P[P_FC], P[P_FS],
                                      P[P_VS])
@@ -478,7 +479,11 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
                 ql = ql_i[i]
                 qbank -= qh
                 acc[A_SHAFT] -= dt * pc * vdot[i]
-                acc[A_VALVE] += dt * (qh * (pm - pc) + ql * (pc - pl))
+                loss = dt * (qh * (pm - pc) + ql * (pc - pl))
+                acc[A_VALVE] += loss
+                if (gh[i] == 0.0 and not held[i] and chi[b, i, PACT] == 0
+                        and chi[b, i, MACT] == 0 and chi[b, i, PARM] == 0):
+                    acc[A_VALVE_IDLE] += loss
                 acc[A_LP] += dt * ql * pl
                 acc[A_OIL_CH] += pc * cap[i] * (pc - p_old[i])
                 if pc - pm > acc[A_OVER]:

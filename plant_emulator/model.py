@@ -99,6 +99,7 @@ def pack_params(params: Params) -> np.ndarray:
         K.P_LCRACK: (d.crack_pressure_pa - vl.lpv_spring_force_n / vl.lpv_seat_area_m2
                      if vl.physical else d.crack_pressure_pa),
         K.P_DPHOLD: vl.hpv_holding_pressure_pa,
+        K.P_FLOAD: c.load_force_n,
         K.P_GBO: vl.blow_off_conductance_m3_per_s_pa,
         K.P_A_LATCH_M: phi_m,
         K.P_A_LATCH_P: (phi_m - math.pi) % two_pi,
@@ -116,7 +117,7 @@ def pack_params(params: Params) -> np.ndarray:
 def equilibrium_piston_pressure(params: Params, x: float, p_rod: float) -> float:
     """Piston pressure (Pa) that holds the load at rest at ``x`` (m) against ``p_rod``."""
     c = params.cylinder
-    return (c.spring_n_per_m * x + p_rod * c.area_rod_m2) / c.area_piston_m2
+    return (c.spring_n_per_m * x + c.load_force_n + p_rod * c.area_rod_m2) / c.area_piston_m2
 
 
 def accumulator_oil_at(p: float, v_acc: float, p_pre: float, kappa: float, p_atm: float
@@ -279,6 +280,7 @@ class Plant:
             "hydraulic_energy_piston_j": float(a[K.A_HYD_P]),
             "hydraulic_energy_rod_j": float(a[K.A_HYD_R]),
             "valve_loss_j": float(a[K.A_VALVE]),
+            "valve_loss_idle_j": float(a[K.A_VALVE_IDLE]),
             "friction_loss_j": float(a[K.A_FRIC]),
             "piston_work_j": float(a[K.A_PISTON]),
             "accumulator_line_loss_j": float(a[K.A_ACCL]),
@@ -293,7 +295,7 @@ class Plant:
     LOSS_TERMS = ("valve_loss_j", "accumulator_line_loss_j", "friction_loss_j",
                   "relief_loss_j")
     STORED_TERMS = ("oil_chambers_j", "oil_cylinder_j", "accumulator_gas_j", "kinetic_j",
-                    "spring_j", "end_stop_j")
+                    "spring_j", "load_j", "end_stop_j")
 
     def energy_balance(self) -> dict[str, float]:
         """Where the shaft's work went since the last reset (J), and what is left over.
@@ -301,10 +303,10 @@ class Plant:
         shaft + low-pressure supply = losses (the DDM's valves, the accumulator lines,
         friction, the relief valves) + change of stored energy (compression of the oil in
         the chambers and the cylinder sides, the accumulators' gas, the load's kinetic and
-        spring energy, the end stops). ``balance_residual_j`` is the difference, and
-        ``balance_residual`` that as a fraction of the shaft work (docs/model.md, "Energy
-        accounting"). Gauge pressures throughout: the atmosphere's work on a revolution
-        is zero.
+        spring energy, the work against the load force, the end stops).
+        ``balance_residual_j`` is the difference, and ``balance_residual`` that as a
+        fraction of the shaft work (docs/model.md, "Energy accounting"). Gauge pressures
+        throughout: the atmosphere's work on a revolution is zero.
         """
         a, p = self.acc, self.params.cylinder
         m0, m = self._mech0, self.mech
@@ -319,6 +321,7 @@ class Plant:
             "accumulator_gas_j": float(a[K.A_GAS]),
             "kinetic_j": 0.5 * p.mass_kg * float(m[K.V] ** 2 - m0[K.V] ** 2),
             "spring_j": 0.5 * p.spring_n_per_m * float(m[K.X] ** 2 - m0[K.X] ** 2),
+            "load_j": p.load_force_n * float(m[K.X] - m0[K.X]),
             "end_stop_j": float(a[K.A_STOP]),
         }
         shaft = float(a[K.A_SHAFT])

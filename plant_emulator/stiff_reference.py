@@ -24,12 +24,12 @@ from ddhcd_rt.core.physics import (
     bulk_modulus,
     end_stop_force,
     friction_force,
+    karnopp_band_acceleration,
     orifice_dflow,
     orifice_flow,
     poppet_opening_acceleration,
     poppet_position,
     poppet_progress,
-    slip_friction,
 )
 from plant_emulator import kernel as K
 from plant_emulator.model import Plant, pack_params
@@ -106,17 +106,13 @@ class ReferenceSolver:
 
     def _accel(self, v: float, f_app: float) -> float:
         """dv/dt (m/s^2) under the forces ``f_app`` (N) and friction: Eq. 2 (tanh), or the
-        Karnopp model with its stick band (the kernel decides the stick per step,
-        ``physics.karnopp_step``; the two agree on slip, and both hold a stuck piston)."""
+        Karnopp model with its stick band (``physics.karnopp_band_acceleration``)."""
         P = self.P
         if P[K.P_KARNOPP] > 0.0:
-            if abs(v) < self.STICK_BAND_M_S:
-                if abs(f_app) <= P[K.P_FS]:
-                    return -v / self.STICK_TAU_S
-                return (f_app - math.copysign(P[K.P_FS], f_app)) / P[K.P_M]
-            f = slip_friction(v, P[K.P_BC], P[K.P_FC], P[K.P_FS], P[K.P_VS])
-        else:
-            f = friction_force(v, P[K.P_BC], P[K.P_FC], P[K.P_FS], P[K.P_VS], P[K.P_GAM])
+            return karnopp_band_acceleration(v, f_app, P[K.P_M], P[K.P_BC], P[K.P_FC],
+                                             P[K.P_FS], P[K.P_VS], self.STICK_BAND_M_S,
+                                             self.STICK_TAU_S)
+        f = friction_force(v, P[K.P_BC], P[K.P_FC], P[K.P_FS], P[K.P_VS], P[K.P_GAM])
         return (f_app - f) / P[K.P_M]
 
     def _common(self, t: float, y: np.ndarray):
@@ -151,7 +147,7 @@ class ReferenceSolver:
         raw = y[self.PC:self.PC + 2 * n].reshape(2, n)
         dpc = np.where((raw <= P[K.P_PMIN]) & (dpc < 0.0), 0.0, dpc)
         f_p = pp * P[K.P_AP] - pr * P[K.P_AR]
-        f_app = (f_p - P[K.P_K] * x
+        f_app = (f_p - P[K.P_K] * x - P[K.P_FLOAD]
                  + end_stop_force(x, v, P[K.P_STROKE], P[K.P_KSTOP], P[K.P_CSTOP]))
         out = np.zeros_like(y)
         out[K.X] = v

@@ -35,6 +35,7 @@ __all__ = [
     "Reference",
     "Hil",
     "Valves",
+    "ValveDrive",
     "Params",
     "load_params",
     "default_params",
@@ -80,6 +81,9 @@ class Cylinder:
     stroke_m: float = _pos()
     end_stop_stiffness_n_per_m: float = _pos()
     end_stop_damping_ns_per_m: float = _nonneg()
+    # a constant force against extension (N; e.g. the weight of a vertical load, or < 0
+    # for one that pulls): not in the paper (0), the energy case's heavy and light loads
+    load_force_n: float = _any()
 
 
 @dataclass(frozen=True)
@@ -236,6 +240,25 @@ class Valves:
 
 
 @dataclass(frozen=True)
+class ValveDrive:
+    """The valve-controlled drives of the energy case (``ddhcd energy``, docs/energy.md):
+    the same cylinder and load, fed through a 4/3 proportional valve from a fixed pump
+    with a relief valve (constant pressure) or a load-sensing pump. Not this drive's
+    physics: outside the fingerprint."""
+
+    rated_flow_m3_s: float = _pos()            # per metering edge at the rated drop
+    rated_pressure_drop_pa: float = _pos()     # per metering edge (catalogue convention)
+    spool_frequency_hz: float = _pos()         # second-order spool: natural frequency
+    spool_damping: float = _pos()              # and damping ratio
+    supply_volume_m3: float = _pos()           # pump line and valve block
+    pump_flow_margin: float = _pos()           # fixed pump: the motion's peak flow x this
+    relief_margin_pa: float = _nonneg()        # relief above the motion's highest supply need
+    load_sensing_margin_pa: float = _pos()     # LS: supply = load pressure + this
+    load_sensing_time_constant_s: float = _pos()  # LS pump's pressure response
+    min_edge_pressure_pa: float = _pos()       # the feedforward's floor on an edge's drop
+
+
+@dataclass(frozen=True)
 class Simulation:
     """Integration settings and the initial state."""
 
@@ -316,6 +339,7 @@ class Params:
     reference: Reference
     hil: Hil
     valves: Valves
+    valve_drive: ValveDrive
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Nested plain dict, TOML-shaped."""
@@ -330,9 +354,10 @@ class Params:
         """SHA-256 (hex, 16 chars) over what a gain set must have been designed for: the
         physical sections and the design model (control without its LQR weights).
 
-        Left out: the simulation, reference, hil and valves sections (a gain set stays
-        valid when only the step size, the reference, the bus timing or the emulator's
-        valve model changes) and the weights (``TUNING_KEYS``).
+        Left out: the simulation, reference, hil, valves and valve_drive sections (a gain
+        set stays valid when only the step size, the reference, the bus timing, the
+        emulator's valve model or the energy case's valve drives change) and the weights
+        (``TUNING_KEYS``).
         """
         d = {s: dataclasses.asdict(getattr(self, s))
              for s in ("cylinder", "accumulator", "relief", "oil", "ddm", "control")}
@@ -405,6 +430,7 @@ _SECTIONS: dict[str, type] = {
     "reference": Reference,
     "hil": Hil,
     "valves": Valves,
+    "valve_drive": ValveDrive,
 }
 
 

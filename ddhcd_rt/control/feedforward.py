@@ -37,7 +37,8 @@ FF_KEYS = ("area_piston_m2", "area_rod_m2", "mass_kg", "viscous_ns_per_m",
            "spring_n_per_m", "coulomb_n", "friction_slope_s_per_m", "dead_volume_piston_m3",
            "dead_volume_rod_m3", "bulk_modulus_pa", "accumulator_capacity_piston_m3_per_pa",
            "accumulator_capacity_rod_m3_per_pa", "line_conductance_m3_per_s_pa",
-           "flow_per_fraction_piston_m3_s", "flow_per_fraction_rod_m3_s", "lead_s")
+           "flow_per_fraction_piston_m3_s", "flow_per_fraction_rod_m3_s", "lead_s",
+           "load_force_n")
 
 RING = 512   # samples the generator keeps (a plan looks ahead H, the histories back p)
 BLOCK = 64   # a (re)start begins at a block boundary, one block back (see ``_at``)
@@ -79,7 +80,7 @@ class FeedForward:
         fc, gam = f["coulomb_n"], f["friction_slope_s_per_m"]
         th = math.tanh(gam * v) if fc else 0.0
         force = (f["mass_kg"] * a + f["viscous_ns_per_m"] * v + f["spring_n_per_m"] * x
-                 + fc * th + f["area_rod_m2"] * self.pr)
+                 + fc * th + f["load_force_n"] + f["area_rod_m2"] * self.pr)
         dforce = (f["mass_kg"] * j + f["viscous_ns_per_m"] * a + f["spring_n_per_m"] * v
                   + (fc * gam * (1.0 - th * th) * a if fc else 0.0))
         ap = f["area_piston_m2"]
@@ -180,6 +181,7 @@ def feedforward_section(params: Any, model: Any, coulomb: bool = True) -> dict[s
         "flow_per_fraction_piston_m3_s": float(taps_p.sum()),
         "flow_per_fraction_rod_m3_s": float(taps_r.sum()),
         "lead_s": model.ts * (1.5 + centroid),
+        "load_force_n": c.load_force_n,
     }
 
 

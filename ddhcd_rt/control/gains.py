@@ -252,9 +252,10 @@ def _feedforward(sec: Any) -> dict[str, float]:
         v = sec[k]
         if not _is_number(v) or not math.isfinite(v):
             raise GainError(f"feedforward.{k}: expected a finite number, got {v!r:.40}")
-        if v < 0 or (v == 0 and k in ("area_piston_m2", "area_rod_m2", "mass_kg",
-                                      "bulk_modulus_pa", "flow_per_fraction_piston_m3_s",
-                                      "flow_per_fraction_rod_m3_s")):
+        positive = ("area_piston_m2", "area_rod_m2", "mass_kg", "bulk_modulus_pa",
+                    "flow_per_fraction_piston_m3_s", "flow_per_fraction_rod_m3_s")
+        # the load force may pull (< 0); everything else is a size or a coefficient
+        if (v < 0 and k != "load_force_n") or (v == 0 and k in positive):
             raise GainError(f"feedforward.{k}: must be {'positive' if v == 0 else 'non-negative'}"
                             f", got {v!r}")
         out[k] = float(v)

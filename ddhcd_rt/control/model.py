@@ -105,7 +105,7 @@ def operating_pressures(params: Params, x: float) -> tuple[float, float]:
     """(p_p, p_r) in Pa at rest at position ``x`` with the rod at its reference pressure."""
     c = params.cylinder
     pr = params.control.rod_pressure_reference_pa
-    return (c.spring_n_per_m * x + pr * c.area_rod_m2) / c.area_piston_m2, pr
+    return (c.spring_n_per_m * x + c.load_force_n + pr * c.area_rod_m2) / c.area_piston_m2, pr
 
 
 def accumulator_linearisation(params: Params, x: float) -> tuple[float, float, float]:

@@ -139,3 +139,24 @@ def poppet_opening_acceleration(dp: float, per_pa: float, spring: float) -> floa
     (seat area dp + spring force) / (moving mass x lift); a pressure against the opening
     direction brakes it."""
     return per_pa * dp + spring
+
+
+def karnopp_band_acceleration(v: float, f_app: float, m: float, b_c: float, f_c: float,
+                              f_s: float, v_s: float, band: float, tau: float) -> float:
+    """dv/dt (m/s^2) of a piston under ``f_app`` (N, every force but friction) with the
+    Karnopp model in a form for continuous (adaptive) solvers.
+
+    Inside the stick band ``band`` (m/s) friction is the force that would bring the
+    piston to rest within ``tau`` (s), f_app + m v / tau, limited to the break-away force
+    F_s, blended linearly in |v| / band into the slip law (:func:`slip_friction`) at the
+    band's edge, so the law is continuous in v (a solver does not chatter on a
+    discontinuity there). A piston under less than F_s is held; under more it breaks
+    away against F_s. The fixed-step kernel decides the stick per step instead
+    (:func:`karnopp_step`); the two agree while the piston slides and both hold a stuck one.
+    """
+    if abs(v) >= band:
+        return (f_app - slip_friction(v, b_c, f_c, f_s, v_s)) / m
+    stick = min(f_s, max(-f_s, f_app + m * v / tau))
+    w = abs(v) / band
+    edge = slip_friction(band if v >= 0.0 else -band, b_c, f_c, f_s, v_s)
+    return (f_app - ((1.0 - w) * stick + w * edge)) / m

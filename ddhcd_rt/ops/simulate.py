@@ -33,6 +33,7 @@ class SimResult:
     totals: dict[str, float] = field(default_factory=dict)
     decisions: np.ndarray | None = None     # ubar for sample k+1, per row k
     rod_pressure_reference_pa: float = math.nan
+    snapshot: dict[str, float] | None = None  # the totals at ``snapshot_s``
 
     def col(self, name: str) -> np.ndarray:
         return self.records[:, COLUMNS.index(name)]
@@ -68,7 +69,8 @@ def true_state(plant: Plant, gains: GainSet) -> np.ndarray:
 def simulate(params: Params, gains: GainSet, reference: str | None = None,
              duration_s: float = 10.0, full_state: bool = False, progress: bool = False,
              start_sample: int = 0, wire: bool = False, shape: bool = False,
-             controller_params: Params | None = None) -> SimResult:
+             controller_params: Params | None = None,
+             snapshot_s: float | None = None) -> SimResult:
     """Run the closed loop for ``duration_s`` and compute the metrics.
 
     ``controller_params``: what the controller believes (its reference and the flow check
@@ -76,7 +78,8 @@ def simulate(params: Params, gains: GainSet, reference: str | None = None,
     ``start_sample``: the controller idles the drive until then and starts there
     (bumpless), as the HIL node does after its first consistent samples. ``wire``: the
     measurements pass through the CAN codec (quantised to the DBC's resolution) exactly as
-    the HIL controller receives them.
+    the HIL controller receives them. ``snapshot_s``: keep the plant's totals at the sample
+    at that time too (``SimResult.snapshot``; a window's energies are the difference).
     """
     plant = Plant(params)
     ctl = make_controller(controller_params or params, gains, reference, shape)
@@ -92,7 +95,11 @@ def simulate(params: Params, gains: GainSet, reference: str | None = None,
         from tqdm import tqdm
 
         bar = tqdm(total=n, unit="sample", desc="simulate", leave=False)
+    k_snap = round(snapshot_s / plant.sample_period_s) if snapshot_s is not None else -1
+    snapshot = None
     for k in range(n):
+        if k == k_snap:
+            snapshot = plant.totals()
         m = plant.measure()
         if codec is not None:
             p = codec.decode(codec.pressure(k, m.pressure_piston_pa, m.pressure_rod_pa, 0))
@@ -121,8 +128,11 @@ def simulate(params: Params, gains: GainSet, reference: str | None = None,
             bar.update(50)
     if bar is not None:
         bar.close()
+    if k_snap == n:   # a snapshot at the end
+        snapshot = plant.totals()
     res = SimResult(rec, {}, plant.totals(),
-                    rod_pressure_reference_pa=params.control.rod_pressure_reference_pa)
+                    rod_pressure_reference_pa=params.control.rod_pressure_reference_pa,
+                    snapshot=snapshot)
     res.metrics = metrics(res, params, ctl.ref.period, ctl.saturated / max(n, 1))
     res.metrics["refused_samples"] = ctl.faults
     res.metrics["reference_time_scale"] = float(getattr(ctl.ref, "s", 1.0))

@@ -252,3 +252,22 @@ def test_a_pumped_load_stands_with_every_chamber_idle_only_with_stiction(law, cr
         assert s["creep_m_s"] > 1e-5
     else:
         assert s["creep_m_s"] <= 1e-6 and abs(s["final_velocity_m_s"]) < 0.2
+
+
+def test_a_load_force_is_carried_by_the_piston_side():
+    """cylinder.load_force_n: the rig starts in equilibrium with it (the piston side
+    higher by F/A_p), stands with every chamber idle, and the balance books its work."""
+    from ddhcd_rt.config.params import load_params
+
+    base = Plant(load_params())
+    heavy = Plant(load_params(overrides={"cylinder": {"load_force_n": 10e3}}))
+    a_p = heavy.params.cylinder.area_piston_m2
+    assert heavy.mech[K.PP] - base.mech[K.PP] == pytest.approx(10e3 / a_p, rel=1e-9)
+    x0 = heavy.mech[K.X]
+    heavy.advance_samples(250)
+    assert heavy.mech[K.X] == pytest.approx(x0, abs=1e-9)
+    run_openloop(heavy.params, "motor", "idle", 0.5, 0.8, plant=heavy)
+    t = heavy.totals()
+    assert heavy.mech[K.X] < x0 - 1e-3                      # lowered against the load
+    assert t["load_j"] == pytest.approx(10e3 * (heavy.mech[K.X] - x0), rel=1e-9)
+    assert t["balance_residual"] < 0.005

@@ -1,0 +1,285 @@
+"""The energy case (#16): the D-DHCD against valve-controlled drives on the same load and
+the same motion (``ddhcd energy``; docs/energy.md).
+
+Per operating point (a load force on the same cylinder): the D-DHCD (the emulator's
+plant with the servo controller designed for that load), a proportional valve fed by a
+constant-pressure supply (fixed pump, relief valve) and one fed by a load-sensing pump
+(:mod:`plant_emulator.valve_drive`); the valve drives' position gain is tuned on the
+same plant (the lowest RMS error over a grid), so a saving is never bought with worse
+tracking. Every energy is that of one window (the reference's last full period, or the
+whole run), taken from each drive's own balance; the saving of the D-DHCD against a
+valve drive is 1 - E_DDHCD / E_valve of the prime movers' work.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ddhcd_rt.config.params import Params, load_params
+
+#: operating points: name and the constant load force against extension (N)
+LOADS: dict[str, float] = {"nominal": 0.0, "heavy": 10e3, "light": -2e3}
+#: the valve drives' position gains tried (1/s): the reference velocity plus kp x error
+KP_GRID = (5.0, 10.0, 20.0, 40.0, 80.0)
+DRIVES = ("ddhcd", "valve_load_sensing", "valve_constant_pressure")
+#: loss and storage kinds, common to every drive (the stacked bars)
+KINDS = ("ddm_valves", "idle", "lines", "throttling", "relief", "friction", "stored",
+         "residual")
+
+
+def window_for(ref: Any, duration_s: float) -> tuple[float, float]:
+    """The reference's last full period within the run when the run holds more than one
+    (the first is the fade-in), else the whole run."""
+    period = getattr(ref, "period", None)
+    if period and duration_s >= 2.0 * period - 1e-9:
+        return duration_s - period, duration_s
+    return 0.0, duration_s
+
+
+def _tracking(t: np.ndarray, e: np.ndarray, window: tuple[float, float]) -> dict[str, float]:
+    inside = (t >= window[0] - 1e-9) & (t <= window[1] + 1e-9)
+    w = e[inside] if inside.any() else e
+    return {"rms_error_m": float(np.sqrt(np.mean(w ** 2))),
+            "max_error_m": float(np.abs(w).max())}
+
+
+def ddhcd_drive(params: Params, ref_name: str | None, duration_s: float,
+                window: tuple[float, float]) -> dict[str, Any]:
+    """The D-DHCD over the window: the emulator's plant, the servo gains for this load."""
+    from ddhcd_rt.control.gains import validate
+    from ddhcd_rt.design.lqr import design
+    from ddhcd_rt.ops.simulate import simulate
+
+    gains = validate(design(params), params.fingerprint(), params.ddm.sample_period_s)
+    res = simulate(params, gains, ref_name, duration_s, shape=True, snapshot_s=window[0])
+    t0 = res.snapshot or {}
+
+    def d(key: str) -> float:
+        return res.totals[key] - t0.get(key, 0.0)
+
+    shaft, supply = d("shaft_energy_j"), d("low_pressure_supply_j")
+    idle = d("valve_loss_idle_j")
+    stored = sum(d(k) for k in ("oil_chambers_j", "oil_cylinder_j", "accumulator_gas_j",
+                                "kinetic_j", "spring_j", "load_j", "end_stop_j"))
+    kinds = {"ddm_valves": d("valve_loss_j") - idle, "idle": idle,
+             "lines": d("accumulator_line_loss_j"), "throttling": 0.0,
+             "relief": d("relief_loss_j"), "friction": d("friction_loss_j"),
+             "stored": stored}
+    energy = shaft + supply
+    kinds["residual"] = energy - sum(kinds.values())
+    t = res.col("t_s")
+    sel = (t >= window[0] - 1e-9) & (t <= window[1] + 1e-9)
+    return {
+        "input_j": energy, "shaft_j": shaft, "low_pressure_supply_j": supply,
+        "kinds_j": kinds, "balance_residual": abs(kinds["residual"]) / abs(energy),
+        **_tracking(t, res.col("position_m") - res.col("reference_m"), window),
+        "reference_time_scale": res.metrics["reference_time_scale"],
+        "max_overshoot_bar": res.metrics.get("max_overshoot_bar"),
+        "trace": {"t_s": t[sel], "supply_pa": None,
+                  "piston_pa": res.col("pressure_piston_pa")[sel],
+                  "rod_pa": res.col("pressure_rod_pa")[sel]},
+    }
+
+
+def _valve_summary(run: Any, window: tuple[float, float]) -> dict[str, Any]:
+    from plant_emulator.valve_drive import PA, PB, PS
+
+    e = run.energy
+    kinds = {"ddm_valves": 0.0, "idle": 0.0, "lines": 0.0,
+             "throttling": e["throttling_loss_j"], "relief": e["relief_loss_j"],
+             "friction": e["friction_loss_j"],
+             "stored": sum(e[k] for k in ("oil_j", "kinetic_j", "spring_j", "load_j",
+                                          "end_stop_j"))}
+    kinds["residual"] = e["pump_j"] - sum(kinds.values())
+    sel = (run.t >= window[0] - 1e-9) & (run.t <= window[1] + 1e-9)
+    return {
+        "input_j": e["pump_j"], "kinds_j": kinds,
+        "balance_residual": abs(kinds["residual"]) / abs(e["pump_j"]),
+        **_tracking(run.t, run.error, window),
+        "kp_per_s": run.kp_per_s,
+        "relief_pa": run.relief_pa if math.isfinite(run.relief_pa) else None,
+        "pump_flow_m3_s": run.pump_flow_m3_s if math.isfinite(run.pump_flow_m3_s) else None,
+        "max_supply_pa": float(run.col(PS).max()),
+        "trace": {"t_s": run.t[sel], "supply_pa": run.col(PS)[sel],
+                  "piston_pa": run.col(PA)[sel], "rod_pa": run.col(PB)[sel]},
+    }
+
+
+def _tuned(params: Params, supply: str, jet: Any, duration_s: float,
+           window: tuple[float, float], kps: tuple[float, ...], **kw: Any) -> Any:
+    """The run with the lowest RMS error over the window among the gains ``kps``."""
+    from plant_emulator.valve_drive import ValveDrive
+
+    best = None
+    for kp in kps:
+        run = ValveDrive(params, supply, kp, **kw).run(jet, duration_s, window)
+        rms = _tracking(run.t, run.error, window)["rms_error_m"]
+        if best is None or rms < best[0]:
+            best = (rms, run)
+    assert best is not None
+    return best[1]
+
+
+def peak_pump_flow(params: Params, jet: Any, duration_s: float, n: int = 4000) -> float:
+    """The highest flow the motion asks of a valve drive's pump (m^3/s): A_p v extending,
+    A_r |v| retracting."""
+    c = params.cylinder
+    vs = np.array([jet(t)[1] for t in np.linspace(0.0, duration_s, n)])
+    return float(np.max(np.where(vs >= 0.0, c.area_piston_m2 * vs, -c.area_rod_m2 * vs)))
+
+
+def operating_point(config: str | None, name: str, force_n: float, reference: str | None,
+                    duration_s: float | None, kps: tuple[float, ...] = KP_GRID
+                    ) -> dict[str, Any]:
+    """One load: the three drives, their balances, tracking and the savings.
+    ``duration_s`` None: two periods of the reference as it is played (the window is the
+    second), or 10 s for one that does not repeat."""
+    from ddhcd_rt.control.feedforward import fit_reference
+    from ddhcd_rt.control.references import position_reference
+
+    params = load_params(config, {"cylinder": {"load_force_n": force_n}})
+    ref, _ = fit_reference(params, position_reference(params, reference), shape=True)
+    if duration_s is None:
+        duration_s = 2.0 * ref.period if getattr(ref, "period", None) else 10.0
+    window = window_for(ref, duration_s)
+    dd = ddhcd_drive(params, reference, duration_s, window)
+    ls = _valve_summary(_tuned(params, "load_sensing", ref.jet, duration_s, window, kps),
+                        window)
+    vd = params.valve_drive
+    relief = ls["max_supply_pa"] + vd.relief_margin_pa
+    q_pump = vd.pump_flow_margin * peak_pump_flow(params, ref.jet, duration_s)
+    cp = _valve_summary(_tuned(params, "constant_pressure", ref.jet, duration_s, window, kps,
+                               relief_pa=relief, pump_flow_m3_s=q_pump), window)
+    drives = {"ddhcd": dd, "valve_load_sensing": ls, "valve_constant_pressure": cp}
+    return {
+        "name": name, "load_force_n": force_n, "duration_s": duration_s,
+        "window_s": list(window),
+        "drives": drives,
+        "saving_vs_load_sensing": saving(dd["input_j"], ls["input_j"]),
+        "saving_vs_constant_pressure": saving(dd["input_j"], cp["input_j"]),
+    }
+
+
+def saving(e_ddhcd: float, e_valve: float) -> float:
+    """1 - E_DDHCD / E_valve: the fraction of the valve drive's input the D-DHCD saves."""
+    return 1.0 - e_ddhcd / e_valve
+
+
+def energy_case(config: str | None = None, reference: str | None = None,
+                duration_s: float | None = None, loads: tuple[str, ...] = tuple(LOADS),
+                kps: tuple[float, ...] = KP_GRID, progress: bool = False) -> dict[str, Any]:
+    """Every operating point in ``loads`` (names of :data:`LOADS`)."""
+    from ddhcd_rt.config.args import progress as bar
+
+    points = [operating_point(config, name, LOADS[name], reference, duration_s, kps)
+              for name in bar(list(loads), desc="loads", unit="point", quiet=not progress)]
+    return {"reference": reference or load_params(config).reference.name,
+            "points": points}
+
+
+def without_traces(res: dict[str, Any]) -> dict[str, Any]:
+    """The result without the pressure traces (the JSON a user reads)."""
+    out = dict(res, points=[])
+    for p in res["points"]:
+        q = dict(p, drives={k: {kk: vv for kk, vv in d.items() if kk != "trace"}
+                            for k, d in p["drives"].items()})
+        out["points"].append(q)
+    return out
+
+
+LABELS = {"ddhcd": "D-DHCD", "valve_load_sensing": "valve, load sensing",
+          "valve_constant_pressure": "valve, constant pressure"}
+
+
+def summary_md(res: dict[str, Any]) -> str:
+    lines = [f"# The energy case: reference {res['reference']!r}",
+             "", "Energies over the window (J), from each drive's own balance; the input is "
+             "the prime movers' work (D-DHCD: shaft + low-pressure supply; valve drives: "
+             "the pump).", ""]
+    for p in res["points"]:
+        w0, w1 = p["window_s"]
+        lines += [f"## {p['name']}: load force {p['load_force_n']:g} N "
+                  f"(window {w0:.4g}-{w1:.4g} s of {p['duration_s']:.4g} s; the reference "
+                  f"played at {p['drives']['ddhcd']['reference_time_scale']:.2f}x)", "",
+                  "| drive | input (J) | " + " | ".join(KINDS) + " | balance residual | "
+                  "RMS error (mm) | max error (mm) |",
+                  "| --- " * (len(KINDS) + 5) + "|"]
+        for k in DRIVES:
+            d = p["drives"][k]
+            lines.append(f"| {LABELS[k]} | {d['input_j']:.0f} | "
+                         + " | ".join(f"{d['kinds_j'][kind]:.0f}" for kind in KINDS)
+                         + f" | {d['balance_residual']:.1e} | {d['rms_error_m'] * 1e3:.3f} | "
+                         f"{d['max_error_m'] * 1e3:.3f} |")
+        lines += ["", f"Saving of the D-DHCD: {p['saving_vs_load_sensing'] * 100:.0f} % against "
+                  f"load sensing, {p['saving_vs_constant_pressure'] * 100:.0f} % against "
+                  "constant pressure.", ""]
+    return "\n".join(lines)
+
+
+def write_report(res: dict[str, Any], out: Path) -> list[Path]:
+    """``energy.json``, ``summary.md``, ``energy_losses.png`` (stacked bars of the kinds
+    per drive and load) and ``energy_pressures.png`` (supply and load pressures over the
+    window, nominal load); the figures also as SVG."""
+    import json
+
+    from ddhcd_rt.config.args import json_safe
+
+    files = [out / "energy.json", out / "summary.md"]
+    files[0].write_text(json.dumps(json_safe(without_traces(res)), indent=2, sort_keys=True))
+    files[1].write_text(summary_md(res))
+    files += _figures(res, out)
+    return files
+
+
+def _figures(res: dict[str, Any], out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pts = res["points"]
+    fig, axes = plt.subplots(1, len(pts), figsize=(4.2 * len(pts), 4.2), sharey=True,
+                             squeeze=False)
+    colors = plt.get_cmap("tab10")
+    for ax, p in zip(axes[0], pts, strict=True):
+        xs = np.arange(len(DRIVES))
+        bottom = np.zeros(len(DRIVES))
+        for j, kind in enumerate(KINDS):
+            vals = np.array([p["drives"][d]["kinds_j"][kind] for d in DRIVES]) / 1e3
+            ax.bar(xs, vals, bottom=bottom, color=colors(j), label=kind)
+            bottom += vals
+        ax.scatter(xs, [p["drives"][d]["input_j"] / 1e3 for d in DRIVES], color="k",
+                   marker="_", s=400, zorder=3, label="input")
+        ax.set_xticks(xs, ["D-DHCD", "valve\nLS", "valve\nconst. p"])
+        ax.set_title(f"{p['name']} ({p['load_force_n'] / 1e3:+g} kN)")
+        ax.grid(axis="y", alpha=0.3)
+    axes[0][0].set_ylabel("energy over the window (kJ)")
+    axes[0][-1].legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    f1 = out / "energy_losses.png"
+    fig.savefig(f1, dpi=150)
+    fig.savefig(f1.with_suffix(".svg"))
+    plt.close(fig)
+    nominal = next((p for p in pts if p["name"] == "nominal"), pts[0])
+    fig, axes = plt.subplots(len(DRIVES), 1, figsize=(8, 7.5), sharex=True)
+    for ax, d in zip(axes, DRIVES, strict=True):
+        tr = nominal["drives"][d]["trace"]
+        if tr["supply_pa"] is not None:
+            ax.plot(tr["t_s"], np.asarray(tr["supply_pa"]) / 1e5, label="supply $p_s$")
+        ax.plot(tr["t_s"], np.asarray(tr["piston_pa"]) / 1e5, label="piston side $p_A$")
+        ax.plot(tr["t_s"], np.asarray(tr["rod_pa"]) / 1e5, label="rod side $p_B$")
+        ax.set_ylabel("pressure (bar)")
+        ax.set_title(LABELS[d], fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="upper right")
+    axes[-1].set_xlabel("time (s)")
+    fig.tight_layout()
+    f2 = out / "energy_pressures.png"
+    fig.savefig(f2, dpi=150)
+    fig.savefig(f2.with_suffix(".svg"))
+    plt.close(fig)
+    return [f1, f1.with_suffix(".svg"), f2, f2.with_suffix(".svg")]
