@@ -270,7 +270,9 @@ class Plant:
         )
 
     def totals(self) -> dict[str, float]:
-        """Integrated volumes (m^3) and energies (J) since the last reset."""
+        """Integrated volumes (m^3) and energies (J) since the last reset: the volumes, the
+        work at the bank ports and on the piston, the strokes, the highest spike, and
+        every term of :meth:`energy_balance`."""
         a = self.acc
         return {
             "volume_piston_bank_m3": float(a[K.A_VOL_P]),
@@ -279,11 +281,8 @@ class Plant:
             "hydraulic_energy_j": float(a[K.A_HYD_P] + a[K.A_HYD_R]),
             "hydraulic_energy_piston_j": float(a[K.A_HYD_P]),
             "hydraulic_energy_rod_j": float(a[K.A_HYD_R]),
-            "valve_loss_j": float(a[K.A_VALVE]),
             "valve_loss_idle_j": float(a[K.A_VALVE_IDLE]),
-            "friction_loss_j": float(a[K.A_FRIC]),
             "piston_work_j": float(a[K.A_PISTON]),
-            "accumulator_line_loss_j": float(a[K.A_ACCL]),
             "pump_strokes": float(a[K.A_STROKES_P]),
             "motor_strokes": float(a[K.A_STROKES_M]),
             "relief_volume_m3": float(a[K.A_RELIEF]),

@@ -49,9 +49,22 @@ def test_kill_plant_holds_on_the_timeout_and_follows_the_restarted_rig():
     assert r["resyncs"] >= 1  # the restarted emulator counts from sample 0 again
 
 
+def _run_rig_on_time(kind: str) -> dict:
+    """The rig's reaction can only be timed while the rig keeps its own time: a run in
+    which the machine stalled the rig itself in the window (it idled samples it was too
+    late for: ``idled_late_in_window``) and whose rig detection came late is repeated
+    once (both rows are printed). A CI run on a loaded 2-core machine saw the rig 8
+    samples late at the fault's start, so its reaction could not come before."""
+    r = _run(kind)
+    late = r["rig_detection_samples"] is None or r["rig_detection_samples"] > WITHIN
+    if late and r["idled_late_in_window"] > 0:
+        r = _run(kind)
+    return r
+
+
 @pytest.mark.parametrize("kind", ["kill-controller", "stall-controller"])
 def test_a_dead_or_stalled_controller_leaves_every_chamber_idle(kind):
-    r = _run(kind)
+    r = _run_rig_on_time(kind)
     # the rig notices the first sample without a fresh command and falls back to the
     # last plan; when it runs out (the horizon), every chamber idles
     assert r["detected_by"] == "rig" and r["rig_detection_samples"] <= WITHIN
