@@ -235,7 +235,9 @@ def _commands(node):
 
 
 def test_every_command_carries_the_decision_and_the_plan(params, gains, fake_bus):
-    node, st = _node(params, gains, fake_bus), _Stream()
+    # lock-step (realtime=False): what a command carries, not whether the test process
+    # kept a 2 ms pace (a CI run under qemu load saw one frame "old" and 39 commands)
+    node, st = _node(params, gains, fake_bus, realtime=False), _Stream()
     for k in range(40):
         for m in st.frames(k):
             node.on_frame(m)
