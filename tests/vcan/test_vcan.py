@@ -309,6 +309,10 @@ def test_full_transmit_queue_is_retried_and_counted(wait_for_command):
             stop.wait(1.5)
             stop.set()
             babbler.join()
+        # the fault ends with the babble: the shaper goes too (left on, the loop's own
+        # frames fill its 780 frames/s now and then, and a frame given up near the end of
+        # the run left the controller in HOLD with no sample left to resume on)
+        subprocess.run(["tc", "qdisc", "del", "dev", "vcan0", "root"], check=False)
         runner.join(timeout=900)
     finally:
         stop.set()
