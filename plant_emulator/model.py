@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ddhcd_rt.config.params import Params
-from ddhcd_rt.core.physics import bulk_modulus
+from ddhcd_rt.core.physics import bulk_modulus, load_storage, static_piston_pressure
 from ddhcd_rt.core.timing import IDLE, MODE_NAMES, MOTOR, PUMP, motor_slot, pump_slot
 from plant_emulator import kernel as K
 
@@ -117,7 +117,8 @@ def pack_params(params: Params) -> np.ndarray:
 def equilibrium_piston_pressure(params: Params, x: float, p_rod: float) -> float:
     """Piston pressure (Pa) that holds the load at rest at ``x`` (m) against ``p_rod``."""
     c = params.cylinder
-    return (c.spring_n_per_m * x + c.load_force_n + p_rod * c.area_rod_m2) / c.area_piston_m2
+    return static_piston_pressure(x, p_rod, c.spring_n_per_m, c.load_force_n,
+                                  c.area_piston_m2, c.area_rod_m2)
 
 
 def accumulator_oil_at(p: float, v_acc: float, p_pre: float, kappa: float, p_atm: float
@@ -318,9 +319,8 @@ class Plant:
             "oil_chambers_j": float(a[K.A_OIL_CH]),
             "oil_cylinder_j": float(a[K.A_OIL_CYL]),
             "accumulator_gas_j": float(a[K.A_GAS]),
-            "kinetic_j": 0.5 * p.mass_kg * float(m[K.V] ** 2 - m0[K.V] ** 2),
-            "spring_j": 0.5 * p.spring_n_per_m * float(m[K.X] ** 2 - m0[K.X] ** 2),
-            "load_j": p.load_force_n * float(m[K.X] - m0[K.X]),
+            **load_storage(p.mass_kg, p.spring_n_per_m, p.load_force_n, float(m0[K.X]),
+                           float(m0[K.V]), float(m[K.X]), float(m[K.V])),
             "end_stop_j": float(a[K.A_STOP]),
         }
         shaft = float(a[K.A_SHAFT])

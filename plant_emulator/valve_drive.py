@@ -31,8 +31,10 @@ from ddhcd_rt.core.physics import (
     bulk_modulus,
     end_stop_force,
     karnopp_band_acceleration,
+    load_storage,
     orifice_flow,
 )
+from plant_emulator.model import equilibrium_piston_pressure
 
 SUPPLIES = ("constant_pressure", "load_sensing")
 # x, v, p_A (piston side), p_B (rod side), p_s (supply), spool x_v, spool speed, and the
@@ -41,6 +43,9 @@ X, V, PA, PB, PS, XV, VV, E_PUMP, E_THR, E_REL, E_FRIC, E_OIL, E_STOP = range(13
 N_STATE = 13
 STICK_BAND_M_S = 1e-4   # Karnopp's stick band and time (the stiff reference's)
 STICK_TAU_S = 1e-3
+#: the terms of :func:`energy_terms` that are losses, and those that are stored
+LOSS_TERMS = ("throttling_loss_j", "relief_loss_j", "friction_loss_j")
+STORED_TERMS = ("oil_j", "kinetic_j", "spring_j", "load_j", "end_stop_j")
 
 Jet = Callable[[float], tuple[float, float, float, float]]
 
@@ -196,8 +201,7 @@ class ValveDrive:
         """At rest at ``x0`` with the rod side at ``p_rod`` and the piston side holding the
         load; the supply at its relief setting (constant pressure) or its margin above
         the piston side (load sensing)."""
-        c = self.p.cylinder
-        pa = (c.spring_n_per_m * x0 + c.load_force_n + p_rod * c.area_rod_m2) / c.area_piston_m2
+        pa = equilibrium_piston_pressure(self.p, x0, p_rod)
         ps = (self.relief_pa if self.supply == "constant_pressure"
               else pa + self.p.valve_drive.load_sensing_margin_pa)
         y = np.zeros(N_STATE)
@@ -258,12 +262,11 @@ def energy_terms(params: Params, y0: np.ndarray, y1: np.ndarray) -> dict[str, fl
         "relief_loss_j": float(d[E_REL]),
         "friction_loss_j": float(d[E_FRIC]),
         "oil_j": float(d[E_OIL]),
-        "kinetic_j": 0.5 * c.mass_kg * float(y1[V] ** 2 - y0[V] ** 2),
-        "spring_j": 0.5 * c.spring_n_per_m * float(y1[X] ** 2 - y0[X] ** 2),
-        "load_j": c.load_force_n * float(y1[X] - y0[X]),
+        **load_storage(c.mass_kg, c.spring_n_per_m, c.load_force_n, float(y0[X]),
+                       float(y0[V]), float(y1[X]), float(y1[V])),
         "end_stop_j": float(d[E_STOP]),
     }
-    out = sum(v for k, v in terms.items() if k != "pump_j")
+    out = sum(terms[k] for k in LOSS_TERMS + STORED_TERMS)
     resid = terms["pump_j"] - out
     terms["balance_residual_j"] = resid
     terms["balance_residual"] = abs(resid) / abs(terms["pump_j"]) if terms["pump_j"] else 0.0

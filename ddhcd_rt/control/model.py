@@ -20,6 +20,7 @@ from scipy.linalg import expm
 from ddhcd_rt.config.params import Params
 from ddhcd_rt.control.gains import C_MEAS as C_MEAS_PHYS
 from ddhcd_rt.control.gains import TIMINGS
+from ddhcd_rt.core.physics import static_piston_pressure
 
 
 def _vbar(theta: float) -> float:
@@ -105,7 +106,9 @@ def operating_pressures(params: Params, x: float) -> tuple[float, float]:
     """(p_p, p_r) in Pa at rest at position ``x`` with the rod at its reference pressure."""
     c = params.cylinder
     pr = params.control.rod_pressure_reference_pa
-    return (c.spring_n_per_m * x + c.load_force_n + pr * c.area_rod_m2) / c.area_piston_m2, pr
+    pp = static_piston_pressure(x, pr, c.spring_n_per_m, c.load_force_n, c.area_piston_m2,
+                                c.area_rod_m2)
+    return pp, pr
 
 
 def accumulator_linearisation(params: Params, x: float) -> tuple[float, float, float]:

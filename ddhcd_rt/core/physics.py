@@ -89,6 +89,22 @@ def karnopp_step(v: float, f_app: float, m: float, dt: float, b_c: float, f_c: f
     return v + dt * (f_app - f) / m, f
 
 
+def static_piston_pressure(x: float, p_rod: float, k: float, f_load: float, a_p: float,
+                           a_r: float) -> float:
+    """Piston-side pressure (Pa) that holds the load at rest at ``x`` (m) against the rod
+    side at ``p_rod``: (K x + F_load + p_rod A_r) / A_p."""
+    return (k * x + f_load + p_rod * a_r) / a_p
+
+
+def load_storage(m: float, k: float, f_load: float, x0: float, v0: float, x1: float,
+                 v1: float) -> dict[str, float]:
+    """What the load stores from (x0, v0) to (x1, v1), in J: its kinetic energy, the
+    spring's, and the work against the constant load force."""
+    return {"kinetic_j": 0.5 * m * (v1 * v1 - v0 * v0),
+            "spring_j": 0.5 * k * (x1 * x1 - x0 * x0),
+            "load_j": f_load * (x1 - x0)}
+
+
 def end_stop_force(x: float, v: float, stroke: float, k: float, c: float) -> float:
     """Contact force (N) of the two end stops: a stiff damped contact, push only.
 

@@ -53,6 +53,7 @@ def ddhcd_drive(params: Params, ref_name: str | None, duration_s: float,
     from ddhcd_rt.control.gains import validate
     from ddhcd_rt.design.lqr import design
     from ddhcd_rt.ops.simulate import simulate
+    from plant_emulator.model import Plant
 
     gains = validate(design(params), params.fingerprint(), params.ddm.sample_period_s)
     res = simulate(params, gains, ref_name, duration_s, shape=True, snapshot_s=window[0])
@@ -63,8 +64,7 @@ def ddhcd_drive(params: Params, ref_name: str | None, duration_s: float,
 
     shaft, supply = d("shaft_energy_j"), d("low_pressure_supply_j")
     idle = d("valve_loss_idle_j")
-    stored = sum(d(k) for k in ("oil_chambers_j", "oil_cylinder_j", "accumulator_gas_j",
-                                "kinetic_j", "spring_j", "load_j", "end_stop_j"))
+    stored = sum(d(k) for k in Plant.STORED_TERMS)
     kinds = {"ddm_valves": d("valve_loss_j") - idle, "idle": idle,
              "lines": d("accumulator_line_loss_j"), "throttling": 0.0,
              "relief": d("relief_loss_j"), "friction": d("friction_loss_j"),
@@ -86,14 +86,13 @@ def ddhcd_drive(params: Params, ref_name: str | None, duration_s: float,
 
 
 def _valve_summary(run: Any, window: tuple[float, float]) -> dict[str, Any]:
-    from plant_emulator.valve_drive import PA, PB, PS
+    from plant_emulator.valve_drive import PA, PB, PS, STORED_TERMS
 
     e = run.energy
     kinds = {"ddm_valves": 0.0, "idle": 0.0, "lines": 0.0,
              "throttling": e["throttling_loss_j"], "relief": e["relief_loss_j"],
              "friction": e["friction_loss_j"],
-             "stored": sum(e[k] for k in ("oil_j", "kinetic_j", "spring_j", "load_j",
-                                          "end_stop_j"))}
+             "stored": sum(e[k] for k in STORED_TERMS)}
     kinds["residual"] = e["pump_j"] - sum(kinds.values())
     sel = (run.t >= window[0] - 1e-9) & (run.t <= window[1] + 1e-9)
     return {

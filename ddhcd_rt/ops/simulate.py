@@ -192,10 +192,8 @@ def metrics(res: SimResult, params: Params, period_s: float | None, sat_frac: fl
         "flow_ripple_per_chamber_peak": float(np.sqrt(np.mean(q_ripple[after] ** 2))
                                               / one_chamber_peak),
         "saturated_fraction": float(sat_frac),
-        "shaft_energy_j": res.totals.get("shaft_energy_j", math.nan),
-        "hydraulic_energy_j": res.totals.get("hydraulic_energy_j", math.nan),
-        "valve_loss_j": res.totals.get("valve_loss_j", math.nan),
-        # where the shaft's work went, and the balance's residual (Plant.energy_balance)
+        # the shaft's and the ports' work, where it went, and the balance's residual
+        # (Plant.totals, Plant.energy_balance)
         **{k: v for k, v in res.totals.items()
            if k.endswith("_j") and k not in ("hydraulic_energy_piston_j",
                                              "hydraulic_energy_rod_j", "piston_work_j")},
