@@ -114,6 +114,7 @@ class RigNode(Node):
         self._k = 0
         self._t0 = 0.0   # monotonic s: sample 0's instant
         self._heard = False   # a valid command came (a controller is there)
+        self._carry: list[can.Message] = []  # received, but arrived after the latch's cut
         self._late_s = 0.0    # how late this node was at the present sample (s)
         self.record_strokes = record_strokes
         self.strokes: list[int] = []  # pump + motor strokes completed by each sample's end
@@ -318,6 +319,15 @@ class RigNode(Node):
                     super().send(msg)
 
     def _receive(self, k: int, until: float, until_command: bool) -> None:
+        """Take the controller's frames for the latch of sample k until ``until``
+        (monotonic s). Real time: a frame counts for k if it *arrived* by then (its
+        receive timestamp), as a rig's CAN controller has it in its mailbox whether or not
+        the software read it in time: one this process read late (a stall of the emulator,
+        not of the controller) still counts, and one read in time but arrived after the
+        cut waits for the next sample (``_carry``)."""
+        carried, self._carry = self._carry, []
+        for msg in carried:
+            self._on_frame(msg, k)
         while not (until_command and (k in self.pending or self._stop)):
             now = time.monotonic()
             rem = until - now
@@ -335,14 +345,38 @@ class RigNode(Node):
                 if rem <= 0 and until - now <= 0:
                     return
             elif rem <= 0:
+                if not until_command:
+                    self._take_arrived(k, until)
                 return
             msg = self.receive(rem)
             if msg is None:
                 continue
             if self.wire is not None:
                 self._to_wire(msg)
+            elif not until_command and self._arrival(msg) > until:
+                self._carry.append(msg)  # after the cut: for the next sample
+                return
             else:
                 self._on_frame(msg, k)
+
+    @staticmethod
+    def _arrival(msg: can.Message) -> float:
+        """When ``msg`` arrived (monotonic s), from its receive timestamp (wall clock);
+        now if it has none."""
+        now = time.monotonic()
+        return now - max(0.0, time.time() - msg.timestamp) if msg.timestamp else now
+
+    def _take_arrived(self, k: int, until: float) -> None:
+        """The frames that wait in the receive queue and arrived by ``until``, for the
+        latch of k; the first one after it is carried to the next sample."""
+        while self.queued():
+            msg = self.receive(0.0)
+            if msg is None:
+                continue  # dropped by a receive filter, or not a frame (counted)
+            if self._arrival(msg) > until:
+                self._carry.append(msg)
+                return
+            self._on_frame(msg, k)
 
     def _to_wire(self, msg: can.Message) -> None:
         """A frame of the controller's onto the wire when it was sent (received, here;
@@ -370,6 +404,7 @@ class RigNode(Node):
             "bus_errors": {**{f"send_error:{k}": v for k, v in self.send_errors.items()},
                            **{f"recv_error:{k}": v for k, v in self.recv_errors.items()}},
             "command_events": list(s.events),
+            "t0": self._t0,  # monotonic s: sample k's instant is t0 + k T_s
             **({"strokes": self.strokes} if self.record_strokes else {}),
             "tx_retries": self.tx_retries,
             "final_position_m": m.position_m, "totals": self.plant.totals(),

@@ -130,12 +130,15 @@ def test_delayed_frames_are_bridged_by_the_plans():
     r = _run("delay")
     assert r["rig_detection_samples"] <= WITHIN
     assert r["late_commands"] >= 100 and r["planned_in_window"] >= 100
-    # what the plans did not cover: the window's edges, and the machine's stalls beyond
-    # the plans' reach (a 3 ms delay leaves 7 ms of it). Two CI runs of a loaded 2-core VM
-    # saw 42 and 43 idled while the rig itself stalled (counted apart) and 8 beside them;
-    # without plans every one of the ~250 samples would idle.
-    assert r["idled_in_window"] <= 0.1 * r["planned_in_window"] + 5, (
-        r["idled_in_window"], r["idled_late_in_window"])
+    # a sample the plans did not cover is the platform's only if a process on its way
+    # overran its allowance (a 3 ms hold each way leaves 5.7 ms for the rest): the rig
+    # never idles with a covering plan in its mailbox, and never with every link on time.
+    # (How many stalls a loaded machine has is not this test's to bound: a CI run of a
+    # 2-core VM saw 30 idled beside 47 while the rig itself was late; without plans each
+    # of the ~250 samples of the window would idle.)
+    why = r["idle_causes"]["causes"]
+    assert why["ignored"] == 0 and why["within_allowance"] == 0, r["idle_causes"]
+    assert sum(why.values()) == r["idled_in_window"]
 
 
 def test_foreign_frames_are_rejected_and_counted_without_a_hold():

@@ -5,10 +5,13 @@ row's state ("idle (the rig itself late)") before the controller's HOLD (e2e_err
 
 from __future__ import annotations
 
-from ddhcd_rt.ops.faults.kinds import REGISTRY, Fault
-from ddhcd_rt.ops.faults.runner import row
+import math
 
-TS = 0.002
+from ddhcd_rt.ops.faults.kinds import REGISTRY, Fault
+from ddhcd_rt.ops.faults.runner import idle_causes, row
+
+TS, MARGIN, H, HOLD = 0.002, 0.3e-3, 6, 3e-3
+T0 = 100.0
 
 
 def _summaries(events):
@@ -30,7 +33,8 @@ def _summaries(events):
 
 def _row(events):
     gw, rs, cs = _summaries(events)
-    return row(REGISTRY["corrupt"](Fault("corrupt")), gw, rs, cs, ts=TS, rig_exit=0,
+    return row(REGISTRY["corrupt"](Fault("corrupt")), gw, rs, cs, ts=TS, margin_s=MARGIN,
+               horizon=H, rig_exit=0,
                controller_exit=0, stderr={"rig": "", "controller": ""}, wall_s=1.0,
                buses=("a", "b"))
 
@@ -46,3 +50,87 @@ def test_the_rigs_own_reaction_still_counts():
     r = _row([(501, "idled_late", 0.002), (502, "bad", 0.0022)])
     assert r["detected_by"] == "rig" and r["state"] == "idle (bad command)"
     assert r["rig_detection_ms"] == 1.2
+
+
+# -- why a sample was idled: the way of the command that had the most time ----------------
+def _passages(n=600, plan=H, ctl_s=0.4e-3, edit=None):
+    """The gateway's record of a run with every frame held 3 ms each way: the rig's SHAFT
+    of sample j at the gateway 0.1 ms after its instant, on after the hold (+0.05 ms), the
+    controller's answer (the command of j + 1) ``ctl_s`` later, on after the hold.
+    ``edit(j, shaft, cmd)`` changes one sample's record."""
+    to_ctl, to_rig = {}, {}
+    for j in range(n):
+        sh_in = T0 + j * TS + 0.1e-3
+        sh = [sh_in, sh_in + HOLD + 0.05e-3, math.nan]
+        cm = [sh[1] + ctl_s, sh[1] + ctl_s + HOLD + 0.05e-3, float(plan)]
+        if edit is not None:
+            edit(j, sh, cm)
+        to_ctl[j], to_rig[j + 1] = sh, cm
+    return {"to_ctl": to_ctl, "to_rig": to_rig}
+
+
+def _why(passages, idled=(520,)):
+    return idle_causes(list(idled), passages, t0=T0, ts=TS, margin_s=MARGIN, horizon=H,
+                       hold_s=HOLD)
+
+
+def _only(r, cause, n=1):
+    assert r["causes"][cause] == n, r
+    assert sum(r["causes"].values()) == n, r
+
+
+def test_an_idle_with_a_covering_plan_at_the_rig_in_time_is_the_latch_rules_fault():
+    # every command 3 samples old at the rig: 517's plan was there for 520
+    _only(_why(_passages()), "ignored")
+
+
+def _stall(link, ms, first=508, last=521):
+    def edit(j, sh, cm):
+        if first <= j <= last:
+            if link == "rig":
+                sh[0] += ms * 1e-3
+                sh[1] += ms * 1e-3
+                cm[0] += ms * 1e-3
+                cm[1] += ms * 1e-3
+            elif link == "controller":
+                cm[0] += ms * 1e-3
+                cm[1] += ms * 1e-3
+            elif link == "gateway_to_rig":
+                cm[1] += ms * 1e-3
+            elif link == "gateway_to_controller":
+                sh[1] += ms * 1e-3
+                cm[0] += ms * 1e-3
+                cm[1] += ms * 1e-3
+    return edit
+
+
+def test_a_stall_beyond_the_plans_reach_is_put_on_the_link_that_stalled():
+    for link in ("rig", "gateway_to_controller", "controller", "gateway_to_rig"):
+        r = _why(_passages(edit=_stall(link, 6.0)))
+        _only(r, link)
+        assert r["worst_link_ms"][link] >= 6.0
+    # a controller 6 ms late: 6.4 ms against its 1.7 ms, the others on time
+    r = _why(_passages(edit=_stall("controller", 6.0)))
+    assert r["worst_link_ms"]["controller"] == 6.4
+
+
+def test_a_stall_the_plans_bridge_is_no_excuse():
+    # 4 ms more in the controller: 515's command still reaches the rig before 520's cut
+    _only(_why(_passages(edit=_stall("controller", 4.0))), "ignored")
+
+
+def test_a_command_never_sent_is_the_controllers_and_one_dropped_on_the_way_the_faults():
+    def silent(j, sh, cm):
+        if 508 <= j <= 521:
+            cm[:] = [math.nan] * 3
+    _only(_why(_passages(edit=silent)), "controller")
+
+    def dropped(j, sh, cm):
+        if 508 <= j <= 521:
+            cm[1] = math.nan
+    _only(_why(_passages(edit=dropped)), "fault")
+
+
+def test_plans_too_short_for_the_hold_are_found_with_every_link_on_time():
+    # three modes a command: at 3 ms each way, 517's plan ends at 519 and 518 comes late
+    _only(_why(_passages(plan=3)), "within_allowance")

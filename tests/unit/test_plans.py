@@ -161,6 +161,31 @@ def test_the_rig_latches_fresh_then_the_newest_covering_plan_then_idle(params, f
     assert P.SOURCE_NAME[int(d.signals["AppliedSource"])] == "idled"
 
 
+def test_the_rig_takes_what_arrived_by_the_cut_not_what_it_read_by_then(params, fake_bus):
+    """In real time a command counts for sample k if it arrived (its receive timestamp)
+    by k's cut, as a rig's CAN controller has it in its mailbox: this process reading it
+    late (its own stall) does not make it late; one that arrived after the cut waits
+    for the next sample, however soon it is read."""
+    rig, _ = _rig(params, fake_bus)
+    c, bus = rig.codec, rig.bus
+    rig.queued = lambda: bool(bus.inbox)
+    wall, now = time.time(), time.monotonic()
+    cut = now - 10e-3                                    # sample 50's cut: 10 ms ago
+    early = _cmd(c, 50, [PUMP], [PUMP], 0)
+    early.timestamp = wall - 12e-3                       # arrived 2 ms before it
+    after = _cmd(c, 51, [MOTOR], [MOTOR], 1)
+    after.timestamp = wall - 5e-3                        # arrived 5 ms after it
+    bus.inbox.extend([early, after])
+    rig._receive(50, cut, until_command=False)           # read now, 10 ms after the cut
+    assert 50 in rig.pending and 51 not in rig.pending
+    rig._latch(50)
+    assert rig.applied == (PUMP, PUMP, "fresh", 0)
+    rig._receive(51, time.monotonic() - 1e-3, until_command=False)
+    rig._latch(51)
+    assert rig.applied == (MOTOR, MOTOR, "fresh", 0)
+    assert rig.stats.late == 0 and not bus.inbox
+
+
 def test_the_newest_command_supersedes_an_older_longer_plan(params, fake_bus):
     rig, _ = _rig(params, fake_bus)
     c = rig.codec

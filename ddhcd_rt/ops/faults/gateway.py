@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import heapq
+import math
 import os
 import select
 import threading
@@ -61,6 +62,11 @@ class Gateway(threading.Thread):
         self._delayed: list[tuple[float, int, str, can.Message]] = []
         self._seq = 0
         self._history = {"to_ctl": deque(maxlen=2000), "to_rig": deque(maxlen=2000)}
+        # the way of each sample through the gateway: the rig's SHAFT of sample k towards
+        # the controller and the controller's VALVE_CMD of sample k towards the rig, when
+        # it came in and when it went on (monotonic s), and the command's plan length: the
+        # runner tells from them which link made a sample too late for the plans
+        self.passages: dict[str, dict[int, list[float]]] = {"to_ctl": {}, "to_rig": {}}
         self.codec = proto.Codec()
 
     # -- what a fault kind may use ---------------------------------------------------------
@@ -165,6 +171,25 @@ class Gateway(threading.Thread):
             self.forwarded[direction] += 1
         except can.CanError as exc:
             self.send_errors[f"{direction}:{type(exc).__name__}"] += 1
+            return
+        self._passage(direction, m, 1, time.monotonic())
+
+    def _passage(self, direction: str, m: can.Message, leg: int, t: float) -> None:
+        """Note when (``t``, monotonic s) a sample's SHAFT (towards the controller) or
+        VALVE_CMD (towards the rig) came in (``leg`` 0) or went on (1); a frame that does
+        not decode (a fault made it so) has no sample to note."""
+        if m.arbitration_id != (proto.SHAFT if direction == "to_ctl" else proto.VALVE_CMD):
+            return
+        try:
+            d = self.codec.decode(m)
+        except proto.FrameError:
+            return
+        rec = self.passages[direction].setdefault(
+            int(d.signals["Sample"]), [math.nan, math.nan, math.nan])
+        if math.isnan(rec[leg]):  # the first time: a replayed copy is not the sample's way
+            rec[leg] = t
+        if direction == "to_rig":
+            rec[2] = float(d.signals["PlanLength"])
 
     def _on(self, m: can.Message, direction: str) -> None:
         if m.is_error_frame or m.is_extended_id or m.is_remote_frame:
@@ -179,6 +204,11 @@ class Gateway(threading.Thread):
         elif self._drifting and self.ended and fid == proto.VALVE_CMD:
             self._drifting = False  # somebody drives the cylinder again
         self._history[direction].append((self.k, out))
+        # came in: the kernel's receive time (the bus's timestamp, wall clock), so that a
+        # gateway late to read it is the gateway's delay, not the sender's
+        now = time.monotonic()
+        age = time.time() - m.timestamp if m.timestamp else 0.0
+        self._passage(direction, out, 0, now - min(max(age, 0.0), 1.0))
         active = self.kind is not None and self._active()
         if active:
             out = self.kind.transform(self, direction, out)
@@ -231,4 +261,5 @@ class Gateway(threading.Thread):
         return {"start_sample": self.k_start, "t_start": self.t_start, "t_end": self.t_end,
                 "first_hit": self.first_hit, "injected": dict(self.hits),
                 "forwarded": dict(self.forwarded), "send_errors": dict(self.send_errors),
+                "passages": self.passages,
                 **self.drift(), "error": self.error}

@@ -64,6 +64,12 @@ class FaultKind:
     one_bus: ClassVar[bool] = False        # nothing to change on the way: one bus, no gateway
     nobody_drives: ClassVar[bool] = False  # the controller is gone: how the load holds
 
+    @property
+    def hold_s(self) -> float:
+        """How long the gateway holds each frame back on purpose (s): the fault's own
+        share of a sample's way, not a link's delay."""
+        return 0.0
+
     def __init__(self, fault: Fault) -> None:
         self.f = fault
         self.rng = random.Random(fault.seed)
@@ -154,6 +160,10 @@ class Delay(FaultKind):
     """Deliver every frame ``delay_s`` late, both ways."""
 
     name = "delay"
+
+    @property
+    def hold_s(self) -> float:
+        return self.f.delay_s
 
     def transform(self, gw: Any, direction: str, msg: can.Message) -> can.Message | None:
         gw.later(direction, msg, self.f.delay_s)

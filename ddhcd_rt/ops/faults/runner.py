@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import queue
 import random
@@ -23,6 +24,7 @@ from typing import Any
 from ddhcd_rt.core.errors import UsageError
 from ddhcd_rt.ops.faults.gateway import SETTLE_S, Gateway
 from ddhcd_rt.ops.faults.kinds import REGISTRY, Fault, FaultKind
+from ddhcd_rt.wire import protocol as proto
 from ddhcd_rt.wire.bus import default_bus, parse, vcan_available
 
 log = logging.getLogger(__name__)
@@ -114,7 +116,8 @@ def run_fault(fault: Fault, bus: str | None = None, duration_s: float = 3.0,
         rig_bus = ctl_bus
     else:
         ctl_bus, rig_bus, why = bus_pair(bus)
-    ts = load_params(config).ddm.sample_period_s
+    params = load_params(config)
+    ts = params.ddm.sample_period_s
     log.info("fault %s: controller on %s, rig on %s (%s)", fault.kind, ctl_bus, rig_bus, why)
     with tempfile.TemporaryDirectory(prefix="ddhcd-fault-") as td:
         tmp = Path(td)
@@ -167,13 +170,74 @@ def run_fault(fault: Fault, bus: str | None = None, duration_s: float = 3.0,
             run.cleanup()
         rs, cs = nodes.summaries()
         errs = {"rig": nodes.stderr("rig"), "controller": nodes.stderr("controller")}
-    return row(kind, gw.report(), rs, cs, ts=ts, rig_exit=rig_rc, controller_exit=ctl_rc,
+    return row(kind, gw.report(), rs, cs, ts=ts, margin_s=params.hil.valve_margin_s,
+               horizon=params.hil.plan_horizon, rig_exit=rig_rc, controller_exit=ctl_rc,
                stderr=errs, wall_s=wall, buses=(ctl_bus, rig_bus))
 
 
+#: what each link of a sample's way may take (s), beyond the fault's own hold: the rig's
+#: SHAFT to the gateway, the gateway on to the controller, the controller's answer (its
+#: own deadline: one period less the valve margin, ``None`` here), the gateway on to the
+#: rig. Kept, they bring a command to the rig 1.3 ms before the cut of the last sample
+#: its plan covers, at a 3 ms hold each way (docs/operations.md, "Fault injection")
+LINK_ALLOWANCE_S: dict[str, float | None] = {
+    "rig": 1e-3, "gateway_to_controller": 1e-3, "controller": None, "gateway_to_rig": 1e-3}
+IDLE_CAUSES = ("ignored", "within_allowance", "fault", *LINK_ALLOWANCE_S)
+
+
+def idle_causes(idled: list[int], passages: dict[str, dict[int, list[float]]], *,
+                t0: float, ts: float, margin_s: float, horizon: int, hold_s: float
+                ) -> dict[str, Any]:
+    """Why the rig idled each sample of ``idled`` (while on time itself): no command
+    whose plan covers it had reached the rig by its cut (t0 + k T_s - ``margin_s``).
+
+    - ``ignored``: one had been forwarded by then: the rig did not apply it (a fault of
+      the latch rule; never the platform's);
+    - else the way of the command with the most time (k - ``horizon`` + 1, answering the
+      SHAFT of the sample before it), link by link against ``LINK_ALLOWANCE_S`` plus the
+      fault's ``hold_s``: the link that overran its allowance most (a stall of that
+      process: the platform's), ``fault`` when the fault itself took a frame of it, and
+      ``within_allowance`` when every link kept its allowance and the command still came
+      too late: the plans do not reach as far as they must (a short plan, a hold beyond
+      their reach).
+
+    ``passages``: the gateway's record (``Gateway.passages``). Returns the count per
+    cause and the worst overrun per link (ms)."""
+    allow = {k: (ts - margin_s if v is None else v) for k, v in LINK_ALLOWANCE_S.items()}
+    to_ctl, to_rig = passages.get("to_ctl", {}), passages.get("to_rig", {})
+    causes = dict.fromkeys(IDLE_CAUSES, 0)
+    worst = dict.fromkeys(LINK_ALLOWANCE_S, 0.0)
+    nan3 = [math.nan] * 3
+    for k in idled:
+        cut = t0 + k * ts - margin_s
+        if any(rec[1] <= cut and k - c < rec[2]
+               for c in range(k - proto.PLAN_MAX + 1, k + 1)
+               if (rec := to_rig.get(c & 0xFFFF)) is not None):
+            causes["ignored"] += 1
+            continue
+        c = k - horizon + 1
+        sh, cm = to_ctl.get((c - 1) & 0xFFFF, nan3), to_rig.get(c & 0xFFFF, nan3)
+        legs = {"rig": sh[0] - (t0 + (c - 1) * ts),
+                "gateway_to_controller": sh[1] - sh[0] - hold_s,
+                "controller": cm[0] - sh[1],
+                "gateway_to_rig": cm[1] - cm[0] - hold_s}
+        over = {}
+        for name, dt in legs.items():
+            if math.isnan(dt):  # the way ends here: never sent, or the fault took it
+                over[name] = math.inf
+                break
+            over[name] = dt - allow[name]
+            worst[name] = max(worst[name], dt * 1e3)
+        name, dt = max(over.items(), key=lambda kv: kv[1])
+        if dt == math.inf and name in ("gateway_to_controller", "gateway_to_rig"):
+            name = "fault"  # came in, not on: the fault dropped (or spoilt) it
+        causes["within_allowance" if dt <= 0 else name] += 1
+    return {"causes": causes, "worst_link_ms": {k: round(v, 3) for k, v in worst.items()}}
+
+
 def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, Any], *,
-        ts: float, rig_exit: int, controller_exit: int, stderr: dict[str, str], wall_s: float,
-        buses: tuple[str, str]) -> dict[str, Any]:
+        ts: float, margin_s: float, horizon: int, rig_exit: int, controller_exit: int,
+        stderr: dict[str, str], wall_s: float, buses: tuple[str, str]) -> dict[str, Any]:
     """The fault's row: detection (the first reaction of a node whose input the fault
     took, after the first frame it hit), state, rejections, drift, recovery."""
     quiet = {"none", "shutdown", "waiting_for_stream"}
@@ -269,6 +333,10 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
         "idled_in_window": sum(1 for _, kind in window if kind == "idled"),
         # idled while the rig itself was over a period late (its own stall, the platform's)
         "idled_late_in_window": sum(1 for _, kind in window if kind == "idled_late"),
+        # and why each sample of idled_in_window was idled: the link that made it late
+        "idle_causes": idle_causes([k for k, kind in window if kind == "idled"],
+                                   gw.get("passages", {}), t0=rs.get("t0", 0.0), ts=ts,
+                                   margin_s=margin_s, horizon=horizon, hold_s=kind.hold_s),
         "planned_before_idle": None if first_gap is None or first_idle is None
         else first_idle - first_gap,
         "controller_compute_us": cs["compute_us"],
