@@ -262,13 +262,17 @@ def _feedforward(sec: Any) -> dict[str, float]:
     return out
 
 
-def check_model(g: GainSet, model: Any) -> None:
+def check_model(g: GainSet, model: Any, params: Any = None) -> None:
     """Refuse a gain set whose design model is not this controller's own.
 
     ``model`` is the controller's DLTI model built from its parameters
     (``ddhcd_rt.control.model.build_model``): the gain set must have its structure (kind,
     timing, states) and the same matrices, so the stability check in :func:`validate`
     was made with the plant this controller runs, not with one the file brought along.
+    With ``params`` (those parameters), a servo set's feedforward must be the one they
+    give too (``feedforward.feedforward_section``; its Coulomb force may be the drive's
+    or 0, a design choice): the feedforward is open loop, so a wrong mass or area in it
+    leaves the loop stable and only the tracking wrong, which no other check would see.
     """
     d = g.doc["design"]
     if (g.kind, g.timing, g.n_p, g.p) != (model.kind, model.timing, model.n_p, model.p):
@@ -284,6 +288,16 @@ def check_model(g: GainSet, model: Any) -> None:
     if not np.allclose(g.norm[:4], [n.pressure_pa, n.pressure_pa, n.velocity_m_s,
                                     n.position_m], rtol=1e-12):
         raise GainError("normalisation differs from this controller's")
+    if params is not None and g.feedforward is not None:
+        from ddhcd_rt.control.feedforward import feedforward_section
+
+        mine_ff = feedforward_section(params, model)
+        for key, mine_v in mine_ff.items():
+            theirs_v = g.feedforward[key]
+            allowed = (mine_v, 0.0) if key == "coulomb_n" else (mine_v,)
+            if not any(np.isclose(theirs_v, a, rtol=1e-9, atol=1e-15) for a in allowed):
+                raise GainError(f"feedforward.{key} differs from this controller's "
+                                f"({theirs_v:.6g}, its own {mine_v:.6g})")
 
 
 def read_bytes(path: str | Path) -> bytes:

@@ -1,12 +1,12 @@
 """The controller's side of the gain transfer: an ISO-TP server (can-isotp) that runs in
 its own thread beside the control loop.
 
-Its frames: on SocketCAN a socket of its own whose kernel filter passes GAIN_REQ only (a
-flood on that id never reaches the loop's socket); on a bus without kernel filters
-(udp_multicast, virtual) every socket receives every frame, so a second one would only
-double the work and wake this thread for each frame of the loop: there the loop hands the
-GAIN_REQ frames it receives to ``feed`` (rate-limited, never waiting) and answers go out
-on the loop's bus. A
+Its frames: on SocketCAN and udp_multicast a socket of its own whose kernel filter passes
+GAIN_REQ only (a flood on that id never reaches the loop's socket; ``wire.bus``); on a bus
+without kernel filters (virtual) every socket receives every frame, so a second one would
+only double the work and wake this thread for each frame of the loop: there the loop
+hands the GAIN_REQ frames it receives to ``feed`` (rate-limited, never waiting) and
+answers go out on the loop's bus. A
 write is checked here, off the loop: the MAC, the payload, then every check of
 ``gains.validate`` and ``gains.check_model`` (schema, version, shapes, finite numbers,
 fingerprint, the closed loop with the controller's own design model stable). Activation
@@ -539,11 +539,11 @@ def make_check(params: Any, running: GainSet | None = None) -> Callable[[bytes],
     fixed = None
     if running is not None:
         fixed = model_for(running)
-        check_model(running, fixed)
+        check_model(running, fixed, params)
 
     def check(text: bytes) -> GainSet:
         g = parse(text, fp, ts)
-        check_model(g, fixed if fixed is not None else model_for(g))
+        check_model(g, fixed if fixed is not None else model_for(g), params)
         return g
 
     return check

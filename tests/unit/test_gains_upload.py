@@ -579,3 +579,21 @@ def test_item3_a_low_entropy_key_is_refused(tmp_path, key):
     f.chmod(0o600)
     with pytest.raises(gp.KeyFileError, match="not a random key"):
         gp.load_key(f)
+
+
+@pytest.mark.parametrize("key", ["mass_kg", "area_piston_m2", "lead_s", "load_force_n"])
+def test_a_servo_set_with_a_feedforward_not_of_this_drive_is_refused(params, key):
+    """The feedforward is open loop: a wrong mass, area, lead or load in it leaves every
+    stability check passing and only the tracking wrong, so the check compares it with
+    the one this controller's parameters give."""
+    from ddhcd_rt.control.gains import GainError
+
+    check = make_check(params)
+    assert check(json.dumps(DEFAULT).encode()).id == DEFAULT["id"]
+    doc = json.loads(json.dumps(DEFAULT))
+    doc["feedforward"][key] = doc["feedforward"][key] * 1.02 + 1.0  # 0 N load: 1 N
+    with pytest.raises(GainError, match=f"feedforward.{key} differs"):
+        check(json.dumps(_redo_id(doc)).encode())
+    no_coulomb = json.loads(json.dumps(DEFAULT))
+    no_coulomb["feedforward"]["coulomb_n"] = 0.0  # designed without it: a choice, taken
+    assert check(json.dumps(_redo_id(no_coulomb)).encode()).feedforward["coulomb_n"] == 0.0
