@@ -1,4 +1,5 @@
-"""``ddhcd bench``: the cost of one controller step and of a full design."""
+"""``ddhcd bench``: the cost of the law's step and plan, of the controller node's path per
+sample, and of a full design."""
 
 from __future__ import annotations
 
@@ -7,20 +8,15 @@ import gc
 import logging
 import time
 
-import numpy as np
-
 from ddhcd_rt.config.args import positive_int, print_result
 from ddhcd_rt.config.params import load_params
-from ddhcd_rt.core.stats import percentiles
 
 log = logging.getLogger(__name__)
 
 
 def run(args: argparse.Namespace) -> int:
     from ddhcd_rt.control.gains import validate
-    from ddhcd_rt.control.law import Sample
     from ddhcd_rt.design.lqr import design
-    from ddhcd_rt.ops.simulate import make_controller
 
     params = load_params(args.config)
     design(params, "full")  # warm the imports
@@ -28,30 +24,13 @@ def run(args: argparse.Namespace) -> int:
     doc = design(params, "full")
     design_s = time.perf_counter() - t0
     g = validate(doc, params.fingerprint(), params.ddm.sample_period_s)
-    ctl = make_controller(params, g, None)
-    rng = np.random.default_rng(1)
-    n = args.steps
-    base = np.array([46.8e5, 30e5, 0.1])
-    noise = rng.normal(0, 1, (n, 3)) * np.array([0.2e5, 0.2e5, 1e-4])
-    samples = [Sample(k, *(base + noise[k])) for k in range(n)]
-    dts = np.empty(n)
-    gc.disable()  # as in the real-time loop
-    try:
-        for k, s in enumerate(samples):
-            t = time.perf_counter_ns()
-            ctl.step(s)
-            dts[k] = time.perf_counter_ns() - t
-    finally:
-        gc.enable()
-    us = dts / 1e3
     from ddhcd_rt.ops import nodebench
 
-    out = {"steps": n, "states": g.n_states,
-           "step_us": dict(percentiles(us), mean=float(us.mean())),
-           "design_s": design_s}
+    out: dict = {"states": g.n_states, "design_s": design_s}
     gc.disable()
     try:
-        out["law"] = nodebench.law_time(params, g)
+        # the law alone, step and plan, each timed once a sample
+        out["law"] = nodebench.law_time(params, g, args.steps)
         # the node's own time, last frame in -> command out, in process (no sockets):
         # back to back, and with a sleep between samples as the real loop has
         out["node_us"] = {
@@ -71,7 +50,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="controller step, plan and node path cost (p50/p99), "
                                      "design time")
     p.add_argument("--config", metavar="FILE")
-    p.add_argument("--steps", type=positive_int, default=100_000, metavar="N")
+    p.add_argument("--steps", type=positive_int, default=20_000, metavar="N",
+                   help="samples of the law alone (step and plan) for law")
     p.add_argument("--node-samples", type=positive_int, default=5000, metavar="N",
                    help="samples through the controller node (in process) for node_us")
     p.add_argument("--profile", action="store_true",

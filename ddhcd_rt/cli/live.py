@@ -16,6 +16,7 @@ log = logging.getLogger(__name__)
 def run(args: argparse.Namespace) -> int:
     from ddhcd_rt.core.rt import announce_ready
     from ddhcd_rt.ops.live import LiveDecoder, LiveServer, layout_json
+    from ddhcd_rt.wire import protocol as proto
     from ddhcd_rt.wire.bus import MalformedFrame, open_bus
 
     if args.write_layout:
@@ -25,8 +26,9 @@ def run(args: argparse.Namespace) -> int:
     if args.bus is None:
         raise UsageError("--bus is required (or --write-layout FILE)")
 
-    server = LiveServer(args.port, args.host, args.mcap)
-    dec = LiveDecoder(server.publish)
+    codec = proto.Codec()  # one compiled codec for the schemas and the decoder
+    server = LiveServer(args.port, args.host, args.mcap, codec=codec)
+    dec = LiveDecoder(server.publish, codec)
     stop = False
 
     def _stop(*_: object) -> None:

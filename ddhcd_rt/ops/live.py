@@ -147,13 +147,14 @@ class LiveServer:
     """The Foxglove side: a channel per topic on the SDK's WebSocket server (and, with
     ``mcap``, an MCAP file written by the same SDK)."""
 
-    def __init__(self, port: int, host: str = "127.0.0.1", mcap: str | None = None) -> None:
+    def __init__(self, port: int, host: str = "127.0.0.1", mcap: str | None = None,
+                 codec: proto.Codec | None = None) -> None:
         import foxglove  # the `live` extra
 
         self._fg = foxglove
         self.channels: dict[str, Any] = {}
         self.schemas: dict[str, dict[str, Any]] = {
-            **{f"/ddhcd/{n}": s for n, s in frame_schemas(proto.Codec()).items()},
+            **{f"/ddhcd/{n}": s for n, s in frame_schemas(codec or proto.Codec()).items()},
             "/ddhcd/tracking": TRACKING_SCHEMA, "/ddhcd/applied": APPLIED_SCHEMA,
             "/ddhcd/rejected": REJECTED_SCHEMA}
         self.writer = foxglove.open_mcap(mcap, allow_overwrite=True) if mcap else None

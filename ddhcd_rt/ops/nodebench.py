@@ -130,5 +130,6 @@ def law_time(params: Params, gains: GainSet, samples: int = 20000) -> dict[str, 
         ctl.plan(h)
         t2 = time.perf_counter_ns()
         step[k], plan[k] = (t1 - t0) / 1e3, (t2 - t1) / 1e3
-    return {"step_us": percentiles(step[500:]), "plan_us": percentiles(plan[500:]),
-            "horizon": h}
+    warm = min(500, samples // 10)  # the first steps warm the caches: not counted
+    return {"samples": samples - warm, "step_us": percentiles(step[warm:]),
+            "plan_us": percentiles(plan[warm:]), "horizon": h}
