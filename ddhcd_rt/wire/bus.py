@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import errno
+import logging
 import os
 import random
 import time
@@ -11,6 +12,8 @@ import time
 import can
 
 from ddhcd_rt.core.errors import BusError
+
+log = logging.getLogger(__name__)
 
 
 class BusSpecError(BusError, ValueError):
@@ -46,8 +49,9 @@ def parse(spec: str) -> tuple[str, str]:
 
 
 def open_bus(spec: str, receive_ids: tuple[int, ...] | None = None) -> can.BusABC:
-    """Open a bus; on socketcan the kernel filters to ``receive_ids`` (standard ids) and
-    error frames are reported (python-can's SocketcanBus sets CAN_RAW_ERR_FILTER to all
+    """Open a bus; on socketcan and udp_multicast the kernel filters to ``receive_ids``
+    (standard ids; udp_multicast: ``wire.udpfilter``); on socketcan error frames are
+    reported (python-can's SocketcanBus sets CAN_RAW_ERR_FILTER to all
     classes by default and delivers them as is_error_frame messages).
 
     python-can binds the socket before it sets the kernel filter, so a frame that came in
@@ -70,7 +74,7 @@ def open_bus(spec: str, receive_ids: tuple[int, ...] | None = None) -> can.BusAB
     if interface == "socketcan" and filters is not None:
         _check_in_software(bus)
     if interface == "udp_multicast":
-        _udp_socket_options(bus)
+        _udp_socket_options(bus, receive_ids)
         _tolerate_malformed(bus)
     return bus
 
@@ -116,28 +120,41 @@ UDP_RCVBUF = 4 << 20  # bytes; Linux caps it at net.core.rmem_max (4 MiB on Debi
 IP_MULTICAST_ALL = 49  # linux/in.h
 
 
-def _udp_socket_options(bus: can.BusABC) -> None:
-    """Two settings python-can does not make on its udp_multicast socket:
+def _udp_socket_options(bus: can.BusABC, receive_ids: tuple[int, ...] | None) -> None:
+    """Three settings python-can does not make on its udp_multicast socket:
 
-    - a 4 MiB receive buffer: udp_multicast has no kernel filters, every socket receives
-      every frame of the bus and filters in Python; the default 208 kB holds about 300
-      datagrams, which a lock-step loop fills in 30 ms while a reader is descheduled;
+    - a 4 MiB receive buffer: every socket of a group receives every frame of the bus
+      its filter passes; the default 208 kB holds about 300 datagrams, which a lock-step
+      loop fills in 30 ms while a reader is descheduled;
     - IP_MULTICAST_ALL off: python-can binds to the port on any address, and Linux then
       delivers every group that any socket of the host joined on that port, so two buses
-      on different groups heard each other (the fault gateway's two sides did)."""
+      on different groups heard each other (the fault gateway's two sides did);
+    - with ``receive_ids``, a kernel acceptance filter by id (``wire.udpfilter``), as a
+      CAN controller's: a frame for another node is dropped before this socket queues
+      it, not unpacked in Python and dropped there (python-can's check stays behind)."""
     import socket
 
     sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
-    if sock is not None:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF)
-        sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
+    if sock is None:
+        return
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF)
+    sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
+    if receive_ids is not None:
+        from ddhcd_rt.wire import udpfilter
+
+        try:
+            udpfilter.attach(sock, receive_ids)
+        except (OSError, ValueError) as exc:  # python-can's checks by id still hold
+            log.warning("udp_multicast: no kernel filter by id on this socket (%s): every "
+                        "frame of the bus is read and filtered in Python", exc)
 
 
 def filters_in_kernel(spec: str) -> bool:
     """Whether the bus ``spec`` filters received frames in the kernel (SocketCAN's
-    CAN_RAW_FILTER): a socket then wakes only for its ids. python-can filters every other
-    interface here in software, after each frame reached every socket."""
-    return parse(spec)[0] == "socketcan"
+    CAN_RAW_FILTER; on udp_multicast the acceptance filter of ``wire.udpfilter``): a
+    socket then wakes only for its ids. python-can filters every other interface here in
+    software, after each frame reached every socket."""
+    return parse(spec)[0] in ("socketcan", "udp_multicast")
 
 
 def vcan_available(name: str = "vcan0") -> bool:

@@ -35,9 +35,10 @@ CTRL_STATUS, RIG_STATUS, GAIN_REQ, GAIN_RESP = 0x200, 0x201, 0x700, 0x708
 CTRL_INFO, RIG_INFO, CTRL_LOG = 0x210, 0x211, 0x212
 RIG_TO_CTRL = (SHAFT, PRESSURE, POSITION, ACCUMULATOR, RIG_STATUS)
 CTRL_TO_RIG = (VALVE_CMD, CTRL_STATUS)
-# the control loop's receive filter; on SocketCAN the gain service has a socket of its own
-# for GAIN_REQ, so a flood on that id never reaches the loop's socket (the kernel filters);
-# elsewhere the loop passes GAIN_REQ on to it (runtime.gain_server.loop_receive_ids)
+# the control loop's receive filter; on SocketCAN and udp_multicast the gain service has a
+# socket of its own for GAIN_REQ, so a flood on that id never reaches the loop's socket (the
+# kernel filters); elsewhere the loop passes GAIN_REQ on to it
+# (runtime.gain_server.loop_receive_ids)
 CTRL_RECEIVES = RIG_TO_CTRL
 STATUS_FRAMES = (CTRL_STATUS, RIG_STATUS, CTRL_INFO, RIG_INFO)
 LOG_FRAMES = (CTRL_LOG,)

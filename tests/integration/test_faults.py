@@ -157,9 +157,9 @@ def test_item3_a_gain_request_flood_is_dropped_counted_and_quiet():
     """Random frames on the gain-request id at the flooder's full rate (issue 11, item 3:
     they used to take the loop's GIL for 33-40 ms and write a log line each): the gain
     service hands on at most a transfer's rate, answers nothing malformed
-    and logs a few lines. (What the flood costs the loop's deadlines on udp_multicast,
-    where every datagram reaches every socket, is a benchmark figure, not asserted here:
-    docs/operations.md, "Fault injection".)"""
+    and logs a few lines. (What the flood costs the loop's deadlines is a benchmark
+    figure, not asserted here: docs/operations.md, "Fault injection"; the kernel filter
+    that keeps it off the loop's and the rig's sockets is tests/unit/test_bus.py's.)"""
     r = _run("gain-flood")
     sent = r["injected"]["bus:gain_flood"]
     assert sent > 2000

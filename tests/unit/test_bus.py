@@ -107,3 +107,76 @@ def test_udp_multicast_buses_on_two_groups_do_not_hear_each_other():
         # the datagram was delivered on the host (``same`` got it); the other group's
         # socket, read after that, has nothing
         assert other.recv(timeout=0) is None
+
+
+def _raw_queue(sock) -> list[bytes]:
+    """What waits in the socket's receive queue, read without python-can (no filter of
+    its own): the datagrams the kernel let through."""
+    import socket
+
+    out = []
+    while True:
+        try:
+            out.append(sock.recv(65536, socket.MSG_DONTWAIT))
+        except BlockingIOError:
+            return out
+
+
+def test_udp_multicast_filters_by_id_in_the_kernel():
+    """A socket opened with receive ids queues only frames with those ids (a CAN
+    controller's acceptance filter): a flood for another node costs it no read. Ids in
+    each of msgpack's three encodings (fixint, uint8, uint16), a datagram that is not a
+    python-can frame passes (python-can then reports it malformed), and the socket that
+    asked for no filter still gets everything."""
+    import select
+    import socket
+
+    import can
+
+    from ddhcd_rt.wire.bus import MalformedFrame, filters_in_kernel, open_bus
+
+    assert filters_in_kernel("udp_multicast:239.255.203.1")
+    wanted = (0x05, 0x80, 0x101)
+    with (open_bus("udp_multicast:239.255.203.1", receive_ids=wanted) as rx,
+          open_bus("udp_multicast:239.255.203.1") as everything,
+          open_bus("udp_multicast:239.255.203.1") as tx):
+        ids = [0x06, 0x05, 0x81, 0x80, 0x102, 0x101, 0x700, 0x7F, 0x00]
+        for i in ids * 3:
+            tx.send(can.Message(arbitration_id=i, data=bytes([i & 0xFF]), is_extended_id=False))
+        junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        port = rx._multicast._socket.getsockname()[1]
+        junk.sendto(b"\x93not a frame", ("239.255.203.1", port))
+        junk.close()
+        last = can.Message(arbitration_id=0x101, data=b"end", is_extended_id=False)
+        tx.send(last)
+        sock = rx._multicast._socket
+        # until the last frame is in the queue: every earlier datagram came before it
+        data: list[bytes] = []
+        while not any(b"\xc4\x03end" in d for d in data):  # msgpack bin 8 of 3 bytes
+            assert select.select([sock], [], [], 5.0)[0], data
+            data += _raw_queue(sock)
+        # 3 of each wanted id, the junk datagram (passed: not python-can's layout), the end
+        assert len(data) == 3 * len(wanted) + 2, data
+        assert data.count(b"\x93not a frame") == 1
+        # the unfiltered socket got all of them, and python-can unpacks what it can
+        n, malformed = 0, 0
+        while True:
+            try:
+                m = everything.recv(timeout=5.0 if n < len(ids) * 3 + 1 else 0)
+            except MalformedFrame:
+                malformed += 1
+                continue
+            if m is None:
+                break
+            n += 1
+        assert (n, malformed) == (len(ids) * 3 + 1, 1)
+
+
+def test_the_acceptance_filter_reads_python_cans_own_packing():
+    """The layout the filter reads comes from python-can's packer (not typed in): the id
+    at a fixed offset, after the timestamp's float64 and the key."""
+    from ddhcd_rt.wire import udpfilter
+
+    at, runs = udpfilter._layout()
+    assert runs[1][1] == b"\xaearbitration_id" and at == runs[1][0] + 15
+    assert len(udpfilter.program(range(10))) < 4096  # the kernel's BPF_MAXINSNS

@@ -334,9 +334,11 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
         # idled while the rig itself was over a period late (its own stall, the platform's)
         "idled_late_in_window": sum(1 for _, kind in window if kind == "idled_late"),
         # and why each sample of idled_in_window was idled: the link that made it late
-        "idle_causes": idle_causes([k for k, kind in window if kind == "idled"],
-                                   gw.get("passages", {}), t0=rs.get("t0", 0.0), ts=ts,
-                                   margin_s=margin_s, horizon=horizon, hold_s=kind.hold_s),
+        # (with a gateway between the nodes: one bus has nobody to note a sample's way)
+        "idle_causes": None if kind.one_bus else idle_causes(
+            [k for k, what in window if what == "idled"], gw.get("passages", {}),
+            t0=rs.get("t0", 0.0), ts=ts, margin_s=margin_s, horizon=horizon,
+            hold_s=kind.hold_s),
         "planned_before_idle": None if first_gap is None or first_idle is None
         else first_idle - first_gap,
         "controller_compute_us": cs["compute_us"],
