@@ -230,6 +230,7 @@ def report(rs: dict[str, Any], cs: dict[str, Any], *, bus: str, why: str, lockst
         "command_latency_us": rs["command_latency_us"],
         "rig_lateness_us": rs["lateness_us"],
         "controller_compute_us": cs["compute_us"],
+        "controller_compute_phases_us": cs.get("compute_phases_us"),
         "controller_compute_overruns": cs.get("compute_overruns", 0),
         "caught_up": cs.get("caught_up", 0),
         # the modelled CAN bus (--bitrate): its load and each id's wait for the wire

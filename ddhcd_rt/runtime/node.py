@@ -52,6 +52,10 @@ def _recorder(path: str) -> can.Listener:
     return can.Logger(path)
 
 
+#: the parts of the controller's time of a decided sample (``compute_phases_us``)
+PHASES = ("take_in", "law_step", "plan", "encode", "send")
+
+
 class ControllerNode(Node):
     status_id, info_id = proto.CTRL_STATUS, proto.CTRL_INFO
 
@@ -109,6 +113,9 @@ class ControllerNode(Node):
         self.deadline_misses = 0
         self.miss_samples: list[int] = []   # the first 100 samples that missed
         self.compute_us: deque[float] = deque(maxlen=HISTORY)
+        # of each decided sample's time (us): the frames' taking in up to the law, the
+        # law's step, its plan, the command's encode, its send (the syscall's share)
+        self.phase_us: deque[tuple[float, ...]] = deque(maxlen=HISTORY)
         self.errors: deque[float] = deque(maxlen=HISTORY)   # position error per RUN sample (m)
         self.pressure_errors: deque[float] = deque(maxlen=HISTORY)
         self.decisions: deque[tuple[int, int, int]] = deque(maxlen=HISTORY)
@@ -132,6 +139,8 @@ class ControllerNode(Node):
         self._last_sample_t: float | None = None
         self._t_frame = 0.0   # perf_counter s: the frame being taken in
         self._t_out = 0.0     # perf_counter s: the last command out
+        # perf_counter s of a decided sample: law in, law out, plan out, command encoded
+        self._t_phase = [0.0, 0.0, 0.0, 0.0]
 
     @property
     def k_last(self) -> int:
@@ -188,8 +197,9 @@ class ControllerNode(Node):
         # the command must be on the bus before the rig's latch: one sample period after
         # the measurement came, less the valve margin
         t = self._last_sample_t or time.monotonic()
-        self.send(self.codec.valve_cmd(k, modes_p, modes_r, c),
-                  deadline=t + self.ts - self.valve_margin_s)
+        msg = self.codec.valve_cmd(k, modes_p, modes_r, c)
+        self._t_phase[3] = time.perf_counter()
+        self.send(msg, deadline=t + self.ts - self.valve_margin_s)
         self._t_out = time.perf_counter()  # the command is out: the controller's time ends
         if self._flush_due is not None:  # an MF4 recording writes its batch in the slack
             self._flush_due()
@@ -349,17 +359,26 @@ class ControllerNode(Node):
             if recent >= self.idled_hold and self.state == State.RUN:
                 self._hold(Reason.rig_idled)
 
-    def _decide(self, s: Sample) -> None:
-        """Run the law on sample s, send the command for s.k + 1, book the tracking. A law
-        that refused (a non-finite value) has decided idle: hold, with its reason."""
+    def _decide(self, s: Sample, t_in: float | None = None) -> None:
+        """Run the law on sample s, send the command for s.k + 1, book the tracking (and
+        the parts of the controller's time since ``t_in``, perf_counter s). A law that
+        refused (a non-finite value) has decided idle: hold, with its reason."""
+        tp = self._t_phase
+        tp[0] = time.perf_counter()
         d = self.ctl.step(s)
+        tp[1] = time.perf_counter()
         if d.fault:
             self._idle(d.k)
             self._hold(d.fault)
             return
         plan = self.ctl.plan(self.plan_horizon)
+        tp[2] = time.perf_counter()
         self._cmd(d.k, [d.mode_piston, *(m[0] for m in plan)],
                   [d.mode_rod, *(m[1] for m in plan)])
+        if t_in is not None and self._t_out:
+            self.phase_us.append(((tp[0] - t_in) * 1e6, (tp[1] - tp[0]) * 1e6,
+                                  (tp[2] - tp[1]) * 1e6, (tp[3] - tp[2]) * 1e6,
+                                  (self._t_out - tp[3]) * 1e6))
         # what follows is after the command: the log frame and the books
         r = self.ctl.r
         if d.k % self.log_every == 0:
@@ -408,13 +427,13 @@ class ControllerNode(Node):
         elif behind:
             pass  # holding: a sample this old is no ground to resume on, nor to command
         elif self.state == State.RUN:
-            self._decide(s)
+            self._decide(s, t_in)
         else:
             self.good_run += 1
             if self.good_run >= self.resume_samples:
                 self.ctl.reset(s)  # estimate from this sample, bumpless integral states
                 self._set(State.RUN, Reason.none, k)
-                self._decide(s)
+                self._decide(s, t_in)
                 if len(self.resume_u) < 1000:  # the first command of each resume: ~0
                     self.resume_u.append(max(abs(self.ctl.u[0]), abs(self.ctl.u[1])))
             else:
@@ -513,6 +532,8 @@ class ControllerNode(Node):
             "max_position_error_m": float(np.abs(e).max()) if e.size else math.nan,
             "max_pressure_error_bar": float(np.abs(pe).max() / 1e5) if pe.size else math.nan,
             "compute_us": percentiles(self.compute_us),
+            "compute_phases_us": {name: percentiles([p[j] for p in self.phase_us])
+                                  for j, name in enumerate(PHASES)},
             "first_run_sample": self.first_run_sample,
             "gain_switches": self.gain_switches, "holds": self.holds,
             "resume_u_max": max(self.resume_u, default=0.0), "resumes": len(self.resume_u),

@@ -14,7 +14,7 @@ import pytest
 from ddhcd_rt.control.law import DeltaSigma, Sample
 from ddhcd_rt.core.timing import IDLE, MOTOR, PUMP, motor_slot, pump_slot
 from ddhcd_rt.ops.simulate import make_controller
-from ddhcd_rt.runtime.node import ControllerNode
+from ddhcd_rt.runtime.node import PHASES, ControllerNode
 from ddhcd_rt.wire import protocol as P
 from plant_emulator.model import Plant
 from plant_emulator.rig import RigNode
@@ -275,6 +275,13 @@ def test_every_command_carries_the_decision_and_the_plan(params, gains, fake_bus
                         for b in ("Piston", "Rod") for j in range(H))
     assert any(d.signals["ModePiston3"] != P.MODE_WIRE[IDLE] for d in cmds)
     assert node.summary()["compute_us"]["p50"] > 0
+    # the controller's time of each decided sample, in its parts: they add up to it
+    decided = len(cmds) - len(held)
+    assert len(node.phase_us) == decided and decided > 0
+    whole = list(node.compute_us)[-decided:]
+    assert all(abs(sum(p) - w) < 1.0 and min(p) >= 0 for p, w in zip(node.phase_us, whole,
+                                                                     strict=True))
+    assert set(node.summary()["compute_phases_us"]) == set(PHASES)
 
 
 def test_idled_samples_are_deadline_misses_and_past_the_threshold_a_hold(params, gains,
