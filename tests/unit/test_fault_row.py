@@ -14,14 +14,14 @@ TS, MARGIN, H, HOLD = 0.002, 0.3e-3, 6, 3e-3
 T0 = 100.0
 
 
-def _summaries(events):
+def _summaries(events, hold_at=0.0045):
     t0 = 10.0
     gw = {"start_sample": 500, "t_start": t0, "t_end": t0 + 0.5, "injected": {},
-          "first_hit": {"to_ctl": (t0 + 0.003,), "to_rig": (t0 + 0.001,)},
+          "first_hit": {"to_ctl": (t0 + 0.003, 503), "to_rig": (t0 + 0.001, 501)},
           "drift_mm": None, "creep_mm": None, "error": None}
     cs = {"transitions": [[-1, "READY", "waiting_for_stream"], [2, "RUN", "none"],
                           [504, "HOLD", "e2e_error"], [510, "RUN", "none"]],
-          "transition_t": [0.0, 0.1, t0 + 0.0045, t0 + 0.02],
+          "transition_t": [0.0, 0.1, t0 + hold_at, t0 + 0.02],
           "rejected_frames": {"bad_crc": 3}, "max_position_error_m": 1e-4, "holds": 1,
           "compute_us": {}, "samples_run": 1000, "resyncs": 0}
     rs = {"command_events": [(k, kind, t0 + dt) for k, kind, dt in events],
@@ -31,8 +31,8 @@ def _summaries(events):
     return gw, rs, cs
 
 
-def _row(events):
-    gw, rs, cs = _summaries(events)
+def _row(events, **kw):
+    gw, rs, cs = _summaries(events, **kw)
     return row(REGISTRY["corrupt"](Fault("corrupt")), gw, rs, cs, ts=TS, margin_s=MARGIN,
                horizon=H, rig_exit=0,
                controller_exit=0, stderr={"rig": "", "controller": ""}, wall_s=1.0,
@@ -50,6 +50,23 @@ def test_the_rigs_own_reaction_still_counts():
     r = _row([(501, "idled_late", 0.002), (502, "bad", 0.0022)])
     assert r["detected_by"] == "rig" and r["state"] == "idle (bad command)"
     assert r["rig_detection_ms"] == 1.2
+    assert r["rig_detection_stream_samples"] == 1   # the latch after the one first hit
+
+
+def test_a_node_stalled_by_the_machine_still_noticed_at_the_first_frame_it_took():
+    """A CI run of the corrupt fault: the controller held 4.25 ms after the first bad
+    frame (2.12 periods, the machine had it away), at the sample of that frame: in the
+    sample stream it noticed at once; the wall time is the platform's share."""
+    r = _row([], hold_at=0.003 + 0.00425)
+    assert r["controller_detection_samples"] == 2.12
+    assert r["controller_detection_stream_samples"] == 1   # HOLD at 504, first hit 503
+    # one that let five samples of the fault go by is late in the stream too
+    gw, rs, cs = _summaries([], hold_at=0.0045)
+    cs["transitions"][2][0] = 508
+    slow = row(REGISTRY["corrupt"](Fault("corrupt")), gw, rs, cs, ts=TS, margin_s=MARGIN,
+               horizon=H, rig_exit=0, controller_exit=0,
+               stderr={"rig": "", "controller": ""}, wall_s=1.0, buses=("a", "b"))
+    assert slow["controller_detection_stream_samples"] == 5
 
 
 # -- why a sample was idled: the way of the command that had the most time ----------------

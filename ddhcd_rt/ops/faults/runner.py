@@ -243,7 +243,7 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
     quiet = {"none", "shutdown", "waiting_for_stream"}
     trans = [(k, st, why, t) for (k, st, why), t in zip(cs["transitions"], cs["transition_t"],
                                                           strict=False)]
-    reaction: dict[str, tuple[float, str] | None] = {"controller": None, "rig": None}
+    reaction: dict[str, tuple[float, str, int] | None] = {"controller": None, "rig": None}
     fault = kind.f
     who = kind.detected_by
     hit_ctl, hit_rig = gw["first_hit"]["to_ctl"], gw["first_hit"]["to_rig"]
@@ -252,7 +252,7 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
     until = (gw["t_end"] or 0.0) + 2 * ts
     if "controller" in who and hit_ctl is not None:
         reaction["controller"] = next(
-            ((t - hit_ctl[0], f"{st} ({why})") for _, st, why, t in trans
+            ((t - hit_ctl[0], f"{st} ({why})", k - hit_ctl[1]) for k, st, why, t in trans
              if hit_ctl[0] <= t <= until and st in ("HOLD", "READY") and why not in quiet),
             None)
     if "rig" in who and hit_rig is not None:
@@ -260,8 +260,8 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
         # plan, or idle), or a command it refused as late or bad; a sample it idled while
         # it was itself late is the machine's stall of the rig, not a reaction to the
         # fault (a CI run saw 17 of them in the corrupt window and took one as the state)
-        reaction["rig"] = next(((t - hit_rig[0], RIG_REACTION[kind])
-                                for _, kind, t in rs["command_events"]
+        reaction["rig"] = next(((t - hit_rig[0], RIG_REACTION[kind], k - hit_rig[1])
+                                for k, kind, t in rs["command_events"]
                                 if hit_rig[0] <= t <= until and kind != "idled_late"), None)
     # from the first sample without a fresh command, how many the plans covered before
     # the rig idled (the horizon, for a controller that is gone)
@@ -271,6 +271,14 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
                      None)
     first_idle = next((k for k, kind in window if kind in ("idled", "idled_late")), None)
     got = [(r[0], node, r[1]) for node, r in reaction.items() if r is not None]
+
+    def stream(node: str) -> int | None:
+        """The reaction's sample less the sample the fault first hit: how far into the
+        sample stream the node noticed it, whatever the platform's stalls did to the
+        wall time (a node stalled 4 ms still reacts at the first frame it takes)."""
+        r = reaction[node]
+        return None if r is None else int(r[2])
+
     first = min(got) if got else None
     from ddhcd_rt.ops.loopback import state_at_stream_end
 
@@ -307,6 +315,9 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
         else round(ms("controller") / (ts * 1e3), 2),
         "rig_detection_samples": None if ms("rig") is None
         else round(ms("rig") / (ts * 1e3), 2),
+        # the same in the sample stream (the reaction's sample less the one first hit)
+        "controller_detection_stream_samples": stream("controller"),
+        "rig_detection_stream_samples": stream("rig"),
         "detection_ms": round(first[0] * 1e3, 3) if first else None,
         "detection_samples": round(first[0] / ts, 2) if first else None,
         "state": first[2] if first else f"{end_state} (no state change)",
