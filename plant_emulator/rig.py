@@ -34,6 +34,7 @@ from ddhcd_rt.config.params import Params
 from ddhcd_rt.core.stats import percentiles
 from ddhcd_rt.core.timing import IDLE, MOTOR, PUMP, motor_slot, pump_slot
 from ddhcd_rt.wire import protocol as proto
+from ddhcd_rt.wire.bus import received_at
 from ddhcd_rt.wire.node import Node
 from ddhcd_rt.wire.protocol import Codec
 from ddhcd_rt.wire.wiretime import CanWire
@@ -218,8 +219,7 @@ class RigNode(Node):
             self._event(full, "late")
         elif full == k_next:
             if t_rx is None:
-                age = time.time() - msg.timestamp if msg.timestamp else 0.0
-                t_rx = time.monotonic() - max(0.0, age)
+                t_rx = received_at(msg)
             self.stats.latency_us.append((t_rx - self._t_pub) * 1e6)
         self.pending[full] = d
 
@@ -353,18 +353,11 @@ class RigNode(Node):
                 continue
             if self.wire is not None:
                 self._to_wire(msg)
-            elif not until_command and self._arrival(msg) > until:
+            elif not until_command and received_at(msg) > until:
                 self._carry.append(msg)  # after the cut: for the next sample
                 return
             else:
                 self._on_frame(msg, k)
-
-    @staticmethod
-    def _arrival(msg: can.Message) -> float:
-        """When ``msg`` arrived (monotonic s), from its receive timestamp (wall clock);
-        now if it has none."""
-        now = time.monotonic()
-        return now - max(0.0, time.time() - msg.timestamp) if msg.timestamp else now
 
     def _take_arrived(self, k: int, until: float) -> None:
         """The frames that wait in the receive queue and arrived by ``until``, for the
@@ -373,7 +366,7 @@ class RigNode(Node):
             msg = self.receive(0.0)
             if msg is None:
                 continue  # dropped by a receive filter, or not a frame (counted)
-            if self._arrival(msg) > until:
+            if received_at(msg) > until:
                 self._carry.append(msg)
                 return
             self._on_frame(msg, k)
@@ -382,8 +375,7 @@ class RigNode(Node):
         """A frame of the controller's onto the wire when it was sent (received, here;
         not before this loop began: the wire began then)."""
         assert self.wire is not None
-        age = time.time() - msg.timestamp if msg.timestamp else 0.0
-        self.wire.submit(msg, max(self._t0, time.monotonic() - max(0.0, age)), "ctl")
+        self.wire.submit(msg, max(self._t0, received_at(msg)), "ctl")
 
     def summary(self) -> dict[str, Any]:
         s = self.stats

@@ -32,6 +32,7 @@ from ddhcd_rt.core.stats import percentiles
 from ddhcd_rt.core.timing import IDLE
 from ddhcd_rt.runtime import assembly as A
 from ddhcd_rt.wire import protocol as proto
+from ddhcd_rt.wire.bus import received_age
 from ddhcd_rt.wire.node import Node
 from ddhcd_rt.wire.protocol import Codec, Reason, State
 
@@ -302,13 +303,7 @@ class ControllerNode(Node):
                 self._handle(self.asm.e2e_failure())
             return
         self._last_rx = time.monotonic()
-        self._handle(self.asm.frame(d, self._age(msg)))
-
-    @staticmethod
-    def _age(msg: can.Message) -> float:
-        """How long ago ``msg`` was received (s), from its receive timestamp (wall clock,
-        as python-can's interfaces stamp it); 0 without one."""
-        return max(0.0, time.time() - msg.timestamp) if msg.timestamp else 0.0
+        self._handle(self.asm.frame(d, received_age(msg)))
 
     def _handle(self, events: list[A.Event]) -> None:
         """What the assembler found, as actions."""
@@ -498,7 +493,7 @@ class ControllerNode(Node):
                         msg = self.receive(0.0)
                         if msg is None:
                             continue  # a frame the filters dropped: look again
-                        if now - self._age(msg) > due:
+                        if now - received_age(msg) > due:
                             self._on_silence()  # received after the timeout
                         self.on_frame(msg)
                         continue

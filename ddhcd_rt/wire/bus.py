@@ -149,6 +149,19 @@ def _udp_socket_options(bus: can.BusABC, receive_ids: tuple[int, ...] | None) ->
                         "frame of the bus is read and filtered in Python", exc)
 
 
+def received_age(msg: can.Message) -> float:
+    """How long ago ``msg`` was received (s), from its receive timestamp (wall clock, as
+    python-can's interfaces stamp it: the kernel's receive time on socketcan and
+    udp_multicast); 0 without one."""
+    return max(0.0, time.time() - msg.timestamp) if msg.timestamp else 0.0
+
+
+def received_at(msg: can.Message) -> float:
+    """When ``msg`` was received (monotonic s, which every process shares); now without
+    a timestamp."""
+    return time.monotonic() - received_age(msg)
+
+
 def filters_in_kernel(spec: str) -> bool:
     """Whether the bus ``spec`` filters received frames in the kernel (SocketCAN's
     CAN_RAW_FILTER; on udp_multicast the acceptance filter of ``wire.udpfilter``): a

@@ -21,7 +21,7 @@ import can
 
 from ddhcd_rt.ops.faults.kinds import FaultKind
 from ddhcd_rt.wire import protocol as proto
-from ddhcd_rt.wire.bus import MalformedFrame, open_bus
+from ddhcd_rt.wire.bus import MalformedFrame, open_bus, received_age
 
 SETTLE_S = 0.1  # s: the strokes latched before a fault run out (half a revolution is 20 ms)
 FORWARD_TO_RIG = frozenset({proto.VALVE_CMD, proto.CTRL_STATUS})  # what the rig takes
@@ -206,9 +206,7 @@ class Gateway(threading.Thread):
         self._history[direction].append((self.k, out))
         # came in: the kernel's receive time (the bus's timestamp, wall clock), so that a
         # gateway late to read it is the gateway's delay, not the sender's
-        now = time.monotonic()
-        age = time.time() - m.timestamp if m.timestamp else 0.0
-        self._passage(direction, out, 0, now - min(max(age, 0.0), 1.0))
+        self._passage(direction, out, 0, time.monotonic() - min(received_age(m), 1.0))
         active = self.kind is not None and self._active()
         if active:
             out = self.kind.transform(self, direction, out)

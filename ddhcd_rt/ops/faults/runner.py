@@ -202,7 +202,7 @@ def idle_causes(idled: list[int], passages: dict[str, dict[int, list[float]]], *
       their reach).
 
     ``passages``: the gateway's record (``Gateway.passages``). Returns the count per
-    cause and the worst overrun per link (ms)."""
+    cause and, per link, the longest it took (ms) on the way of an idled sample."""
     allow = {k: (ts - margin_s if v is None else v) for k, v in LINK_ALLOWANCE_S.items()}
     to_ctl, to_rig = passages.get("to_ctl", {}), passages.get("to_rig", {})
     causes = dict.fromkeys(IDLE_CAUSES, 0)
