@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import math
 
+import pytest
+
 from ddhcd_rt.ops.faults.kinds import REGISTRY, Fault
 from ddhcd_rt.ops.faults.runner import idle_causes, row
 
@@ -70,7 +72,7 @@ def test_a_node_stalled_by_the_machine_still_noticed_at_the_first_frame_it_took(
 
 
 # -- why a sample was idled: the way of the command that had the most time ----------------
-def _passages(n=600, plan=H, ctl_s=0.4e-3, edit=None):
+def _passages(n=600, plan=H, ctl_s=0.4e-3, edit=None, hold=HOLD):
     """The gateway's record of a run with every frame held 3 ms each way: the rig's SHAFT
     of sample j at the gateway 0.1 ms after its instant, on after the hold (+0.05 ms), the
     controller's answer (the command of j + 1) ``ctl_s`` later, on after the hold.
@@ -78,17 +80,19 @@ def _passages(n=600, plan=H, ctl_s=0.4e-3, edit=None):
     to_ctl, to_rig = {}, {}
     for j in range(n):
         sh_in = T0 + j * TS + 0.1e-3
-        sh = [sh_in, sh_in + HOLD + 0.05e-3, math.nan]
-        cm = [sh[1] + ctl_s, sh[1] + ctl_s + HOLD + 0.05e-3, float(plan)]
+        sh = [sh_in, sh_in + hold + 0.05e-3, math.nan]
+        cm = [sh[1] + ctl_s, sh[1] + ctl_s + hold + 0.05e-3, float(plan)]
         if edit is not None:
             edit(j, sh, cm)
         to_ctl[j], to_rig[j + 1] = sh, cm
     return {"to_ctl": to_ctl, "to_rig": to_rig}
 
 
-def _why(passages, idled=(520,)):
+def _why(passages, idled=(520,), share=None):
+    if share is None:  # the delay fault's: its hold on each gateway hop
+        share = REGISTRY["delay"](Fault("delay", delay_s=HOLD)).link_share_s
     return idle_causes(list(idled), passages, t0=T0, ts=TS, margin_s=MARGIN, horizon=H,
-                       hold_s=HOLD)
+                       share_s=share)
 
 
 def _only(r, cause, n=1):
@@ -151,3 +155,45 @@ def test_a_command_never_sent_is_the_controllers_and_one_dropped_on_the_way_the_
 def test_plans_too_short_for_the_hold_are_found_with_every_link_on_time():
     # three modes a command: at 3 ms each way, 517's plan ends at 519 and 518 comes late
     _only(_why(_passages(plan=3)), "within_allowance")
+
+
+def _stop(window_s):
+    return REGISTRY["stall-controller"](Fault("stall-controller", window_s=window_s))
+
+
+def test_the_stop_of_a_stalled_controller_is_the_faults_share_not_the_platforms():
+    """stall-controller: the gateway holds nothing; the controller's answer is late by
+    the stop itself, which is the fault's, plus whatever the machine adds, which is the
+    platform's (a flaky test counted both as the platform's)."""
+    assert _stop(0.006).link_share_s == {"controller": 0.006}
+    # stopped 12 ms, beyond the plans' reach, and otherwise on time: the plans are short
+    stopped = _passages(hold=0.0, edit=_stall("controller", 12.0))
+    _only(_why(stopped, share=_stop(0.012).link_share_s), "within_allowance")
+    # a 6 ms stop the plans bridge, but the controller took 12.4 ms: 6.4 its own
+    r = _why(stopped, share=_stop(0.006).link_share_s)
+    _only(r, "controller")
+    assert r["worst_link_ms"]["controller"] == 6.4
+    # the same 12 ms with no stop at all: all of it the controller's
+    assert _why(stopped, share={})["worst_link_ms"]["controller"] == 12.4
+    with pytest.raises(ValueError, match="not wire"):
+        _why(stopped, share={"wire": 1e-3})
+
+
+def _stopped(at, ms):
+    """The controller stopped ``ms`` from ``at`` (s after T0): the SHAFTs that came in
+    meanwhile are never answered (it catches up on them), the first after it is."""
+    a, b = T0 + at, T0 + at + ms * 1e-3
+
+    def edit(j, sh, cm):
+        if a <= sh[1] <= b:
+            cm[:] = [math.nan] * 3
+    return edit
+
+
+def test_a_command_a_stopped_controller_never_sent_is_the_stops_while_it_lasts():
+    # stopped 12 ms from just after sample 513's SHAFT: 515..520 are never answered, the
+    # plans reach 10 ms: 520 idles, and the stop was the fault's (the plans are short)
+    stopped = _passages(hold=0.0, edit=_stopped(513 * TS + 0.2e-3, 12.0))
+    _only(_why(stopped, share=_stop(0.012).link_share_s), "within_allowance")
+    # a 6 ms stop: the controller's 6 ms more are the platform's
+    _only(_why(stopped, share=_stop(0.006).link_share_s), "controller")

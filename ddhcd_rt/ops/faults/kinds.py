@@ -70,6 +70,13 @@ class FaultKind:
         share of a sample's way, not a link's delay."""
         return 0.0
 
+    @property
+    def link_share_s(self) -> dict[str, float]:
+        """What the fault itself adds to each link of a sample's way (s), by link name
+        (``runner.LINK_ALLOWANCE_S``): the gateway's hold on its two hops, by default.
+        ``runner.idle_causes`` grants it on top of each link's allowance."""
+        return {"gateway_to_controller": self.hold_s, "gateway_to_rig": self.hold_s}
+
     def __init__(self, fault: Fault) -> None:
         self.f = fault
         self.rng = random.Random(fault.seed)
@@ -133,6 +140,12 @@ class StallController(_ControllerGone):
     """SIGSTOP the controller, SIGCONT at the window's end."""
 
     name = "stall-controller"
+
+    @property
+    def link_share_s(self) -> dict[str, float]:
+        # the stop itself: an answer the controller owed when it was stopped comes that
+        # much later, on top of its own deadline
+        return {"controller": self.f.window_s}
 
     def start(self, run: Any) -> None:
         run.kill("ctl", signal.SIGSTOP)

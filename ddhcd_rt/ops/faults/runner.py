@@ -17,6 +17,7 @@ import subprocess
 import tempfile
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -186,23 +187,30 @@ IDLE_CAUSES = ("ignored", "within_allowance", "fault", *LINK_ALLOWANCE_S)
 
 
 def idle_causes(idled: list[int], passages: dict[str, dict[int, list[float]]], *,
-                t0: float, ts: float, margin_s: float, horizon: int, hold_s: float
-                ) -> dict[str, Any]:
+                t0: float, ts: float, margin_s: float, horizon: int,
+                share_s: Mapping[str, float] | None = None) -> dict[str, Any]:
     """Why the rig idled each sample of ``idled`` (while on time itself): no command
     whose plan covers it had reached the rig by its cut (t0 + k T_s - ``margin_s``).
 
     - ``ignored``: one had been forwarded by then: the rig did not apply it (a fault of
       the latch rule; never the platform's);
     - else the way of the command with the most time (k - ``horizon`` + 1, answering the
-      SHAFT of the sample before it), link by link against ``LINK_ALLOWANCE_S`` plus the
-      fault's ``hold_s``: the link that overran its allowance most (a stall of that
-      process: the platform's), ``fault`` when the fault itself took a frame of it, and
-      ``within_allowance`` when every link kept its allowance and the command still came
-      too late: the plans do not reach as far as they must (a short plan, a hold beyond
-      their reach).
+      SHAFT of the sample before it), link by link against ``LINK_ALLOWANCE_S``, each
+      link's time less the fault's own share of it, ``share_s`` (s by link: the
+      gateway's hold of a delay, the stop of a stalled controller;
+      ``FaultKind.link_share_s``): the link that overran its allowance most (a stall of
+      that process: the platform's), ``fault`` when the fault itself took a frame of
+      it, and ``within_allowance`` when every link kept its allowance and the command
+      still came too late: the plans do not reach as far as they must (a short plan, a
+      hold or a stop beyond their reach).
 
     ``passages``: the gateway's record (``Gateway.passages``). Returns the count per
-    cause and, per link, the longest it took (ms) on the way of an idled sample."""
+    cause and, per link, the longest it took (ms, less the fault's share) on the way of
+    an idled sample."""
+    share = dict(share_s or {})
+    if set(share) - set(LINK_ALLOWANCE_S):
+        raise ValueError(f"share_s: links are {', '.join(LINK_ALLOWANCE_S)}, not "
+                         f"{', '.join(sorted(set(share) - set(LINK_ALLOWANCE_S)))}")
     allow = {k: (ts - margin_s if v is None else v) for k, v in LINK_ALLOWANCE_S.items()}
     to_ctl, to_rig = passages.get("to_ctl", {}), passages.get("to_rig", {})
     causes = dict.fromkeys(IDLE_CAUSES, 0)
@@ -218,21 +226,41 @@ def idle_causes(idled: list[int], passages: dict[str, dict[int, list[float]]], *
         c = k - horizon + 1
         sh, cm = to_ctl.get((c - 1) & 0xFFFF, nan3), to_rig.get(c & 0xFFFF, nan3)
         legs = {"rig": sh[0] - (t0 + (c - 1) * ts),
-                "gateway_to_controller": sh[1] - sh[0] - hold_s,
+                "gateway_to_controller": sh[1] - sh[0],
                 "controller": cm[0] - sh[1],
-                "gateway_to_rig": cm[1] - cm[0] - hold_s}
+                "gateway_to_rig": cm[1] - cm[0]}
+        if math.isnan(cm[0]) and not math.isnan(sh[1]):
+            # never answered: a controller that was away past the sample answers none of
+            # the samples it missed (it catches up on them): away until its next answer,
+            # less the period a controller back in time may wait for the next SHAFT
+            legs["controller"] = _next_answer(to_rig, c, sh[1]) - sh[1] - ts
+            legs["gateway_to_rig"] = math.nan
         over = {}
         for name, dt in legs.items():
             if math.isnan(dt):  # the way ends here: never sent, or the fault took it
                 over[name] = math.inf
                 break
+            dt -= share.get(name, 0.0)   # the fault's own share is not the link's
             over[name] = dt - allow[name]
             worst[name] = max(worst[name], dt * 1e3)
+            if name == "controller" and math.isnan(cm[0]):
+                break  # no command of this sample on the way on
         name, dt = max(over.items(), key=lambda kv: kv[1])
         if dt == math.inf and name in ("gateway_to_controller", "gateway_to_rig"):
             name = "fault"  # came in, not on: the fault dropped (or spoilt) it
         causes["within_allowance" if dt <= 0 else name] += 1
     return {"causes": causes, "worst_link_ms": {k: round(v, 3) for k, v in worst.items()}}
+
+
+def _next_answer(to_rig: dict[int, list[float]], c: int, after: float,
+                 within: int = 5000) -> float:
+    """When the controller's first command after sample ``c``'s came in to the gateway
+    (a monotonic s after ``after``); inf if none within ``within`` samples."""
+    for j in range(c + 1, c + within):
+        rec = to_rig.get(j & 0xFFFF)
+        if rec is not None and rec[0] > after:
+            return rec[0]
+    return math.inf
 
 
 def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, Any], *,
@@ -349,7 +377,7 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
         "idle_causes": None if kind.one_bus else idle_causes(
             [k for k, what in window if what == "idled"], gw.get("passages", {}),
             t0=rs.get("t0", 0.0), ts=ts, margin_s=margin_s, horizon=horizon,
-            hold_s=kind.hold_s),
+            share_s=kind.link_share_s),
         "planned_before_idle": None if first_gap is None or first_idle is None
         else first_idle - first_gap,
         "controller_compute_us": cs["compute_us"],
