@@ -79,10 +79,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     overrides = {"ddm": {"speed_rpm": args.speed_rpm}} if args.speed_rpm else None
     params = load_params(args.config, overrides)
-    if args.rt_priority or args.cpu is not None:
+    if args.rt_priority or args.cpu is not None or args.cpu_latency is not None:
         from ddhcd_rt.core.rt import realtime_setup
 
-        log.info("real-time: %s", realtime_setup(args.rt_priority or None, args.cpu))
+        log.info("real-time: %s", realtime_setup(args.rt_priority or None, args.cpu,
+                                                 cpu_latency_us=args.cpu_latency))
     # the bus opens after the warm-up (the compiled kernel loaded)
     node = RigNode(params, lambda: open_bus(args.bus, receive_ids=CTRL_TO_RIG),
                    realtime=not args.lockstep, duration_s=args.duration,
@@ -140,6 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="SCHED_FIFO priority (0: leave the scheduler alone)")
     r.add_argument("--cpu", type=int, default=None, help="pin to this CPU")
+    r.add_argument("--cpu-latency", type=int, default=None, metavar="US",
+                   help="keep the CPUs out of idle states slower to leave than US "
+                        "microseconds while it runs (0: they poll; PM QoS)")
     r.add_argument("--bitrate", type=positive_int, default=None, metavar="BIT_S",
                    help="play a classic CAN bus at this bit rate too: this node's frames and "
                         "the controller's through one wire, each for its worst-case bit "

@@ -161,9 +161,13 @@ class RigNode(Node):
         self._send(c.shaft(k, m.shaft_angle_rad, m.shaft_speed_rad_s, self.alive.next(proto.SHAFT)))
         self._send(c.pressure(k, m.pressure_piston_pa, m.pressure_rod_pa,
                               self.alive.next(proto.PRESSURE)))
-        self._send(c.position(k, m.position_m, self.alive.next(proto.POSITION), self.applied))
+        pos = c.position(k, m.position_m, self.alive.next(proto.POSITION), self.applied)
         if self.wire is None:
-            self._t_pub = time.monotonic()  # with a wire: when POSITION is off it (_wire)
+            # the sample's last frame goes out in this send: from before the call, as a
+            # controller woken on this CPU may run (and answer) before the call returns
+            # (with a wire: when POSITION is off it, ``_wire``)
+            self._t_pub = time.monotonic()
+        self._send(pos)
         if k % self.acc_every == 0:
             self._send(c.accumulator(k, m.pressure_acc_piston_pa, m.pressure_acc_rod_pa,
                                      self.alive.next(proto.ACCUMULATOR)))

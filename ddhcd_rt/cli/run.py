@@ -80,8 +80,9 @@ def run(args: argparse.Namespace) -> int:
                                                                           "cpu")
     from ddhcd_rt.core.rt import current_scheduling, realtime_setup
 
-    log.info("real-time: %s", realtime_setup(prio or None, cpu) if prio or cpu is not None
-             else current_scheduling())
+    lat = _pick(args.cpu_latency, settings, "cpu_latency_us")
+    log.info("real-time: %s", realtime_setup(prio or None, cpu, cpu_latency_us=lat)
+             if prio or cpu is not None or lat is not None else current_scheduling())
     hil = params.hil
     # the bus opens after the warm-up: no frames queue up (to be rejected as stale) while
     # the law and the codec warm
@@ -143,5 +144,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="SCHED_FIFO priority of the loop (0: leave the scheduler alone)")
     p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
+    p.add_argument("--cpu-latency", type=int, default=None, metavar="US",
+                   help="keep the CPUs out of idle states slower to leave than US "
+                        "microseconds while the loop runs (0: they poll; PM QoS, "
+                        "/dev/cpu_dma_latency; docs/operations.md)")
     add_ready_fd(p)
     p.set_defaults(func=run)

@@ -1,4 +1,5 @@
-"""Real-time settings of a loop process: SCHED_FIFO, locked memory, a pinned CPU.
+"""Real-time settings of a loop process: SCHED_FIFO, locked memory, a pinned CPU, and a
+CPU wake-up latency limit (the kernel's PM QoS, as cyclictest sets it).
 
 Each is taken when the process is permitted to (root, CAP_SYS_NICE, CAP_IPC_LOCK, or a
 systemd unit granting them) and reported in one line either way; nothing here is fatal.
@@ -9,13 +10,43 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+import struct
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
+CPU_LATENCY_DEV = "/dev/cpu_dma_latency"
+_latency_fd: list[int] = []   # the PM QoS request: it lasts while the descriptor is open
+
+
+def hold_cpu_latency(us: int, dev: str = CPU_LATENCY_DEV) -> str:
+    """Ask the kernel's PM QoS to keep every CPU out of idle states whose exit latency
+    is over ``us`` microseconds, for as long as this process lives (the descriptor stays
+    open; the kernel drops the request when it closes), as cyclictest does. At 0 an idle
+    CPU polls instead of halting: a woken loop does not wait for its CPU to come back
+    (on a virtual machine a halted vCPU is given back to the host, and the loop's first
+    ~100 us after a wake-up ran at a fifth of its speed: docs/protocol.md, "Why the
+    loop's time"). The price: idle CPUs spin, which a dedicated controller PC pays
+    anyway (``idle=poll``, tuned's latency-performance). Returns what was obtained."""
+    if us < 0:
+        raise ValueError(f"cpu latency {us} us: must be >= 0")
+    try:
+        fd = os.open(dev, os.O_WRONLY | os.O_CLOEXEC)
+    except OSError as exc:
+        return f"CPU latency not limited ({dev}: {exc.strerror or exc})"
+    try:
+        os.write(fd, struct.pack("i", us))
+    except OSError as exc:
+        os.close(fd)
+        return f"CPU latency not limited ({dev}: {exc.strerror or exc})"
+    for old in _latency_fd:  # one request per process: the new one replaces the old
+        os.close(old)
+    _latency_fd[:] = [fd]
+    return f"CPU wake-up latency <= {us} us"
 
 
 def realtime_setup(priority: int | None = 50, cpu: int | None = None,
-                   lock_memory: bool = True) -> str:
-    """Apply what is permitted; return a one-line description of what was obtained."""
+                   lock_memory: bool = True, cpu_latency_us: int | None = None) -> str:
+    """Apply what is permitted; return a one-line description of what was obtained.
+    ``cpu_latency_us``: ``hold_cpu_latency`` (None: leave the CPUs' idle states alone)."""
     got = []
     if priority is not None:
         try:
@@ -38,6 +69,8 @@ def realtime_setup(priority: int | None = 50, cpu: int | None = None,
             got.append("memory locked")
         else:
             got.append(f"memory not locked ({os.strerror(ctypes.get_errno())})")
+    if cpu_latency_us is not None:
+        got.append(hold_cpu_latency(cpu_latency_us))
     return ", ".join(got)
 
 

@@ -45,11 +45,14 @@ def _resolve_gains(gains_path: str | None, config: str | None, tmp: Path) -> Pat
 
 
 def rt_args(lockstep: bool, cpu: int) -> list[str]:
-    """Real-time settings for a real-time run: each node on its own CPU at SCHED_FIFO 50
-    (taken where permitted, reported where not); none for lock-step."""
+    """Real-time settings for a real-time run: each node on its own CPU at SCHED_FIFO 50,
+    the CPUs kept out of halting while it runs (PM QoS 0 us, as cyclictest does: the loop
+    woke slow after every halt; docs/protocol.md), taken where permitted, reported where
+    not; none for lock-step."""
     if lockstep:
         return []
-    return ["--rt-priority", "50", "--cpu", str(cpu % (os.cpu_count() or 1))]
+    return ["--rt-priority", "50", "--cpu", str(cpu % (os.cpu_count() or 1)),
+            "--cpu-latency", "0"]
 
 
 class Nodes:

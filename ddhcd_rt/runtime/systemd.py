@@ -29,6 +29,7 @@ SETTINGS: dict[str, tuple[type | tuple[type, ...], str]] = {
     "state_dir": (str, "where the active and previous gain sets are kept"),
     "rt_priority": (int, "SCHED_FIFO priority of the loop (0: leave the scheduler alone)"),
     "cpu": (int, "CPU to pin the loop to"),
+    "cpu_latency_us": (int, "CPU wake-up latency limit while the loop runs (PM QoS; 0: poll)"),
 }
 
 

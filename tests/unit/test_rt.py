@@ -1,0 +1,63 @@
+"""The loop's real-time settings (``core.rt``): the CPU wake-up latency request (PM QoS)
+is held for the process's life, replaced by a new one, refused values raise, and a
+device the process may not open is reported, not fatal."""
+
+from __future__ import annotations
+
+import os
+import struct
+import subprocess
+import sys
+
+import pytest
+
+from ddhcd_rt.core import rt
+
+
+@pytest.fixture(autouse=True)
+def _no_request_left():
+    yield
+    for fd in rt._latency_fd:
+        os.close(fd)
+    rt._latency_fd.clear()
+
+
+def test_the_request_is_written_and_held_open(tmp_path):
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    assert rt.hold_cpu_latency(0, str(dev)) == "CPU wake-up latency <= 0 us"
+    assert struct.unpack("i", dev.read_bytes()) == (0,)
+    (fd,) = rt._latency_fd
+    os.fstat(fd)  # still open: closing it would end the request
+    # a second request replaces the first (one per process)
+    assert rt.hold_cpu_latency(20, str(dev)).endswith("<= 20 us")
+    assert rt._latency_fd != [fd] and len(rt._latency_fd) == 1
+    with pytest.raises(OSError):
+        os.fstat(fd)
+
+
+def test_a_device_it_may_not_open_is_reported(tmp_path):
+    got = rt.hold_cpu_latency(0, str(tmp_path / "missing"))
+    assert got.startswith("CPU latency not limited") and "No such file" in got
+    assert rt._latency_fd == []
+    with pytest.raises(ValueError, match=">= 0"):
+        rt.hold_cpu_latency(-1, str(tmp_path / "missing"))
+
+
+@pytest.mark.skipif(not os.access(rt.CPU_LATENCY_DEV, os.R_OK | os.W_OK),
+                    reason="needs /dev/cpu_dma_latency (root)")
+def test_the_kernel_takes_the_request_while_the_process_lives():
+    """The kernel's aggregate (reading the device) is 0 while a process holds 0, and back
+    to what it was when the process is gone (in a child: this one keeps its CPUs)."""
+    def current() -> int:
+        with open(rt.CPU_LATENCY_DEV, "rb") as fh:
+            return struct.unpack("i", fh.read(4))[0]
+
+    before = current()
+    code = ("import struct, sys; from ddhcd_rt.core import rt\n"
+            "print(rt.hold_cpu_latency(0))\n"
+            f"print(struct.unpack('i', open({rt.CPU_LATENCY_DEV!r}, 'rb').read(4))[0])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split("\n")
+    assert out[0] == "CPU wake-up latency <= 0 us" and int(out[1]) == 0
+    assert current() == before
