@@ -7,6 +7,7 @@ systemd unit granting them) and reported in one line either way; nothing here is
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import ctypes.util
 import os
@@ -43,10 +44,50 @@ def hold_cpu_latency(us: int, dev: str = CPU_LATENCY_DEV) -> str:
     return f"CPU wake-up latency <= {us} us"
 
 
+CPU_RESUME_LATENCY = "/sys/devices/system/cpu/cpu{cpu}/power/pm_qos_resume_latency_us"
+_restore: dict[str, str] = {}   # per-CPU files written, and what they held before
+
+
+def hold_cpu_resume_latency(cpu: int, us: int, path: str = CPU_RESUME_LATENCY) -> str:
+    """The same limit for one CPU (the loop's own), through its PM QoS resume latency in
+    sysfs, put back as it was when the process exits (``atexit``: a normal end or
+    SIGTERM; a SIGKILL leaves the CPU polling, which costs power, nothing else). At 0
+    (the file's ``n/a``) that CPU polls when idle, the others halt as before: on this
+    guest a vCPU that never halts is taken away by the host more often, so a rig
+    emulator sharing the machine runs later when its CPU polls too (docs/protocol.md)."""
+    if us < 0:
+        raise ValueError(f"cpu latency {us} us: must be >= 0")
+    f = path.format(cpu=cpu)
+    try:
+        with open(f) as fh:
+            before = fh.read().strip()
+        with open(f, "w") as fh:
+            fh.write("n/a" if us == 0 else str(us))  # the file's 0 means no limit
+    except OSError as exc:
+        return f"CPU {cpu} latency not limited ({f}: {exc.strerror or exc})"
+    if not _restore:
+        atexit.register(release_cpu_resume_latency)
+    _restore.setdefault(f, before)
+    return f"CPU {cpu} wake-up latency <= {us} us"
+
+
+def release_cpu_resume_latency() -> None:
+    """Put back what ``hold_cpu_resume_latency`` changed."""
+    while _restore:
+        f, before = _restore.popitem()
+        try:
+            with open(f, "w") as fh:
+                fh.write(before)
+        except OSError:
+            pass  # gone or no longer ours to write: nothing to put back
+
+
 def realtime_setup(priority: int | None = 50, cpu: int | None = None,
                    lock_memory: bool = True, cpu_latency_us: int | None = None) -> str:
     """Apply what is permitted; return a one-line description of what was obtained.
-    ``cpu_latency_us``: ``hold_cpu_latency`` (None: leave the CPUs' idle states alone)."""
+    ``cpu_latency_us``: the limit of the CPU the loop is pinned to
+    (``hold_cpu_resume_latency``), or of every CPU for a loop not pinned
+    (``hold_cpu_latency``); None: leave the CPUs' idle states alone."""
     got = []
     if priority is not None:
         try:
@@ -70,7 +111,9 @@ def realtime_setup(priority: int | None = 50, cpu: int | None = None,
         else:
             got.append(f"memory not locked ({os.strerror(ctypes.get_errno())})")
     if cpu_latency_us is not None:
-        got.append(hold_cpu_latency(cpu_latency_us))
+        pinned = os.sched_getaffinity(0) == {cpu} if cpu is not None else False
+        got.append(hold_cpu_resume_latency(cpu, cpu_latency_us) if pinned and cpu is not None
+                   else hold_cpu_latency(cpu_latency_us))
     return ", ".join(got)
 
 

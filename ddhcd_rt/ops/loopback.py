@@ -44,15 +44,15 @@ def _resolve_gains(gains_path: str | None, config: str | None, tmp: Path) -> Pat
     return out
 
 
-def rt_args(lockstep: bool, cpu: int) -> list[str]:
-    """Real-time settings for a real-time run: each node on its own CPU at SCHED_FIFO 50,
-    the CPUs kept out of halting while it runs (PM QoS 0 us, as cyclictest does: the loop
-    woke slow after every halt; docs/protocol.md), taken where permitted, reported where
-    not; none for lock-step."""
+def rt_args(lockstep: bool, cpu: int, poll: bool = False) -> list[str]:
+    """Real-time settings for a real-time run: each node on its own CPU at SCHED_FIFO 50;
+    ``poll``: that CPU kept from halting while the node runs (PM QoS 0 us: the loop woke
+    slow after every halt; docs/protocol.md), taken where permitted, reported where not;
+    none for lock-step."""
     if lockstep:
         return []
     return ["--rt-priority", "50", "--cpu", str(cpu % (os.cpu_count() or 1)),
-            "--cpu-latency", "0"]
+            *(["--cpu-latency", "0"] if poll else [])]
 
 
 class Nodes:
@@ -74,7 +74,7 @@ class Nodes:
                         "--gains", str(gains), "--summary", str(tmp / "ctl.json"),
                         "--end-after-silence", str(end_after_silence_s),
                         "--duration", str(ctl_limit_s), *common, *ref,
-                        *rt_args(lockstep, cpu=1),
+                        *rt_args(lockstep, cpu=1, poll=True),
                         *(["--lockstep"] if lockstep else []), *extra_ctl_args]
         self.rig_cmd = [sys.executable, "-m", "plant_emulator.cli", "run", "--bus", rig_bus,
                         "--lockstep" if lockstep else "--realtime",

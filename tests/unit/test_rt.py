@@ -61,3 +61,18 @@ def test_the_kernel_takes_the_request_while_the_process_lives():
                          check=True).stdout.split("\n")
     assert out[0] == "CPU wake-up latency <= 0 us" and int(out[1]) == 0
     assert current() == before
+
+
+def test_one_cpus_limit_is_written_and_put_back(tmp_path):
+    f = tmp_path / "cpu{cpu}_resume_latency_us"
+    (tmp_path / "cpu1_resume_latency_us").write_text("0\n")   # the file's "no limit"
+    assert rt.hold_cpu_resume_latency(1, 0, str(f)) == "CPU 1 wake-up latency <= 0 us"
+    assert (tmp_path / "cpu1_resume_latency_us").read_text() == "n/a"   # poll, never halt
+    assert rt.hold_cpu_resume_latency(1, 5, str(f)).endswith("<= 5 us")
+    assert (tmp_path / "cpu1_resume_latency_us").read_text() == "5"
+    rt.release_cpu_resume_latency()   # what atexit does: the value from before the first
+    assert (tmp_path / "cpu1_resume_latency_us").read_text() == "0"
+    got = rt.hold_cpu_resume_latency(7, 0, str(f))
+    assert got.startswith("CPU 7 latency not limited") and rt._restore == {}
+    with pytest.raises(ValueError):
+        rt.hold_cpu_resume_latency(1, -5, str(f))
