@@ -332,6 +332,15 @@ class RigNode(Node):
         carried, self._carry = self._carry, []
         for msg in carried:
             self._on_frame(msg, k)
+        if not until_command and self.wire is None and self.has_queue:
+            # a mailbox: the frames wait in the socket until the cut, and are taken then
+            # by their arrival; nobody waits on the socket, so a command's send wakes no
+            # one (on a VM a wake-up of another vCPU is the sender's most expensive part)
+            rem = until - time.monotonic()
+            if rem > 0:
+                time.sleep(rem)
+            self._take_arrived(k, until)
+            return
         while not (until_command and (k in self.pending or self._stop)):
             now = time.monotonic()
             rem = until - now
@@ -365,10 +374,15 @@ class RigNode(Node):
 
     def _take_arrived(self, k: int, until: float) -> None:
         """The frames that wait in the receive queue and arrived by ``until``, for the
-        latch of k; the first one after it is carried to the next sample."""
+        latch of k; the first one after it is carried to the next sample. A read that
+        fails (an interface gone down keeps its socket readable) ends it: the latch is
+        due."""
+        errors = sum(self.recv_errors.values())
         while self.queued():
             msg = self.receive(0.0)
             if msg is None:
+                if sum(self.recv_errors.values()) != errors:
+                    return  # the bus failed (counted): latch on what there is
                 continue  # dropped by a receive filter, or not a frame (counted)
             if received_at(msg) > until:
                 self._carry.append(msg)

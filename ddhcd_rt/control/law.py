@@ -299,9 +299,9 @@ class Controller:
         if self.ff is None:
             return np.zeros(2)
         c = self._ccache.get(k)
-        if c is not None:  # a function of k alone: a plan computed it a step ago
+        if c is not None:  # a function of k alone: a plan or ``prefetch`` computed it
             return c
-        if len(self._ccache) > 256:
+        if len(self._ccache) > 4096:  # a caller that never prefetches: start again
             self._ccache.clear()
         ff, p = self.ff, self._p
         xt = list(ff.reference_state(k))
@@ -384,6 +384,23 @@ class Controller:
         self.r = r
         self.k = k
         return ub0, ub1, u0, u1
+
+    def prefetch(self, k_until: int) -> None:
+        """Off the critical path (after the command is out): what the steps up to the one
+        of sample ``k_until`` need that depends on k alone, the servo form's offsets
+        c(k), so that the next plan finds them computed (one new offset per sample, half
+        the plan's time when the plan computes it: docs/protocol.md); the ones before the
+        present sample are dropped. Nothing else changes: ``offset`` is a function of
+        k."""
+        if self.ff is None or not self._started:
+            return
+        cache = self._ccache
+        if len(cache) > 64:
+            for q in [q for q in cache if q < self.k]:
+                del cache[q]
+        for j in range(self.k + 1, k_until + 1):
+            if j not in cache:
+                self.offset(j)
 
     # -- plans and what was applied ---------------------------------------------------------
     def predicted_sample(self) -> Sample:

@@ -129,6 +129,7 @@ def law_time(params: Params, gains: GainSet, samples: int = 20000) -> dict[str, 
         t1 = time.perf_counter_ns()
         ctl.plan(h)
         t2 = time.perf_counter_ns()
+        ctl.prefetch(k + 1 + h)  # after the command, as the node does: not the law's time
         step[k], plan[k] = (t1 - t0) / 1e3, (t2 - t1) / 1e3
     warm = min(500, samples // 10)  # the first steps warm the caches: not counted
     return {"samples": samples - warm, "step_us": percentiles(step[warm:]),

@@ -374,7 +374,9 @@ class ControllerNode(Node):
             self.phase_us.append(((tp[0] - t_in) * 1e6, (tp[1] - tp[0]) * 1e6,
                                   (tp[2] - tp[1]) * 1e6, (tp[3] - tp[2]) * 1e6,
                                   (self._t_out - tp[3]) * 1e6))
-        # what follows is after the command: the log frame and the books
+        # what follows is after the command: what the next plan needs of k alone, the
+        # log frame and the books
+        self.ctl.prefetch(d.k + self.plan_horizon)
         r = self.ctl.r
         if d.k % self.log_every == 0:
             self.send(self.codec.ctrl_log(d.k, d.u_piston, d.u_rod, r,

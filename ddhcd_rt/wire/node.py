@@ -121,15 +121,25 @@ class Node:
             return None
         return msg
 
+    def _fd(self) -> int:
+        """The bus's file descriptor, or -1 for a bus without one (python-can's
+        ``virtual``)."""
+        try:
+            return int(self.bus.fileno())
+        except (NotImplementedError, AttributeError, OSError, TypeError):
+            return -1
+
+    @property
+    def has_queue(self) -> bool:
+        """Whether ``queued`` can tell: the bus has a file descriptor to poll."""
+        return self._fd() >= 0
+
     def queued(self) -> bool:
         """Whether a frame waits in the receive queue now (the bus's file descriptor is
         readable). A bus without one (python-can's ``virtual``) says no. Unlike
         ``receive(0)``, which returns None also when the first queued frame is one the
         receive filters drop."""
-        try:
-            fd = self.bus.fileno()
-        except (NotImplementedError, AttributeError, OSError):
-            return False
+        fd = self._fd()
         if fd < 0:
             return False
         return bool(select.select([fd], [], [], 0.0)[0])

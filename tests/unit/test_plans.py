@@ -186,6 +186,47 @@ def test_the_rig_takes_what_arrived_by_the_cut_not_what_it_read_by_then(params, 
     assert rig.stats.late == 0 and not bus.inbox
 
 
+def test_in_real_time_the_rig_reads_its_mailbox_at_the_cut_not_per_frame(params, fake_bus):
+    """A bus with a receive queue (SocketCAN, udp_multicast): the rig sleeps until the
+    cut and takes what arrived by then, so a command's send wakes nobody; not one frame
+    is read before the cut, and the command that arrived in time is the fresh one."""
+    rig, _ = _rig(params, fake_bus)
+    c, bus = rig.codec, rig.bus
+    rig._fd = lambda: 3                                  # as a socket's bus has
+    rig.queued = lambda: bool(bus.inbox)
+    reads = []
+    real_recv = bus.recv
+    bus.recv = lambda timeout=None: (reads.append(time.monotonic()), real_recv(timeout))[1]
+    cmd = _cmd(c, 60, [PUMP, MOTOR], [PUMP, MOTOR], 0)
+    cmd.timestamp = time.time()                          # arrived now
+    bus.inbox.append(cmd)
+    cut = time.monotonic() + 5e-3
+    rig._receive(60, cut, until_command=False)
+    assert reads and min(reads) >= cut                   # nothing read before the cut
+    assert 60 in rig.pending and not bus.inbox
+    rig._latch(60)
+    assert rig.applied == (PUMP, PUMP, "fresh", 0)
+    # a bus without a queue to poll (python-can's virtual) is read as frames come
+    rig2, _ = _rig(params, fake_bus)
+    assert not rig2.has_queue
+
+
+def test_a_bus_gone_down_does_not_keep_the_rig_from_its_latch(params, fake_bus):
+    """An interface gone down keeps its socket readable and fails every read: the rig
+    counts the error and goes on to its latch, it does not read forever."""
+    import can
+
+    rig, _ = _rig(params, fake_bus)
+    rig._fd = lambda: 3
+    rig.queued = lambda: True
+
+    def down(timeout=None):
+        raise can.CanOperationError("Network is down")
+    rig.bus.recv = down
+    rig._receive(70, time.monotonic(), until_command=False)
+    assert rig.recv_errors == {"CanOperationError": 1}   # one read, then the latch
+
+
 def test_the_newest_command_supersedes_an_older_longer_plan(params, fake_bus):
     rig, _ = _rig(params, fake_bus)
     c = rig.codec
