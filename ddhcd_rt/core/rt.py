@@ -8,10 +8,12 @@ systemd unit granting them) and reported in one line either way; nothing here is
 from __future__ import annotations
 
 import atexit
+import contextlib
 import ctypes
 import ctypes.util
 import os
 import struct
+from collections.abc import Iterator
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
 CPU_LATENCY_DEV = "/dev/cpu_dma_latency"
@@ -51,7 +53,9 @@ _restore: dict[str, str] = {}   # per-CPU files written, and what they held befo
 def hold_cpu_resume_latency(cpu: int, us: int, path: str = CPU_RESUME_LATENCY) -> str:
     """The same limit for one CPU (the loop's own), through its PM QoS resume latency in
     sysfs, put back as it was when the process exits (``atexit``: a normal end or
-    SIGTERM; a SIGKILL leaves the CPU polling, which costs power, nothing else). At 0
+    SIGTERM; a SIGKILL leaves the CPU polling, which costs power, and a process started
+    after it takes that for the value to put back: a service sets the file at boot
+    instead, docs/operations.md; ``cpu_latency_held`` for a parent's block). At 0
     (the file's ``n/a``) that CPU polls when idle, the others halt as before: on this
     guest a vCPU that never halts is taken away by the host more often, so a rig
     emulator sharing the machine runs later when its CPU polls too (docs/protocol.md)."""
@@ -69,6 +73,18 @@ def hold_cpu_resume_latency(cpu: int, us: int, path: str = CPU_RESUME_LATENCY) -
         atexit.register(release_cpu_resume_latency)
     _restore.setdefault(f, before)
     return f"CPU {cpu} wake-up latency <= {us} us"
+
+
+@contextlib.contextmanager
+def cpu_latency_held(cpu: int, us: int, path: str = CPU_RESUME_LATENCY) -> Iterator[str]:
+    """``hold_cpu_resume_latency`` for the block (what it obtained, as the value), put
+    back when the block ends: for a process that runs the loop in a child (``ddhcd
+    loopback``), so that a killed child cannot leave its CPU polling."""
+    got = hold_cpu_resume_latency(cpu, us, path)
+    try:
+        yield got
+    finally:
+        release_cpu_resume_latency()
 
 
 def release_cpu_resume_latency() -> None:

@@ -4,6 +4,7 @@ stopped cleanly, and one summary (with the same reference through the offline lo
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -44,15 +45,32 @@ def _resolve_gains(gains_path: str | None, config: str | None, tmp: Path) -> Pat
     return out
 
 
-def rt_args(lockstep: bool, cpu: int, poll: bool = False) -> list[str]:
-    """Real-time settings for a real-time run: each node on its own CPU at SCHED_FIFO 50;
-    ``poll``: that CPU kept from halting while the node runs (PM QoS 0 us: the loop woke
-    slow after every halt; docs/protocol.md), taken where permitted, reported where not;
-    none for lock-step."""
+CTL_CPU, RIG_CPU = 1, 0   # each node of a real-time run on its own CPU (where there are two)
+
+
+def node_cpu(cpu: int) -> int:
+    return cpu % (os.cpu_count() or 1)
+
+
+def rt_args(lockstep: bool, cpu: int) -> list[str]:
+    """Real-time settings for a real-time run: each node on its own CPU at SCHED_FIFO 50
+    (taken where permitted, reported where not); none for lock-step."""
     if lockstep:
         return []
-    return ["--rt-priority", "50", "--cpu", str(cpu % (os.cpu_count() or 1)),
-            *(["--cpu-latency", "0"] if poll else [])]
+    return ["--rt-priority", "50", "--cpu", str(node_cpu(cpu))]
+
+
+def controller_cpu_polls(lockstep: bool) -> contextlib.AbstractContextManager[str | None]:
+    """For a real-time run, the controller's CPU kept from halting while the block runs
+    (PM QoS 0 us on that CPU alone: the loop woke slow after every halt, and with the
+    rig's CPU polling too the host took that one away more; docs/protocol.md, "The
+    halt"); held by this process, so a killed controller cannot leave it polling. Its
+    value: what was obtained (None for lock-step)."""
+    if lockstep:
+        return contextlib.nullcontext()
+    from ddhcd_rt.core.rt import cpu_latency_held
+
+    return cpu_latency_held(node_cpu(CTL_CPU), 0)
 
 
 class Nodes:
@@ -74,12 +92,12 @@ class Nodes:
                         "--gains", str(gains), "--summary", str(tmp / "ctl.json"),
                         "--end-after-silence", str(end_after_silence_s),
                         "--duration", str(ctl_limit_s), *common, *ref,
-                        *rt_args(lockstep, cpu=1, poll=True),
+                        *rt_args(lockstep, cpu=CTL_CPU),
                         *(["--lockstep"] if lockstep else []), *extra_ctl_args]
         self.rig_cmd = [sys.executable, "-m", "plant_emulator.cli", "run", "--bus", rig_bus,
                         "--lockstep" if lockstep else "--realtime",
                         "--summary", str(tmp / "rig.json"), *common,
-                        *rt_args(lockstep, cpu=0), *extra_rig_args]
+                        *rt_args(lockstep, cpu=RIG_CPU), *extra_rig_args]
         self.starts = {"controller": 0, "rig": 0}
 
     def _err(self, who: str) -> Any:
@@ -179,19 +197,21 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
                       extra_ctl_args=extra_ctl_args, extra_rig_args=extra_rig_args,
                       startup_timeout_s=startup_timeout_s)
         t0 = time.monotonic()
-        ctl = nodes.start_controller()
-        try:
-            rig = nodes.start_rig(duration_s)
-        except RuntimeError:
-            finish(ctl, 10, terminate=True)
-            raise
-        rig_rc = finish(rig, duration_s * (40 if lockstep else 3) + 60)
-        ctl_rc = finish(ctl, 30)
+        with controller_cpu_polls(lockstep) as cpu_latency:
+            ctl = nodes.start_controller()
+            try:
+                rig = nodes.start_rig(duration_s)
+            except RuntimeError:
+                finish(ctl, 10, terminate=True)
+                raise
+            rig_rc = finish(rig, duration_s * (40 if lockstep else 3) + 60)
+            ctl_rc = finish(ctl, 30)
         wall = time.monotonic() - t0
         rs, cs = nodes.summaries()
         errs = {"rig": nodes.stderr("rig"), "controller": nodes.stderr("controller")}
         out = report(rs, cs, bus=bus, why=why, lockstep=lockstep, duration_s=duration_s,
                      wall_s=wall, stderr=errs, rig_exit=rig_rc, controller_exit=ctl_rc)
+        out["controller_cpu_latency"] = cpu_latency
         if offline:  # with the same gains (a design made for the config lives in tmp)
             out["offline_rms_position_error_m"] = offline_rms(
                 config, gains, reference, duration_s, cs["first_run_sample"], shape)

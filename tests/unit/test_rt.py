@@ -76,3 +76,13 @@ def test_one_cpus_limit_is_written_and_put_back(tmp_path):
     assert got.startswith("CPU 7 latency not limited") and rt._restore == {}
     with pytest.raises(ValueError):
         rt.hold_cpu_resume_latency(1, -5, str(f))
+
+
+def test_a_parent_holds_it_for_a_block_and_puts_it_back_however_the_block_ends(tmp_path):
+    f = tmp_path / "cpu{cpu}_resume_latency_us"
+    (tmp_path / "cpu1_resume_latency_us").write_text("0\n")
+    with pytest.raises(RuntimeError), rt.cpu_latency_held(1, 0, str(f)) as got:
+        assert got == "CPU 1 wake-up latency <= 0 us"
+        assert (tmp_path / "cpu1_resume_latency_us").read_text() == "n/a"
+        raise RuntimeError("the run failed")
+    assert (tmp_path / "cpu1_resume_latency_us").read_text() == "0"

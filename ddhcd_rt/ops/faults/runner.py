@@ -107,7 +107,7 @@ def run_fault(fault: Fault, bus: str | None = None, duration_s: float = 3.0,
               startup_timeout_s: float = 900.0) -> dict[str, Any]:
     """One real-time loopback with ``fault``; its row of the table."""
     from ddhcd_rt.config.params import load_params
-    from ddhcd_rt.ops.loopback import Nodes, _resolve_gains, finish
+    from ddhcd_rt.ops.loopback import Nodes, _resolve_gains, controller_cpu_polls, finish
 
     kind: FaultKind = REGISTRY[fault.kind](fault)
     if kind.one_bus:  # nothing to change on the way: one bus, a watching gateway
@@ -132,43 +132,45 @@ def run_fault(fault: Fault, bus: str | None = None, duration_s: float = 3.0,
         gw = run.gateway = Gateway(ctl_bus, rig_bus, kind, sample_period_s=ts,
                                    on_start=lambda: kind.start(run),
                                    on_end=lambda: kind.end(run))
-        gw.start()
-        try:
-            gw.ready.wait(30)
-            if gw.error:
-                raise RuntimeError(f"fault gateway: {gw.error}")
-            kind.prepare(run)
-            t0 = time.monotonic()
-            run.procs["ctl"] = nodes.start_controller()
-            run.procs["rig"] = nodes.start_rig(duration_s)
-            run.watch(run.procs["rig"])
-            rig_rc = None
-            limit = time.monotonic() + 3 * duration_s + startup_timeout_s + 60
-            while rig_rc is None:
-                try:
-                    what, arg = run.events.get(timeout=max(0.0, limit - time.monotonic()))
-                except queue.Empty:
-                    break
-                if what == "restart" and arg == "rig":
-                    # the restarted emulator runs what is left of the run, from its sample 0
-                    left = duration_s - (fault.start_sample * ts + fault.window_s)
-                    run.procs["rig"] = nodes.start_rig(max(left, 0.5))
-                    run.watch(run.procs["rig"])
-                elif what == "restart":
-                    run.procs["ctl"] = nodes.start_controller()
-                elif what == "exit" and arg[0] is run.procs["rig"] and \
-                        arg[0].pid not in run.killed:
-                    rig_rc = arg[1]
-            gw.stop()
-            gw.join(10)
-            kind.finish(run, gw)
-            if rig_rc is None:
-                rig_rc = finish(run.procs["rig"], 1)
-            ctl_rc = finish(run.procs["ctl"], 30, terminate=True)
-            wall = time.monotonic() - t0
-        finally:
-            gw.stop()
-            run.cleanup()
+        # the controller's CPU polls while the nodes run (docs/protocol.md, "The halt")
+        with controller_cpu_polls(lockstep=False):
+            gw.start()
+            try:
+                gw.ready.wait(30)
+                if gw.error:
+                    raise RuntimeError(f"fault gateway: {gw.error}")
+                kind.prepare(run)
+                t0 = time.monotonic()
+                run.procs["ctl"] = nodes.start_controller()
+                run.procs["rig"] = nodes.start_rig(duration_s)
+                run.watch(run.procs["rig"])
+                rig_rc = None
+                limit = time.monotonic() + 3 * duration_s + startup_timeout_s + 60
+                while rig_rc is None:
+                    try:
+                        what, arg = run.events.get(timeout=max(0.0, limit - time.monotonic()))
+                    except queue.Empty:
+                        break
+                    if what == "restart" and arg == "rig":
+                        # the restarted emulator runs what is left of the run, from its sample 0
+                        left = duration_s - (fault.start_sample * ts + fault.window_s)
+                        run.procs["rig"] = nodes.start_rig(max(left, 0.5))
+                        run.watch(run.procs["rig"])
+                    elif what == "restart":
+                        run.procs["ctl"] = nodes.start_controller()
+                    elif what == "exit" and arg[0] is run.procs["rig"] and \
+                            arg[0].pid not in run.killed:
+                        rig_rc = arg[1]
+                gw.stop()
+                gw.join(10)
+                kind.finish(run, gw)
+                if rig_rc is None:
+                    rig_rc = finish(run.procs["rig"], 1)
+                ctl_rc = finish(run.procs["ctl"], 30, terminate=True)
+                wall = time.monotonic() - t0
+            finally:
+                gw.stop()
+                run.cleanup()
         rs, cs = nodes.summaries()
         errs = {"rig": nodes.stderr("rig"), "controller": nodes.stderr("controller")}
     return row(kind, gw.report(), rs, cs, ts=ts, margin_s=params.hil.valve_margin_s,
