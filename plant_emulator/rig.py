@@ -333,9 +333,10 @@ class RigNode(Node):
         for msg in carried:
             self._on_frame(msg, k)
         if not until_command and self.wire is None and self.has_queue:
-            # a mailbox: the frames wait in the socket until the cut, and are taken then
-            # by their arrival; nobody waits on the socket, so a command's send wakes no
-            # one (on a VM a wake-up of another vCPU is the sender's most expensive part)
+            # a mailbox, as a rig's CAN controller has one: the frames wait in the socket
+            # until the cut and are taken then, by their arrival; nobody waits on the
+            # socket, so a command's send wakes no one (fewer wake-ups and syscalls; the
+            # send's time here changed within the machine's noise, docs/protocol.md)
             rem = until - time.monotonic()
             if rem > 0:
                 time.sleep(rem)
