@@ -359,9 +359,7 @@ class RigNode(Node):
                 if rem <= 0 and until - now <= 0:
                     return
             elif rem <= 0:
-                if not until_command:
-                    self._take_arrived(k, until)
-                return
+                return  # (a bus with a queue took the mailbox path above)
             msg = self.receive(rem)
             if msg is None:
                 continue

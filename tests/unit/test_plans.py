@@ -168,6 +168,7 @@ def test_the_rig_takes_what_arrived_by_the_cut_not_what_it_read_by_then(params, 
     for the next sample, however soon it is read."""
     rig, _ = _rig(params, fake_bus)
     c, bus = rig.codec, rig.bus
+    rig._fd = lambda: 3                                  # a bus with a receive queue
     rig.queued = lambda: bool(bus.inbox)
     wall, now = time.time(), time.monotonic()
     cut = now - 10e-3                                    # sample 50's cut: 10 ms ago

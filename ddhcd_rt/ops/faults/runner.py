@@ -236,7 +236,7 @@ def idle_causes(idled: list[int], passages: dict[str, dict[int, list[float]]], *
             # the samples it missed (it catches up on them): away until its next answer,
             # less the period a controller back in time may wait for the next SHAFT
             legs["controller"] = _next_answer(to_rig, c, sh[1]) - sh[1] - ts
-            legs["gateway_to_rig"] = math.nan
+            del legs["gateway_to_rig"]  # no command of this sample on the way on
         over = {}
         for name, dt in legs.items():
             if math.isnan(dt):  # the way ends here: never sent, or the fault took it
@@ -245,8 +245,6 @@ def idle_causes(idled: list[int], passages: dict[str, dict[int, list[float]]], *
             dt -= share.get(name, 0.0)   # the fault's own share is not the link's
             over[name] = dt - allow[name]
             worst[name] = max(worst[name], dt * 1e3)
-            if name == "controller" and math.isnan(cm[0]):
-                break  # no command of this sample on the way on
         name, dt = max(over.items(), key=lambda kv: kv[1])
         if dt == math.inf and name in ("gateway_to_controller", "gateway_to_rig"):
             name = "fault"  # came in, not on: the fault dropped (or spoilt) it
