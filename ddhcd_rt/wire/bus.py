@@ -67,6 +67,7 @@ def open_bus(spec: str, receive_ids: tuple[int, ...] | None = None) -> can.BusAB
         kw["receive_own_messages"] = False
     if interface == "udp_multicast":
         kw["fd"] = False
+        kw.update(multicast_scope(channel))
     try:
         bus = can.Bus(interface=interface, channel=channel, can_filters=filters, **kw)
     except (OSError, can.CanError, ValueError) as exc:
@@ -77,6 +78,22 @@ def open_bus(spec: str, receive_ids: tuple[int, ...] | None = None) -> can.BusAB
         _udp_socket_options(bus, receive_ids)
         _tolerate_malformed(bus)
     return bus
+
+
+def multicast_scope(channel: str) -> dict[str, int]:
+    """The hop limit of a udp_multicast bus: 0 (the frames stay on this host) unless the
+    user's python-can configuration sets ``hop_limit`` (``CAN_CONFIG='{"hop_limit": 1}'``
+    or ``hop_limit = 1`` in ``~/.canrc``: a bus across the hosts of one link).
+
+    python-can's own default is 1: every frame then also goes out of the interface the
+    group routes to (the default route's NIC) and onto the LAN. For two processes on one
+    host that is nothing but cost: on a virtual machine each datagram is a transmit on the
+    virtual NIC, and a ``sendto`` took 51 / 150 us (p50 / p99, after a 1.8 ms sleep)
+    against 25 / 110 us at hop limit 0 (docs/protocol.md, "Buses"). The kernel loops a
+    multicast datagram back to the host's sockets before it checks the hop limit, so the
+    receivers on this host get it either way."""
+    given = can.util.load_config(config={"interface": "udp_multicast", "channel": channel})
+    return {} if "hop_limit" in given else {"hop_limit": 0}
 
 
 def _why(interface: str, exc: BaseException) -> str:
@@ -184,7 +201,7 @@ def default_bus() -> tuple[str, str]:
         return "socketcan:vcan0", "vcan0 is up"
     group = f"239.255.{random.randint(0, 255)}.{random.randint(1, 254)}"
     return (f"udp_multicast:{group}",
-            f"no vcan0 on this machine (pid {os.getpid()}): udp multicast on loopback")
+            f"no vcan0 on this machine (pid {os.getpid()}): udp multicast on this host")
 
 
 RETRY_S = 100e-6  # wait between attempts while the transmit queue is full

@@ -180,3 +180,56 @@ def test_the_acceptance_filter_reads_python_cans_own_packing():
     at, runs = udpfilter._layout()
     assert runs[1][1] == b"\xaearbitration_id" and at == runs[1][0] + 15
     assert len(udpfilter.program(range(10))) < 4096  # the kernel's BPF_MAXINSNS
+
+
+def _nic_tx_packets() -> int:
+    """Packets sent by every interface but loopback (the kernel's counters)."""
+    from pathlib import Path
+
+    return sum(int((p / "statistics" / "tx_packets").read_text())
+               for p in Path("/sys/class/net").iterdir() if p.name != "lo")
+
+
+def _ttl(bus) -> int:
+    import socket
+    import struct
+
+    raw = bus._multicast._socket.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 4)
+    return struct.unpack("@I", raw)[0]
+
+
+def test_udp_multicast_stays_on_this_host(monkeypatch):
+    """A udp_multicast bus has hop limit 0: its frames reach every socket of the group on
+    this host and none goes out of a network interface (python-can's default, 1, sends
+    each onto the LAN as well: on a virtual machine a transmit on its NIC per frame). A
+    python-can configuration that sets ``hop_limit`` is followed (a bus across hosts)."""
+    import can
+
+    from ddhcd_rt.wire.bus import open_bus
+
+    monkeypatch.delenv("CAN_CONFIG", raising=False)
+    n = 300
+    with (open_bus("udp_multicast:239.255.204.1") as tx,
+          open_bus("udp_multicast:239.255.204.1") as rx):
+        assert _ttl(tx) == 0
+        before = _nic_tx_packets()
+        for i in range(n):
+            tx.send(can.Message(arbitration_id=0x100, data=i.to_bytes(2, "little"),
+                                is_extended_id=False))
+        sent = _nic_tx_packets() - before
+        got = [rx.recv(timeout=5.0) for _ in range(n)]
+    assert [int.from_bytes(m.data, "little") for m in got if m is not None] == list(range(n))
+    assert sent < n // 2, f"{sent} packets left the host for {n} frames"
+
+    monkeypatch.setenv("CAN_CONFIG", '{"hop_limit": 1}')
+    with open_bus("udp_multicast:239.255.204.2") as across:
+        assert _ttl(across) == 1
+        before = _nic_tx_packets()
+        try:
+            for _ in range(n):
+                across.send(can.Message(arbitration_id=0x100, data=b"\x00",
+                                        is_extended_id=False))
+        except can.CanOperationError:
+            return  # no route out of this host: nothing to compare with
+        # the counter the first half reads does count these frames when they do go out
+        assert _nic_tx_packets() - before >= n

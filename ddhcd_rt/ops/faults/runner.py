@@ -60,7 +60,7 @@ def bus_pair(bus: str | None) -> tuple[str, str, str]:
 
 def default_bus_udp() -> tuple[str, str]:
     group = f"239.255.{random.randint(0, 255)}.{random.randint(1, 253)}"
-    return f"udp_multicast:{group}", "fault runs need two buses: udp multicast on loopback"
+    return f"udp_multicast:{group}", "fault runs need two buses: udp multicast on this host"
 
 
 class Run:
