@@ -22,6 +22,9 @@ log = logging.getLogger(__name__)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.fault and args.timing_floor:
+        raise UsageError("--timing-floor times the loop without its law; a fault run needs "
+                         "the law (its recovery is what it measures): drop one")
     if args.fault:
         return _faults(args)
     from ddhcd_rt.ops.loopback import loopback
@@ -33,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
                        extra_rig_args=(("--bitrate", str(args.bitrate)) if args.bitrate
                                        else ()),
                        extra_ctl_args=(("--record", args.record) if args.record else ()),
-                       shape=args.shape)
+                       shape=args.shape, timing_floor=args.timing_floor)
     if burner is not None:
         out["stress"] = burner
     if args.record:
@@ -147,5 +150,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                         "LOG draws it)")
     p.add_argument("--stress", action="store_true",
                    help="load the other core with a CPU-bound process during the run")
+    p.add_argument("--timing-floor", action="store_true",
+                   help="the controller leaves its law out and commands every sample idle: "
+                        "the timing figures are then the floor this machine and bus give "
+                        "any control law (no tracking, no offline run)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run)

@@ -98,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
                           resume_samples=hil.resume_samples,
                           valve_margin_s=hil.valve_margin_s,
                           plan_horizon=hil.plan_horizon, idled_hold=hil.idled_hold,
-                          spin_s=hil.spin_s,
+                          spin_s=hil.spin_s, timing_floor=args.timing_floor,
                           record=args.record, notify=notify,
                           watchdog_interval_s=wd_interval, ready_fd=args.ready_fd)
     attach(node, check, store, key_path(args.key, settings), source, bus_spec)
@@ -148,5 +148,10 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="keep the CPUs out of idle states slower to leave than US "
                         "microseconds while the loop runs (0: they poll; PM QoS, "
                         "/dev/cpu_dma_latency; docs/operations.md)")
+    p.add_argument("--timing-floor", action="store_true",
+                   help="a diagnostic: leave the control law out and command every sample "
+                        "idle (the load holds); the controller's time and the command "
+                        "latency are then the rest of the path's, the bus's and the "
+                        "platform's (ddhcd loopback --timing-floor)")
     add_ready_fd(p)
     p.set_defaults(func=run)

@@ -180,10 +180,17 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
              lockstep: bool = False, gains_path: str | None = None, config: str | None = None,
              offline: bool = True, extra_rig_args: tuple[str, ...] = (),
              extra_ctl_args: tuple[str, ...] = (),
-             startup_timeout_s: float = 900.0, shape: bool = False) -> dict[str, Any]:
+             startup_timeout_s: float = 900.0, shape: bool = False,
+             timing_floor: bool = False) -> dict[str, Any]:
+    """One loopback run and its summary (``report``, ``judge``). ``timing_floor``: the
+    controller leaves its law out and commands every sample idle (``ddhcd run
+    --timing-floor``): the timing figures are then the floor this machine and bus give any
+    control law; nothing is tracked, so there is no offline run and no RMS target."""
     why = "given"
     if shape:
         extra_ctl_args = (*extra_ctl_args, "--shape")
+    if timing_floor:
+        extra_ctl_args, offline = (*extra_ctl_args, "--timing-floor"), False
     if bus is None:
         bus, why = default_bus()
     log.info("bus %s (%s)", bus, why)
@@ -272,8 +279,11 @@ def report(rs: dict[str, Any], cs: dict[str, Any], *, bus: str, why: str, lockst
         "rig_exit": rig_exit, "controller_exit": controller_exit,
         "controller": cs, "rig": rs,
     }
+    floor = bool(cs.get("timing_floor"))
+    out["timing_floor"] = floor
     out["worked"] = (rig_exit == 0 and controller_exit == 0 and rs["samples"] > 0
-                     and cs["samples_run"] > 0 and not math.isnan(cs["rms_position_error_m"]))
+                     and cs["samples_run"] > 0
+                     and (floor or not math.isnan(cs["rms_position_error_m"])))
     out["ok"] = out["worked"]
     if not out["worked"]:
         out["stderr"] = {k: v[-2000:] for k, v in stderr.items()}

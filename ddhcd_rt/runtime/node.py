@@ -69,8 +69,12 @@ class ControllerNode(Node):
                  notify: Callable[[str], None] | None = None,
                  watchdog_interval_s: float = 0.5, ready_fd: int | None = None,
                  plan_horizon: int = 6, idled_hold: int = 5, spin_s: float = 0.0,
-                 realtime: bool = True) -> None:
+                 realtime: bool = True, timing_floor: bool = False) -> None:
         super().__init__(bus, accept_ids=proto.RIG_TO_CTRL, codec=codec, ready_fd=ready_fd)
+        # a diagnostic: the law left out, every sample commanded idle (the load holds), so
+        # the controller's time and the command latency are what the rest of the path,
+        # the bus and the platform give (``ddhcd loopback --timing-floor``)
+        self.timing_floor = timing_floor
         self.plan_horizon = plan_horizon   # modes per bank in a command (decision + plan)
         self.idled_hold = idled_hold       # HOLD when the rig idled this many of the last 50
         # poll mode: from spin_s before a sample is due until it is in, the loop polls the
@@ -360,6 +364,12 @@ class ControllerNode(Node):
         refused (a non-finite value) has decided idle: hold, with its reason."""
         tp = self._t_phase
         tp[0] = time.perf_counter()
+        if self.timing_floor:
+            tp[1] = tp[2] = tp[0]
+            self._idle(s.k + 1)
+            self._book_phases(t_in)
+            self.samples_run += 1
+            return
         d = self.ctl.step(s)
         tp[1] = time.perf_counter()
         if d.fault:
@@ -370,10 +380,7 @@ class ControllerNode(Node):
         tp[2] = time.perf_counter()
         self._cmd(d.k, [d.mode_piston, *(m[0] for m in plan)],
                   [d.mode_rod, *(m[1] for m in plan)])
-        if t_in is not None and self._t_out:
-            self.phase_us.append(((tp[0] - t_in) * 1e6, (tp[1] - tp[0]) * 1e6,
-                                  (tp[2] - tp[1]) * 1e6, (tp[3] - tp[2]) * 1e6,
-                                  (self._t_out - tp[3]) * 1e6))
+        self._book_phases(t_in)
         # what follows is after the command: what the next plan needs of k alone, the
         # log frame and the books
         self.ctl.prefetch(d.k + self.plan_horizon)
@@ -386,13 +393,23 @@ class ControllerNode(Node):
         self.pressure_errors.append(s.pressure_rod_pa - self.ctl.p_rod_ref)
         self.decisions.append((d.k, d.mode_piston, d.mode_rod))
 
+    def _book_phases(self, t_in: float | None) -> None:
+        """The parts of a decided sample's time (``PHASES``), us, from ``t_in`` on."""
+        tp = self._t_phase
+        if t_in is not None and self._t_out:
+            self.phase_us.append(((tp[0] - t_in) * 1e6, (tp[1] - tp[0]) * 1e6,
+                                  (tp[2] - tp[1]) * 1e6, (tp[3] - tp[2]) * 1e6,
+                                  (self._t_out - tp[3]) * 1e6))
+
     def _catch_up(self, s: Sample) -> None:
         """A sample that came out of the queue after the next one was due (the loop was
         away, shorter than the plans reach): the law steps on it, so the estimate and
         the modulators follow what the rig measured and applied, but no command goes: the
         rig is on the plan for sample s.k + 1 already."""
-        d = self.ctl.step(s)
         self.caught_up += 1
+        if self.timing_floor:
+            return  # no law to keep up to date
+        d = self.ctl.step(s)
         if d.fault:
             self._hold(d.fault)
             return
@@ -537,6 +554,7 @@ class ControllerNode(Node):
             "applied_sources": dict(self.applied_sources),
             "compute_overruns": self.compute_overruns, "plan_horizon": self.plan_horizon,
             "caught_up": self.caught_up, "spins": self.spins,
+            "timing_floor": self.timing_floor,
             "sample_timeouts": self.sample_timeouts, "watchdog_pings": self.watchdog_pings,
             "gain_service": self.service.info() if self.service is not None else None,
         }

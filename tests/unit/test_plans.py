@@ -6,6 +6,7 @@ catches up on samples it was too late for, and holds when the rig idled."""
 from __future__ import annotations
 
 import copy
+import math
 import time
 
 import numpy as np
@@ -324,6 +325,33 @@ def test_every_command_carries_the_decision_and_the_plan(params, gains, fake_bus
     assert all(abs(sum(p) - w) < 1.0 and min(p) >= 0 for p, w in zip(node.phase_us, whole,
                                                                      strict=True))
     assert set(node.summary()["compute_phases_us"]) == set(PHASES)
+
+
+def test_the_timing_floor_leaves_the_law_out_and_commands_idle(params, gains, fake_bus):
+    """``--timing-floor`` (a diagnostic): the same path, states and books, but the law
+    never steps and every command, decision and plan, is idle (the load holds); the law's
+    and the plan's parts of the time are nil, the rest is measured. Against a normal
+    node on the same stream, which does command displacement."""
+    floor, normal = (_node(params, gains, fake_bus, realtime=False, timing_floor=on)
+                     for on in (True, False))
+    st_f, st_n = _Stream(), _Stream()
+    for k in range(40):
+        for m in st_f.frames(k, x=0.1 + 1e-3 * k):
+            floor.on_frame(m)
+        for m in st_n.frames(k, x=0.1 + 1e-3 * k):
+            normal.on_frame(m)
+    modes = [[d.signals[f"Mode{b}{j}"] for b in ("Piston", "Rod") for j in range(H)]
+             for d in _commands(floor)]
+    assert len(modes) == 40 and floor.state == P.State.RUN
+    assert all(m == P.MODE_WIRE[IDLE] for row in modes for m in row)
+    assert any(d.signals["ModePiston0"] != P.MODE_WIRE[IDLE] for d in _commands(normal))
+    assert floor.ctl.k < floor.first_run_sample   # the law did not step in RUN
+    decided = len(floor.phase_us)
+    assert decided == floor.samples_run == 40 - floor.first_run_sample  # RUN from there
+    assert all(p[1] == 0.0 and p[2] == 0.0 and p[4] > 0.0 for p in floor.phase_us)
+    s = floor.summary()
+    assert s["timing_floor"] and not normal.summary()["timing_floor"]
+    assert math.isnan(s["rms_position_error_m"])   # nothing tracked, nothing claimed
 
 
 def test_idled_samples_are_deadline_misses_and_past_the_threshold_a_hold(params, gains,
