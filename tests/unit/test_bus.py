@@ -190,6 +190,17 @@ def _nic_tx_packets() -> int:
                for p in Path("/sys/class/net").iterdir() if p.name != "lo")
 
 
+def _counted(at_least: int, timeout_s: float = 10.0) -> int:
+    """The NICs' packet count once it reaches ``at_least`` (a packet is counted when its
+    NIC has sent it, after it waited in the queue), or what it is at the timeout."""
+    import time
+
+    t_end = time.monotonic() + timeout_s
+    while (got := _nic_tx_packets()) < at_least and time.monotonic() < t_end:
+        time.sleep(1e-3)  # polling the counter for the condition
+    return got
+
+
 def _ttl(bus) -> int:
     import socket
     import struct
@@ -202,7 +213,8 @@ def test_udp_multicast_stays_on_this_host(monkeypatch):
     """A udp_multicast bus has hop limit 0: its frames reach every socket of the group on
     this host and none goes out of a network interface (python-can's default, 1, sends
     each onto the LAN as well: on a virtual machine a transmit on its NIC per frame). A
-    python-can configuration that sets ``hop_limit`` is followed (a bus across hosts)."""
+    python-can configuration that sets ``hop_limit`` is followed (a bus across hosts),
+    and its frames do go out: the counters this test reads see them."""
     import can
 
     from ddhcd_rt.wire.bus import open_bus
@@ -211,25 +223,30 @@ def test_udp_multicast_stays_on_this_host(monkeypatch):
     n = 300
     with (open_bus("udp_multicast:239.255.204.1") as tx,
           open_bus("udp_multicast:239.255.204.1") as rx):
-        assert _ttl(tx) == 0
-        before = _nic_tx_packets()
-        for i in range(n):
-            tx.send(can.Message(arbitration_id=0x100, data=i.to_bytes(2, "little"),
-                                is_extended_id=False))
-        sent = _nic_tx_packets() - before
-        got = [rx.recv(timeout=5.0) for _ in range(n)]
-    assert [int.from_bytes(m.data, "little") for m in got if m is not None] == list(range(n))
-    assert sent < n // 2, f"{sent} packets left the host for {n} frames"
-
-    monkeypatch.setenv("CAN_CONFIG", '{"hop_limit": 1}')
-    with open_bus("udp_multicast:239.255.204.2") as across:
-        assert _ttl(across) == 1
-        before = _nic_tx_packets()
-        try:
-            for _ in range(n):
-                across.send(can.Message(arbitration_id=0x100, data=b"\x00",
-                                        is_extended_id=False))
-        except can.CanOperationError:
-            return  # no route out of this host: nothing to compare with
-        # the counter the first half reads does count these frames when they do go out
-        assert _nic_tx_packets() - before >= n
+        monkeypatch.setenv("CAN_CONFIG", '{"hop_limit": 1}')
+        with open_bus("udp_multicast:239.255.204.2") as across:
+            assert _ttl(tx) == 0 and _ttl(across) == 1
+            before = _nic_tx_packets()
+            for i in range(n):
+                tx.send(can.Message(arbitration_id=0x100, data=i.to_bytes(2, "little"),
+                                    is_extended_id=False))
+            got = [rx.recv(timeout=5.0) for _ in range(n)]
+            try:
+                # a marker that does go out, queued behind anything the n frames put in
+                # the NIC's queue: once it is counted, they would have been
+                across.send(can.Message(arbitration_id=0x101, data=b"", is_extended_id=False))
+            except can.CanOperationError:
+                routed = False  # no route out of this host: nothing could have left
+                sent = _nic_tx_packets() - before
+            else:
+                routed = True
+                sent = _counted(before + 1) - before
+            assert [int.from_bytes(m.data, "little") for m in got if m is not None] == \
+                list(range(n))
+            assert sent < n // 2, f"{sent} packets left the host for {n} frames"
+            if routed:
+                before = _nic_tx_packets()
+                for _ in range(n):
+                    across.send(can.Message(arbitration_id=0x100, data=b"\x00",
+                                            is_extended_id=False))
+                assert _counted(before + n) - before >= n
