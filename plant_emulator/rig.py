@@ -41,6 +41,7 @@ from ddhcd_rt.wire.wiretime import CanWire
 from plant_emulator.model import Plant
 
 HISTORY = 1 << 20
+HB_LOST_CYCLES = 3  # the controller's heartbeat is lost after this many of its cycles
 
 
 @dataclass
@@ -55,6 +56,10 @@ class RigStats:
     idled: int = 0       # ... or nothing valid: every chamber of that sample idle
     idled_late: int = 0  # of those, latched with this node itself over a period late (its
     #                      own stall: a real rig is hardware, the emulator's platform is not)
+    unheard: int = 0     # samples idled before any controller had commanded
+    # the stored commands given up, by why: a counter error that lost frames do not
+    # explain, the controller's heartbeat lost
+    dropped: Counter[str] = field(default_factory=Counter)
     # per-sample records, bounded: a rig service runs for days (the last HISTORY samples,
     # 35 min at 2 ms; the figures of a run are over those)
     lateness_us: deque[float] = field(default_factory=lambda: deque(maxlen=HISTORY))
@@ -116,6 +121,12 @@ class RigNode(Node):
         self._t0 = 0.0   # monotonic s: sample 0's instant
         self._heard = False   # a valid command came (a controller is there)
         self._carry: list[can.Message] = []  # received, but arrived after the latch's cut
+        # the newest command's full sample and counter (whose counter errors are lost
+        # frames, and whose are not), and when the controller's heartbeat last arrived
+        self._cmd_sample: int | None = None
+        self._cmd_counter = 0
+        self._hb_t: float | None = None
+        self.hb_lost_s = HB_LOST_CYCLES * self.codec.cycle_s(proto.CTRL_STATUS)
         self._late_s = 0.0    # how late this node was at the present sample (s)
         self.record_strokes = record_strokes
         self.strokes: list[int] = []  # pump + motor strokes completed by each sample's end
@@ -207,25 +218,74 @@ class RigNode(Node):
         return self.codec.encode(proto.RIG_INFO, {
             "Mux": mux, **self.codec.saturate(proto.RIG_INFO, sig)})
 
+    def _unwrap(self, tag: int, k_next: int) -> int:
+        """The full sample of a 16-bit sample tag, the one nearest ``k_next``."""
+        return k_next + ((tag - k_next + 0x8000) & 0xFFFF) - 0x8000
+
     def _on_frame(self, msg: can.Message, k_next: int, t_rx: float | None = None) -> None:
         """A frame from the controller, taken at ``t_rx`` (monotonic s; default: its
-        receive timestamp), for the latch of sample ``k_next`` on."""
+        receive timestamp), for the latch of sample ``k_next`` on.
+
+        A command is kept only while it can still be applied: its sample is at most
+        ``k_next`` (a controller answers the frames of sample k - 1 with the command for
+        k, so a command for a later sample is nobody's: ``wrong_sample``) and its plan
+        reaches ``k_next`` (else it is ``stale``). A counter error of a command drops
+        what is stored unless it is what lost frames of one sender look like
+        (``_counter_error``); so does the controller's heartbeat lost (``_latch``)."""
+        if t_rx is None:
+            t_rx = received_at(msg)
         d = self.rx.accept(msg)
-        if d is None or d.frame_id != proto.VALVE_CMD:
+        if d is None:
+            if msg.arbitration_id == proto.VALVE_CMD and self.rx.failed in (
+                    "counter_repeat", "counter_skip"):
+                self._counter_error(self.rx.last_rejected, k_next)
             return
-        self._heard = True
-        s = d.signals["Sample"]
-        # unwrap the 16-bit sample tag against the sample the rig expects
-        full = k_next + ((s - k_next + 0x8000) & 0xFFFF) - 0x8000
-        if full < k_next:
-            # too late for its own sample; its plan may still cover the ones after it
+        if d.frame_id == proto.CTRL_STATUS:
+            self._hb_t = max(self._hb_t or t_rx, t_rx)
+            return
+        if d.frame_id != proto.VALVE_CMD:
+            return
+        full = self._unwrap(int(d.signals["Sample"]), k_next)
+        self._cmd_sample, self._cmd_counter = full, d.counter
+        if full > k_next:
+            self.rx.reject("wrong_sample", f"VALVE_CMD for sample {full}: the rig's next "
+                                           f"is {k_next}")
+            return
+        if full + int(d.signals["PlanLength"]) <= k_next:
+            # so late that not even its plan reaches a sample still to come
             self.stats.late += 1
             self._event(full, "late")
-        elif full == k_next:
-            if t_rx is None:
-                t_rx = received_at(msg)
+            self.rx.reject("stale", f"VALVE_CMD for sample {full}: its plan ends before "
+                                    f"{k_next}")
+            return
+        self._heard = True
+        if full < k_next:
+            # too late for its own sample; its plan covers the ones after it
+            self.stats.late += 1
+            self._event(full, "late")
+        else:
             self.stats.latency_us.append((t_rx - self._t_pub) * 1e6)
         self.pending[full] = d
+
+    def _counter_error(self, d: proto.Decoded | None, k_next: int) -> None:
+        """A command refused for its counter. Lost frames of the one controller skip the
+        counter by as many as they skip samples: what is stored stays (the plans bridge
+        them). A repeat, or a skip that does not match the samples (a second sender, a
+        replay, an injected sequence), means the stream cannot be trusted: every stored
+        command goes, and the samples they covered idle."""
+        if d is not None and self._cmd_sample is not None:
+            full = self._unwrap(int(d.signals["Sample"]), k_next)
+            ds, dc = full - self._cmd_sample, (d.counter - self._cmd_counter) & 0xF
+            if 1 < ds < 0x10 and dc == ds and full <= k_next:
+                self._cmd_sample, self._cmd_counter = full, d.counter
+                return
+        self._drop_stored("counter_error")
+
+    def _drop_stored(self, why: str) -> None:
+        """Forget every stored command (the samples they covered idle); counted by why."""
+        if self.pending:
+            self.pending.clear()
+            self.stats.dropped[why] += 1
 
     def _choose(self, k: int) -> tuple[proto.Decoded | None, int, str]:
         """The latch rule: the fresh command of sample k if it came in time; else the
@@ -242,7 +302,13 @@ class RigNode(Node):
 
     def _latch(self, k: int) -> None:
         """Apply what the latch rule gives for sample k, count its source, and keep what
-        was applied for the report in the frames of k + 1."""
+        was applied for the report in the frames of k + 1. In real time, a controller
+        whose heartbeat stopped (none arrived for ``hb_lost_s``) has nothing stored that
+        may still be applied (in lock-step the rig waits for each command: a controller
+        that stops leaves it on the plans' reach, one timeout a sample)."""
+        if (self.realtime and self._hb_t is not None
+                and time.monotonic() - self._hb_t > self.hb_lost_s):
+            self._drop_stored("heartbeat_lost")
         d, j, source = self._choose(k)
         for old in [s for s in self.pending if s < k - proto.PLAN_MAX]:
             del self.pending[old]
@@ -274,6 +340,7 @@ class RigNode(Node):
                 self.plant.set_decision(bank, pump_slot(k, self.n), IDLE)
         if d is None and not self._heard:
             source = "none"  # no controller has commanded yet: nobody to have missed
+            self.stats.unheard += 1
         elif source == "fresh":
             self.stats.fresh += 1
         elif source == "planned":
@@ -403,8 +470,9 @@ class RigNode(Node):
             "missing_commands": s.missing, "bad_commands": s.bad,
             "applied": {"fresh": s.fresh, "planned": sum(s.planned.values()),
                         "planned_by_age": {str(a): n for a, n in sorted(s.planned.items())},
-                        "idled": s.idled, "idled_while_the_rig_was_late": s.idled_late},
-            "bad_reasons": dict(s.bad_reasons),
+                        "idled": s.idled, "idled_while_the_rig_was_late": s.idled_late,
+                        "before_a_controller": s.unheard},
+            "bad_reasons": dict(s.bad_reasons), "commands_dropped": dict(s.dropped),
             "rejected_frames": dict(self.rx.rejected),
             "lateness_us": percentiles(s.lateness_us),
             "command_latency_us": percentiles(s.latency_us),

@@ -490,6 +490,7 @@ class E2EReceiver:
         self.last_kind = ""      # the class of the last frame rejected by ``accept``
         self.failed = ""         # the class of the frame ``accept`` just refused ("" if it
         #                          was not counted: a frame for another node)
+        self.last_rejected: Decoded | None = None  # the frame a counter check refused
 
     def accept(self, m: can.Message) -> Decoded | None:
         try:
@@ -497,6 +498,7 @@ class E2EReceiver:
                     and m.arbitration_id in self.codec._by_id):
                 # our own or the peer's outgoing ids, echoed by some buses: not an error
                 raise FrameError("not_for_us", f"0x{m.arbitration_id:03x}")
+            self.last_rejected = None
             d = self.codec.decode(m)
             if d.frame_id not in self.accept_ids:
                 raise FrameError("not_for_us", d.name)
@@ -504,6 +506,7 @@ class E2EReceiver:
                 last = self.last_counter.get(d.frame_id)
                 self.last_counter[d.frame_id] = d.counter
                 if last is not None and d.counter != (last + 1) & 0xF:
+                    self.last_rejected = d
                     kind = "counter_repeat" if d.counter == last else "counter_skip"
                     raise FrameError(kind, f"{d.name}: counter {d.counter} after {last}")
         except FrameError as exc:
