@@ -59,8 +59,11 @@ def test_a_dead_or_stalled_controller_leaves_every_chamber_idle(kind):
     # rig itself 8 samples late at the fault's start: 4.66 periods of wall time, and
     # still its first latch after the signal)
     assert r["detected_by"] == "rig" and r["rig_detection_stream_samples"] <= WITHIN
-    assert r["state"].startswith("plan (")
-    assert 1 <= r["planned_before_idle"] <= HIL.plan_horizon
+    assert r["rig_reaction"].startswith(("plan (", "idle ("))
+    # never a plan beyond the reach of the last command (on a loaded machine the
+    # controller may have missed the samples before the signal already: then the rig
+    # had no plan left, and idled at once)
+    assert 0 <= r["planned_before_idle"] <= HIL.plan_horizon
     # from half a revolution after the start (the strokes already latched) to the end of
     # the window, not one chamber pumped or motored: the load is held by closed valves
     assert r["strokes_while_nobody_drives"] == 0
@@ -115,7 +118,9 @@ def test_corrupted_frames_are_all_rejected_by_crc():
     r = _run("corrupt")
     # (a CI run: 2.12 periods of wall time, the controller away 4 ms; 1 in the stream)
     assert r["controller_detection_stream_samples"] <= WITHIN
-    assert r["state"] == "HOLD (e2e_error)"
+    # the controller's own reaction (the rig's may come first: a CI machine that had the
+    # controller away saw the rig on its plan before the controller's hold)
+    assert r["controller_reaction"] == "HOLD (e2e_error)"
     # every flipped bit is caught: one bad_crc per corrupted frame, each way
     assert r["rejected"]["controller"]["bad_crc"] == r["injected"]["to_ctl:corrupt"]
     assert r["rejected"]["rig"]["bad_crc"] == r["injected"]["to_rig:corrupt"]

@@ -47,6 +47,17 @@ class Gateway(threading.Thread):
         self._halt = threading.Event()
         self.error: str | None = None
         self.k = -1                      # the rig's latest sample (SHAFT tag)
+        # the controller said RUN in its heartbeat: the window opens only then (a fault
+        # on a controller still starting tests nothing; a slow machine starts it late)
+        self.ctl_running = False
+        self.shafts = 0                  # the rig's samples seen (every SHAFT, restarts too)
+        self.shafts_at_end = 0           # ... when the window closed
+        # after the window: the rig's samples seen while the controller's last heartbeat
+        # said RUN (None until one did): the runner ends the rig once there are enough,
+        # and that is the run's recovery (a loaded machine may hold the controller again
+        # now and then on a late sample; a controller stuck in HOLD never gets there)
+        self.samples_after_recovery: int | None = None
+        self._ctl_run_now = False
         self.t_start: float | None = None
         self.t_end: float | None = None
         self.k_start: int | None = None
@@ -141,7 +152,8 @@ class Gateway(threading.Thread):
     def _watch(self) -> None:
         """Both nodes on one bus: forward nothing, only follow the rig's samples and
         position to open and close the window, at normal priority, as any listener."""
-        with open_bus(self.specs[0], receive_ids=(proto.SHAFT, proto.POSITION)) as bus:
+        with open_bus(self.specs[0], receive_ids=(proto.SHAFT, proto.POSITION,
+                                                  proto.CTRL_STATUS)) as bus:
             self.ready.set()
             while not self._halt.is_set():
                 try:
@@ -161,6 +173,7 @@ class Gateway(threading.Thread):
             self._send(direction, m)
         if self.t_end is not None and not self.ended and now >= self.t_end:
             self.ended = True
+            self.shafts_at_end = self.shafts
             if self.on_end:
                 self.on_end()
 
@@ -199,9 +212,10 @@ class Gateway(threading.Thread):
             return  # the other side's frames echoed back, or nobody's
         out: can.Message | None = can.Message(arbitration_id=fid, data=bytes(m.data),
                                               is_extended_id=False, dlc=m.dlc)
-        if direction == "to_ctl":
+        if direction == "to_ctl" or fid == proto.CTRL_STATUS:
             self._track(out)
-        elif self._drifting and self.ended and fid == proto.VALVE_CMD:
+        if direction == "to_rig" and self._drifting and self.ended and \
+                fid == proto.VALVE_CMD:
             self._drifting = False  # somebody drives the cylinder again
         self._history[direction].append((self.k, out))
         # came in: the kernel's receive time (the bus's timestamp, wall clock), so that a
@@ -217,15 +231,27 @@ class Gateway(threading.Thread):
             self.kind.per_sample(self)
 
     def _track(self, m: can.Message) -> None:
-        """The rig's sample and position from its frames; opens the fault window."""
+        """The rig's sample and position from its frames, the controller's state from its
+        heartbeat; opens the fault window at the first sample from ``start_sample`` on
+        with the controller in RUN."""
         try:
             d = self.codec.decode(m)
         except proto.FrameError:
             return
         now = time.monotonic()
+        if m.arbitration_id == proto.CTRL_STATUS:
+            running = int(d.signals["State"]) == int(proto.State.RUN)
+            self.ctl_running = self.ctl_running or running
+            self._ctl_run_now = running
+            if running and self.ended and self.samples_after_recovery is None:
+                self.samples_after_recovery = 0
+            return
         if m.arbitration_id == proto.SHAFT:
             self.k = int(d.signals["Sample"])
-            if self.kind is not None and self.t_start is None and \
+            self.shafts += 1
+            if self.samples_after_recovery is not None and self._ctl_run_now:
+                self.samples_after_recovery += 1
+            if self.kind is not None and self.t_start is None and self.ctl_running and \
                     self.k >= self.kind.f.start_sample:
                 self.t_start = now
                 self.t_end = now + self.kind.f.window_s
@@ -260,4 +286,5 @@ class Gateway(threading.Thread):
                 "first_hit": self.first_hit, "injected": dict(self.hits),
                 "forwarded": dict(self.forwarded), "send_errors": dict(self.send_errors),
                 "passages": self.passages,
+                "samples_after_recovery": self.samples_after_recovery,
                 **self.drift(), "error": self.error}

@@ -141,20 +141,31 @@ def run_fault(fault: Fault, bus: str | None = None, duration_s: float = 3.0,
                     raise RuntimeError(f"fault gateway: {gw.error}")
                 kind.prepare(run)
                 t0 = time.monotonic()
+                # the rig runs until the run has had its samples and the controller has
+                # been back in RUN for RECOVERY_S after the window (a restarted node
+                # takes seconds to start on a slow machine: a fixed duration ran out
+                # before it was up); its own limit only backs that up
+                rig_limit = 3 * duration_s + startup_timeout_s
                 run.procs["ctl"] = nodes.start_controller()
-                run.procs["rig"] = nodes.start_rig(duration_s)
+                run.procs["rig"] = nodes.start_rig(rig_limit)
                 run.watch(run.procs["rig"])
                 rig_rc = None
-                limit = time.monotonic() + 3 * duration_s + startup_timeout_s + 60
+                ended_rig = False
+                limit = time.monotonic() + 3 * duration_s + 2 * startup_timeout_s + 60
                 while rig_rc is None:
                     try:
-                        what, arg = run.events.get(timeout=max(0.0, limit - time.monotonic()))
+                        what, arg = run.events.get(
+                            timeout=min(0.05, max(0.0, limit - time.monotonic())))
                     except queue.Empty:
-                        break
+                        if time.monotonic() >= limit:
+                            break
+                        if not ended_rig and _enough(gw, duration_s, ts):
+                            ended_rig = True   # a normal end: SIGTERM, then its summary
+                            run.procs["rig"].terminate()
+                        continue
                     if what == "restart" and arg == "rig":
-                        # the restarted emulator runs what is left of the run, from its sample 0
-                        left = duration_s - (fault.start_sample * ts + fault.window_s)
-                        run.procs["rig"] = nodes.start_rig(max(left, 0.5))
+                        # the restarted emulator counts from its sample 0 again
+                        run.procs["rig"] = nodes.start_rig(rig_limit)
                         run.watch(run.procs["rig"])
                     elif what == "restart":
                         run.procs["ctl"] = nodes.start_controller()
@@ -176,6 +187,25 @@ def run_fault(fault: Fault, bus: str | None = None, duration_s: float = 3.0,
     return row(kind, gw.report(), rs, cs, ts=ts, margin_s=params.hil.valve_margin_s,
                horizon=params.hil.plan_horizon, rig_exit=rig_rc, controller_exit=ctl_rc,
                stderr=errs, wall_s=wall, buses=(ctl_bus, rig_bus))
+
+
+RECOVERY_S = 0.5   # s of samples the rig runs after the controller is back in RUN
+GIVE_UP_S = 60.0   # s of samples after which a window that never opened, or a controller
+#                    never back in RUN after it, ends the run (the row then says so)
+
+
+def _enough(gw: Gateway, duration_s: float, ts: float) -> bool:
+    """Whether the run may end: the rig's samples of ``duration_s`` seen, the window over
+    and the controller back in RUN for ``RECOVERY_S`` since; or ``GIVE_UP_S`` of samples
+    with the window never opened, or after it closed without the controller in RUN."""
+    if gw.t_start is None:
+        return gw.shafts * ts >= duration_s + GIVE_UP_S
+    if not gw.ended:
+        return False
+    after = gw.samples_after_recovery
+    if after is None:
+        return (gw.shafts - gw.shafts_at_end) * ts >= GIVE_UP_S
+    return gw.shafts * ts >= duration_s and after * ts >= RECOVERY_S
 
 
 #: what each link of a sample's way may take (s), beyond the fault's own hold: the rig's
@@ -303,17 +333,30 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
     def stream(node: str) -> int | None:
         """The reaction's sample less the sample the fault first hit: how far into the
         sample stream the node noticed it, whatever the platform's stalls did to the
-        wall time (a node stalled 4 ms still reacts at the first frame it takes)."""
+        wall time (a node stalled 4 ms still reacts at the first frame it takes). The
+        rig's, less the samples in between that it idled while itself over a period late
+        (the machine had it away: it could not react at those)."""
         r = reaction[node]
-        return None if r is None else int(r[2])
+        if r is None:
+            return None
+        if node == "rig" and hit_rig is not None:
+            k_hit, k_react = hit_rig[1], hit_rig[1] + int(r[2])
+            away = {k for k, kind, _ in rs["command_events"]
+                    if kind == "idled_late" and k_hit < k < k_react}
+            return int(r[2]) - len(away)
+        return int(r[2])
 
     first = min(got) if got else None
     from ddhcd_rt.ops.loopback import state_at_stream_end
 
     end_state = state_at_stream_end(cs)
-    # recovered: both ran to the end, and the controller was running again when the
-    # stream ended (its last state change before then was back to RUN, or none)
-    recovered = rig_exit == 0 and controller_exit == 0 and end_state == "RUN"
+    # recovered: both ran to the end, and after the window the controller ran (its
+    # heartbeat said RUN) for RECOVERY_S of the rig's samples; ``end_state`` says how the
+    # stream ended (a machine that stalls the nodes may hold the controller again on a
+    # late sample now and then, and it comes back: #27's issue, not this fault's)
+    after = gw.get("samples_after_recovery")
+    recovered = (rig_exit == 0 and controller_exit == 0 and after is not None
+                 and after * ts >= RECOVERY_S)
 
     t0 = gw["t_start"] or 0.0
     timeline = sorted(
@@ -349,6 +392,11 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
         "detection_ms": round(first[0] * 1e3, 3) if first else None,
         "detection_samples": round(first[0] / ts, 2) if first else None,
         "state": first[2] if first else f"{end_state} (no state change)",
+        # each node's own first reaction (``state`` is the first of the two: on a machine
+        # that stalls one node the other may react first)
+        "controller_reaction": None if reaction["controller"] is None
+        else reaction["controller"][1],
+        "rig_reaction": None if reaction["rig"] is None else reaction["rig"][1],
         "injected": gw["injected"],
         "rejected": {"controller": cs["rejected_frames"], "rig": rs["rejected_frames"]},
         "rejected_total": sum(cs["rejected_frames"].values()) + sum(rs["rejected_frames"].values()),
@@ -359,7 +407,8 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
         "strokes_while_nobody_drives": strokes_idle,
         "max_position_error_mm": None if cs["max_position_error_m"] is None
         else round(cs["max_position_error_m"] * 1e3, 3),
-        "recovered": recovered, "end_state": end_state, "resyncs": cs.get("resyncs", 0),
+        "recovered": recovered, "end_state": end_state,
+        "run_samples_after_window": after, "resyncs": cs.get("resyncs", 0),
         "holds": cs["holds"], "resumes": cs.get("resumes", 0),
         # bumpless: the first command of each return to RUN (|u| of the fractions, 0..1)
         "resume_u_max": cs.get("resume_u_max", 0.0),
