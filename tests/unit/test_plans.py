@@ -273,6 +273,21 @@ def test_a_command_with_a_mode_outside_the_table_is_rejected_whole(params, fake_
 
 
 # -- the controller node's reactions -----------------------------------------------------
+@pytest.fixture
+def receive_clock(monkeypatch):
+    """The node judges a frame's age (its receive timestamp against now) by this clock,
+    which stands still: a test that says a frame came 2 ms ago means 2 ms, whatever this
+    machine's scheduler did between the frame and its handling (a slow day's stall of a
+    few ms made a fresh frame old, and the node caught up on it instead of answering).
+    ``receive_clock["now"]``: wall-clock s; frames stamped later are 0 s old."""
+    import ddhcd_rt.runtime.node as node_module
+
+    clock = {"now": time.time()}
+    monkeypatch.setattr(node_module, "received_age",
+                        lambda m: max(0.0, clock["now"] - m.timestamp) if m.timestamp else 0.0)
+    return clock
+
+
 class _Stream:
     """The rig's frames of each sample, with what it applied at the sample before."""
 
@@ -327,7 +342,8 @@ def test_every_command_carries_the_decision_and_the_plan(params, gains, fake_bus
     assert set(node.summary()["compute_phases_us"]) == set(PHASES)
 
 
-def test_the_timing_floor_leaves_the_law_out_and_commands_idle(params, gains, fake_bus):
+def test_the_timing_floor_leaves_the_law_out_and_commands_idle(params, gains, fake_bus,
+                                                               receive_clock):
     """``--timing-floor`` (a diagnostic): the same path, states and books, but the law
     never steps and every command, decision and plan, is idle (the load holds); the law's
     and the plan's parts of the time are nil, the rest is measured. Against a normal
@@ -355,7 +371,8 @@ def test_the_timing_floor_leaves_the_law_out_and_commands_idle(params, gains, fa
 
 
 def test_idled_samples_are_deadline_misses_and_past_the_threshold_a_hold(params, gains,
-                                                                        fake_bus):
+                                                                        fake_bus,
+                                                                        receive_clock):
     node, st = _node(params, gains, fake_bus, idled_hold=3), _Stream()
     for k in range(30):
         for m in st.frames(k):
@@ -375,7 +392,7 @@ def test_idled_samples_are_deadline_misses_and_past_the_threshold_a_hold(params,
 
 
 def test_samples_queued_while_the_loop_was_away_are_caught_up_on_without_commands(
-        params, gains, fake_bus):
+        params, gains, fake_bus, receive_clock):
     """A stall shorter than the plans reach: the frames that waited in the queue are
     stepped on (the estimate follows them) with no command for the samples already
     past; the newest one is commanded; no hold."""
@@ -385,10 +402,10 @@ def test_samples_queued_while_the_loop_was_away_are_caught_up_on_without_command
         for m in st.frames(k):
             node.on_frame(m)
     sent = len(_commands(node))
-    now = time.time()
-    for j, k in enumerate(range(30, 34)):    # received 6, 4, 2, 0 ms ago
+    now = receive_clock["now"]
+    for j, k in enumerate(range(30, 34)):    # received 6.5, 4.5, 2.5, 0.5 ms ago
         for m in st.frames(k, applied=(IDLE, IDLE, "planned", j + 1),
-                           rx_time=now - (3 - j) * ts):
+                           rx_time=now - (3 - j + 0.25) * ts):
             node.on_frame(m)
     cmds = _commands(node)[sent:]
     assert [int(d.signals["Sample"]) for d in cmds] == [34]
@@ -396,13 +413,14 @@ def test_samples_queued_while_the_loop_was_away_are_caught_up_on_without_command
     assert node.ctl.k == 33
 
 
-def test_frames_older_than_the_plans_reach_hold_the_controller(params, gains, fake_bus):
+def test_frames_older_than_the_plans_reach_hold_the_controller(params, gains, fake_bus,
+                                                               receive_clock):
     node, st = _node(params, gains, fake_bus), _Stream()
     ts = params.ddm.sample_period_s
     for k in range(30):
         for m in st.frames(k):
             node.on_frame(m)
-    for m in st.frames(30, rx_time=time.time() - (H + 1) * ts):
+    for m in st.frames(30, rx_time=receive_clock["now"] - (H + 1) * ts):
         node.on_frame(m)
     assert node.state == P.State.HOLD and node.reason == P.Reason.late_sample
     assert node.rx.rejected["stale"] >= 1
