@@ -15,7 +15,9 @@ from ddhcd_rt.config.args import (
     add_ready_fd,
     add_verbosity,
     bus_spec,
+    cpu_index,
     dispatch,
+    nonneg_int,
     out_file,
     positive_float,
     positive_int,
@@ -140,8 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "the summary (the fault runner checks that nobody pumped)")
     r.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="SCHED_FIFO priority (0: leave the scheduler alone)")
-    r.add_argument("--cpu", type=int, default=None, help="pin to this CPU")
-    r.add_argument("--cpu-latency", type=int, default=None, metavar="US",
+    r.add_argument("--cpu", type=cpu_index, default=None, help="pin to this CPU")
+    r.add_argument("--cpu-latency", type=nonneg_int, default=None, metavar="US",
                    help="keep the CPUs out of idle states slower to leave than US "
                         "microseconds while it runs (0: they poll; PM QoS)")
     r.add_argument("--bitrate", type=positive_int, default=None, metavar="BIT_S",

@@ -7,7 +7,7 @@ import logging
 import signal
 import time
 
-from ddhcd_rt.config.args import add_ready_fd, bus_spec, out_file, positive_float
+from ddhcd_rt.config.args import add_ready_fd, bus_spec, out_file, port, positive_float
 from ddhcd_rt.core.errors import UsageError
 
 log = logging.getLogger(__name__)
@@ -63,7 +63,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                                     "(WebSocket), optionally to MCAP")
     p.add_argument("--bus", metavar="INTERFACE:CHANNEL", type=bus_spec,
                    help="the bus to watch (required unless --write-layout)")
-    p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765; "
+    p.add_argument("--port", type=port, default=8765, help="WebSocket port (default 8765; "
                                                           "0: a free one)")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to serve on (default 127.0.0.1; 0.0.0.0 for other hosts)")

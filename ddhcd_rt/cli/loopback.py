@@ -60,7 +60,7 @@ def _faults(args: argparse.Namespace) -> int:
                          f"{', '.join(KINDS)}, all)")
 
     if args.lockstep:
-        raise ValueError("--fault runs in real time (the faults are about timing): "
+        raise UsageError("--fault runs in real time (the faults are about timing): "
                          "drop --lockstep")
     kinds = KINDS if args.fault == "all" else (args.fault,)
     faults = [Fault(k, start_sample=args.fault_start, window_s=args.fault_window)

@@ -21,6 +21,8 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or str(log_path.with_suffix(".png"))
     try:
         counts = plot_run(log_path, out)
+    except UsageError:
+        raise  # the reader's own refusal names the file already
     except (ValueError, OSError) as exc:  # python-can's readers: unknown suffix, bad file
         raise UsageError(f"{args.log}: cannot read it as a CAN log: {exc}") from None
     print_result({"out": out, "points": counts}, args.json)

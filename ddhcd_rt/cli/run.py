@@ -8,7 +8,9 @@ import logging
 from ddhcd_rt.config.args import (
     add_ready_fd,
     bus_spec,
+    cpu_index,
     log_file,
+    nonneg_int,
     out_file,
     positive_float,
     write_summary,
@@ -143,8 +145,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                         "decide on")
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="SCHED_FIFO priority of the loop (0: leave the scheduler alone)")
-    p.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
-    p.add_argument("--cpu-latency", type=int, default=None, metavar="US",
+    p.add_argument("--cpu", type=cpu_index, default=None, help="pin the loop to this CPU")
+    p.add_argument("--cpu-latency", type=nonneg_int, default=None, metavar="US",
                    help="keep the CPUs out of idle states slower to leave than US "
                         "microseconds while the loop runs (0: they poll; PM QoS, "
                         "/dev/cpu_dma_latency; docs/operations.md)")

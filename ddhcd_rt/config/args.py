@@ -44,6 +44,36 @@ def positive_int(text: str) -> int:
     return v
 
 
+def nonneg_int(text: str) -> int:
+    """An integer >= 0 (a latency in us, a priority)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be >= 0")
+    return v
+
+
+def cpu_index(text: str) -> int:
+    """A CPU of this machine: 0 .. its count - 1."""
+    import os
+
+    v = nonneg_int(text)
+    n = os.cpu_count() or 1
+    if v >= n:
+        raise argparse.ArgumentTypeError(f"{text!r}: this machine has CPUs 0..{n - 1}")
+    return v
+
+
+def port(text: str) -> int:
+    """A TCP port: 1..65535, or 0 for a free one."""
+    v = nonneg_int(text)
+    if v > 65535:
+        raise argparse.ArgumentTypeError(f"{text!r}: a port is 0..65535 (0: a free one)")
+    return v
+
+
 def bus_spec(text: str) -> str:
     """``INTERFACE:CHANNEL`` (checked for its form here; opening it may still fail)."""
     from ddhcd_rt.wire.bus import parse

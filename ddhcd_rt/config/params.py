@@ -324,6 +324,8 @@ class Hil:
     spin_s: float = _nonneg()                # controller: poll the bus from this long
     #                                          before a sample is due until it is in
     #                                          (0: sleep in the receive call)
+    bus_bitrate_bit_s: float = _pos()        # the CAN bus's bit rate: the drive's frames
+    #                                          must fit it (checked at load)
 
 @dataclass(frozen=True)
 class Params:
@@ -389,6 +391,28 @@ class Params:
         if d.valve_lead_rad >= d.sample_angle_rad * d.chambers_per_bank / 4:
             raise ConfigError("ddm.valve_time_s: the poppet travel spans more than a quarter "
                               "revolution at this speed")
+        self._check_bus_load()
+
+    #: the most of its bit rate the drive's frames may take: room for the frames that are
+    #: not cyclic (gain transfers, a tool) and for error frames' retransmissions
+    MAX_BUS_LOAD = 0.8
+
+    def _check_bus_load(self) -> None:
+        """The drive's cyclic frames, worst-case bit stuffing, at this sample rate, against
+        ``hil.bus_bitrate_bit_s`` (at 1500 rpm 40 chambers a bank put four frames into
+        every 1 ms sample: 121 % of 500 kbit/s)."""
+        from ddhcd_rt.wire.protocol import Codec, bus_load
+
+        rate = self.hil.bus_bitrate_bit_s
+        bl = bus_load(Codec(), (int(rate),), sample_period_s=self.ddm.sample_period_s)
+        load = bl["bits_per_second"] / rate
+        if load > self.MAX_BUS_LOAD:
+            raise ConfigError(
+                f"hil.bus_bitrate_bit_s: the drive's frames take {bl['bits_per_second'] / 1e3:.0f}"
+                f" kbit/s ({load:.0%} of {rate / 1e3:g} kbit/s, worst-case bit stuffing) at "
+                f"{self.ddm.speed_rpm:g} rpm and {self.ddm.chambers_per_bank} chambers a "
+                f"bank; at most {self.MAX_BUS_LOAD:.0%}: a faster bus, fewer chambers or a "
+                "lower speed")
 
     def _check_wire(self) -> None:
         """What the wire protocol (the DBC) must be able to carry: the plan's length, the

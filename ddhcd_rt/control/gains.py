@@ -322,14 +322,26 @@ def read_document(path: str | Path) -> dict[str, Any]:
         raise GainError(f"{path}: {exc}") from None
 
 
+MAX_INT_DIGITS = 18  # an integer of a gain file (a version, a count): an int64's digits
+
+
+def _parse_int(text: str) -> int:
+    """A JSON integer, refused past ``MAX_INT_DIGITS`` digits: a 400-digit one overflowed
+    every float conversion after it, and one of 5000 exceeded Python's own limit."""
+    if len(text.lstrip("-")) > MAX_INT_DIGITS:
+        raise GainError(f"an integer of {len(text.lstrip('-'))} digits (at most "
+                        f"{MAX_INT_DIGITS}): {text[:12]}...")
+    return int(text)
+
+
 def decode_document(data: bytes | str) -> Any:
     """JSON text -> document; GainError for anything that is not (too large, not UTF-8,
-    not JSON, nested too deeply for the parser)."""
+    not JSON, nested too deeply for the parser, an integer too long for any field)."""
     if len(data) > MAX_GAIN_FILE_BYTES:
         raise GainError(f"larger than {MAX_GAIN_FILE_BYTES} bytes")
     try:
         text = data.decode("utf-8") if isinstance(data, bytes) else data
-        return json.loads(text)
+        return json.loads(text, parse_int=_parse_int)
     except UnicodeDecodeError:
         raise GainError("not a text file (a gain file is UTF-8 JSON)") from None
     except json.JSONDecodeError as exc:

@@ -229,8 +229,13 @@ class Move(Trajectory):
 
 
 class Spline(Trajectory):
-    """A CSV reference through a cubic smoothing spline; held (derivatives zero) before
-    its first and after its last row."""
+    """A CSV reference through a cubic smoothing spline (5 rows or more), or through the
+    cubic that interpolates the rows and starts and ends at rest (fewer rows, or rows
+    the smoothing spline cannot be fitted to: its problem is ill-posed for widely spread
+    times); held (derivatives zero) before its first and after its last row. The law
+    needs the jet up to the jerk, so the spline is cubic whatever the rows (a straight
+    line through 2 rows had no third derivative). Raises ValueError when no cubic fits
+    the rows (times too far apart for floating point)."""
 
     name = "csv"
 
@@ -239,8 +244,20 @@ class Spline(Trajectory):
 
         self.t0, self.t1 = float(t[0]), float(t[-1])
         self.span_s = self.t1 + 0.5
-        spl = make_smoothing_spline(t, x) if len(t) >= 5 else make_interp_spline(
-            t, x, k=min(3, len(t) - 1))
+        spl = None
+        if len(t) >= 5:
+            with np.errstate(all="ignore"):
+                try:
+                    spl = make_smoothing_spline(t, x)
+                except (ValueError, np.linalg.LinAlgError):
+                    spl = None  # ill-posed: the interpolating cubic instead
+            if spl is not None and not np.all(np.isfinite(spl.c)):
+                spl = None
+        if spl is None:
+            with np.errstate(all="ignore"):
+                spl = make_interp_spline(t, x, k=3, bc_type="clamped")
+            if not np.all(np.isfinite(spl.c)):
+                raise ValueError("no cubic through these rows (times too far apart)")
         self._d = [spl.derivative(m) if m else spl for m in range(4)]
         self._end = (float(spl(self.t0)), float(spl(self.t1)))
         grid = np.linspace(self.t0, self.t1, max(200, 20 * len(t)))
@@ -342,7 +359,11 @@ def _csv_reference(path: Path) -> Trajectory:
         raise ConfigError(f"{where}: not a text file") from None
     if len(ts) < 2:
         raise ConfigError(f"{where}: needs at least 2 rows")
-    return Spline(np.array(ts), np.array(xs))
+    try:
+        return Spline(np.array(ts), np.array(xs))
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        raise ConfigError(f"{where}: cannot fit a reference through its {len(ts)} rows "
+                          f"({exc})") from None
 
 
 def time_scaled(ref: Trajectory, s: float) -> Trajectory:

@@ -26,6 +26,7 @@ from typing import Any
 
 import can
 
+from ddhcd_rt.core.errors import UsageError
 from ddhcd_rt.wire import protocol as proto
 
 log = logging.getLogger(__name__)
@@ -160,7 +161,12 @@ class LiveServer:
         self.writer = foxglove.open_mcap(mcap, allow_overwrite=True) if mcap else None
         for topic, schema in self.schemas.items():  # advertised from the start
             self.channels[topic] = foxglove.Channel(topic, schema=schema)
-        self.server = foxglove.start_server(name="ddhcd", host=host, port=port)
+        try:
+            self.server = foxglove.start_server(name="ddhcd", host=host, port=port)
+        except RuntimeError as exc:  # the SDK's error: an address it cannot bind or find
+            if self.writer is not None:
+                self.writer.close()
+            raise UsageError(f"cannot serve on {host}:{port}: {exc}") from None
         self.port = self.server.port
 
     def publish(self, topic: str, msg: dict[str, Any], t_ns: int) -> None:

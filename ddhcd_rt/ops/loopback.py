@@ -191,6 +191,10 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
         extra_ctl_args = (*extra_ctl_args, "--shape")
     if timing_floor:
         extra_ctl_args, offline = (*extra_ctl_args, "--timing-floor"), False
+    if reference is not None:  # refused here in one line, not by a controller at start
+        from ddhcd_rt.control.references import position_reference
+
+        position_reference(load_params(config), reference)
     if bus is None:
         bus, why = default_bus()
     log.info("bus %s (%s)", bus, why)

@@ -12,6 +12,7 @@ from typing import Any
 
 import can
 
+from ddhcd_rt.core.errors import UsageError
 from ddhcd_rt.ops.live import LiveDecoder
 from ddhcd_rt.wire import protocol as proto
 
@@ -26,9 +27,20 @@ def read_run(path: str | Path) -> dict[str, list[tuple[float, dict[str, Any]]]]:
     dec = LiveDecoder(lambda topic, msg, t_ns: series[topic].append((t_ns, dict(msg))))
     if Path(path).suffix.lower() == ".mf4":
         import ddhcd_rt.wire.mf4  # noqa: F401  (python-can's MF4 reader with asammdf)
-    with can.LogReader(str(path)) as reader:
-        for m in reader:
-            dec.feed(m)
+    frames = 0
+    try:
+        with can.LogReader(str(path)) as reader:
+            for m in reader:
+                dec.feed(m)
+                frames += 1
+    except OSError:
+        raise  # a file that cannot be opened: the CLI's one line for OS errors
+    except Exception as exc:  # noqa: BLE001 - each reader has its own errors (BLF, MDF,
+        # struct, zlib, ...): a corrupt log is the user's file, not a bug here
+        raise UsageError(f"{path}: cannot read it as a {Path(path).suffix or 'CAN'} log (after "
+                         f"{frames} frames: {type(exc).__name__}: {exc})") from None
+    if frames == 0:
+        raise UsageError(f"{path}: no CAN frames in it")
     t0 = min((v[0][0] for v in series.values() if v), default=0)
     return {k: [((t - t0) / 1e9, m) for t, m in v] for k, v in series.items()}
 

@@ -53,6 +53,11 @@ def read_settings(etc: str | Path | None) -> dict[str, Any]:
         typ, what = SETTINGS[k]
         if not isinstance(v, typ) or isinstance(v, bool):
             raise ConfigError(f"{path}: {k} must be {typ.__name__} ({what}), got {v!r}")
+        if k in ("rt_priority", "cpu", "cpu_latency_us") and v < 0:
+            raise ConfigError(f"{path}: {k} must be >= 0 ({what}), got {v!r}")
+        if k == "cpu" and v >= (os.cpu_count() or 1):
+            raise ConfigError(f"{path}: cpu {v}: this machine has CPUs "
+                              f"0..{(os.cpu_count() or 1) - 1}")
         is_path = k in ("gains", "config", "key", "state_dir") or (
             k == "reference" and v not in REFERENCE_NAMES)  # else a CSV file
         if is_path and not Path(v).is_absolute():

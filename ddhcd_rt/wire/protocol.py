@@ -548,15 +548,25 @@ def frame_bits_worst_case(dlc: int, extended: bool = False) -> int:
     return stuffed + (stuffed - 1) // 4 + 13
 
 
-def bus_load(codec: Codec, bitrates: tuple[int, ...] = (500_000, 1_000_000)
-             ) -> dict[str, Any]:
-    """Bus load of the cyclic frames of the DBC (GenMsgCycleTime), worst-case stuffing."""
+PER_SAMPLE = (*SAMPLE_FRAMES, VALVE_CMD)  # sent once a sample, whatever the speed
+
+
+def bus_load(codec: Codec, bitrates: tuple[int, ...] = (500_000, 1_000_000),
+             sample_period_s: float | None = None) -> dict[str, Any]:
+    """Bus load of the cyclic frames of the DBC (GenMsgCycleTime), worst-case stuffing.
+    With ``sample_period_s`` (s), of a drive with that sample period: the frames of a
+    sample (``PER_SAMPLE``) once a sample, the others every whole number of samples
+    nearest their cycle time (``Codec.every_samples``), as the nodes send them."""
     rows = []
     bps = 0.0
     for m in codec.db.messages:
         cycle = m.cycle_time
         if not cycle:
             continue
+        if sample_period_s is not None:
+            n = 1 if m.frame_id in PER_SAMPLE else codec.every_samples(m.frame_id,
+                                                                       sample_period_s)
+            cycle = n * sample_period_s * 1e3
         bits = frame_bits_worst_case(m.length, m.is_extended_frame)
         rate = bits * 1000.0 / cycle
         bps += rate

@@ -132,7 +132,8 @@ def test_item2_a_40_chamber_drive_runs_now_that_commands_carry_modes(tmp_path):
     commands now carry modes (the chamber follows from the sample), so such a drive is
     carried: designed for, run in lock-step over a bus, equal to its offline run."""
     cfg = tmp_path / "c40.toml"
-    cfg.write_text("[ddm]\nchambers_per_bank = 40\n")
+    # (four frames in every 1 ms sample: 572 kbit/s, which a 500 kbit/s bus cannot take)
+    cfg.write_text("[ddm]\nchambers_per_bank = 40\n[hil]\nbus_bitrate_bit_s = 1000000.0\n")
     out = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "loopback", "--config",
                           str(cfg), "--lockstep", "--duration", "0.5", "--json"],
                          capture_output=True, text=True, timeout=900)
