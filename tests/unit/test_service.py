@@ -43,10 +43,39 @@ def _exposure(unit: Path) -> float:
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="no systemd-analyze")
-@pytest.mark.parametrize("name", ["ddhcd-controller.service", "ddhcd-plant-emulator.service"])
+@pytest.mark.parametrize("name", ["ddhcd-controller.service", "ddhcd-plant-emulator.service",
+                                  "ddhcd-vcan.service"])
 def test_item5_units_expose_at_most_2_5(tmp_path, name):
-    """``systemd-analyze security --offline=yes`` (issue 11, item 5: it was 3.6 and 5.1)."""
+    """``systemd-analyze security --offline=yes`` (issue 11, item 5: it was 3.6 and 5.1;
+    issue 30, item 5: the vcan unit ran as root with none, 9.5)."""
     assert _exposure(ROOT / "deploy" / name) <= 2.5
+
+
+def test_the_vcan_unit_has_only_net_admin():
+    text = (ROOT / "deploy" / "ddhcd-vcan.service").read_text()
+    caps = {ln.split("=", 1)[0]: ln.split("=", 1)[1] for ln in text.splitlines()
+            if ln.startswith(("CapabilityBoundingSet=", "AmbientCapabilities="))}
+    assert caps == {"CapabilityBoundingSet": "CAP_NET_ADMIN",
+                    "AmbientCapabilities": "CAP_NET_ADMIN"}
+    assert "DynamicUser=yes" in text and "User=root" not in text
+
+
+@pytest.mark.parametrize("name, codes", [("ddhcd-controller.service", {2, 3}),
+                                         ("ddhcd-plant-emulator.service", {2})])
+def test_a_refusal_stops_the_unit_instead_of_a_restart_loop(name, codes):
+    """Issue 30, item 5: ``Restart=on-failure`` with no exception restarted a bad config
+    or gain set every second forever. The refusal codes (docs/operations.md, exit codes:
+    2 a bad argument, config or bus; 3 a gain set) end the unit; a crash still restarts."""
+    from ddhcd_rt.core.errors import BusError, ConfigError, GainError, UsageError
+
+    text = (ROOT / "deploy" / name).read_text()
+    line = [ln for ln in text.splitlines() if ln.startswith("RestartPreventExitStatus=")]
+    assert len(line) == 1 and {int(c) for c in line[0].split("=")[1].split()} == codes
+    assert "Restart=on-failure" in text
+    refusals = {ConfigError.exit_code, UsageError.exit_code, BusError.exit_code}
+    if "controller" in name:
+        refusals.add(GainError.exit_code)
+    assert refusals == codes
 
 
 
