@@ -9,6 +9,7 @@ frames through (the counts are asserted at the end of the module, ``test_zz_...`
 from __future__ import annotations
 
 import math
+import os
 from collections import Counter
 
 import can
@@ -29,8 +30,13 @@ IDS = sorted(m.frame_id for m in CODEC.db.messages)
 KEY = bytes(range(32))  # the service's key: its answers are checked with it
 FRAMES = Counter()  # frames put through, by test
 PER_ID = Counter()  # frames through the decoder test, by id
-FUZZ = settings(max_examples=200, deadline=None, derandomize=True,
+# seeded in the host tier (the same inputs every run); DDHCD_FUZZ_EXAMPLES=N makes a
+# longer, randomised run of every fuzzer: `DDHCD_FUZZ_EXAMPLES=5000 pytest -m fuzz`
+RANDOM = os.environ.get("DDHCD_FUZZ_EXAMPLES") is not None
+FUZZ = settings(max_examples=int(os.environ.get("DDHCD_FUZZ_EXAMPLES", "200")), deadline=None,
+                derandomize=not RANDOM,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+pytestmark = pytest.mark.fuzz
 
 
 def _fix_crc(fid: int, data: bytes) -> bytes:
