@@ -7,6 +7,7 @@ fuzz`` runs them longer and randomised."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -64,10 +65,8 @@ def _mutate(doc, path, value):
 def test_the_gain_loader_refuses_or_takes_never_crashes(path, value, raw):
     """The shipped set with one value anywhere replaced by any JSON, or random bytes."""
     text = raw if raw is not None else json.dumps(_mutate(SHIPPED, path, value)).encode()
-    try:
+    with contextlib.suppress(GainError):
         validate(decode_document(text), PARAMS.fingerprint(), PARAMS.ddm.sample_period_s)
-    except GainError:
-        pass
 
 
 CELL = st.one_of(st.floats(allow_nan=True, allow_infinity=True).map(repr),
@@ -115,10 +114,8 @@ def test_the_config_toml_refuses_or_loads_never_crashes(tmp_path_factory, sectio
     key = keys[key_i % len(keys)]
     p = tmp_path_factory.mktemp("toml") / "c.toml"
     p.write_text(junk if junk is not None else f"[{section}]\n{key} = {value}\n")
-    try:
+    with contextlib.suppress(ConfigError):
         load_params(p)
-    except ConfigError:
-        pass
 
 
 @pytest.fixture(scope="module")
