@@ -436,8 +436,10 @@ def test_item6_ready_comes_on_its_own_descriptor_not_on_stdout(tmp_path):
 
 
 def test_item1_the_vcan_unit_needs_no_modprobe():
-    """`ip link add ... type vcan` loads the module through the kernel's autoloader; the
-    unit's modprobe is optional ('-'), so a machine without kmod verifies it."""
+    """`ip link add ... type vcan` loads the module through the kernel's autoloader, so a
+    machine without kmod verifies and runs the unit: it calls no modprobe at all (issue
+    30, item 5: with CAP_NET_ADMIN alone it could not load a module anyway)."""
     text = (Path(__file__).resolve().parents[2] / "deploy" / "ddhcd-vcan.service").read_text()
-    pre = [ln for ln in text.splitlines() if ln.startswith("ExecStartPre=")]
-    assert pre and all(ln.startswith("ExecStartPre=-") for ln in pre)
+    execs = [ln for ln in text.splitlines() if ln.startswith("Exec")]
+    assert execs and not [ln for ln in execs if "modprobe" in ln]
+    assert "ExecStart=/usr/sbin/ip link add dev vcan0 type vcan" in execs

@@ -79,16 +79,27 @@ class Gateway(threading.Thread):
         # runner tells from them which link made a sample too late for the plans
         self.passages: dict[str, dict[int, list[float]]] = {"to_ctl": {}, "to_rig": {}}
         self.codec = proto.Codec()
+        self._t_in: float | None = None  # the arrival of the frame a kind transforms
 
     # -- what a fault kind may use ---------------------------------------------------------
-    def hit(self, direction: str, what: str, fid: int) -> None:
+    def hit(self, direction: str, what: str, fid: int, msg: can.Message | None = None
+            ) -> None:
         """Count a frame the fault touched; the first one each way starts the clock of that
         side's detection (towards the rig only a valve command counts: the rig rejects a
-        bad heartbeat, and has nothing to idle for it)."""
+        bad heartbeat, and has nothing to idle for it). The clock starts when the frame
+        came in to the gateway (a gateway the machine stalled takes its backlog late), at
+        the rig's sample then: for a valve command ``msg``, the one it answers (its own
+        sample less one), not the newest the gateway has seen by the time it takes it."""
         self.hits[f"{direction}:{what}"] += 1
         if self.first_hit[direction] is None and (direction == "to_ctl"
                                                   or fid == proto.VALVE_CMD):
-            self.first_hit[direction] = (time.monotonic(), self.k)
+            k = self.k
+            if msg is not None and fid == proto.VALVE_CMD:
+                with contextlib.suppress(proto.FrameError):
+                    tag = int(self.codec.decode(msg).signals["Sample"])
+                    k = self.k + ((tag - self.k + 0x8000) & 0xFFFF) - 0x8000 - 1
+            t = self._t_in if self._t_in is not None else time.monotonic()
+            self.first_hit[direction] = (t, k)
 
     def inject(self, direction: str, what: str, m: can.Message) -> None:
         self.hit(direction, what, m.arbitration_id)
@@ -220,10 +231,15 @@ class Gateway(threading.Thread):
         self._history[direction].append((self.k, out))
         # came in: the kernel's receive time (the bus's timestamp, wall clock), so that a
         # gateway late to read it is the gateway's delay, not the sender's
-        self._passage(direction, out, 0, time.monotonic() - min(received_age(m), 1.0))
+        t_in = time.monotonic() - min(received_age(m), 1.0)
+        self._passage(direction, out, 0, t_in)
         active = self.kind is not None and self._active()
         if active:
-            out = self.kind.transform(self, direction, out)
+            self._t_in = t_in      # for ``hit``: the frame being transformed came in then
+            try:
+                out = self.kind.transform(self, direction, out)
+            finally:
+                self._t_in = None
             if out is None:
                 return
         self._send(direction, out)

@@ -163,7 +163,7 @@ class Drop(FaultKind):
 
     def transform(self, gw: Any, direction: str, msg: can.Message) -> can.Message | None:
         if self.rng.random() < self.f.fraction:
-            gw.hit(direction, "drop", msg.arbitration_id)
+            gw.hit(direction, "drop", msg.arbitration_id, msg)
             return None
         return msg
 
@@ -180,7 +180,7 @@ class Delay(FaultKind):
 
     def transform(self, gw: Any, direction: str, msg: can.Message) -> can.Message | None:
         gw.later(direction, msg, self.f.delay_s)
-        gw.hit(direction, "delay", msg.arbitration_id)
+        gw.hit(direction, "delay", msg.arbitration_id, msg)
         return None
 
 
