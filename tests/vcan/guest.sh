@@ -24,6 +24,7 @@ t0=$(date +%s)
 echo "guest: plant kernel ready after $(( $(date +%s) - t0 )) s" >>"$OUT/guest.err"
 set --
 while IFS= read -r a; do set -- "$@" "$a"; done <"$OUT/args"
+export DDHCD_VCAN_RESULTS="$OUT/results"   # each test's result as it ends, for the host
 "$PYTHON" -m pytest "$@" >"$OUT/log" 2>&1
 echo $? >"$OUT/rc"
 sync

@@ -127,13 +127,26 @@ def test_a_loop_over_socketcan_falls_back_to_the_plans(params, gains, fake_bus):
         rig_bus.shutdown()
         ctl_bus.shutdown()
     cs = out["ctl"]
-    lost = sum(1 for k in kept["dropped"] if k < rs["samples"] - 1)  # latched by the end
+    dropped = [k for k in kept["dropped"] if k < rs["samples"] - 1]  # latched by the end
+    lost = len(dropped)
     assert lost >= 20
     # the command after a lost one fails its E2E counter (a skip) and is not used either:
-    # the plan of the one before covers both samples, at ages 1 and 2
-    assert rs["applied"]["planned_by_age"] == {"1": lost, "2": lost}, (rs["applied"], lost)
-    assert rs["applied"]["idled"] == 0 and rs["rejected_frames"] == {"counter_skip": lost}
-    assert cs["applied_sources"]["planned"] == 2 * lost and cs["deadline_misses"] == 0
+    # the plan of the one before covers both samples, at ages 1 and 2. Any other sample
+    # on a plan is one whose own command came after the rig's wait ran out (the guest is
+    # ~14 times slower than real time and stalls now and then): the record says which
+    events = rs["command_events"]
+    planned = sorted(k for k, what, _ in events if what == "planned")
+    late = {k for k, what, _ in events if what == "late"}
+    bridged = {k for d in dropped for k in (d, d + 1)}
+    assert bridged <= set(planned), (sorted(bridged - set(planned)), rs["applied"])
+    assert set(planned) - bridged <= late, (sorted(set(planned) - bridged - late), late)
+    by_age = rs["applied"]["planned_by_age"]
+    assert by_age.get("1", 0) >= lost and by_age.get("2", 0) >= lost, by_age
+    rej = dict(rs["rejected_frames"])
+    assert rej.pop("counter_skip") == lost and set(rej) <= {"stale"}, rs["rejected_frames"]
+    assert rs["applied"]["idled"] == 0 and rs["commands_dropped"] == {}
+    assert cs["applied_sources"]["planned"] == rs["applied"]["planned"]
+    assert cs["deadline_misses"] == 0
     holds = [(k, why) for k, st, why in cs["transitions"] if st == "HOLD"]
     assert all(k == 299 for k, _ in holds), holds   # none but at the stream's end
     assert cs["rms_position_error_m"] < 0.006
@@ -153,7 +166,7 @@ def _wait_in_file(path, needle, proc, timeout=60.0):
     raise AssertionError(f"{needle!r} never appeared in {path}")
 
 
-def test_candump_recording_decodes_with_the_dbc(tmp_path, cantools_plot):
+def test_candump_recording_decodes_with_the_dbc(tmp_path):
     log = tmp_path / "run.log"
     with open(log, "w") as fh:
         dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=fh)
@@ -173,8 +186,20 @@ def test_candump_recording_decodes_with_the_dbc(tmp_path, cantools_plot):
         names[d.name] = names.get(d.name, 0) + 1
     assert names["SHAFT"] == names["PRESSURE"] == names["POSITION"] == out["samples"] == 200
     assert names["VALVE_CMD"] >= 199
-    # cantools' own plot reads candump's log of the run with the project's DBC
-    cantools_plot(log)
+    # cantools' own decoder reads candump's log of the run with the project's DBC: every
+    # frame but the probe's is a message of it. (cantools' plot of such a log is the host
+    # tier's, tests/integration/test_live_loopback.py: matplotlib under TCG took 4 of the
+    # guest's minutes)
+    from ddhcd_rt.wire.protocol import dbc_path
+
+    with open(log) as fh:
+        dec = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line",
+                              str(dbc_path())], stdin=fh, capture_output=True, text=True,
+                             timeout=600)
+    assert dec.returncode == 0, dec.stderr
+    lines = [ln for ln in dec.stdout.splitlines() if "7FF#AA" not in ln]
+    assert lines and not [ln for ln in lines if "Unknown frame id" in ln]
+    assert sum(" :: SHAFT(" in ln for ln in lines) == 200
 
 
 def _cansend(frame):
