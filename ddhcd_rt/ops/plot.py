@@ -37,7 +37,8 @@ def read_run(path: str | Path) -> dict[str, list[tuple[float, dict[str, Any]]]]:
         raise  # a file that cannot be opened: the CLI's one line for OS errors
     except Exception as exc:  # noqa: BLE001 - each reader has its own errors (BLF, MDF,
         # struct, zlib, ...): a corrupt log is the user's file, not a bug here
-        raise UsageError(f"{path}: cannot read it as a CAN log ({Path(path).suffix or 'no'} reader, after "
+        reader = Path(path).suffix or "no"
+        raise UsageError(f"{path}: cannot read it as a CAN log ({reader} reader, after "
                          f"{frames} frames: {type(exc).__name__}: {exc})") from None
     if frames == 0:
         raise UsageError(f"{path}: no CAN frames in it")

@@ -37,7 +37,13 @@ import isotp
 from ddhcd_rt.control.gains import GainError, GainSet
 from ddhcd_rt.runtime.gain_store import GainStore
 from ddhcd_rt.wire import gain_transfer as gp
-from ddhcd_rt.wire.bus import MalformedFrame, filters_in_kernel, open_bus, send_before
+from ddhcd_rt.wire.bus import (
+    MalformedFrame,
+    filters_in_kernel,
+    open_bus,
+    received_at,
+    send_before,
+)
 
 log = logging.getLogger(__name__)
 
@@ -75,16 +81,20 @@ class RateLimitedLog:
 
 
 class TokenBucket:
-    """``take()`` is True while the rate is kept (``rate`` per s, bursts of ``burst``)."""
+    """``take(at)`` is True while the rate is kept (``rate`` per s, bursts of ``burst``),
+    by the frames' arrival times ``at`` (monotonic s; default now): frames that came
+    faster than a transfer can send them are a flood however late this thread reads
+    them (a reader the machine slowed would otherwise refill the bucket as it reads a
+    backlog, and hand a flood on at the pace it reads)."""
 
     def __init__(self, rate: float, burst: float) -> None:
         self.rate, self.burst = rate, burst
         self.tokens, self.t = burst, time.monotonic()
 
-    def take(self) -> bool:
-        now = time.monotonic()
-        self.tokens = min(self.burst, self.tokens + (now - self.t) * self.rate)
-        self.t = now
+    def take(self, at: float | None = None) -> bool:
+        now = time.monotonic() if at is None else at
+        self.tokens = min(self.burst, self.tokens + max(0.0, now - self.t) * self.rate)
+        self.t = max(self.t, now)
         if self.tokens >= 1.0:
             self.tokens -= 1.0
             return True
@@ -189,7 +199,7 @@ class GainServer:
                 return None
             if m.arbitration_id != gp.GAIN_REQ or m.is_extended_id or m.is_error_frame:
                 continue
-            if not self.bucket.take():
+            if not self.bucket.take(received_at(m)):
                 self.dropped["rate"] += 1
                 continue
             got = self._admit(m)
@@ -211,7 +221,7 @@ class GainServer:
         transfer can have, or with the inbox full, dropped and counted; never waits."""
         if m.is_extended_id or m.is_error_frame:
             return
-        if not self.bucket.take():
+        if not self.bucket.take(received_at(m)):
             self.dropped["rate"] += 1
             return
         try:

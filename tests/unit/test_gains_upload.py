@@ -519,15 +519,33 @@ def test_item3_gain_frames_beyond_a_transfers_rate_are_dropped_and_counted(param
                         active=lambda: g0, source="file")
         m = can.Message(arbitration_id=gp.GAIN_REQ, data=bytes([0x30, 0, 0, 0, 0, 0, 0, 0]),
                         is_extended_id=False)  # a flow-control frame: the guard passes it
+        t0 = time.monotonic()
         for _ in range(10_000):
             other.send(m)
-        t0 = time.monotonic()
+        sent_in = time.monotonic() - t0
         handed_on = 0
         while s._rx(0.0) is not None:
             handed_on += 1
-        took = time.monotonic() - t0
     assert handed_on + s.dropped["rate"] == 10_000
-    assert handed_on <= RATE_BURST + 2000 * took + 1   # the rate a transfer can have
+    # the rate a transfer can have, by the frames' arrival: however slowly this process
+    # then reads the backlog (a slow day's reader refilled the bucket as it read)
+    assert handed_on <= RATE_BURST + 2000 * sent_in + 1
+    # a reader slower than the rate (one frame a ms, as a loaded machine reads a queued
+    # flood) still hands on no more than the frames' arrival allows
+    with can.Bus(interface="virtual", channel=channel + "s") as mine, \
+            can.Bus(interface="virtual", channel=channel + "s") as other:
+        s = GainServer(mine, key=None, key_problem="none", store=None,
+                        check=make_check(params, g0), swap=lambda g, src: 1,
+                        active=lambda: g0, source="file")
+        t0 = time.monotonic()
+        for _ in range(1000):
+            other.send(m)
+        sent_in = time.monotonic() - t0
+        slow = 0
+        while s._rx(0.0) is not None:
+            slow += 1
+            time.sleep(1e-3)   # the slow reader (not a synchronisation)
+    assert slow <= RATE_BURST + 2000 * sent_in + 1, (slow, sent_in)
 
 
 def test_item3_stray_consecutive_frames_do_not_break_an_upload(ctl, soft_doc):

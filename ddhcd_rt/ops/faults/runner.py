@@ -317,10 +317,16 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
         # the rig's reaction: the first sample it latched without a fresh command (its
         # plan, or idle), or a command it refused as late or bad; a sample it idled while
         # it was itself late is the machine's stall of the rig, not a reaction to the
-        # fault (a CI run saw 17 of them in the corrupt window and took one as the state)
-        reaction["rig"] = next(((t - hit_rig[0], RIG_REACTION[kind], k - hit_rig[1])
+        # fault (a CI run saw 17 of them in the corrupt window and took one as the state).
+        # By the sample: the first such latch of a sample after the one the first hit
+        # command answered (a command the machine had made late already was latched
+        # around before the gateway even took it: on a slow day the first event after
+        # the hit by time came 3 samples on)
+        reaction["rig"] = next(((max(0.0, t - hit_rig[0]), RIG_REACTION[kind],
+                                 k - hit_rig[1])
                                 for k, kind, t in rs["command_events"]
-                                if hit_rig[0] <= t <= until and kind != "idled_late"), None)
+                                if k > hit_rig[1] and t <= until and kind != "idled_late"),
+                               None)
     # from the first sample without a fresh command, how many the plans covered before
     # the rig idled (the horizon, for a controller that is gone)
     t_s, t_e = gw["t_start"] or 0.0, gw["t_end"] or 0.0
