@@ -118,9 +118,9 @@ def test_corrupted_frames_are_all_rejected_by_crc():
     r = _run("corrupt")
     # (a CI run: 2.12 periods of wall time, the controller away 4 ms; 1 in the stream)
     assert r["controller_detection_stream_samples"] <= WITHIN
-    # the controller's own reaction (the rig's may come first: a CI machine that had the
-    # controller away saw the rig on its plan before the controller's hold)
-    assert r["controller_reaction"] == "HOLD (e2e_error)"
+    # the controller holds for the bad CRC (its first reaction may be another: a slow
+    # day's stream stalled past the timeout first, and the rig's may come before it)
+    assert "e2e_error" in r["controller_holds_in_window"], r["timeline_ms"]
     # every flipped bit is caught: one bad_crc per corrupted frame, each way
     assert r["rejected"]["controller"]["bad_crc"] == r["injected"]["to_ctl:corrupt"]
     assert r["rejected"]["rig"]["bad_crc"] == r["injected"]["to_rig:corrupt"]

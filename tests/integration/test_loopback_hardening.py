@@ -116,7 +116,10 @@ def test_a_loopback_on_the_wire_time_of_a_500k_bus():
     # rig took to queue it after SHAFT, which is inside its publish (a slow day's rig
     # took 45 us more to get there: 494.7 us)
     publish = r["rig"]["publish_us"]["p50"]
-    assert 2 * 270 - publish <= d["0x102"]["p50"] <= 560  # behind SHAFT and PRESSURE
+    # ... and behind a command of the controller's where one was queued meanwhile (0x080
+    # wins the arbitration): a slow day's controller, late, had one there at most
+    # samples (800 us); the arbitration itself is tests/unit/test_wiretime.py's
+    assert 2 * 270 - publish <= d["0x102"]["p50"] <= 3 * 270 + 20
     assert d["0x100"]["p50"] <= 20                    # first of its sample
     assert d["0x080"]["p50"] <= 270                   # at most the frame on the wire
     # the DBC's cyclic frames at 500 kbit/s, worst-case stuffing: ~0.57

@@ -308,6 +308,11 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
     # a reaction counts if it came in the window (or just after it: a fault in the last
     # sample); what happens later is not this fault's doing
     until = (gw["t_end"] or 0.0) + 2 * ts
+    # every hold of the controller in the window, by reason (its first reaction may be
+    # another's: a machine that stalls the stream holds it on the timeout first)
+    holds_in_window = sorted({why for k, st, why, t in trans
+                              if hit_ctl is not None and hit_ctl[0] <= t <= until
+                              and st == "HOLD"})
     if "controller" in who and hit_ctl is not None:
         reaction["controller"] = next(
             ((t - hit_ctl[0], f"{st} ({why})", k - hit_ctl[1]) for k, st, why, t in trans
@@ -403,6 +408,7 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
         "controller_reaction": None if reaction["controller"] is None
         else reaction["controller"][1],
         "rig_reaction": None if reaction["rig"] is None else reaction["rig"][1],
+        "controller_holds_in_window": holds_in_window,
         "injected": gw["injected"],
         "rejected": {"controller": cs["rejected_frames"], "rig": rs["rejected_frames"]},
         "rejected_total": sum(cs["rejected_frames"].values()) + sum(rs["rejected_frames"].values()),
