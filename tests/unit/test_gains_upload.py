@@ -510,41 +510,38 @@ def test_item3_malformed_requests_are_not_answered_and_logs_are_bounded(params, 
 def test_item3_gain_frames_beyond_a_transfers_rate_are_dropped_and_counted(params, gains):
     from ddhcd_rt.runtime.gain_server import RATE_BURST, GainServer
 
-    g0 = gains
-    channel = f"flood-{uuid.uuid4().hex[:6]}"
-    with can.Bus(interface="virtual", channel=channel) as mine, \
-            can.Bus(interface="virtual", channel=channel) as other:
-        s = GainServer(mine, key=None, key_problem="none", store=None,
-                        check=make_check(params, g0), swap=lambda g, src: 1,
-                        active=lambda: g0, source="file")
-        m = can.Message(arbitration_id=gp.GAIN_REQ, data=bytes([0x30, 0, 0, 0, 0, 0, 0, 0]),
-                        is_extended_id=False)  # a flow-control frame: the guard passes it
-        t0 = time.monotonic()
-        for _ in range(10_000):
-            other.send(m)
-        sent_in = time.monotonic() - t0
-        handed_on = 0
-        while s._rx(0.0) is not None:
-            handed_on += 1
-    assert handed_on + s.dropped["rate"] == 10_000
+    # a flow-control frame: the guard passes it
+    m = can.Message(arbitration_id=gp.GAIN_REQ, data=bytes([0x30, 0, 0, 0, 0, 0, 0, 0]),
+                    is_extended_id=False)
+
+    def flood(n: int, read_pause_s: float) -> tuple[int, int, float]:
+        """n frames queued for a service, then read with a pause after each frame it
+        hands on: (handed on, dropped for the rate, s the frames took to send)."""
+        channel = f"flood-{uuid.uuid4().hex[:6]}"
+        with can.Bus(interface="virtual", channel=channel) as mine, \
+                can.Bus(interface="virtual", channel=channel) as other:
+            s = GainServer(mine, key=None, key_problem="none", store=None,
+                           check=make_check(params, gains), swap=lambda g, src: 1,
+                           active=lambda: gains, source="file")
+            t0 = time.monotonic()
+            for _ in range(n):
+                other.send(m)
+            sent_in = time.monotonic() - t0
+            handed_on = 0
+            while s._rx(0.0) is not None:
+                handed_on += 1
+                if read_pause_s:
+                    time.sleep(read_pause_s)   # the slow reader (not a synchronisation)
+        return handed_on, s.dropped["rate"], sent_in
+
+    handed_on, dropped, sent_in = flood(10_000, 0.0)
+    assert handed_on + dropped == 10_000
     # the rate a transfer can have, by the frames' arrival: however slowly this process
     # then reads the backlog (a slow day's reader refilled the bucket as it read)
     assert handed_on <= RATE_BURST + 2000 * sent_in + 1
     # a reader slower than the rate (one frame a ms, as a loaded machine reads a queued
     # flood) still hands on no more than the frames' arrival allows
-    with can.Bus(interface="virtual", channel=channel + "s") as mine, \
-            can.Bus(interface="virtual", channel=channel + "s") as other:
-        s = GainServer(mine, key=None, key_problem="none", store=None,
-                        check=make_check(params, g0), swap=lambda g, src: 1,
-                        active=lambda: g0, source="file")
-        t0 = time.monotonic()
-        for _ in range(1000):
-            other.send(m)
-        sent_in = time.monotonic() - t0
-        slow = 0
-        while s._rx(0.0) is not None:
-            slow += 1
-            time.sleep(1e-3)   # the slow reader (not a synchronisation)
+    slow, _, sent_in = flood(1000, 1e-3)
     assert slow <= RATE_BURST + 2000 * sent_in + 1, (slow, sent_in)
 
 
