@@ -313,6 +313,10 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
     holds_in_window = sorted({why for k, st, why, t in trans
                               if hit_ctl is not None and hit_ctl[0] <= t <= until
                               and st == "HOLD"})
+    # the controller's state when the fault first hit it (a machine that stalled the
+    # stream may have had it holding already: then there is no change to react with)
+    at_hit = None if hit_ctl is None else next(
+        (f"{st} ({why})" for k, st, why, t in reversed(trans) if t < hit_ctl[0]), None)
     if "controller" in who and hit_ctl is not None:
         reaction["controller"] = next(
             ((t - hit_ctl[0], f"{st} ({why})", k - hit_ctl[1]) for k, st, why, t in trans
@@ -409,6 +413,7 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
         else reaction["controller"][1],
         "rig_reaction": None if reaction["rig"] is None else reaction["rig"][1],
         "controller_holds_in_window": holds_in_window,
+        "controller_state_at_hit": at_hit,
         "injected": gw["injected"],
         "rejected": {"controller": cs["rejected_frames"], "rig": rs["rejected_frames"]},
         "rejected_total": sum(cs["rejected_frames"].values()) + sum(rs["rejected_frames"].values()),
