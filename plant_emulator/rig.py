@@ -218,10 +218,6 @@ class RigNode(Node):
         return self.codec.encode(proto.RIG_INFO, {
             "Mux": mux, **self.codec.saturate(proto.RIG_INFO, sig)})
 
-    def _unwrap(self, tag: int, k_next: int) -> int:
-        """The full sample of a 16-bit sample tag, the one nearest ``k_next``."""
-        return k_next + ((tag - k_next + 0x8000) & 0xFFFF) - 0x8000
-
     def _on_frame(self, msg: can.Message, k_next: int, t_rx: float | None = None) -> None:
         """A frame from the controller, taken at ``t_rx`` (monotonic s; default: its
         receive timestamp), for the latch of sample ``k_next`` on.
@@ -232,8 +228,6 @@ class RigNode(Node):
         reaches ``k_next`` (else it is ``stale``). A counter error of a command drops
         what is stored unless it is what lost frames of one sender look like
         (``_counter_error``); so does the controller's heartbeat lost (``_latch``)."""
-        if t_rx is None:
-            t_rx = received_at(msg)
         d = self.rx.accept(msg)
         if d is None:
             if msg.arbitration_id == proto.VALVE_CMD and self.rx.failed in (
@@ -241,11 +235,12 @@ class RigNode(Node):
                 self._counter_error(self.rx.last_rejected, k_next)
             return
         if d.frame_id == proto.CTRL_STATUS:
-            self._hb_t = max(self._hb_t or t_rx, t_rx)
+            t = received_at(msg) if t_rx is None else t_rx
+            self._hb_t = t if self._hb_t is None else max(self._hb_t, t)
             return
         if d.frame_id != proto.VALVE_CMD:
             return
-        full = self._unwrap(int(d.signals["Sample"]), k_next)
+        full = proto.unwrap_sample(int(d.signals["Sample"]), k_next)
         self._cmd_sample, self._cmd_counter = full, d.counter
         if full > k_next:
             self.rx.reject("wrong_sample", f"VALVE_CMD for sample {full}: the rig's next "
@@ -264,6 +259,8 @@ class RigNode(Node):
             self.stats.late += 1
             self._event(full, "late")
         else:
+            if t_rx is None:
+                t_rx = received_at(msg)
             self.stats.latency_us.append((t_rx - self._t_pub) * 1e6)
         self.pending[full] = d
 
@@ -274,7 +271,7 @@ class RigNode(Node):
         replay, an injected sequence), means the stream cannot be trusted: every stored
         command goes, and the samples they covered idle."""
         if d is not None and self._cmd_sample is not None:
-            full = self._unwrap(int(d.signals["Sample"]), k_next)
+            full = proto.unwrap_sample(int(d.signals["Sample"]), k_next)
             ds, dc = full - self._cmd_sample, (d.counter - self._cmd_counter) & 0xF
             if 1 < ds < 0x10 and dc == ds and full <= k_next:
                 self._cmd_sample, self._cmd_counter = full, d.counter

@@ -474,6 +474,12 @@ class AliveCounters:
         return c
 
 
+def unwrap_sample(tag: int, near: int) -> int:
+    """The full sample number of a 16-bit Sample tag: the one nearest ``near`` (a full
+    sample number), within half the tag's range either way."""
+    return near + ((tag - near + 0x8000) & 0xFFFF) - 0x8000
+
+
 class E2EReceiver:
     """Receive side of E2E: decodes, checks each frame's counter sequence, and counts every
     rejection by class. ``accept`` returns the decoded frame or None (rejected)."""

@@ -97,7 +97,7 @@ class Gateway(threading.Thread):
             if msg is not None and fid == proto.VALVE_CMD:
                 with contextlib.suppress(proto.FrameError):
                     tag = int(self.codec.decode(msg).signals["Sample"])
-                    k = self.k + ((tag - self.k + 0x8000) & 0xFFFF) - 0x8000 - 1
+                    k = proto.unwrap_sample(tag, self.k) - 1
             t = self._t_in if self._t_in is not None else time.monotonic()
             self.first_hit[direction] = (t, k)
 
