@@ -38,6 +38,7 @@ from ddhcd_rt.wire.bus import received_at
 from ddhcd_rt.wire.node import Node
 from ddhcd_rt.wire.protocol import Codec
 from ddhcd_rt.wire.wiretime import CanWire
+from plant_emulator.latch import CommandLatch
 from plant_emulator.model import Plant
 
 HISTORY = 1 << 20
@@ -57,9 +58,6 @@ class RigStats:
     idled_late: int = 0  # of those, latched with this node itself over a period late (its
     #                      own stall: a real rig is hardware, the emulator's platform is not)
     unheard: int = 0     # samples idled before any controller had commanded
-    # the stored commands given up, by why: a counter error that lost frames do not
-    # explain, the controller's heartbeat lost
-    dropped: Counter[str] = field(default_factory=Counter)
     # per-sample records, bounded: a rig service runs for days (the last HISTORY samples,
     # 35 min at 2 ms; the figures of a run are over those)
     lateness_us: deque[float] = field(default_factory=lambda: deque(maxlen=HISTORY))
@@ -111,7 +109,7 @@ class RigNode(Node):
         self.acc_every = self.codec.every_samples(proto.ACCUMULATOR, self.ts)
         self.status_every = self.codec.every_samples(proto.RIG_STATUS, self.ts)
         self.stats = RigStats()
-        self.pending: dict[int, proto.Decoded] = {}
+        self.latch = CommandLatch()
         self.recv_errors: Counter[str] = Counter()  # receive errors by kind
         self._t_pub = 0.0
         self._last_ok = -1
@@ -119,13 +117,8 @@ class RigNode(Node):
         #                                                  before: reported in POSITION
         self._k = 0
         self._t0 = 0.0   # monotonic s: sample 0's instant
-        self._heard = False   # a valid command came (a controller is there)
         self._carry: list[can.Message] = []  # received, but arrived after the latch's cut
-        # the newest command's full sample and counter (whose counter errors are lost
-        # frames, and whose are not), and when the controller's heartbeat last arrived
-        self._cmd_sample: int | None = None
-        self._cmd_counter = 0
-        self._hb_t: float | None = None
+        self._hb_t: float | None = None   # when the controller's heartbeat last arrived
         self.hb_lost_s = HB_LOST_CYCLES * self.codec.cycle_s(proto.CTRL_STATUS)
         self._late_s = 0.0    # how late this node was at the present sample (s)
         self.record_strokes = record_strokes
@@ -209,30 +202,16 @@ class RigNode(Node):
         ages = range(1, 4) if mux == 8 else range(4, 8)
         return {f"PlannedAge{a}": s.planned[a] for a in ages}
 
-    def info_frame(self) -> can.Message:
-        """The next RIG_INFO frame, not sent (for tests of the status listener)."""
-        mux = self._info_mux
-        self._info_mux = (mux + 1) % self.info_groups
-        by_class = proto.reject_group(mux, self.rx.rejected)
-        sig = by_class if by_class is not None else self.info_signals(mux)
-        return self.codec.encode(proto.RIG_INFO, {
-            "Mux": mux, **self.codec.saturate(proto.RIG_INFO, sig)})
-
     def _on_frame(self, msg: can.Message, k_next: int, t_rx: float | None = None) -> None:
         """A frame from the controller, taken at ``t_rx`` (monotonic s; default: its
-        receive timestamp), for the latch of sample ``k_next`` on.
-
-        A command is kept only while it can still be applied: its sample is at most
-        ``k_next`` (a controller answers the frames of sample k - 1 with the command for
-        k, so a command for a later sample is nobody's: ``wrong_sample``) and its plan
-        reaches ``k_next`` (else it is ``stale``). A counter error of a command drops
-        what is stored unless it is what lost frames of one sender look like
-        (``_counter_error``); so does the controller's heartbeat lost (``_latch``)."""
+        receive timestamp), for the latch of sample ``k_next`` on: a heartbeat is timed,
+        a command offered to the latch (``CommandLatch.offer``: kept only while it can
+        still be applied), a counter error reported to it."""
         d = self.rx.accept(msg)
         if d is None:
             if msg.arbitration_id == proto.VALVE_CMD and self.rx.failed in (
                     "counter_repeat", "counter_skip"):
-                self._counter_error(self.rx.last_rejected, k_next)
+                self.latch.counter_error(self.rx.last_rejected, k_next)
             return
         if d.frame_id == proto.CTRL_STATUS:
             t = received_at(msg) if t_rx is None else t_rx
@@ -240,62 +219,24 @@ class RigNode(Node):
             return
         if d.frame_id != proto.VALVE_CMD:
             return
-        full = proto.unwrap_sample(int(d.signals["Sample"]), k_next)
-        self._cmd_sample, self._cmd_counter = full, d.counter
-        if full > k_next:
+        verdict, full = self.latch.offer(d, k_next)
+        if verdict == "wrong_sample":
             self.rx.reject("wrong_sample", f"VALVE_CMD for sample {full}: the rig's next "
                                            f"is {k_next}")
-            return
-        if full + int(d.signals["PlanLength"]) <= k_next:
-            # so late that not even its plan reaches a sample still to come
+        elif verdict in ("stale", "late"):
             self.stats.late += 1
             self._event(full, "late")
-            self.rx.reject("stale", f"VALVE_CMD for sample {full}: its plan ends before "
-                                    f"{k_next}")
-            return
-        self._heard = True
-        if full < k_next:
-            # too late for its own sample; its plan covers the ones after it
-            self.stats.late += 1
-            self._event(full, "late")
+            if verdict == "stale":
+                self.rx.reject("stale", f"VALVE_CMD for sample {full}: its plan ends before "
+                                        f"{k_next}")
         else:
-            if t_rx is None:
-                t_rx = received_at(msg)
-            self.stats.latency_us.append((t_rx - self._t_pub) * 1e6)
-        self.pending[full] = d
+            t = received_at(msg) if t_rx is None else t_rx
+            self.stats.latency_us.append((t - self._t_pub) * 1e6)
 
-    def _counter_error(self, d: proto.Decoded | None, k_next: int) -> None:
-        """A command refused for its counter. Lost frames of the one controller skip the
-        counter by as many as they skip samples: what is stored stays (the plans bridge
-        them). A repeat, or a skip that does not match the samples (a second sender, a
-        replay, an injected sequence), means the stream cannot be trusted: every stored
-        command goes, and the samples they covered idle."""
-        if d is not None and self._cmd_sample is not None:
-            full = proto.unwrap_sample(int(d.signals["Sample"]), k_next)
-            ds, dc = full - self._cmd_sample, (d.counter - self._cmd_counter) & 0xF
-            if 1 < ds < 0x10 and dc == ds and full <= k_next:
-                self._cmd_sample, self._cmd_counter = full, d.counter
-                return
-        self._drop_stored("counter_error")
-
-    def _drop_stored(self, why: str) -> None:
-        """Forget every stored command (the samples they covered idle); counted by why."""
-        if self.pending:
-            self.pending.clear()
-            self.stats.dropped[why] += 1
-
-    def _choose(self, k: int) -> tuple[proto.Decoded | None, int, str]:
-        """The latch rule: the fresh command of sample k if it came in time; else the
-        newest command whose plan covers k; else nothing. (command, entry, source)."""
-        d = self.pending.get(k)
-        if d is not None:
-            return d, 0, "fresh"
-        for s in sorted((s for s in self.pending if s < k), reverse=True):
-            c = self.pending[s]
-            if k - s < int(c.signals["PlanLength"]):
-                return c, k - s, "planned"
-            break  # the newest older command does not reach k: nothing newer does
-        return None, 0, "idled"
+    @property
+    def pending(self) -> dict[int, proto.Decoded]:
+        """The commands kept for the samples to come (the latch's)."""
+        return self.latch.pending
 
     def _latch(self, k: int) -> None:
         """Apply what the latch rule gives for sample k, count its source, and keep what
@@ -305,26 +246,23 @@ class RigNode(Node):
         that stops leaves it on the plans' reach, one timeout a sample)."""
         if (self.realtime and self._hb_t is not None
                 and time.monotonic() - self._hb_t > self.hb_lost_s):
-            self._drop_stored("heartbeat_lost")
-        d, j, source = self._choose(k)
-        for old in [s for s in self.pending if s < k - proto.PLAN_MAX]:
-            del self.pending[old]
-        if source != "fresh" and (d is not None or self._heard):
+            self.latch.drop("heartbeat_lost")
+        got = self.latch.choose(k)
+        d, j, source = got.command, got.entry, got.source
+        heard = self.latch.heard
+        if source != "fresh" and (d is not None or heard):
             self.stats.missing += 1
             # an idle while this node itself was over a period late is the platform's
             # stall of the rig, not a command the controller failed to deliver
             late = source == "idled" and self._late_s > self.ts
             self._event(k, "idled_late" if late else source)
-        modes = [IDLE, IDLE]
+        modes, bad = self.latch.modes(got)
+        if bad:
+            self.stats.bad += bad
+            self.stats.bad_reasons["bad_mode"] += bad
+            for _ in range(bad):
+                self._event(k, "bad")
         if d is not None:
-            for bank, key in ((0, f"ModePiston{j}"), (1, f"ModeRod{j}")):
-                mode = proto.WIRE_MODE.get(int(d.signals[key]))
-                if mode is None:  # an invalid entry: that bank idles
-                    self.stats.bad += 1
-                    self.stats.bad_reasons["bad_mode"] += 1
-                    self._event(k, "bad")
-                    continue
-                modes[bank] = mode
             self._last_ok = k
             self.stats.commands_ok += source == "fresh"
         for bank, mode in enumerate(modes):
@@ -335,7 +273,7 @@ class RigNode(Node):
             else:
                 self.plant.set_decision(bank, motor_slot(k, self.n), IDLE)
                 self.plant.set_decision(bank, pump_slot(k, self.n), IDLE)
-        if d is None and not self._heard:
+        if d is None and not heard:
             source = "none"  # no controller has commanded yet: nobody to have missed
             self.stats.unheard += 1
         elif source == "fresh":
@@ -406,7 +344,7 @@ class RigNode(Node):
                 time.sleep(rem)
             self._take_arrived(k, until)
             return
-        while not (until_command and (k in self.pending or self._stop)):
+        while not (until_command and (k in self.latch.pending or self._stop)):
             now = time.monotonic()
             rem = until - now
             if self.wire is not None:
@@ -469,7 +407,7 @@ class RigNode(Node):
                         "planned_by_age": {str(a): n for a, n in sorted(s.planned.items())},
                         "idled": s.idled, "idled_while_the_rig_was_late": s.idled_late,
                         "before_a_controller": s.unheard},
-            "bad_reasons": dict(s.bad_reasons), "commands_dropped": dict(s.dropped),
+            "bad_reasons": dict(s.bad_reasons), "commands_dropped": dict(self.latch.dropped),
             "rejected_frames": dict(self.rx.rejected),
             "lateness_us": percentiles(s.lateness_us),
             "command_latency_us": percentiles(s.latency_us),

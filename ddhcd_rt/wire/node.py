@@ -180,15 +180,19 @@ class Node:
         sig = self.status_signals()
         self.send(self.codec.encode(self.status_id, sig, self.alive.next(self.status_id)))
 
-    def info(self) -> None:
-        """One INFO frame, the next multiplexed group (monitoring only: no decision
-        depends on it). Groups 4-6 are the rejected frames by class."""
+    def info_frame(self) -> can.Message:
+        """The next INFO frame, the next multiplexed group (monitoring only: no decision
+        depends on it), not sent. Groups 4-6 are the rejected frames by class."""
         mux = self._info_mux
         self._info_mux = (mux + 1) % self.info_groups
         by_class = proto.reject_group(mux, self.rx.rejected)
         sig = by_class if by_class is not None else self.info_signals(mux)
-        self.send(self.codec.encode(self.info_id, {
-            "Mux": mux, **self.codec.saturate(self.info_id, sig)}))
+        return self.codec.encode(self.info_id, {
+            "Mux": mux, **self.codec.saturate(self.info_id, sig)})
+
+    def info(self) -> None:
+        """Send the next INFO frame (``info_frame``)."""
+        self.send(self.info_frame())
 
     @property
     def uptime_s(self) -> int:

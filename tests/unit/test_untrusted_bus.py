@@ -108,11 +108,11 @@ def test_lost_frames_keep_the_plans_an_out_of_sequence_counter_drops_them(params
     assert rig.rx.rejected["counter_repeat"] == 1 and rig.pending == {}
     _latch(rig, 15)
     assert rig.applied == (IDLE, IDLE, "idled", 0)
-    assert rig.stats.dropped == {"counter_error": 1}
+    assert rig.latch.dropped == {"counter_error": 1}
     # an injected frame that skips the counter by more than the samples: dropped too
     rig._on_frame(c.valve_cmd(16, [PUMP] * 6, [PUMP] * 6, 5), 16)   # resynchronised
     rig._on_frame(c.valve_cmd(17, [PUMP] * 6, [PUMP] * 6, 9), 17)
-    assert rig.pending == {} and rig.stats.dropped == {"counter_error": 2}
+    assert rig.pending == {} and rig.latch.dropped == {"counter_error": 2}
 
 
 def test_the_controllers_heartbeat_lost_drops_what_is_stored(params, fake_bus):
@@ -129,7 +129,7 @@ def test_the_controllers_heartbeat_lost_drops_what_is_stored(params, fake_bus):
     rig._on_frame(c.valve_cmd(20, [PUMP] * 6, [PUMP] * 6, 0), 20)
     _latch(rig, 20)
     assert rig.applied == (IDLE, IDLE, "idled", 0) and strokes == []
-    assert rig.stats.dropped == {"heartbeat_lost": 1}
+    assert rig.latch.dropped == {"heartbeat_lost": 1}
     hb2 = c.encode(P.CTRL_STATUS, {"State": int(P.State.RUN), "Reason": 0, "GainsId": 0,
                                    "Rejected": 0, "DeadlineMisses": 0}, counter=1)
     hb2.timestamp = time.time()                       # and now it is back
