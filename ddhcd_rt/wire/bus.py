@@ -26,6 +26,10 @@ class MalformedFrame(can.CanOperationError):
     the bus itself is fine."""
 
 
+#: the python-can interface (``can.interface`` entry point) each ``--bus`` interface opens
+BACKENDS = {"socketcan": "ddhcd_socketcan", "udp_multicast": "ddhcd_udp_multicast"}
+
+
 def parse(spec: str) -> tuple[str, str]:
     """``INTERFACE:CHANNEL`` -> (interface, channel); BusSpecError if it has another form
     or names an interface ddhcd does not open."""
@@ -50,14 +54,11 @@ def parse(spec: str) -> tuple[str, str]:
 
 def open_bus(spec: str, receive_ids: tuple[int, ...] | None = None) -> can.BusABC:
     """Open a bus; on socketcan and udp_multicast the kernel filters to ``receive_ids``
-    (standard ids; udp_multicast: ``wire.udpfilter``); on socketcan error frames are
-    reported (python-can's SocketcanBus sets CAN_RAW_ERR_FILTER to all
-    classes by default and delivers them as is_error_frame messages).
-
-    python-can binds the socket before it sets the kernel filter, so a frame that came in
-    between can sit unfiltered in the receive queue: every frame is also checked against
-    the filters in Python (python-can's own check, ~1 us); error frames always pass.
-    """
+    (standard ids), and python-can checks every frame against them too (ddhcd's
+    backends of ``wire.backends``: socketcan and udp_multicast open as ``BACKENDS``
+    names them); on socketcan error frames are reported (python-can's SocketcanBus sets
+    CAN_RAW_ERR_FILTER to all classes by default and delivers them as is_error_frame
+    messages)."""
     interface, channel = parse(spec)
     kw: dict = {}
     filters = None
@@ -69,15 +70,10 @@ def open_bus(spec: str, receive_ids: tuple[int, ...] | None = None) -> can.BusAB
         kw["fd"] = False
         kw.update(multicast_scope(channel))
     try:
-        bus = can.Bus(interface=interface, channel=channel, can_filters=filters, **kw)
+        return can.Bus(interface=BACKENDS.get(interface, interface), channel=channel,
+                       can_filters=filters, **kw)
     except (OSError, can.CanError, ValueError) as exc:
         raise BusError(f"cannot open {spec}: {_why(interface, exc)}") from None
-    if interface == "socketcan" and filters is not None:
-        _check_in_software(bus)
-    if interface == "udp_multicast":
-        _udp_socket_options(bus, receive_ids)
-        _tolerate_malformed(bus)
-    return bus
 
 
 def multicast_scope(channel: str) -> dict[str, int]:
@@ -104,66 +100,6 @@ def _why(interface: str, exc: BaseException) -> str:
     if isinstance(exc, OSError) and exc.errno == errno.ENODEV:
         return f"no such CAN interface ({exc.strerror}); ip link show type can lists them"
     return f"{type(exc).__name__}: {exc}"
-
-
-def _tolerate_malformed(bus: can.BusABC) -> None:
-    """python-can raises CanOperationError for a datagram it cannot unpack, the same error
-    as for a bus that is down; raise MalformedFrame instead, so a receiver counts it as
-    one rejected frame rather than holding for a bus outage."""
-    recv_internal = bus._recv_internal
-
-    def _recv_internal(timeout: float | None):  # type: ignore[no-untyped-def]
-        try:
-            return recv_internal(timeout)
-        except can.CanOperationError as exc:
-            if exc.__cause__ is not None and "unpack" in str(exc):
-                raise MalformedFrame(f"not a CAN frame: {exc.__cause__!r}"[:200]) from None
-            raise
-
-    bus._recv_internal = _recv_internal  # type: ignore[method-assign]
-
-
-def _check_in_software(bus: can.BusABC) -> None:
-    """Make python-can check each received frame against the filters, as it does on
-    interfaces without kernel filters (about 1 us a frame), error frames excepted."""
-    match = bus._matches_filters
-    bus._matches_filters = lambda msg: msg.is_error_frame or match(msg)  # type: ignore[method-assign]
-    bus._is_filtered = False  # type: ignore[attr-defined]
-
-
-UDP_RCVBUF = 4 << 20  # bytes; Linux caps it at net.core.rmem_max (4 MiB on Debian)
-
-
-IP_MULTICAST_ALL = 49  # linux/in.h
-
-
-def _udp_socket_options(bus: can.BusABC, receive_ids: tuple[int, ...] | None) -> None:
-    """Three settings python-can does not make on its udp_multicast socket:
-
-    - a 4 MiB receive buffer: every socket of a group receives every frame of the bus
-      its filter passes; the default 208 kB holds about 300 datagrams, which a lock-step
-      loop fills in 30 ms while a reader is descheduled;
-    - IP_MULTICAST_ALL off: python-can binds to the port on any address, and Linux then
-      delivers every group that any socket of the host joined on that port, so two buses
-      on different groups heard each other (the fault gateway's two sides did);
-    - with ``receive_ids``, a kernel acceptance filter by id (``wire.udpfilter``), as a
-      CAN controller's: a frame for another node is dropped before this socket queues
-      it, not unpacked in Python and dropped there (python-can's check stays behind)."""
-    import socket
-
-    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
-    if sock is None:
-        return
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF)
-    sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
-    if receive_ids is not None:
-        from ddhcd_rt.wire import udpfilter
-
-        try:
-            udpfilter.attach(sock, receive_ids)
-        except (OSError, ValueError) as exc:  # python-can's checks by id still hold
-            log.warning("udp_multicast: no kernel filter by id on this socket (%s): every "
-                        "frame of the bus is read and filtered in Python", exc)
 
 
 def received_age(msg: can.Message) -> float:

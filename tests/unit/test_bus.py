@@ -68,9 +68,9 @@ def test_a_controller_whose_send_finds_the_bus_down_holds(fake_bus, params, gain
                                           "CanOperationError"),
                                          (errno.ENOBUFS, "RUN", "none", "tx_queue_full")):
         bus = fake_bus(full_for=10**9, code=code)
-        node = ControllerNode(make_controller(params, g, None), bus, sample_period_s=0.002,
-                              n_chambers=20)
-        node.state = P.State.RUN
+        node = ControllerNode(make_controller(params, g, None), bus, hil=params.hil,
+                              sample_period_s=0.002)
+        node.sup.set(P.State.RUN, P.Reason.none, 0)
         node.heartbeat()
         bus.shutdown()
         assert (node.state.name, node.reason.name) == (state, reason)
@@ -250,3 +250,17 @@ def test_udp_multicast_stays_on_this_host(monkeypatch):
                     across.send(can.Message(arbitration_id=0x100, data=b"\x00",
                                             is_extended_id=False))
                 assert _counted(before + n) - before >= n
+
+
+def test_the_ddhcd_backends_are_python_can_interfaces():
+    """The udp_multicast bus ddhcd opens is its registered python-can backend (the
+    ``can.interface`` entry point): ``can.Bus`` opens it by name, with python-can's own
+    filters; the --bus syntax stays python-can's."""
+    from ddhcd_rt.wire.backends import FilteredUdpMulticastBus
+    from ddhcd_rt.wire.bus import BACKENDS, open_bus
+
+    assert set(BACKENDS.values()) <= can.interfaces.VALID_INTERFACES
+    with open_bus("udp_multicast:239.255.201.9", receive_ids=(0x100,)) as bus:
+        assert type(bus) is FilteredUdpMulticastBus and bus.filters[0]["can_id"] == 0x100
+    with can.Bus(interface="ddhcd_udp_multicast", channel="239.255.201.9", fd=False) as bus:
+        assert isinstance(bus, FilteredUdpMulticastBus) and bus.filters is None
