@@ -1,5 +1,6 @@
 """Shared fixtures of every tier: the default parameters, the shipped gain set and one
-designed with other weights, a fake bus, and waiting for a running loop.
+designed with other weights, a fake bus, waiting for a running loop, and a loop that
+adopts every gain set it is handed (for the gain service without a loop).
 
 Tiers: ``tests/unit`` (one component, in process), ``tests/integration`` (nodes over a
 bus, processes, real time, and the long checks: the fuzzers, the stiff reference
@@ -19,6 +20,7 @@ import can
 import pytest
 
 from ddhcd_rt.config.params import Params, default_params
+from ddhcd_rt.runtime.swap import GainSwaps, SwapRequest
 
 HERE = Path(__file__).resolve().parent
 
@@ -143,3 +145,25 @@ def wait_for_command():
                     return k
 
     return wait
+
+
+class AdoptingLoop(GainSwaps):
+    """A control loop that takes each gain-swap request at once: adopted from sample
+    ``k_first``, ``on_adopt(gains)`` called (a test's record of the running set). For the
+    gain service's tests, where no loop runs."""
+
+    def __init__(self, k_first: int = 1, on_adopt=None) -> None:
+        super().__init__()
+        self.k_first, self.on_adopt = k_first, on_adopt
+
+    def request(self, gains, source, timeout_s=5.0):
+        req = SwapRequest(gains, source)
+        self.adopted(req, self.k_first, previous="", bump=0.0)
+        if self.on_adopt is not None:
+            self.on_adopt(gains)
+        return req.first_sample
+
+
+@pytest.fixture(scope="session")
+def adopting_loop() -> type[AdoptingLoop]:
+    return AdoptingLoop

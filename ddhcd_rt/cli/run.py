@@ -42,7 +42,8 @@ def run(args: argparse.Namespace) -> int:
                           "controller.toml")
     params = load_params(_pick(args.config, settings, "config"))
     ts = params.ddm.sample_period_s
-    from ddhcd_rt.runtime.gain_server import attach, loop_receive_ids, make_check
+    from ddhcd_rt.runtime.gain_server import gain_service, loop_receive_ids, make_check
+    from ddhcd_rt.runtime.swap import GainSwaps
 
     # the gain set: the persisted active one (a restart comes back with the last upload),
     # else the previous one, else the configured file; each passes the full check
@@ -85,30 +86,27 @@ def run(args: argparse.Namespace) -> int:
     lat = _pick(args.cpu_latency, settings, "cpu_latency_us")
     log.info("real-time: %s", realtime_setup(prio or None, cpu, cpu_latency_us=lat)
              if prio or cpu is not None or lat is not None else current_scheduling())
-    hil = params.hil
     # the bus opens after the warm-up: no frames queue up (to be rejected as stale) while
     # the law and the codec warm
     receive_ids = loop_receive_ids(bus_spec, CTRL_RECEIVES)
+    swaps = GainSwaps()
+    service = gain_service(check, store, key_path(args.key, settings), source, bus_spec,
+                           swaps, active=lambda: ctl.g)
     node = ControllerNode(ctl, lambda: open_bus(bus_spec, receive_ids=receive_ids),
-                          sample_period_s=ts,
-                          n_chambers=params.ddm.chambers_per_bank,
+                          hil=params.hil, sample_period_s=ts,
                           duration_s=args.duration, end_after_silence_s=args.end_after_silence,
                           timeout_samples=(args.sample_timeout / ts if args.sample_timeout
                                            else LOCKSTEP_TIMEOUT_S / ts if args.lockstep
-                                           else hil.sample_timeout_samples),
-                          realtime=not args.lockstep,
-                          resume_samples=hil.resume_samples,
-                          valve_margin_s=hil.valve_margin_s,
-                          plan_horizon=hil.plan_horizon, idled_hold=hil.idled_hold,
-                          spin_s=hil.spin_s, timing_floor=args.timing_floor,
+                                           else None),
+                          realtime=not args.lockstep, timing_floor=args.timing_floor,
                           record=args.record, notify=notify,
-                          watchdog_interval_s=wd_interval, ready_fd=args.ready_fd)
-    attach(node, check, store, key_path(args.key, settings), source, bus_spec)
+                          watchdog_interval_s=wd_interval, ready_fd=args.ready_fd,
+                          gain_service=service, swaps=swaps)
     log.info("gains %s (%s), bus %s", gains.id, source, bus_spec)
     summary = node.run()
-    summary["bus"] = bus_spec
-    write_summary(summary, args.summary)
-    return 0 if summary["state"] != "FAULT" else 1
+    summary.bus = bus_spec
+    write_summary(summary.to_dict(), args.summary)
+    return 0 if summary.state != "FAULT" else 1
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:

@@ -1,5 +1,7 @@
-"""The tool's side of the gain transfer (``ddhcd gains ...``): requests over ISO-TP to a
-running controller, each with this tool's client id and a fresh nonce; only the answers to
+"""The tool's side of the gain transfer (``ddhcd gains ...``): ``GainSession`` builds the
+requests and checks the answers on any link (no transport in it: a test gives it the
+service itself); ``GainClient`` is a session over ISO-TP on a CAN bus to a running
+controller. Each request has this tool's client id and a fresh nonce; only the answers to
 its own requests are taken (another tool on the bus is ignored), and with a key each
 answer's MAC is checked, so a node without the key cannot answer in the controller's
 place. Refusals are raised with the controller's reason (``TransferRefused``)."""
@@ -10,7 +12,7 @@ import hashlib
 import json
 import os
 import time
-from typing import Any
+from typing import Any, Protocol
 
 import can
 import isotp
@@ -27,56 +29,32 @@ ANSWER_TIMEOUT_S = 2.0   # wait before sending again (an answer takes ms here, 1
 RESEND = ("invalid_key", "no_response")  # a signed request changed or lost on the way
 
 
-class GainClient:
-    """One tool on one bus: ``with GainClient("socketcan:can0", key=k) as c: c.show()``.
+class Link(Protocol):
+    """What carries the requests: ``send`` one request; ``recv`` the next answer that
+    came within ``timeout_s`` (None: none came), whichever request it answers."""
 
-    ``key``: the upload key; needed to write or activate, and to check that an answer
-    comes from the controller (without it, answers are taken on trust: ``show`` only).
-    """
+    def send(self, req: bytes) -> None: ...
 
-    def __init__(self, bus_spec: str, timeout_s: float = 15.0, key: bytes | None = None
-                 ) -> None:
+    def recv(self, timeout_s: float) -> bytes | None: ...
+
+
+class GainSession:
+    """One tool's side of the exchange, on any ``link``: each request built with this
+    tool's client id and a fresh nonce (signed ones with the MAC over a seed); of the
+    answers, only those to this request are taken (``ignored`` counts the others), and
+    with ``key`` each answer's MAC is checked, so a node without the key cannot answer in
+    the controller's place. Refusals are raised (``TransferRefused``, the controller's
+    NRC and reason). ``key``: the upload key; needed to write or activate (without it,
+    answers are taken on trust: ``show`` only)."""
+
+    def __init__(self, link: Link, *, key: bytes | None = None, timeout_s: float = 15.0,
+                 client: bytes | None = None) -> None:
+        self.link = link
         self.timeout = timeout_s
         self.key = key
-        self.client = os.urandom(gp.CLIENT_LEN)
+        self.client = client or os.urandom(gp.CLIENT_LEN)
         self.ignored = 0          # answers that were not for this tool's requests
         self.resent = 0           # blocks sent again (changed on the way, or unanswered)
-        self.guard = gp.IsoTpGuard()
-        self.bus = open_bus(bus_spec, receive_ids=(GAIN_RESP,))
-        self.stack = isotp.TransportLayer(rxfn=self._rx, txfn=self._tx,
-                                          address=gp.tool_address(),
-                                          params=dict(gp.ISOTP_PARAMS), read_timeout=0.02)
-        self.stack.start()
-
-    def __enter__(self) -> GainClient:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def close(self) -> None:
-        self.stack.stop()
-        self.bus.shutdown()
-
-    # -- frames -------------------------------------------------------------------------
-    def _rx(self, timeout: float) -> isotp.CanMessage | None:
-        t_end = time.monotonic() + timeout
-        while (rem := t_end - time.monotonic()) > 0:
-            try:
-                m = self.bus.recv(timeout=rem)
-            except MalformedFrame:
-                continue
-            if m is None:
-                return None
-            data = bytes(m.data)
-            if self.guard.admit(data, time.monotonic()):
-                return isotp.CanMessage(arbitration_id=m.arbitration_id, data=data,
-                                        dlc=len(data), extended_id=m.is_extended_id)
-        return None
-
-    def _tx(self, m: isotp.CanMessage) -> None:
-        self.bus.send(can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data),
-                                  is_extended_id=False))
 
     # -- requests -----------------------------------------------------------------------
     def build(self, head: bytes, body: bytes = b"", signed: bool = False,
@@ -94,11 +72,11 @@ class GainClient:
 
     def send(self, req: bytes, timeout_s: float | None = None) -> bytes:
         """Send ``req``; the body of the controller's positive answer to it, or raise."""
-        self.stack.send(req)
+        self.link.send(req)
         t_end = time.monotonic() + (self.timeout if timeout_s is None else timeout_s)
         while (rem := t_end - time.monotonic()) > 0:
-            resp = self.stack.recv(block=True, timeout=rem)
-            answer = gp.open_response(req, None if resp is None else bytes(resp), self.key)
+            resp = self.link.recv(rem)
+            answer = gp.open_response(req, resp, self.key)
             if answer is None:
                 if resp is not None:
                     self.ignored += 1
@@ -136,9 +114,6 @@ class GainClient:
         info = json.loads(self.read(gp.DID_INFO))
         info["answer_authenticated"] = self.key is not None
         return info
-
-    def active_set(self) -> dict[str, Any]:
-        return json.loads(gp.unpack_gains(self.read(gp.DID_GAINS)))
 
     def write(self, payload: bytes, set_id: str | None = None) -> str:
         """Download ``payload`` (a packed gain set, id ``set_id`` if known) in blocks; the
@@ -213,3 +188,63 @@ class GainClient:
         if prev is None:
             raise TransferRefused("conditions_not_correct", "there is no previous set")
         return self.routine(gp.RID_ROLLBACK, prev)
+
+
+class IsoTpLink:
+    """ISO-TP (can-isotp) on the tool's addresses, on its own socket (GAIN_RESP only); the
+    guard drops frames that cannot belong to the answer being received."""
+
+    def __init__(self, bus_spec: str) -> None:
+        self.guard = gp.IsoTpGuard()
+        self.bus = open_bus(bus_spec, receive_ids=(GAIN_RESP,))
+        self.stack = isotp.TransportLayer(rxfn=self._rx, txfn=self._tx,
+                                          address=gp.tool_address(),
+                                          params=dict(gp.ISOTP_PARAMS), read_timeout=0.02)
+        self.stack.start()
+
+    def send(self, req: bytes) -> None:
+        self.stack.send(req)
+
+    def recv(self, timeout_s: float) -> bytes | None:
+        resp = self.stack.recv(block=True, timeout=timeout_s)
+        return None if resp is None else bytes(resp)
+
+    def close(self) -> None:
+        self.stack.stop()
+        self.bus.shutdown()
+
+    def _rx(self, timeout: float) -> isotp.CanMessage | None:
+        t_end = time.monotonic() + timeout
+        while (rem := t_end - time.monotonic()) > 0:
+            try:
+                m = self.bus.recv(timeout=rem)
+            except MalformedFrame:
+                continue
+            if m is None:
+                return None
+            data = bytes(m.data)
+            if self.guard.admit(data, time.monotonic()):
+                return isotp.CanMessage(arbitration_id=m.arbitration_id, data=data,
+                                        dlc=len(data), extended_id=m.is_extended_id)
+        return None
+
+    def _tx(self, m: isotp.CanMessage) -> None:
+        self.bus.send(can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data),
+                                  is_extended_id=False))
+
+
+class GainClient(GainSession):
+    """A tool on a CAN bus: ``with GainClient("socketcan:can0", key=k) as c: c.show()``."""
+
+    def __init__(self, bus_spec: str, timeout_s: float = 15.0, key: bytes | None = None
+                 ) -> None:
+        super().__init__(IsoTpLink(bus_spec), key=key, timeout_s=timeout_s)
+
+    def __enter__(self) -> GainClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.link.close()

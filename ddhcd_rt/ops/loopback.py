@@ -19,6 +19,7 @@ from typing import Any
 
 from ddhcd_rt.config.params import default_params, load_params
 from ddhcd_rt.control.gains import default_gains_path, load
+from ddhcd_rt.runtime.summary import ControllerSummary
 from ddhcd_rt.wire.bus import default_bus
 from ddhcd_rt.wire.protocol import Codec, bus_load
 
@@ -128,11 +129,12 @@ class Nodes:
             raise RuntimeError(f"{who} did not start: {self.stderr(who)[-2000:]}")
         return proc
 
-    def summaries(self) -> tuple[dict[str, Any], dict[str, Any]]:
+    def summaries(self) -> tuple[dict[str, Any], ControllerSummary]:
+        """The rig's summary and the controller's, as the nodes wrote them at their end."""
         try:
             rs = json.loads((self.tmp / "rig.json").read_text())
-            cs = json.loads((self.tmp / "ctl.json").read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+            cs = ControllerSummary.from_dict(json.loads((self.tmp / "ctl.json").read_text()))
+        except (OSError, ValueError) as exc:
             raise RuntimeError(f"a node did not report: {exc}\n"
                                f"rig: {self.stderr('rig')[-2000:]}\n"
                                f"controller: {self.stderr('controller')[-2000:]}") from None
@@ -225,18 +227,8 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
         out["controller_cpu_latency"] = cpu_latency
         if offline:  # with the same gains (a design made for the config lives in tmp)
             out["offline_rms_position_error_m"] = offline_rms(
-                config, gains, reference, duration_s, cs["first_run_sample"], shape)
+                config, gains, reference, duration_s, cs.first_run_sample, shape)
     return judge(out)
-
-
-def state_at_stream_end(cs: dict[str, Any]) -> str:
-    """The controller's state when the rig's stream ended. The end of a stream is a
-    silence, so the controller's last change before its shutdown is a hold on the sample
-    timeout; that one is not the run's result and is passed over."""
-    during = [st_why for _, *st_why in cs["transitions"] if st_why[1] != "shutdown"]
-    if during and during[-1][1] == "sample_timeout":
-        during.pop()
-    return during[-1][0] if during else cs["state"]
 
 
 # the targets of a real-time run (issue 13): what the controller can hold through the
@@ -245,7 +237,7 @@ TARGETS = {"idled_samples": 0, "command_latency_p99_us": 250.0,
            "controller_time_p99_us": 100.0, "rms_vs_offline": 0.02}
 
 
-def report(rs: dict[str, Any], cs: dict[str, Any], *, bus: str, why: str, lockstep: bool,
+def report(rs: dict[str, Any], cs: ControllerSummary, *, bus: str, why: str, lockstep: bool,
            duration_s: float, wall_s: float, stderr: dict[str, str], rig_exit: int,
            controller_exit: int) -> dict[str, Any]:
     """One summary of a loopback from the two nodes' own summaries."""
@@ -263,31 +255,31 @@ def report(rs: dict[str, Any], cs: dict[str, Any], *, bus: str, why: str, lockst
         "bad_commands": rs["bad_commands"],
         "command_latency_us": rs["command_latency_us"],
         "rig_lateness_us": rs["lateness_us"],
-        "controller_compute_us": cs["compute_us"],
-        "controller_compute_phases_us": cs.get("compute_phases_us"),
-        "controller_compute_overruns": cs.get("compute_overruns", 0),
-        "caught_up": cs.get("caught_up", 0),
+        "controller_compute_us": cs.compute_us,
+        "controller_compute_phases_us": cs.compute_phases_us,
+        "controller_compute_overruns": cs.compute_overruns,
+        "caught_up": cs.caught_up,
         # the modelled CAN bus (--bitrate): its load and each id's wait for the wire
         "wire": rs.get("wire"),
         "bus_load": {k: float(v) for k, v in bl["load"].items()},
-        "rms_position_error_m": cs["rms_position_error_m"],
-        "max_position_error_m": cs["max_position_error_m"],
-        "max_pressure_error_bar": cs["max_pressure_error_bar"],
-        "rejected_frames": {"controller": cs["rejected_frames"], "rig": rs["rejected_frames"]},
-        "controller_state": cs["state"],
-        "controller_state_at_stream_end": state_at_stream_end(cs),
-        "first_run_sample": cs["first_run_sample"],
-        "transitions": cs["transitions"][:20],
+        "rms_position_error_m": cs.rms_position_error_m,
+        "max_position_error_m": cs.max_position_error_m,
+        "max_pressure_error_bar": cs.max_pressure_error_bar,
+        "rejected_frames": {"controller": cs.rejected_frames, "rig": rs["rejected_frames"]},
+        "controller_state": cs.state,
+        "controller_state_at_stream_end": cs.state_at_stream_end(),
+        "first_run_sample": cs.first_run_sample,
+        "transitions": cs.transitions[:20],
         "realtime": [line for line in (stderr["controller"] + stderr["rig"]).splitlines()
                      if "real-time:" in line],
         "rig_exit": rig_exit, "controller_exit": controller_exit,
-        "controller": cs, "rig": rs,
+        "controller": cs.to_dict(), "rig": rs,
     }
-    floor = bool(cs.get("timing_floor"))
+    floor = cs.timing_floor
     out["timing_floor"] = floor
     out["worked"] = (rig_exit == 0 and controller_exit == 0 and rs["samples"] > 0
-                     and cs["samples_run"] > 0
-                     and (floor or not math.isnan(cs["rms_position_error_m"])))
+                     and cs.samples_run > 0
+                     and (floor or cs.rms_position_error_m is not None))
     out["ok"] = out["worked"]
     if not out["worked"]:
         out["stderr"] = {k: v[-2000:] for k, v in stderr.items()}

@@ -16,6 +16,7 @@ import math
 import pstats
 import time
 import uuid
+from dataclasses import replace
 from typing import Any
 
 import can
@@ -47,9 +48,8 @@ class _Rig:
 def _node(params: Params, gains: GainSet) -> tuple[ControllerNode, can.BusABC]:
     bus = can.Bus(interface="virtual", channel=f"bench-{uuid.uuid4().hex[:8]}")
     node = ControllerNode(make_controller(params, gains, None), bus,
-                          sample_period_s=params.ddm.sample_period_s,
-                          n_chambers=params.ddm.chambers_per_bank,
-                          plan_horizon=params.hil.plan_horizon, idled_hold=10**9)
+                          hil=replace(params.hil, idled_hold=10**9),
+                          sample_period_s=params.ddm.sample_period_s)
     node.warm_up()
     node.on_ready()
     return node, bus
@@ -69,16 +69,16 @@ def _run(node: ControllerNode, rig: _Rig, k0: int, n: int, sleep_s: float,
         now = time.time()
         for m in frames:
             m.timestamp = now
-        before = node.samples_run
+        before = node.books.samples_run
         if prof is not None:
             prof.enable()
         for m in frames:
             node.on_frame(m)
         if prof is not None:
             prof.disable()
-        assert node.samples_run == before + 1 or k < 3, "the node did not decide"
-        out[i] = node.compute_us[-1] if node.compute_us else math.nan
-        d = node.decisions[-1] if node.decisions else (k + 1, 0, 0)
+        assert node.books.samples_run == before + 1 or k < 3, "the node did not decide"
+        out[i] = node.books.compute_us[-1] if node.books.compute_us else math.nan
+        d = node.books.decisions[-1] if node.books.decisions else (k + 1, 0, 0)
         applied = (d[1], d[2], "fresh", 0)
     return out
 

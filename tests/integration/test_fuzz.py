@@ -124,8 +124,8 @@ def test_controller_node_takes_any_frames_and_only_decides_on_genuine_samples(
     goes): no exception; each frame is accepted, rejected and counted, ignored, or an
     error frame; every command sent is idle or a decision on a complete sample."""
     node = ControllerNode(make_controller(params, gains, None), fake_bus(),
-                          sample_period_s=params.ddm.sample_period_s,
-                          n_chambers=params.ddm.chambers_per_bank, timeout_samples=1e9)
+                          hil=params.hil, sample_period_s=params.ddm.sample_period_s,
+                          timeout_samples=1e9)
     c = P.AliveCounters()
     k, n, errors, gain_frames = 0, 0, 0, 0
     for it in items:
@@ -171,15 +171,12 @@ def test_rig_takes_any_frames_and_applies_only_valid_commands(params, fake_bus, 
 
 
 @pytest.fixture(scope="module")
-def service(params, gains, fake_bus):
-    swaps = []
+def service(params, gains, fake_bus, adopting_loop):
     svc = GainServer(fake_bus(), key=KEY, key_problem="", store=None,
-                      check=make_check(params, gains),
-                      swap=lambda g, src: swaps.append(g) or 1, active=lambda: gains,
-                      source="test", rate_frames_s=1e12)
-    svc.swaps = swaps
+                     check=make_check(params, gains), swaps=adopting_loop(),
+                     active=lambda: gains, source="test", rate_frames_s=1e12)
     yield svc
-    svc.bus.shutdown()
+    svc.transport.bus.shutdown()
 
 
 gain_frames = st.lists(st.binary(min_size=0, max_size=8).map(
@@ -195,16 +192,16 @@ def test_gain_transfer_receiver_takes_any_frames(service, frames):
     random request ever stages or activates a gain set."""
     for m in frames:
         FRAMES["gain_transfer"] += 1
-        service.bus.inbox.append(m)
-        service.stack.process(rx_timeout=0)
-        while (req := service.stack.recv()) is not None:
-            resp = service.answer(bytes(req))
+        service.transport.bus.inbox.append(m)
+        service.transport.stack.process(rx_timeout=0)
+        while (req := service.transport.stack.recv()) is not None:
+            resp = service.service.answer(bytes(req))
             _well_formed(bytes(req), resp)
-    assert service.swaps == [] and not _staged(service)
+    assert service.service.swaps.switches == [] and not _staged(service)
 
 
 def _staged(service):
-    return [c.staged for c in service.clients.values() if c.staged is not None]
+    return [c.staged for c in service.service.clients.values() if c.staged is not None]
 
 
 def _well_formed(req: bytes, resp: bytes | None) -> None:
@@ -228,11 +225,11 @@ def test_gain_service_handler_refuses_random_requests(service, reqs):
     for sid, tail in reqs:
         FRAMES["gain_requests"] += 1
         req = bytes([sid]) + tail
-        resp = service.answer(req)
+        resp = service.service.answer(req)
         _well_formed(req, resp)
         if resp is not None and sid in (gp.SID_DOWNLOAD, gp.SID_EXIT, gp.SID_ROUTINE):
             assert resp[0] == gp.NEGATIVE  # no MAC over a fresh seed: never accepted
-    assert service.swaps == [] and not _staged(service)
+    assert service.service.swaps.switches == [] and not _staged(service)
 
 
 def test_zz_at_least_100000_frames_went_through():

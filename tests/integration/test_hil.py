@@ -28,8 +28,8 @@ def run_pair(params, gains, seconds=1.0, edit=None, record=None, fake_bus=None):
         rig_bus = fake_bus(inner=rig_bus, edit=edit)
     rig = RigNode(params, rig_bus, realtime=False, duration_s=seconds, lockstep_timeout_s=2.0)
     node = ControllerNode(make_controller(params, gains, None), ctl_bus,
-                          sample_period_s=params.ddm.sample_period_s,
-                          n_chambers=params.ddm.chambers_per_bank, end_after_silence_s=5.0,
+                          hil=params.hil, sample_period_s=params.ddm.sample_period_s,
+                          end_after_silence_s=5.0,
                           timeout_samples=1000, record=record,
                           realtime=False)  # lock-step: no deadlines
     out = {}
@@ -46,13 +46,13 @@ def test_virtual_loop_tracks_and_is_deterministic(params, gains):
     r1, c1, n1 = run_pair(params, gains, 1.5)
     r2, c2, n2 = run_pair(params, gains, 1.5)
     assert r1["samples"] == 750 and r1["missing_commands"] == 0 and r1["bad_commands"] == 0
-    assert c1["rejected_frames"] == {} and r1["rejected_frames"] == {}
-    assert c1["rms_position_error_m"] < 0.006
-    assert n1.decisions == n2.decisions  # lock-step: the same decisions, every sample
+    assert c1.rejected_frames == {} and r1["rejected_frames"] == {}
+    assert c1.rms_position_error_m < 0.006
+    assert n1.books.decisions == n2.books.decisions  # lock-step: the same decisions, every sample
     # and the same as the offline loop with the wire's quantisation
-    off = simulate(params, gains, None, 1.5, start_sample=c1["first_run_sample"], wire=True)
-    hil = np.array([(m_p, m_r) for _, m_p, m_r in n1.decisions])
-    k0 = c1["first_run_sample"]
+    off = simulate(params, gains, None, 1.5, start_sample=c1.first_run_sample, wire=True)
+    hil = np.array([(m_p, m_r) for _, m_p, m_r in n1.books.decisions])
+    k0 = c1.first_run_sample
     assert np.array_equal(hil[: 748 - k0], off.decisions[k0: 748].astype(int))
 
 
@@ -78,15 +78,15 @@ def _flip_pressure_of_sample(target):
 def test_bad_crc_is_counted_never_used_and_the_loop_recovers(params, gains, fake_bus):
     r, c, node = run_pair(params, gains, 1.0, edit=_flip_pressure_of_sample(300),
                           fake_bus=fake_bus)
-    assert c["rejected_frames"].get("bad_crc") == 1
-    states = [(k, s, why) for k, s, why in c["transitions"]]
+    assert c.rejected_frames.get("bad_crc") == 1
+    states = [(k, s, why) for k, s, why in c.transitions]
     hold = [t for t in states if t[1] == "HOLD"]
     assert hold and hold[0][2] in ("e2e_error", "incomplete_sample")
     assert 299 <= hold[0][0] <= 301
     resumed = [t for t in states if t[1] == "RUN" and t[0] > hold[0][0]]
     assert resumed and resumed[0][0] - hold[0][0] <= 5
     # the corrupted sample was never decided on: its command was the idle fallback
-    decided = {k for k, _, _ in node.decisions}
+    decided = {k for k, _, _ in node.books.decisions}
     corrupted = 300
     assert corrupted in decided - {corrupted + 1} and corrupted + 1 not in decided
     assert r["missing_commands"] == 0  # the rig got a command for every sample
@@ -107,10 +107,10 @@ def test_foreign_frames_and_wrong_sample_are_rejected(params, gains, fake_bus):
         return out
 
     r, c, node = run_pair(params, gains, 1.0, edit=edit, fake_bus=fake_bus)
-    rej = c["rejected_frames"]
+    rej = c.rejected_frames
     assert rej.get("unknown_id") == 1 and rej.get("bad_dlc") == 1
     assert rej.get("wrong_sample", 0) + rej.get("stale", 0) >= 1
-    assert c["samples_run"] > 400
+    assert c.samples_run > 400
 
 
 def test_two_processes_over_udp_multicast_lockstep(params):
@@ -148,24 +148,3 @@ def test_record_writes_a_python_can_log_of_both_directions(params, gains, tmp_pa
         seen[d.name] = seen.get(d.name, 0) + 1
     assert seen["SHAFT"] == seen["PRESSURE"] == seen["POSITION"] == r["samples"] == 100
     assert seen["VALVE_CMD"] >= 99 and seen.get("CTRL_STATUS", 0) >= 1
-
-
-def test_state_at_stream_end_ignores_the_hold_after_the_last_sample():
-    from ddhcd_rt.ops.loopback import state_at_stream_end
-
-    cs = {"state": "HOLD", "transitions": [
-        [-1, "READY", "waiting_for_stream"], [2, "RUN", "none"], [40, "HOLD", "e2e_error"],
-        [43, "RUN", "none"], [99, "HOLD", "sample_timeout"], [99, "HOLD", "shutdown"]]}
-    assert state_at_stream_end(cs) == "RUN"
-    # the end-of-stream timeout logged a few samples before the rig's last (a stall near
-    # the end: a CI run of the kill-plant fault test saw it at 747 of 750)
-    cs["transitions"][4][0] = 95
-    assert state_at_stream_end(cs) == "RUN"
-    # a hold of another kind before the final silence is the state the stream ended in
-    cs["transitions"].insert(4, [95, "HOLD", "incomplete_sample"])
-    assert state_at_stream_end(cs) == "HOLD"
-    # a run that never got back to RUN after a silence in the middle stays HOLD
-    cs["transitions"] = [[2, "RUN", "none"], [50, "HOLD", "sample_timeout"],
-                         [52, "HOLD", "incomplete_sample"], [99, "HOLD", "sample_timeout"],
-                         [99, "HOLD", "shutdown"]]
-    assert state_at_stream_end(cs) == "HOLD"

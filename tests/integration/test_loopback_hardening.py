@@ -14,7 +14,7 @@ import time
 import can
 import pytest
 
-from ddhcd_rt.config.params import load_params
+from ddhcd_rt.config.params import default_params, load_params
 from ddhcd_rt.control.law import Controller
 from ddhcd_rt.runtime.node import ControllerNode
 from ddhcd_rt.wire import protocol as P
@@ -29,7 +29,7 @@ def test_item4_a_malformed_datagram_is_one_rejected_frame_not_a_bus_outage(param
     group = f"239.255.{random.randint(0, 255)}.{random.randint(1, 254)}"
     bus = open_bus(f"udp_multicast:{group}", receive_ids=P.CTRL_RECEIVES)
     node = ControllerNode(Controller(gains, 20, lambda t: 0.1, 40e5, 0.002), bus,
-                          sample_period_s=0.002, n_chambers=20, duration_s=1.5)
+                          hil=default_params().hil, sample_period_s=0.002, duration_s=1.5)
     out = {}
     t = threading.Thread(target=lambda: out.setdefault("c", node.run()))
     t.start()
@@ -43,8 +43,8 @@ def test_item4_a_malformed_datagram_is_one_rejected_frame_not_a_bus_outage(param
     t.join(timeout=30)
     bus.shutdown()
     c = out["c"]
-    assert c["rejected_frames"].get("malformed", 0) >= 4000
-    assert not [tr for tr in c["transitions"] if tr[2] == "bus_error"]
+    assert c.rejected_frames.get("malformed", 0) >= 4000
+    assert not [tr for tr in c.transitions if tr[2] == "bus_error"]
 
 def test_item6_a_fault_run_whose_rig_does_not_start_leaves_nothing_running(monkeypatch):
     from ddhcd_rt.ops import faults, loopback

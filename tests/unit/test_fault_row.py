@@ -11,6 +11,7 @@ import pytest
 
 from ddhcd_rt.ops.faults.kinds import REGISTRY, Fault
 from ddhcd_rt.ops.faults.runner import idle_causes, row
+from ddhcd_rt.runtime.summary import ControllerSummary
 
 TS, MARGIN, H, HOLD = 0.002, 0.3e-3, 6, 3e-3
 T0 = 100.0
@@ -21,11 +22,13 @@ def _summaries(events, hold_at=0.0045):
     gw = {"start_sample": 500, "t_start": t0, "t_end": t0 + 0.5, "injected": {},
           "first_hit": {"to_ctl": (t0 + 0.003, 503), "to_rig": (t0 + 0.001, 501)},
           "drift_mm": None, "creep_mm": None, "error": None}
-    cs = {"transitions": [[-1, "READY", "waiting_for_stream"], [2, "RUN", "none"],
-                          [504, "HOLD", "e2e_error"], [510, "RUN", "none"]],
-          "transition_t": [0.0, 0.1, t0 + hold_at, t0 + 0.02],
-          "rejected_frames": {"bad_crc": 3}, "max_position_error_m": 1e-4, "holds": 1,
-          "compute_us": {}, "samples_run": 1000, "resyncs": 0}
+    cs = ControllerSummary(
+        gains_id="ab", state="RUN", last_sample=1000,
+        transitions=[(-1, "READY", "waiting_for_stream"), (2, "RUN", "none"),
+                     (504, "HOLD", "e2e_error"), (510, "RUN", "none")],
+        transition_t=[0.0, 0.1, t0 + hold_at, t0 + 0.02],
+        rejected_frames={"bad_crc": 3}, max_position_error_m=1e-4, holds=1,
+        compute_us={}, samples_run=1000, resyncs=0)
     rs = {"command_events": [(k, kind, t0 + dt) for k, kind, dt in events],
           "rejected_frames": {}, "missing_commands": 0,
           "applied": {"fresh": 990, "idled": 0, "planned": 0}, "late_commands": 0,
@@ -64,7 +67,7 @@ def test_a_node_stalled_by_the_machine_still_noticed_at_the_first_frame_it_took(
     assert r["controller_detection_stream_samples"] == 1   # HOLD at 504, first hit 503
     # one that let five samples of the fault go by is late in the stream too
     gw, rs, cs = _summaries([], hold_at=0.0045)
-    cs["transitions"][2][0] = 508
+    cs.transitions[2] = (508, "HOLD", "e2e_error")
     slow = row(REGISTRY["corrupt"](Fault("corrupt")), gw, rs, cs, ts=TS, margin_s=MARGIN,
                horizon=H, rig_exit=0, controller_exit=0,
                stderr={"rig": "", "controller": ""}, wall_s=1.0, buses=("a", "b"))

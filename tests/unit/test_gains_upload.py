@@ -4,13 +4,16 @@ persisted, swapped without a bump, shown, rolled back; the store survives a kill
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 import subprocess
 import sys
 import threading
 import time
 import uuid
+from collections import deque
 
 import can
 import isotp
@@ -19,11 +22,12 @@ import pytest
 
 from ddhcd_rt.config.params import load_params
 from ddhcd_rt.control.gains import default_gains_path, gain_set_id
-from ddhcd_rt.ops.gain_client import GainClient
+from ddhcd_rt.ops.gain_client import GainClient, GainSession
 from ddhcd_rt.ops.simulate import make_controller
-from ddhcd_rt.runtime.gain_server import attach, make_check
+from ddhcd_rt.runtime.gain_server import gain_service, make_check
 from ddhcd_rt.runtime.gain_store import GainStore
 from ddhcd_rt.runtime.node import ControllerNode
+from ddhcd_rt.runtime.swap import GainSwaps
 from ddhcd_rt.wire import gain_transfer as gp
 from ddhcd_rt.wire.bus import open_bus
 
@@ -40,47 +44,29 @@ ACTIVATE = bytes([gp.SID_ROUTINE, 0x01]) + gp.RID_ACTIVATE.to_bytes(2, "big")
 SEED = bytes([gp.SID_SECURITY, 0x01])
 
 
-class Tool:
-    """A tool talking to a GainServer's handler directly (no bus): requests built and
-    answers checked as GainClient does."""
+class ServiceLink:
+    """The gain service itself as a session's link (no bus): each request answered at
+    once, the answer queued for ``recv``."""
 
-    def __init__(self, svc, key, client=None):
-        self.svc, self.key = svc, key
-        self.client = client or os.urandom(gp.CLIENT_LEN)
+    def __init__(self, svc):
+        self.svc, self.answers = svc, deque()
 
-    def raw(self, head, body=b"", signed=False, seed=None):
-        nonce = os.urandom(gp.NONCE_LEN)
-        tag = b""
-        if signed:
-            seed = self.seed() if seed is None else seed
-            tag = gp.mac(self.key, seed, head, self.client, nonce, body)
-        return gp.build_request(head, self.client, nonce, body, tag)
+    def send(self, req):
+        resp = self.svc.answer(req)
+        if resp is not None:
+            self.answers.append(resp)
 
-    def answer(self, head, body=b"", signed=False, seed=None):
-        """(positive, body) of the service's answer, its MAC checked with its own key."""
-        req = self.raw(head, body, signed, seed)
-        return gp.open_response(req, self.svc.answer(req), self.svc.key)
+    def recv(self, timeout_s):
+        return self.answers.popleft() if self.answers else None
 
-    def seed(self):
-        pos, body = self.answer(SEED)
-        assert pos, body
-        return body[:gp.SEED_LEN]
 
-    def write(self, payload, seed=None):
-        """Download ``payload`` in blocks; (positive, body) of the exit (or of the first
-        refusal)."""
-        import hashlib
+def _session(svc, key=None, client=None):
+    return GainSession(ServiceLink(svc), key=key, timeout_s=1.0, client=client)
 
-        head = len(payload).to_bytes(4, "big") + hashlib.sha256(payload).digest()
-        pos, body = self.answer(DOWNLOAD, head, signed=True, seed=seed)
-        if not pos:
-            return pos, body
-        for i, at in enumerate(range(0, len(payload), gp.BLOCK_BYTES)):
-            block = payload[at:at + gp.BLOCK_BYTES]
-            pos, body = self.answer(bytes([gp.SID_TRANSFER, i + 1]), gp.crc32(block) + block)
-            if not pos:
-                return pos, body
-        return self.answer(bytes([gp.SID_EXIT]))
+
+def _announce(payload):
+    """The body of a RequestDownload of ``payload``: its size and SHA-256."""
+    return len(payload).to_bytes(4, "big") + hashlib.sha256(payload).digest()
 
 
 class Controller:
@@ -90,12 +76,13 @@ class Controller:
         self.channel = f"virtual:gains-{uuid.uuid4().hex[:8]}"
         g = gains
         self.bus = can.Bus(interface="virtual", channel=self.channel.split(":", 1)[1])
-        self.node = ControllerNode(make_controller(params, g, None), self.bus,
-                                   sample_period_s=params.ddm.sample_period_s,
-                                   n_chambers=params.ddm.chambers_per_bank)
         self.store = GainStore(tmp_path / "state")
-        self.service = attach(self.node, make_check(params, g), self.store, key_file,
-                              "file:default", self.channel)
+        ctl, swaps = make_controller(params, g, None), GainSwaps()
+        self.service = gain_service(make_check(params, g), self.store, key_file,
+                                    "file:default", self.channel, swaps, lambda: ctl.g)
+        self.node = ControllerNode(ctl, self.bus, hil=params.hil,
+                                   sample_period_s=params.ddm.sample_period_s,
+                                   gain_service=self.service, swaps=swaps)
         self.t = threading.Thread(target=self.node.run)
 
     def __enter__(self):
@@ -150,7 +137,7 @@ def test_good_upload_is_persisted_swapped_shown_and_rolled_back(ctl, soft_doc):
         assert back["id"] == DEFAULT["id"] and c.show()["source"] == "rollback"
     assert ctl.node.ctl.g.id == DEFAULT["id"]
     assert json.loads((ctl.store.dir / "previous.json").read_text())["id"] == soft_doc["id"]
-    assert [s["id"] for s in ctl.node.gain_switches] == [soft_doc["id"], DEFAULT["id"]]
+    assert [s["id"] for s in ctl.node.swaps.switches] == [soft_doc["id"], DEFAULT["id"]]
     assert ctl.store.last_activation()["source"] == "rollback"
 
 
@@ -164,8 +151,11 @@ def test_wrong_key_is_refused(ctl, soft_doc, tmp_path):
     assert ei.value.nrc == "not_authentic"
     assert ctl.node.ctl.g.id == DEFAULT["id"]
     # a download signed with another key is refused by the controller
-    tool = Tool(ctl.service, other)
-    pos, body = tool.write(gp.pack_gains(soft_doc), seed=tool.seed())
+    svc = ctl.service.service
+    tool = _session(svc, key=other)
+    seed = _session(svc, client=tool.client).seed()   # the seed's answer taken on trust
+    req = tool.build(DOWNLOAD, _announce(gp.pack_gains(soft_doc)), signed=True, seed=seed)
+    pos, body = gp.open_response(req, svc.answer(req), svc.key)  # read with the right key
     assert not pos and body[0] == gp.NRC["invalid_key"]
     assert b"authentication failed: wrong key" in body
     assert ctl.node.ctl.g.id == DEFAULT["id"]
@@ -173,11 +163,7 @@ def test_wrong_key_is_refused(ctl, soft_doc, tmp_path):
 
 def test_tampered_payload_is_refused(ctl, soft_doc):
     def tampered(c):
-        payload = gp.pack_gains(soft_doc)
-        import hashlib
-
-        head = len(payload).to_bytes(4, "big") + hashlib.sha256(payload).digest()
-        req = bytearray(c.build(DOWNLOAD, head, signed=True))
+        req = bytearray(c.build(DOWNLOAD, _announce(gp.pack_gains(soft_doc)), signed=True))
         req[-5] ^= 0x01  # one bit of the announced SHA-256 changed on the way
         c.send(bytes(req))
 
@@ -185,35 +171,28 @@ def test_tampered_payload_is_refused(ctl, soft_doc):
 
 
 def test_a_changed_block_is_sent_again_and_a_forged_one_refused(ctl, soft_doc):
-    svc, payload = ctl.service, gp.pack_gains(soft_doc)
-    import hashlib
-
-    tool = Tool(svc, ctl.key)
-    head = len(payload).to_bytes(4, "big") + hashlib.sha256(payload).digest()
-    assert tool.answer(DOWNLOAD, head, signed=True)[0]
+    payload = gp.pack_gains(soft_doc)
+    tool = _session(ctl.service.service, key=ctl.key)
+    tool.request(DOWNLOAD, _announce(payload), signed=True)
     block = payload[:gp.BLOCK_BYTES]
     changed = bytes([block[0] ^ 0x10]) + block[1:]
-    pos, body = tool.answer(bytes([gp.SID_TRANSFER, 1]), gp.crc32(block) + changed)
-    assert not pos and body[0] == gp.NRC["transfer_data_suspended"]
-    assert b"arrived changed" in body
+    with pytest.raises(gp.Refused, match="arrived changed") as ei:
+        tool.request(bytes([gp.SID_TRANSFER, 1]), gp.crc32(block) + changed)
+    assert ei.value.nrc == "transfer_data_suspended"
     # an attacker who recomputes the CRC: the block is kept, but the exit checks the
     # payload against the SHA-256 of the authenticated download request
-    assert tool.answer(bytes([gp.SID_TRANSFER, 1]), gp.crc32(changed) + changed)[0]
+    tool.request(bytes([gp.SID_TRANSFER, 1]), gp.crc32(changed) + changed)
     for i, at in enumerate(range(gp.BLOCK_BYTES, len(payload), gp.BLOCK_BYTES)):
         b = payload[at:at + gp.BLOCK_BYTES]
-        assert tool.answer(bytes([gp.SID_TRANSFER, i + 2]), gp.crc32(b) + b)[0]
-    pos, body = tool.answer(bytes([gp.SID_EXIT]))
-    assert not pos and b"not the one announced (SHA-256)" in body
+        tool.request(bytes([gp.SID_TRANSFER, i + 2]), gp.crc32(b) + b)
+    with pytest.raises(gp.Refused, match=r"not the one announced \(SHA-256\)"):
+        tool.request(bytes([gp.SID_EXIT]))
     assert ctl.node.ctl.g.id == DEFAULT["id"]
 
 
 def test_replayed_upload_is_refused(ctl, soft_doc):
     def replay(c):
-        import hashlib
-
-        payload = gp.pack_gains(soft_doc)
-        req = c.build(DOWNLOAD, len(payload).to_bytes(4, "big")
-                      + hashlib.sha256(payload).digest(), signed=True)
+        req = c.build(DOWNLOAD, _announce(gp.pack_gains(soft_doc)), signed=True)
         c.send(req)  # accepted once
         c.send(req)  # the same bytes again: the seed is used up
 
@@ -242,8 +221,8 @@ def test_truncated_transfer_is_detected_and_counted(ctl):
     finally:
         bus.shutdown()
     t_end = time.monotonic() + 10
-    while not ctl.service.transfer_errors and time.monotonic() < t_end:
-        ctl.service._stop.wait(0.01)  # the controller's receive timeout is 1 s
+    while not ctl.service.transport.transfer_errors and time.monotonic() < t_end:
+        ctl.service.transport._stop.wait(0.01)  # the controller's receive timeout is 1 s
     with GainClient(ctl.channel, key=ctl.key) as c:
         info = c.show()
     assert info["transfer_errors"] == {"transfer_incomplete": 1}
@@ -371,21 +350,28 @@ def test_isotp_address_is_the_dbc_pair():
 
 
 
+class _StalledLoop(GainSwaps):
+    """A loop that never reaches its next sample boundary: every request is withdrawn."""
+
+    def request(self, gains, source, timeout_s=5.0):
+        return super().request(gains, source, timeout_s=0.0)
+
+
 def test_activation_the_loop_does_not_take_is_refused(params, gains, tmp_path, soft_doc):
     """A loop that does not reach a sample boundary in time (stalled): the activation is
     answered with a refusal, and the running set is reported as still active."""
-    from ddhcd_rt.runtime.gain_server import GainServer
+    from ddhcd_rt.runtime.gain_service import GainService
 
     g0 = gains
     key = _key(tmp_path / "key")
-    svc = GainServer(None, key=key, key_problem="", store=GainStore(tmp_path / "s"),
-                      check=make_check(params, g0), swap=lambda g, s: -1,
+    svc = GainService(key=key, key_problem="", store=GainStore(tmp_path / "s"),
+                      check=make_check(params, g0), swaps=_StalledLoop(),
                       active=lambda: g0, source="file")
-    tool = Tool(svc, key)
-    assert tool.write(gp.pack_gains(soft_doc))[0]
-    pos, body = tool.answer(ACTIVATE, soft_doc["id"].encode(), signed=True)
-    assert not pos and body[0] == gp.NRC["conditions_not_correct"]
-    assert f"{g0.id} stays active" in body[1:].decode()
+    tool = _session(svc, key=key)
+    assert tool.write(gp.pack_gains(soft_doc)) == soft_doc["id"]
+    with pytest.raises(gp.Refused, match=f"{g0.id} stays active") as ei:
+        tool.request(ACTIVATE, soft_doc["id"].encode(), signed=True)
+    assert ei.value.nrc == "conditions_not_correct"
     assert svc.info()["active_id"] == g0.id and svc.accepted == 0
 
 
@@ -395,26 +381,26 @@ def test_a_swap_the_loop_never_takes_is_withdrawn(params, gains, soft_doc):
     g0 = gains
     g1 = validate(soft_doc, params.fingerprint(), params.ddm.sample_period_s)
     with can.Bus(interface="virtual", channel=f"swap-{uuid.uuid4().hex[:6]}") as bus:
-        node = ControllerNode(make_controller(params, g0, None), bus, sample_period_s=0.002,
-                              n_chambers=20)  # its loop is not running
-        assert node.request_swap(g1, "upload", timeout_s=0.05) == -1
-        assert node._swap is None and node.ctl.g.id == g0.id
+        node = ControllerNode(make_controller(params, g0, None), bus, hil=params.hil,
+                              sample_period_s=0.002)  # its loop is not running
+        assert node.swaps.request(g1, "upload", timeout_s=0.05) == -1
+        assert not node.swaps.pending and node.ctl.g.id == g0.id
         node._apply_swap(7)  # a loop iteration after the withdrawal changes nothing
-        assert node.ctl.g.id == g0.id and node.gain_switches == []
+        assert node.ctl.g.id == g0.id and node.swaps.switches == []
 
 
 # -- issue 11, item 3: the gain-upload protocol under a second tool and a hostile bus -------
 @pytest.fixture
-def svc(params, gains, tmp_path):
+def svc(params, gains, tmp_path, adopting_loop):
     """A gain service on its own (no loop): swaps are recorded, the loop takes each."""
-    from ddhcd_rt.runtime.gain_server import GainServer
+    from ddhcd_rt.runtime.gain_service import GainService
 
     g0 = gains
     key = _key(tmp_path / "key")
     active = [g0]
-    s = GainServer(None, key=key, key_problem="", store=GainStore(tmp_path / "s"),
+    s = GainService(key=key, key_problem="", store=GainStore(tmp_path / "s"),
                     check=make_check(params, g0),
-                    swap=lambda g, src: active.__setitem__(0, g) or 100,
+                    swaps=adopting_loop(100, on_adopt=lambda g: active.__setitem__(0, g)),
                     active=lambda: active[0], source="file")
     s.key_bytes = key
     return s
@@ -423,44 +409,50 @@ def svc(params, gains, tmp_path):
 def test_item3_activation_activates_the_set_its_sender_staged(svc, soft_doc):
     """Operator 1 stages A, operator 2 stages B, operator 1 activates: A is live (the MAC
     binds the id of the set it activates; staging is per tool)."""
-    op1, op2 = Tool(svc, svc.key_bytes), Tool(svc, svc.key_bytes)
+    op1, op2 = _session(svc, key=svc.key_bytes), _session(svc, key=svc.key_bytes)
     a, b = DEFAULT, soft_doc
-    assert op1.write(gp.pack_gains(a)) == (True, a["id"].encode())
-    assert op2.write(gp.pack_gains(b)) == (True, b["id"].encode())
-    assert op1.answer(ACTIVATE, a["id"].encode(), signed=True)[0]
+    assert op1.write(gp.pack_gains(a)) == a["id"]
+    assert op2.write(gp.pack_gains(b)) == b["id"]
+    assert op1.routine(gp.RID_ACTIVATE, a["id"])["id"] == a["id"]
     assert svc.active().id == a["id"]
     # an activation naming a set the sender did not stage is refused, nothing changes
-    pos, body = op1.answer(ACTIVATE, b["id"].encode(), signed=True)
-    assert not pos and b"nothing staged" in body
-    pos, body = op2.answer(ACTIVATE, a["id"].encode(), signed=True)
-    assert not pos and f"is not the one this tool staged ({b['id']})".encode() in body
+    with pytest.raises(gp.Refused, match="nothing staged"):
+        op1.routine(gp.RID_ACTIVATE, b["id"])
+    with pytest.raises(gp.Refused, match=re.escape(
+            f"is not the one this tool staged ({b['id']})")):
+        op2.routine(gp.RID_ACTIVATE, a["id"])
     assert svc.active().id == a["id"]
-    assert op2.answer(ACTIVATE, b["id"].encode(), signed=True)[0]
+    assert op2.routine(gp.RID_ACTIVATE, b["id"])["id"] == b["id"]
     assert svc.active().id == b["id"]
 
 
 def test_item3_a_foreign_seed_request_does_not_break_an_operators_write(svc, soft_doc):
-    op, stranger = Tool(svc, svc.key_bytes), Tool(svc, None)
+    op, stranger = _session(svc, key=svc.key_bytes), _session(svc)
+    announce = _announce(gp.pack_gains(soft_doc))
     seed = op.seed()
-    pos, _ = stranger.answer(SEED)  # any node may ask for a seed: its own
-    assert pos
-    assert op.write(gp.pack_gains(soft_doc), seed=seed)[0]  # still good
+    assert len(stranger.seed()) == gp.SEED_LEN  # any node may ask for a seed: its own
+    op.send(op.build(DOWNLOAD, announce, signed=True, seed=seed))  # still good
     # a seed request that does use the operator's client id says what happened
     seed = op.seed()
-    Tool(svc, None, client=op.client).answer(SEED)
-    pos, body = op.write(gp.pack_gains(soft_doc), seed=seed)
-    assert not pos and body[0] == gp.NRC["request_sequence_error"]
-    assert b"replaced by a later seed request with the same client id" in body
+    _session(svc, client=op.client).seed()
+    with pytest.raises(gp.Refused, match="replaced by a later seed request with the same "
+                                         "client id") as ei:
+        op.send(op.build(DOWNLOAD, announce, signed=True, seed=seed))
+    assert ei.value.nrc == "request_sequence_error"
 
 
 def test_item3_answers_are_matched_to_their_request_and_authenticated(svc):
-    tool = Tool(svc, svc.key_bytes)
-    req = tool.raw(SEED)
+    tool = _session(svc, key=svc.key_bytes)
+    req = tool.build(SEED)
     resp = svc.answer(req)
     assert gp.open_response(req, resp, svc.key_bytes)[0]
     # another request's answer (another tool, or this tool's earlier request) is not taken
-    assert gp.open_response(tool.raw(SEED), resp, svc.key_bytes) is None
-    assert gp.open_response(Tool(svc, None).raw(SEED), resp, svc.key_bytes) is None
+    assert gp.open_response(tool.build(SEED), resp, svc.key_bytes) is None
+    assert gp.open_response(_session(svc).build(SEED), resp, svc.key_bytes) is None
+    # a session on a link that also carries another tool's answers takes only its own
+    other = _session(svc, key=svc.key_bytes)
+    other.link.answers.append(resp)
+    assert len(other.seed()) == gp.SEED_LEN and other.ignored == 1
     # a node without the key answering in the controller's place: not authentic
     r = gp.parse_request(req)
     forged = gp.positive(r, b"\x00" * gp.SEED_LEN, None)
@@ -489,26 +481,28 @@ def test_item3_two_tools_on_one_bus_each_get_their_own_answers(ctl, soft_doc):
 
 
 def test_item3_malformed_requests_are_not_answered_and_logs_are_bounded(params, gains, tmp_path,
-                                                                         caplog):
-    from ddhcd_rt.runtime.gain_server import GainServer
+                                                                         caplog, adopting_loop):
+    from ddhcd_rt.runtime.gain_service import GainService
 
     g0 = gains
-    s = GainServer(None, key=_key(tmp_path / "key"), key_problem="", store=None,
-                   check=make_check(params, g0), swap=lambda g, src: 1,
-                   active=lambda: g0, source="file")
-    caplog.set_level("INFO", logger="ddhcd_rt.runtime.gain_server")
+    s = GainService(key=_key(tmp_path / "key"), key_problem="", store=None,
+                    check=make_check(params, g0), swaps=adopting_loop(),
+                    active=lambda: g0, source="file")
+    caplog.set_level("INFO", logger="ddhcd_rt.runtime.gain_service")
     rng = np.random.default_rng(3)
     for _ in range(5000):
         assert s.answer(bytes(rng.integers(0, 256, rng.integers(0, 16)))) is None \
             or True
     answered = sum(s.refused.values())
     assert s.malformed + answered == 5000 and s.malformed > 4000
-    lines = [r for r in caplog.records if r.name == "ddhcd_rt.runtime.gain_server"]
+    lines = [r for r in caplog.records if r.name == "ddhcd_rt.runtime.gain_service"]
     assert len(lines) <= 10, lines  # one line per kind of event per 10 s
 
 
-def test_item3_gain_frames_beyond_a_transfers_rate_are_dropped_and_counted(params, gains):
-    from ddhcd_rt.runtime.gain_server import RATE_BURST, GainServer
+def test_item3_gain_frames_beyond_a_transfers_rate_are_dropped_and_counted(params, gains,
+                                                                           adopting_loop):
+    from ddhcd_rt.runtime.gain_server import GainServer
+    from ddhcd_rt.runtime.gain_transport import RATE_BURST
 
     # a flow-control frame: the guard passes it
     m = can.Message(arbitration_id=gp.GAIN_REQ, data=bytes([0x30, 0, 0, 0, 0, 0, 0, 0]),
@@ -521,18 +515,18 @@ def test_item3_gain_frames_beyond_a_transfers_rate_are_dropped_and_counted(param
         with can.Bus(interface="virtual", channel=channel) as mine, \
                 can.Bus(interface="virtual", channel=channel) as other:
             s = GainServer(mine, key=None, key_problem="none", store=None,
-                           check=make_check(params, gains), swap=lambda g, src: 1,
+                           check=make_check(params, gains), swaps=adopting_loop(),
                            active=lambda: gains, source="file")
             t0 = time.monotonic()
             for _ in range(n):
                 other.send(m)
             sent_in = time.monotonic() - t0
             handed_on = 0
-            while s._rx(0.0) is not None:
+            while s.transport._rx(0.0) is not None:
                 handed_on += 1
                 if read_pause_s:
                     time.sleep(read_pause_s)   # the slow reader (not a synchronisation)
-        return handed_on, s.dropped["rate"], sent_in
+        return handed_on, s.transport.dropped["rate"], sent_in
 
     handed_on, dropped, sent_in = flood(10_000, 0.0)
     assert handed_on + dropped == 10_000

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from ddhcd_rt.config.args import dumps
-from ddhcd_rt.config.params import load_params
+from ddhcd_rt.config.params import default_params, load_params
 from ddhcd_rt.control.gains import default_gains_path, gain_set_id, load
 from ddhcd_rt.control.law import Controller
 from ddhcd_rt.control.references import position_reference
@@ -86,8 +86,8 @@ def test_item2_the_law_decides_idle_on_a_non_finite_value_and_the_node_holds(par
     watch = open_bus(f"virtual:{ch}")  # all frames (a filter would end recv(timeout=0) early)
     rig = RigNode(params, rig_bus, realtime=False, duration_s=0.6, lockstep_timeout_s=2.0)
     ctl = Controller(gains, params.ddm.chambers_per_bank, ref, 40e5, params.ddm.sample_period_s)
-    node = ControllerNode(ctl, ctl_bus, sample_period_s=params.ddm.sample_period_s,
-                          n_chambers=params.ddm.chambers_per_bank, end_after_silence_s=1.0,
+    node = ControllerNode(ctl, ctl_bus, hil=params.hil,
+                          sample_period_s=params.ddm.sample_period_s, end_after_silence_s=1.0,
                           timeout_samples=1000, realtime=False)
     out = {}
     t = threading.Thread(target=lambda: out.setdefault("c", node.run()))
@@ -103,12 +103,12 @@ def test_item2_the_law_decides_idle_on_a_non_finite_value_and_the_node_holds(par
     for b in (rig_bus, ctl_bus, watch):
         b.shutdown()
     c = out["c"]
-    assert ("HOLD" in {s for _, s, _ in c["transitions"]}
-            and any(why == "non_finite" for _, _, why in c["transitions"]))
+    assert ("HOLD" in {s for _, s, _ in c.transitions}
+            and any(why == "non_finite" for _, _, why in c.transitions))
     nan_from = int(0.3 / params.ddm.sample_period_s) + 1
     late = [v for k, v in modes.items() if k > nan_from + 1]
     assert late and all(v == (0, 0) for v in late)   # idle on the wire, every sample
-    assert ctl.faults > 0 and c["samples_run"] < 300
+    assert ctl.faults > 0 and c.samples_run < 300
 
 
 def test_item2_metrics_and_results_are_strict_json(tmp_path):
@@ -386,15 +386,15 @@ def test_item6_transitions_keep_the_last_ones(params, gains):
 
     with can.Bus(interface="virtual", channel=uuid.uuid4().hex) as bus:
         node = ControllerNode(Controller(gains, 20, lambda t: 0.1, 40e5, 0.002), bus,
-                              sample_period_s=0.002, n_chambers=20)
+                              hil=default_params().hil, sample_period_s=0.002)
         S, R = P.State, P.Reason
-        node._set(S.RUN, R.none, 3)
+        node.sup.set(S.RUN, R.none, 3)
         for k in range(4, 4 + 3 * TRANSITIONS):
-            node._set(S.HOLD if k % 2 else S.RUN, R.sample_timeout if k % 2 else R.none, k)
+            node.sup.set(S.HOLD if k % 2 else S.RUN, R.sample_timeout if k % 2 else R.none, k)
         s = node.summary()
-    assert len(s["transitions"]) == len(s["transition_t"]) == TRANSITIONS
-    assert s["transitions"][-1][0] == 3 + 3 * TRANSITIONS   # the last, not the first
-    assert s["first_run_sample"] == 3
+    assert len(s.transitions) == len(s.transition_t) == TRANSITIONS
+    assert s.transitions[-1][0] == 3 + 3 * TRANSITIONS   # the last, not the first
+    assert s.first_run_sample == 3
 
 
 def test_item6_a_set_the_loop_cannot_adopt_is_refused_and_the_loop_goes_on(params, gains):
@@ -405,11 +405,12 @@ def test_item6_a_set_the_loop_cannot_adopt_is_refused_and_the_loop_goes_on(param
     ch = uuid.uuid4().hex
     with can.Bus(interface="virtual", channel=ch) as bus:
         node = ControllerNode(Controller(gains, 20, lambda t: 0.1, 40e5, 0.002), bus,
-                              sample_period_s=0.002, n_chambers=20, duration_s=3.0)
+                              hil=default_params().hil, sample_period_s=0.002,
+                              duration_s=3.0)
         t = threading.Thread(target=node.run)
         t.start()
         with pytest.raises(GainError, match="could not adopt.*another state layout"):
-            node.request_swap(reduced, "upload", timeout_s=2.0)
+            node.swaps.request(reduced, "upload", timeout_s=2.0)
         assert t.is_alive() and node.ctl.g.id == gains.id
         node.stop()
         t.join(timeout=10)

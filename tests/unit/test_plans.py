@@ -6,8 +6,8 @@ catches up on samples it was too late for, and holds when the rig idled."""
 from __future__ import annotations
 
 import copy
-import math
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -305,10 +305,11 @@ class _Stream:
         return out
 
 
-def _node(params, gains, fake_bus, **kw):
-    node = ControllerNode(make_controller(params, gains, None), fake_bus(),
-                          sample_period_s=params.ddm.sample_period_s,
-                          n_chambers=params.ddm.chambers_per_bank, plan_horizon=H, **kw)
+def _node(params, gains, fake_bus, idled_hold=None, **kw):
+    hil = replace(params.hil, plan_horizon=H,
+                  idled_hold=params.hil.idled_hold if idled_hold is None else idled_hold)
+    node = ControllerNode(make_controller(params, gains, None), fake_bus(), hil=hil,
+                          sample_period_s=params.ddm.sample_period_s, **kw)
     node.on_ready()
     return node
 
@@ -328,18 +329,18 @@ def test_every_command_carries_the_decision_and_the_plan(params, gains, fake_bus
     assert all(d.signals["PlanLength"] == H for d in cmds)   # idle ones too: an idle plan
     assert len(cmds) == 40 and all(int(d.signals["Sample"]) == i + 1
                                    for i, d in enumerate(cmds))
-    held = [d for d in cmds if int(d.signals["Sample"]) <= node.first_run_sample]
+    held = [d for d in cmds if int(d.signals["Sample"]) <= node.sup.first_run_sample]
     assert held and all(d.signals[f"Mode{b}{j}"] == P.MODE_WIRE[IDLE] for d in held
                         for b in ("Piston", "Rod") for j in range(H))
     assert any(d.signals["ModePiston3"] != P.MODE_WIRE[IDLE] for d in cmds)
-    assert node.summary()["compute_us"]["p50"] > 0
+    assert node.summary().compute_us["p50"] > 0
     # the controller's time of each decided sample, in its parts: they add up to it
     decided = len(cmds) - len(held)
-    assert len(node.phase_us) == decided and decided > 0
-    whole = list(node.compute_us)[-decided:]
-    assert all(abs(sum(p) - w) < 1.0 and min(p) >= 0 for p, w in zip(node.phase_us, whole,
+    assert len(node.books.phase_us) == decided and decided > 0
+    whole = list(node.books.compute_us)[-decided:]
+    assert all(abs(sum(p) - w) < 1.0 and min(p) >= 0 for p, w in zip(node.books.phase_us, whole,
                                                                      strict=True))
-    assert set(node.summary()["compute_phases_us"]) == set(PHASES)
+    assert set(node.summary().compute_phases_us) == set(PHASES)
 
 
 def test_the_timing_floor_leaves_the_law_out_and_commands_idle(params, gains, fake_bus,
@@ -361,13 +362,13 @@ def test_the_timing_floor_leaves_the_law_out_and_commands_idle(params, gains, fa
     assert len(modes) == 40 and floor.state == P.State.RUN
     assert all(m == P.MODE_WIRE[IDLE] for row in modes for m in row)
     assert any(d.signals["ModePiston0"] != P.MODE_WIRE[IDLE] for d in _commands(normal))
-    assert floor.ctl.k < floor.first_run_sample   # the law did not step in RUN
-    decided = len(floor.phase_us)
-    assert decided == floor.samples_run == 40 - floor.first_run_sample  # RUN from there
-    assert all(p[1] == 0.0 and p[2] == 0.0 and p[4] > 0.0 for p in floor.phase_us)
+    assert floor.ctl.k < floor.sup.first_run_sample   # the law did not step in RUN
+    decided = len(floor.books.phase_us)
+    assert decided == floor.books.samples_run == 40 - floor.sup.first_run_sample  # RUN from there
+    assert all(p[1] == 0.0 and p[2] == 0.0 and p[4] > 0.0 for p in floor.books.phase_us)
     s = floor.summary()
-    assert s["timing_floor"] and not normal.summary()["timing_floor"]
-    assert math.isnan(s["rms_position_error_m"])   # nothing tracked, nothing claimed
+    assert s.timing_floor and not normal.summary().timing_floor
+    assert s.rms_position_error_m is None   # nothing tracked, nothing claimed
 
 
 def test_idled_samples_are_deadline_misses_and_past_the_threshold_a_hold(params, gains,
@@ -381,14 +382,14 @@ def test_idled_samples_are_deadline_misses_and_past_the_threshold_a_hold(params,
     for k in range(30, 33):   # the rig reports it had nothing valid for 29, 30, 31
         for m in st.frames(k, applied=(IDLE, IDLE, "idled", 0)):
             node.on_frame(m)
-    assert node.deadline_misses == 3 and node.applied_sources["idled"] == 3
+    assert node.sup.deadline_misses == 3 and node.books.applied_sources["idled"] == 3
     assert node.state == P.State.HOLD and node.reason == P.Reason.rig_idled
     # a planned sample is fine: no miss
     node2, st2 = _node(params, gains, fake_bus), _Stream()
     for k in range(40):
         for m in st2.frames(k, applied=(IDLE, IDLE, "planned" if k % 3 else "fresh", 1)):
             node2.on_frame(m)
-    assert node2.deadline_misses == 0 and node2.state == P.State.RUN
+    assert node2.sup.deadline_misses == 0 and node2.state == P.State.RUN
 
 
 def test_samples_queued_while_the_loop_was_away_are_caught_up_on_without_commands(
@@ -409,7 +410,7 @@ def test_samples_queued_while_the_loop_was_away_are_caught_up_on_without_command
             node.on_frame(m)
     cmds = _commands(node)[sent:]
     assert [int(d.signals["Sample"]) for d in cmds] == [34]
-    assert node.caught_up == 3 and node.state == P.State.RUN and node.holds == 0
+    assert node.books.caught_up == 3 and node.state == P.State.RUN and node.sup.holds == 0
     assert node.ctl.k == 33
 
 
@@ -430,8 +431,8 @@ def test_the_bus_opens_after_the_warm_up(params, gains, fake_bus):
     order = []
     node = ControllerNode(make_controller(params, gains, None),
                           lambda: (order.append("open"), fake_bus())[1],
-                          sample_period_s=params.ddm.sample_period_s,
-                          n_chambers=params.ddm.chambers_per_bank, duration_s=0.0)
+                          hil=params.hil, sample_period_s=params.ddm.sample_period_s,
+                          duration_s=0.0)
     real = node.warm_up
     node.warm_up = lambda: (order.append("warm"), real())[1]
     node.run()

@@ -162,12 +162,13 @@ def test_watchdog_pings_only_while_deadlines_are_kept(params, gains):
     g = gains
     sent = []
     with can.Bus(interface="virtual", channel=f"wd-{uuid.uuid4().hex[:6]}") as bus:
-        node = ControllerNode(make_controller(params, g, None), bus, sample_period_s=0.002,
-                              n_chambers=20, notify=sent.append, watchdog_interval_s=0.5)
+        node = ControllerNode(make_controller(params, g, None), bus, hil=params.hil,
+                              sample_period_s=0.002, notify=sent.append,
+                              watchdog_interval_s=0.5)
         t = 100.0
         for samples, misses, pinged in ((250, 0, True), (500, 10, True), (750, 40, False),
                                         (750, 40, True), (1000, 300, False)):
-            node.samples_run, node.deadline_misses = samples, misses
+            node.books.samples_run, node.sup.deadline_misses = samples, misses
             n = len(sent)
             t += 0.5
             node._periodic(t)

@@ -65,9 +65,8 @@ def test_both_nodes_send_their_rejections_by_class(params, gains, fake_bus):
     from plant_emulator.rig import RigNode
 
     g = gains
-    node = ControllerNode(make_controller(params, g, None), fake_bus(),
-                          sample_period_s=params.ddm.sample_period_s,
-                          n_chambers=params.ddm.chambers_per_bank)
+    node = ControllerNode(make_controller(params, g, None), fake_bus(), hil=params.hil,
+                          sample_period_s=params.ddm.sample_period_s)
     rig = RigNode(params, fake_bus(), realtime=False, duration_s=0.01)
     want = Counter({c: i + 1 for i, c in enumerate(P.REJECT_SIGNALS)})
     node.rx.rejected.update(want)

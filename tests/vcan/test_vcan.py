@@ -114,8 +114,8 @@ def test_a_loop_over_socketcan_falls_back_to_the_plans(params, gains, fake_bus):
                        edit=every_tenth_command_lost)
     rig = RigNode(params, rig_bus, realtime=False, duration_s=0.6, lockstep_timeout_s=0.1)
     node = ControllerNode(make_controller(params, gains, None), ctl_bus,
-                          sample_period_s=params.ddm.sample_period_s,
-                          n_chambers=params.ddm.chambers_per_bank, end_after_silence_s=3.0,
+                          hil=params.hil, sample_period_s=params.ddm.sample_period_s,
+                          end_after_silence_s=3.0,
                           timeout_samples=1000, realtime=False)
     out = {}
     t = threading.Thread(target=lambda: out.setdefault("ctl", node.run()))
@@ -145,11 +145,11 @@ def test_a_loop_over_socketcan_falls_back_to_the_plans(params, gains, fake_bus):
     rej = dict(rs["rejected_frames"])
     assert rej.pop("counter_skip") == lost and set(rej) <= {"stale"}, rs["rejected_frames"]
     assert rs["applied"]["idled"] == 0 and rs["commands_dropped"] == {}
-    assert cs["applied_sources"]["planned"] == rs["applied"]["planned"]
-    assert cs["deadline_misses"] == 0
-    holds = [(k, why) for k, st, why in cs["transitions"] if st == "HOLD"]
+    assert cs.applied_sources["planned"] == rs["applied"]["planned"]
+    assert cs.deadline_misses == 0
+    holds = [(k, why) for k, st, why in cs.transitions if st == "HOLD"]
     assert all(k == 299 for k, _ in holds), holds   # none but at the stream's end
-    assert cs["rms_position_error_m"] < 0.006
+    assert cs.rms_position_error_m < 0.006
 
 
 def _wait_in_file(path, needle, proc, timeout=60.0):

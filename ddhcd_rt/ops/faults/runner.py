@@ -25,6 +25,7 @@ from typing import Any
 from ddhcd_rt.core.errors import UsageError
 from ddhcd_rt.ops.faults.gateway import SETTLE_S, Gateway
 from ddhcd_rt.ops.faults.kinds import REGISTRY, Fault, FaultKind
+from ddhcd_rt.runtime.summary import ControllerSummary
 from ddhcd_rt.wire import protocol as proto
 from ddhcd_rt.wire.bus import default_bus, parse, vcan_available
 
@@ -293,13 +294,13 @@ def _next_answer(to_rig: dict[int, list[float]], c: int, after: float,
     return math.inf
 
 
-def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, Any], *,
+def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: ControllerSummary, *,
         ts: float, margin_s: float, horizon: int, rig_exit: int, controller_exit: int,
         stderr: dict[str, str], wall_s: float, buses: tuple[str, str]) -> dict[str, Any]:
     """The fault's row: detection (the first reaction of a node whose input the fault
     took, after the first frame it hit), state, rejections, drift, recovery."""
     quiet = {"none", "shutdown", "waiting_for_stream"}
-    trans = [(k, st, why, t) for (k, st, why), t in zip(cs["transitions"], cs["transition_t"],
+    trans = [(k, st, why, t) for (k, st, why), t in zip(cs.transitions, cs.transition_t,
                                                           strict=False)]
     reaction: dict[str, tuple[float, str, int] | None] = {"controller": None, "rig": None}
     fault = kind.f
@@ -362,9 +363,8 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
         return int(r[2])
 
     first = min(got) if got else None
-    from ddhcd_rt.ops.loopback import state_at_stream_end
 
-    end_state = state_at_stream_end(cs)
+    end_state = cs.state_at_stream_end()
     # recovered: both ran to the end, and after the window the controller ran (its
     # heartbeat said RUN) for RECOVERY_S of the rig's samples; ``end_state`` says how the
     # stream ended (a machine that stalls the nodes may hold the controller again on a
@@ -415,20 +415,20 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
         "controller_holds_in_window": holds_in_window,
         "controller_state_at_hit": at_hit,
         "injected": gw["injected"],
-        "rejected": {"controller": cs["rejected_frames"], "rig": rs["rejected_frames"]},
-        "rejected_total": sum(cs["rejected_frames"].values()) + sum(rs["rejected_frames"].values()),
+        "rejected": {"controller": cs.rejected_frames, "rig": rs["rejected_frames"]},
+        "rejected_total": sum(cs.rejected_frames.values()) + sum(rs["rejected_frames"].values()),
         "drift_mm": None if not kind.nobody_drives or gw["drift_mm"] is None
         else round(gw["drift_mm"], 4),
         "creep_mm": None if not kind.nobody_drives or gw["creep_mm"] is None
         else round(gw["creep_mm"], 4),
         "strokes_while_nobody_drives": strokes_idle,
-        "max_position_error_mm": None if cs["max_position_error_m"] is None
-        else round(cs["max_position_error_m"] * 1e3, 3),
+        "max_position_error_mm": None if cs.max_position_error_m is None
+        else round(cs.max_position_error_m * 1e3, 3),
         "recovered": recovered, "end_state": end_state,
-        "run_samples_after_window": after, "resyncs": cs.get("resyncs", 0),
-        "holds": cs["holds"], "resumes": cs.get("resumes", 0),
+        "run_samples_after_window": after, "resyncs": cs.resyncs,
+        "holds": cs.holds, "resumes": cs.resumes,
         # bumpless: the first command of each return to RUN (|u| of the fractions, 0..1)
-        "resume_u_max": cs.get("resume_u_max", 0.0),
+        "resume_u_max": cs.resume_u_max,
         "missing_commands": rs["missing_commands"],
         "applied": rs["applied"],
         # the samples the rig idled (no command, no plan): the loop's deadline misses
@@ -446,11 +446,11 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: dict[str, A
             share_s=kind.link_share_s),
         "planned_before_idle": None if first_gap is None or first_idle is None
         else first_idle - first_gap,
-        "controller_compute_us": cs["compute_us"],
-        "gain_requests": {k: (cs.get("gain_service") or {}).get(k) for k in
+        "controller_compute_us": cs.compute_us,
+        "gain_requests": {k: (cs.gain_service or {}).get(k) for k in
                           ("dropped_frames", "malformed", "transfer_errors", "refused")},
         "late_commands": rs["late_commands"], "bad_commands": rs["bad_commands"],
-        "rig_samples": rs["samples"], "samples_run": cs["samples_run"],
+        "rig_samples": rs["samples"], "samples_run": cs.samples_run,
         "exits": {"rig": rig_exit, "controller": controller_exit}, "crashed": crashed,
         "log_lines": {w: len(text.splitlines()) for w, text in stderr.items()},
         "gain_log_lines": sum(1 for line in stderr["controller"].splitlines()
