@@ -33,12 +33,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
-FF_KEYS = ("area_piston_m2", "area_rod_m2", "mass_kg", "viscous_ns_per_m",
-           "spring_n_per_m", "coulomb_n", "friction_slope_s_per_m", "dead_volume_piston_m3",
-           "dead_volume_rod_m3", "bulk_modulus_pa", "accumulator_capacity_piston_m3_per_pa",
-           "accumulator_capacity_rod_m3_per_pa", "line_conductance_m3_per_s_pa",
-           "flow_per_fraction_piston_m3_s", "flow_per_fraction_rod_m3_s", "lead_s",
-           "load_force_n")
+from ddhcd_rt.control.gains import FF_KEYS
+from ddhcd_rt.control.model import Normalisation, build_model, feedforward_section
 
 RING = 512   # samples the generator keeps (a plan looks ahead H, the histories back p)
 BLOCK = 64   # a (re)start begins at a block boundary, one block back (see ``_at``)
@@ -154,37 +150,6 @@ class FeedForward:
         return best[0], best[1], best[2], best[3]
 
 
-def feedforward_section(params: Any, model: Any, coulomb: bool = True) -> dict[str, float]:
-    """The gain file's ``feedforward`` section for ``params`` and the design model (the
-    same linearisation: beta at the paper's pressure, the accumulator capacities and line
-    conductance at x_lin)."""
-    from ddhcd_rt.control.model import accumulator_linearisation, cylinder_bulk_modulus
-
-    c = params.cylinder
-    taps_p, taps_r = model.taps_p, model.taps_r
-    dv = taps_p / taps_p.sum()
-    centroid = float(sum(j * w for j, w in enumerate(dv)))
-    cap_p, cap_r, g = accumulator_linearisation(params, model.x_lin)
-    acc = model.accumulators
-    return {
-        "area_piston_m2": c.area_piston_m2, "area_rod_m2": c.area_rod_m2,
-        "mass_kg": c.mass_kg, "viscous_ns_per_m": c.viscous_friction_ns_per_m,
-        "spring_n_per_m": c.spring_n_per_m,
-        "coulomb_n": c.coulomb_friction_n if coulomb else 0.0,
-        "friction_slope_s_per_m": c.friction_slope_s_per_m,
-        "dead_volume_piston_m3": c.dead_volume_piston_m3,
-        "dead_volume_rod_m3": c.dead_volume_rod_m3,
-        "bulk_modulus_pa": cylinder_bulk_modulus(params),
-        "accumulator_capacity_piston_m3_per_pa": cap_p if acc else 0.0,
-        "accumulator_capacity_rod_m3_per_pa": cap_r if acc else 0.0,
-        "line_conductance_m3_per_s_pa": g if acc else 0.0,
-        "flow_per_fraction_piston_m3_s": float(taps_p.sum()),
-        "flow_per_fraction_rod_m3_s": float(taps_r.sum()),
-        "lead_s": model.ts * (1.5 + centroid),
-        "load_force_n": c.load_force_n,
-    }
-
-
 #: a shaped reference leaves the feedback this much of each bank's flow
 SHAPE_MARGIN = 0.9
 
@@ -196,8 +161,6 @@ class Demand:
     built once; a shaping bisection asks for many references."""
 
     def __init__(self, params: Any) -> None:
-        from ddhcd_rt.control.model import Normalisation, build_model
-
         model = build_model(params)
         # the Coulomb term left out: its pressure swing at a velocity reversal asks a
         # short burst of line flow whatever the reference, which the feedback rides out

@@ -43,6 +43,15 @@ def gain_set_id(doc: dict[str, Any]) -> str:
     return hashlib.sha256(_canonical(doc)).hexdigest()[:12]
 
 
+#: the servo form's ``feedforward`` section of a gain file: its keys (SI units)
+FF_KEYS = ("area_piston_m2", "area_rod_m2", "mass_kg", "viscous_ns_per_m",
+           "spring_n_per_m", "coulomb_n", "friction_slope_s_per_m", "dead_volume_piston_m3",
+           "dead_volume_rod_m3", "bulk_modulus_pa", "accumulator_capacity_piston_m3_per_pa",
+           "accumulator_capacity_rod_m3_per_pa", "line_conductance_m3_per_s_pa",
+           "flow_per_fraction_piston_m3_s", "flow_per_fraction_rod_m3_s", "lead_s",
+           "load_force_n")
+
+
 @dataclass(frozen=True)
 class GainSet:
     """A validated gain set, as numpy arrays."""
@@ -238,8 +247,6 @@ def validate(doc: Any, fingerprint: str, sample_period_s: float) -> GainSet:
 def _feedforward(sec: Any) -> dict[str, float]:
     """The servo form's feedforward section: every key of FF_KEYS, a finite number, the
     physical ones positive (a zero area or mass cannot be inverted)."""
-    from ddhcd_rt.control.feedforward import FF_KEYS
-
     if not isinstance(sec, dict):
         raise GainError("feedforward: a servo gain set needs its feedforward section")
     for k in sec:
@@ -260,44 +267,6 @@ def _feedforward(sec: Any) -> dict[str, float]:
                             f", got {v!r}")
         out[k] = float(v)
     return out
-
-
-def check_model(g: GainSet, model: Any, params: Any = None) -> None:
-    """Refuse a gain set whose design model is not this controller's own.
-
-    ``model`` is the controller's DLTI model built from its parameters
-    (``ddhcd_rt.control.model.build_model``): the gain set must have its structure (kind,
-    timing, states) and the same matrices, so the stability check in :func:`validate`
-    was made with the plant this controller runs, not with one the file brought along.
-    With ``params`` (those parameters), a servo set's feedforward must be the one they
-    give too (``feedforward.feedforward_section``; its Coulomb force may be the drive's
-    or 0, a design choice): the feedforward is open loop, so a wrong mass or area in it
-    leaves the loop stable and only the tracking wrong, which no other check would see.
-    """
-    d = g.doc["design"]
-    if (g.kind, g.timing, g.n_p, g.p) != (model.kind, model.timing, model.n_p, model.p):
-        raise GainError(f"model structure {g.kind}/{g.timing}/{g.n_p}+{g.p} differs from "
-                        f"this controller's {model.kind}/{model.timing}/{model.n_p}+{model.p}")
-    for key, mine in (("A", model.At), ("B", model.Bt), ("C", model.Ct), ("Ap", model.Ap),
-                      ("Bp", model.Bp), ("taps_piston_m3s", model.taps_p),
-                      ("taps_rod_m3s", model.taps_r)):
-        theirs = np.asarray(d[key], dtype=float)
-        if theirs.shape != mine.shape or not np.allclose(theirs, mine, rtol=1e-9, atol=1e-15):
-            raise GainError(f"design.{key} differs from this controller's design model")
-    n = model.norm
-    if not np.allclose(g.norm[:4], [n.pressure_pa, n.pressure_pa, n.velocity_m_s,
-                                    n.position_m], rtol=1e-12):
-        raise GainError("normalisation differs from this controller's")
-    if params is not None and g.feedforward is not None:
-        from ddhcd_rt.control.feedforward import feedforward_section
-
-        mine_ff = feedforward_section(params, model)
-        for key, mine_v in mine_ff.items():
-            theirs_v = g.feedforward[key]
-            allowed = (mine_v, 0.0) if key == "coulomb_n" else (mine_v,)
-            if not any(np.isclose(theirs_v, a, rtol=1e-9, atol=1e-15) for a in allowed):
-                raise GainError(f"feedforward.{key} differs from this controller's "
-                                f"({theirs_v:.6g}, its own {mine_v:.6g})")
 
 
 def read_bytes(path: str | Path) -> bytes:

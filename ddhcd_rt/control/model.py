@@ -19,7 +19,8 @@ from scipy.linalg import expm
 
 from ddhcd_rt.config.params import Params
 from ddhcd_rt.control.gains import C_MEAS as C_MEAS_PHYS
-from ddhcd_rt.control.gains import TIMINGS
+from ddhcd_rt.control.gains import TIMINGS, GainSet
+from ddhcd_rt.core.errors import GainError
 from ddhcd_rt.core.physics import static_piston_pressure
 
 
@@ -289,3 +290,69 @@ def augment_integral(At: np.ndarray, Bt: np.ndarray, Ct: np.ndarray
     As = np.block([[At, np.zeros((n, q))], [-Ct, np.eye(q)]])
     Bs = np.vstack([Bt, np.zeros((q, m))])
     return As, Bs
+
+
+def feedforward_section(params: Params, model: DLTIModel, coulomb: bool = True
+                        ) -> dict[str, float]:
+    """The gain file's ``feedforward`` section for ``params`` and the design model (the
+    same linearisation: beta at the paper's pressure, the accumulator capacities and line
+    conductance at x_lin)."""
+    c = params.cylinder
+    taps_p, taps_r = model.taps_p, model.taps_r
+    dv = taps_p / taps_p.sum()
+    centroid = float(sum(j * w for j, w in enumerate(dv)))
+    cap_p, cap_r, g = accumulator_linearisation(params, model.x_lin)
+    acc = model.accumulators
+    return {
+        "area_piston_m2": c.area_piston_m2, "area_rod_m2": c.area_rod_m2,
+        "mass_kg": c.mass_kg, "viscous_ns_per_m": c.viscous_friction_ns_per_m,
+        "spring_n_per_m": c.spring_n_per_m,
+        "coulomb_n": c.coulomb_friction_n if coulomb else 0.0,
+        "friction_slope_s_per_m": c.friction_slope_s_per_m,
+        "dead_volume_piston_m3": c.dead_volume_piston_m3,
+        "dead_volume_rod_m3": c.dead_volume_rod_m3,
+        "bulk_modulus_pa": cylinder_bulk_modulus(params),
+        "accumulator_capacity_piston_m3_per_pa": cap_p if acc else 0.0,
+        "accumulator_capacity_rod_m3_per_pa": cap_r if acc else 0.0,
+        "line_conductance_m3_per_s_pa": g if acc else 0.0,
+        "flow_per_fraction_piston_m3_s": float(taps_p.sum()),
+        "flow_per_fraction_rod_m3_s": float(taps_r.sum()),
+        "lead_s": model.ts * (1.5 + centroid),
+        "load_force_n": c.load_force_n,
+    }
+
+
+def check_model(g: GainSet, model: DLTIModel, params: Params | None = None) -> None:
+    """Refuse a gain set whose design model is not this controller's own.
+
+    ``model`` is the controller's DLTI model built from its parameters
+    (``build_model``): the gain set must have its structure (kind,
+    timing, states) and the same matrices, so the stability check in :func:`validate`
+    was made with the plant this controller runs, not with one the file brought along.
+    With ``params`` (those parameters), a servo set's feedforward must be the one they
+    give too (``feedforward_section``; its Coulomb force may be the drive's
+    or 0, a design choice): the feedforward is open loop, so a wrong mass or area in it
+    leaves the loop stable and only the tracking wrong, which no other check would see.
+    """
+    d = g.doc["design"]
+    if (g.kind, g.timing, g.n_p, g.p) != (model.kind, model.timing, model.n_p, model.p):
+        raise GainError(f"model structure {g.kind}/{g.timing}/{g.n_p}+{g.p} differs from "
+                        f"this controller's {model.kind}/{model.timing}/{model.n_p}+{model.p}")
+    for key, mine in (("A", model.At), ("B", model.Bt), ("C", model.Ct), ("Ap", model.Ap),
+                      ("Bp", model.Bp), ("taps_piston_m3s", model.taps_p),
+                      ("taps_rod_m3s", model.taps_r)):
+        theirs = np.asarray(d[key], dtype=float)
+        if theirs.shape != mine.shape or not np.allclose(theirs, mine, rtol=1e-9, atol=1e-15):
+            raise GainError(f"design.{key} differs from this controller's design model")
+    n = model.norm
+    if not np.allclose(g.norm[:4], [n.pressure_pa, n.pressure_pa, n.velocity_m_s,
+                                    n.position_m], rtol=1e-12):
+        raise GainError("normalisation differs from this controller's")
+    if params is not None and g.feedforward is not None:
+        mine_ff = feedforward_section(params, model)
+        for key, mine_v in mine_ff.items():
+            theirs_v = g.feedforward[key]
+            allowed = (mine_v, 0.0) if key == "coulomb_n" else (mine_v,)
+            if not any(np.isclose(theirs_v, a, rtol=1e-9, atol=1e-15) for a in allowed):
+                raise GainError(f"feedforward.{key} differs from this controller's "
+                                f"({theirs_v:.6g}, its own {mine_v:.6g})")

@@ -64,8 +64,8 @@ def design(params: Params, kind: str = "full", timing: str | None = None,
     """
     import control
 
-    from ddhcd_rt.control.feedforward import feedforward_section
     from ddhcd_rt.control.gains import TRACKINGS
+    from ddhcd_rt.control.model import feedforward_section
 
     tracking = params.control.tracking if tracking is None else tracking
     if tracking not in TRACKINGS:

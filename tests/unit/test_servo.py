@@ -1,4 +1,4 @@
-"""The servo form (#14): references with their derivatives, the model-inverse feedforward,
+"""The servo form: references with their derivatives, the model-inverse feedforward,
 the flow the banks can deliver, the gain file's version 2, the tracking it buys, and a
 bumpless switch between the paper's law and the servo form."""
 
@@ -13,12 +13,12 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from ddhcd_rt.config.params import ConfigError
-from ddhcd_rt.control.feedforward import FeedForward, demand, feedforward_section, fit_reference
+from ddhcd_rt.control.feedforward import FeedForward, demand, fit_reference
 from ddhcd_rt.control.gains import GainError, gain_set_id, validate
 from ddhcd_rt.control.law import Sample
-from ddhcd_rt.control.model import build_model, cylinder_continuous
+from ddhcd_rt.control.model import build_model, cylinder_continuous, feedforward_section
 from ddhcd_rt.control.references import position_reference, scurve_times
-from ddhcd_rt.ops.simulate import make_controller
+from ddhcd_rt.runtime.service import make_controller
 
 pytest.importorskip("control")
 from ddhcd_rt.design.lqr import design  # noqa: E402
