@@ -64,6 +64,35 @@ def cmd_openloop(args: argparse.Namespace) -> int:
     return 0
 
 
+#: gauge pressures (bar) of the effective bulk modulus table (docs/model.md)
+BETA_AT_BAR = (0.0, 1.0, 5.0, 25.0, 50.0, 100.0)
+
+
+def cmd_beta(args: argparse.Namespace) -> int:
+    """The effective bulk modulus (bar) of the chamber oil and of the cylinder side's at
+    the table's gauge pressures; ``--plot``: beta(p) drawn (docs/img/beta.png)."""
+    from ddhcd_rt.core.physics import bulk_modulus
+
+    params = load_params(args.config)
+    o = params.oil
+
+    def beta_bar(bf: float, p_bar: float) -> float:
+        return bulk_modulus(p_bar * 1e5 + o.atmospheric_pressure_pa, bf, o.air_fraction,
+                            o.air_reference_pressure_pa, o.air_polytropic_exponent) / 1e5
+
+    _print({"gauge_pressure_bar": list(BETA_AT_BAR),
+            "chambers_bar": [round(beta_bar(params.ddm.bulk_modulus_max_pa, p))
+                             for p in BETA_AT_BAR],
+            "cylinder_side_bar": [round(beta_bar(params.cylinder.bulk_modulus_max_pa, p))
+                                  for p in BETA_AT_BAR]}, args.json)
+    if args.plot:
+        from plant_emulator.plots import plot_beta
+
+        plot_beta(args.plot, params)
+        log.info("plot written to %s", args.plot)
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from plant_emulator.openloop import bench
 
@@ -117,6 +146,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Figure-4-style plot (needs matplotlib)")
     _add_config(o)
     o.set_defaults(func=cmd_openloop)
+    e = sub.add_parser("beta", help="the oil's effective bulk modulus (table, plot)")
+    e.add_argument("--json", action="store_true", help="print one JSON object")
+    e.add_argument("--plot", metavar="FILE.png", type=out_file,
+                   help="draw beta(p) (docs/img/beta.png; needs matplotlib: the design "
+                        "extra)")
+    _add_config(e)
+    e.set_defaults(func=cmd_beta)
+
     b = sub.add_parser("bench", help="plant speed and accuracy against the reference solver")
     b.add_argument("--seconds", type=positive_float, default=3.0,
                    help="model seconds for the rate")

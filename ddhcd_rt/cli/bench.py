@@ -9,12 +9,12 @@ import logging
 import time
 
 from ddhcd_rt.config.args import positive_int, print_result
-from ddhcd_rt.config.params import load_params
 
 log = logging.getLogger(__name__)
 
 
 def run(args: argparse.Namespace) -> int:
+    from ddhcd_rt.config.params import load_params
     from ddhcd_rt.control.gains import validate
     from ddhcd_rt.design.lqr import design
 

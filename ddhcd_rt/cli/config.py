@@ -5,10 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 
-from ddhcd_rt.config.params import load_params
-
 
 def run(args: argparse.Namespace) -> int:
+    from ddhcd_rt.config.params import load_params
     params = load_params(args.config)
     out = params.to_dict()
     out["fingerprint"] = params.fingerprint()

@@ -5,11 +5,11 @@ from __future__ import annotations
 import argparse
 
 from ddhcd_rt.config.args import out_file, print_result
-from ddhcd_rt.config.params import load_params
-from ddhcd_rt.control.gains import dump
 
 
 def run(args: argparse.Namespace) -> int:
+    from ddhcd_rt.config.params import load_params
+    from ddhcd_rt.control.gains import dump
     from ddhcd_rt.design.lqr import design
 
     params = load_params(args.config)

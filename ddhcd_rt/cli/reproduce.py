@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 
 from ddhcd_rt.config.args import out_dir, positive_float
-from ddhcd_rt.config.params import load_params
 
 
 def run(args: argparse.Namespace) -> int:
+    from ddhcd_rt.config.params import load_params
     from ddhcd_rt.ops.reproduce import reproduce
 
     params = load_params(args.config)

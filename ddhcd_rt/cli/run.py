@@ -15,12 +15,9 @@ from ddhcd_rt.config.args import (
     positive_float,
     write_summary,
 )
-from ddhcd_rt.config.params import ConfigError, load_params
-from ddhcd_rt.control.gains import GainError, read_bytes
+from ddhcd_rt.core.errors import ConfigError
 
 log = logging.getLogger(__name__)
-
-LOCKSTEP_TIMEOUT_S = 2.0  # s: a lock-step rig integrates between samples, at its own pace
 
 
 def _pick(cli, settings: dict, key: str, default=None):
@@ -28,12 +25,17 @@ def _pick(cli, settings: dict, key: str, default=None):
 
 
 def run(args: argparse.Namespace) -> int:
-    from ddhcd_rt.control.law import Controller
-    from ddhcd_rt.control.references import position_reference
-    from ddhcd_rt.runtime.node import ControllerNode
+    """The controller with its arguments resolved: each one from the command line, else
+    from controller.toml (``--etc``), else its default (``runtime.service``)."""
+    from ddhcd_rt.config.params import load_params
+    from ddhcd_rt.core.rt import current_scheduling, realtime_setup
+    from ddhcd_rt.runtime.service import (
+        RunOptions,
+        controller_node,
+        make_controller,
+        startup_gains,
+    )
     from ddhcd_rt.runtime.systemd import key_path, notifier, read_settings, state_dir
-    from ddhcd_rt.wire.bus import open_bus
-    from ddhcd_rt.wire.protocol import CTRL_RECEIVES
 
     settings = read_settings(args.etc)
     bus_spec = _pick(args.bus, settings, "bus")
@@ -41,67 +43,23 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("no bus: give --bus INTERFACE:CHANNEL or bus = ... in "
                           "controller.toml")
     params = load_params(_pick(args.config, settings, "config"))
-    ts = params.ddm.sample_period_s
-    from ddhcd_rt.runtime.gain_server import gain_service, loop_receive_ids, make_check
-    from ddhcd_rt.runtime.swap import GainSwaps
-
-    # the gain set: the persisted active one (a restart comes back with the last upload),
-    # else the previous one, else the configured file; each passes the full check
-    check_any = make_check(params)
-    sdir = state_dir(args.state_dir, settings)
-    store = None
-    gains, source = None, ""
-    if sdir:
-        from ddhcd_rt.runtime.gain_store import GainStore
-
-        store = GainStore(sdir)
-        gains = store.load_active(check_any)
-        source = "persisted"
-    gains_file = _pick(args.gains, settings, "gains")
-    if gains is None:
-        if not gains_file:
-            raise GainError("no gain set: give --gains FILE (the state directory has none)")
-        try:
-            gains = check_any(read_bytes(gains_file))
-        except GainError as exc:
-            raise GainError(f"{gains_file}: {exc}") from None
-        source = f"file:{gains_file}"
-    check = make_check(params, gains)  # uploads: the running set's structure
-    from ddhcd_rt.control.feedforward import fit_reference
-
-    ref, fit = fit_reference(params, position_reference(params, _pick(args.reference, settings,
-                                                                      "reference")),
-                             args.shape)
-    if fit["time_scale"] != 1.0:
-        log.warning("reference shaped: played %.3f times as fast (it asked %.2f of a bank's "
-                    "flow)", fit["time_scale"], max(fit["demand"]["piston"],
-                                                    fit["demand"]["rod"]))
-    ctl = Controller(gains, params.ddm.chambers_per_bank, ref,
-                     params.control.rod_pressure_reference_pa, ts)
+    gains, source, store = startup_gains(params, state_dir(args.state_dir, settings),
+                                         _pick(args.gains, settings, "gains"))
+    ctl = make_controller(params, gains, _pick(args.reference, settings, "reference"),
+                          args.shape)
     notify, wd_interval = notifier()
     prio, cpu = _pick(args.rt_priority, settings, "rt_priority", 0), _pick(args.cpu, settings,
                                                                           "cpu")
-    from ddhcd_rt.core.rt import current_scheduling, realtime_setup
-
     lat = _pick(args.cpu_latency, settings, "cpu_latency_us")
     log.info("real-time: %s", realtime_setup(prio or None, cpu, cpu_latency_us=lat)
              if prio or cpu is not None or lat is not None else current_scheduling())
-    # the bus opens after the warm-up: no frames queue up (to be rejected as stale) while
-    # the law and the codec warm
-    receive_ids = loop_receive_ids(bus_spec, CTRL_RECEIVES)
-    swaps = GainSwaps()
-    service = gain_service(check, store, key_path(args.key, settings), source, bus_spec,
-                           swaps, active=lambda: ctl.g)
-    node = ControllerNode(ctl, lambda: open_bus(bus_spec, receive_ids=receive_ids),
-                          hil=params.hil, sample_period_s=ts,
-                          duration_s=args.duration, end_after_silence_s=args.end_after_silence,
-                          timeout_samples=(args.sample_timeout / ts if args.sample_timeout
-                                           else LOCKSTEP_TIMEOUT_S / ts if args.lockstep
-                                           else None),
-                          realtime=not args.lockstep, timing_floor=args.timing_floor,
-                          record=args.record, notify=notify,
-                          watchdog_interval_s=wd_interval, ready_fd=args.ready_fd,
-                          gain_service=service, swaps=swaps)
+    opts = RunOptions(duration_s=args.duration, end_after_silence_s=args.end_after_silence,
+                      sample_timeout_s=args.sample_timeout, lockstep=args.lockstep,
+                      timing_floor=args.timing_floor, record=args.record,
+                      ready_fd=args.ready_fd)
+    node = controller_node(params, ctl, bus_spec, source=source, store=store,
+                           key_file=key_path(args.key, settings), opts=opts, notify=notify,
+                           watchdog_interval_s=wd_interval)
     log.info("gains %s (%s), bus %s", gains.id, source, bus_spec)
     summary = node.run()
     summary.bus = bus_spec

@@ -6,11 +6,11 @@ import argparse
 import contextlib
 
 from ddhcd_rt.config.args import dumps, out_dir, positive_float, print_result
-from ddhcd_rt.config.params import load_params
-from ddhcd_rt.control.gains import load
 
 
 def run(args: argparse.Namespace) -> int:
+    from ddhcd_rt.config.params import load_params
+    from ddhcd_rt.control.gains import load
     from ddhcd_rt.ops.simulate import plot, simulate
 
     params = load_params(args.config)

@@ -198,13 +198,6 @@ class Valves:
     def physical(self) -> bool:
         return self.model == "physical"
 
-    @staticmethod
-    def poppet_time_s(lift_m: float, mass_kg: float, force_n: float) -> float:
-        """Travel time (s) of a poppet that accelerates over half its lift and brakes over
-        the other half under a constant force ``force_n`` (N): 2 sqrt(lift m / F). For
-        the documentation's figures; the rig integrates the force as it changes."""
-        return 2.0 * math.sqrt(lift_m * mass_kg / force_n)
-
     @property
     def hpv_seat_area_m2(self) -> float:
         return math.pi * self.hpv_seat_diameter_m ** 2 / 4.0

@@ -1,4 +1,4 @@
-"""The energy case (#16): the D-DHCD against valve-controlled drives on the same load and
+"""The energy case: the D-DHCD against valve-controlled drives on the same load and
 the same motion (``ddhcd energy``; docs/energy.md).
 
 Per operating point (a load force on the same cylinder): the D-DHCD (the emulator's

@@ -8,7 +8,6 @@ place. Refusals are raised with the controller's reason (``TransferRefused``).""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import time
@@ -126,8 +125,7 @@ class GainSession:
         answered is sent again; each counts in ``resent``. A request changed so much that
         the answer is for another tool is not answered for this one: it is sent again
         after ANSWER_TIMEOUT_S."""
-        digest = hashlib.sha256(payload).digest()
-        self.request(bytes([gp.SID_DOWNLOAD]), len(payload).to_bytes(4, "big") + digest,
+        self.request(bytes([gp.SID_DOWNLOAD]), gp.announce(payload),
                      signed=True, retry_on=RESEND)
         for i, at in enumerate(range(0, len(payload), gp.BLOCK_BYTES)):
             block = payload[at:at + gp.BLOCK_BYTES]

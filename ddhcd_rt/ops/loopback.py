@@ -4,178 +4,21 @@ stopped cleanly, and one summary (with the same reference through the offline lo
 
 from __future__ import annotations
 
-import contextlib
-import json
 import logging
 import math
-import os
-import select
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-from ddhcd_rt.config.params import default_params, load_params
-from ddhcd_rt.control.gains import default_gains_path, load
+from ddhcd_rt.config.params import load_params
+from ddhcd_rt.control.gains import load
+from ddhcd_rt.ops.harness import Nodes, controller_cpu_polls, finish, resolve_gains
 from ddhcd_rt.runtime.summary import ControllerSummary
 from ddhcd_rt.wire.bus import default_bus
 from ddhcd_rt.wire.protocol import Codec, bus_load
 
 log = logging.getLogger(__name__)
-
-def _resolve_gains(gains_path: str | None, config: str | None, tmp: Path) -> Path:
-    """The gain file of a run: the one given (checked against the parameters), else the
-    shipped one when the parameters are the defaults' drive and design, else a design
-    made now for them (a config that changes only the LQR weights changes the gains too,
-    though the shipped set would still load)."""
-    params = load_params(config)
-    if gains_path:
-        load(gains_path, params.fingerprint(), params.ddm.sample_period_s)
-        return Path(gains_path)
-    default = default_params()
-    if params.fingerprint() == default.fingerprint() and params.control == default.control:
-        return default_gains_path()
-    from ddhcd_rt.control.gains import dump
-    from ddhcd_rt.design.lqr import design
-
-    log.info("the config changes the drive or its design: designing gains for it")
-    out = tmp / "gains.json"
-    dump(design(params), out)
-    return out
-
-
-CTL_CPU, RIG_CPU = 1, 0   # each node of a real-time run on its own CPU (where there are two)
-
-
-def node_cpu(cpu: int) -> int:
-    return cpu % (os.cpu_count() or 1)
-
-
-def rt_args(lockstep: bool, cpu: int) -> list[str]:
-    """Real-time settings for a real-time run: each node on its own CPU at SCHED_FIFO 50
-    (taken where permitted, reported where not); none for lock-step."""
-    if lockstep:
-        return []
-    return ["--rt-priority", "50", "--cpu", str(node_cpu(cpu))]
-
-
-def controller_cpu_polls(lockstep: bool) -> contextlib.AbstractContextManager[str | None]:
-    """For a real-time run, the controller's CPU kept from halting while the block runs
-    (PM QoS 0 us on that CPU alone: the loop woke slow after every halt, and with the
-    rig's CPU polling too the host took that one away more; docs/protocol.md, "The
-    halt"); held by this process, so a killed controller cannot leave it polling. Its
-    value: what was obtained (None for lock-step)."""
-    if lockstep:
-        return contextlib.nullcontext()
-    from ddhcd_rt.core.rt import cpu_latency_held
-
-    return cpu_latency_held(node_cpu(CTL_CPU), 0)
-
-
-class Nodes:
-    """The controller and plant-emulator processes of one loopback: commands, start (each
-    waits for the process's own READY line), and their stderr, kept in files (a pipe that
-    nobody reads while a node logs a burst of faults would block that node)."""
-
-    def __init__(self, tmp: Path, *, ctl_bus: str, rig_bus: str, lockstep: bool, gains: Path,
-                 config: str | None, reference: str | None, ctl_limit_s: float,
-                 end_after_silence_s: float, extra_ctl_args: tuple[str, ...] = (),
-                 extra_rig_args: tuple[str, ...] = (), startup_timeout_s: float = 900.0
-                 ) -> None:
-        self.tmp = tmp
-        common = ["--config", config] if config else []
-        ref = ["--reference", reference] if reference else []
-        self.env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.startup_timeout_s = startup_timeout_s
-        self.ctl_cmd = [sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", ctl_bus,
-                        "--gains", str(gains), "--summary", str(tmp / "ctl.json"),
-                        "--end-after-silence", str(end_after_silence_s),
-                        "--duration", str(ctl_limit_s), *common, *ref,
-                        *rt_args(lockstep, cpu=CTL_CPU),
-                        *(["--lockstep"] if lockstep else []), *extra_ctl_args]
-        self.rig_cmd = [sys.executable, "-m", "plant_emulator.cli", "run", "--bus", rig_bus,
-                        "--lockstep" if lockstep else "--realtime",
-                        "--summary", str(tmp / "rig.json"), *common,
-                        *rt_args(lockstep, cpu=RIG_CPU), *extra_rig_args]
-        self.starts = {"controller": 0, "rig": 0}
-
-    def _err(self, who: str) -> Any:
-        self.starts[who] += 1
-        return open(self.tmp / f"{who}-{self.starts[who]}.err", "w")
-
-    def stderr(self, who: str) -> str:
-        return "".join((self.tmp / f"{who}-{i}.err").read_text()
-                       for i in range(1, self.starts[who] + 1))
-
-    def start_controller(self) -> subprocess.Popen:
-        """Start the controller and wait for its READY (bus open, gains checked)."""
-        return self._start("controller", self.ctl_cmd)
-
-    def start_rig(self, duration_s: float) -> subprocess.Popen:
-        """Start the emulator; it says READY once its compiled kernel is loaded (minutes on
-        a slow guest that compiles it for the first time); only then does the run's time
-        limit start."""
-        return self._start("rig", [*self.rig_cmd, "--duration", str(duration_s)])
-
-    def _start(self, who: str, cmd: list[str]) -> subprocess.Popen:
-        with self._err(who) as err:
-            proc, ok = spawn_ready(cmd, stdout=err, stderr=err, env=self.env,
-                                   timeout_s=self.startup_timeout_s)
-        if not ok:
-            proc.kill()
-            proc.wait()
-            raise RuntimeError(f"{who} did not start: {self.stderr(who)[-2000:]}")
-        return proc
-
-    def summaries(self) -> tuple[dict[str, Any], ControllerSummary]:
-        """The rig's summary and the controller's, as the nodes wrote them at their end."""
-        try:
-            rs = json.loads((self.tmp / "rig.json").read_text())
-            cs = ControllerSummary.from_dict(json.loads((self.tmp / "ctl.json").read_text()))
-        except (OSError, ValueError) as exc:
-            raise RuntimeError(f"a node did not report: {exc}\n"
-                               f"rig: {self.stderr('rig')[-2000:]}\n"
-                               f"controller: {self.stderr('controller')[-2000:]}") from None
-        return rs, cs
-
-
-def spawn_ready(cmd: list[str], *, timeout_s: float, **popen: Any
-                ) -> tuple[subprocess.Popen, bool]:
-    """Start a node with ``--ready-fd`` on a pipe of its own and wait, at most
-    ``timeout_s``, for its READY; (process, whether it said READY in time). Its stdout
-    and stderr are the caller's to choose (``popen``)."""
-    r, w = os.pipe()
-    try:
-        proc = subprocess.Popen([*cmd, "--ready-fd", str(w)], pass_fds=(w,), **popen)
-    finally:
-        os.close(w)
-    got = b""
-    t_end = time.monotonic() + timeout_s
-    try:
-        while b"\n" not in got and (rem := t_end - time.monotonic()) > 0:
-            ready, _, _ = select.select([r], [], [], rem)
-            if not ready:
-                break
-            chunk = os.read(r, 64)
-            if not chunk:  # closed without READY: the process ended or failed
-                break
-            got += chunk
-    finally:
-        os.close(r)
-    return proc, got.strip() == b"READY"
-
-
-def finish(proc: subprocess.Popen, timeout_s: float, *, terminate: bool = False) -> int:
-    """Wait for a node to end (SIGTERM first if ``terminate``); kill it past the time."""
-    if terminate and proc.poll() is None:
-        proc.terminate()
-    try:
-        return proc.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        return proc.wait()
 
 
 def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | None = None,
@@ -202,7 +45,7 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
     log.info("bus %s (%s)", bus, why)
     with tempfile.TemporaryDirectory(prefix="ddhcd-loopback-") as td:
         tmp = Path(td)
-        gains = _resolve_gains(gains_path, config, tmp)
+        gains = resolve_gains(gains_path, config, tmp)
         nodes = Nodes(tmp, ctl_bus=bus, rig_bus=bus, lockstep=lockstep, gains=gains,
                       config=config, reference=reference,
                       ctl_limit_s=duration_s * (40 if lockstep else 3) + startup_timeout_s + 60,
@@ -231,7 +74,7 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
     return judge(out)
 
 
-# the targets of a real-time run (issue 13): what the controller can hold through the
+# the targets of a real-time run: what the controller can hold through the
 # platform's stalls, measured on the nodes' own clocks
 TARGETS = {"idled_samples": 0, "command_latency_p99_us": 250.0,
            "controller_time_p99_us": 100.0, "rms_vs_offline": 0.02}

@@ -25,8 +25,8 @@ import numpy as np
 from ddhcd_rt.config.params import Params
 from ddhcd_rt.control.gains import GainSet
 from ddhcd_rt.core.stats import percentiles
-from ddhcd_rt.ops.simulate import make_controller
 from ddhcd_rt.runtime.node import ControllerNode
+from ddhcd_rt.runtime.service import make_controller
 from ddhcd_rt.wire import protocol as proto
 
 

@@ -15,8 +15,8 @@ import numpy as np
 
 from ddhcd_rt.config.params import Params
 from ddhcd_rt.control.gains import GainSet
-from ddhcd_rt.control.law import Controller, Decisions, Sample
-from ddhcd_rt.control.references import position_reference
+from ddhcd_rt.control.law import Decisions, Sample
+from ddhcd_rt.runtime.service import make_controller
 from plant_emulator import kernel as K
 from plant_emulator.model import Plant
 
@@ -37,18 +37,6 @@ class SimResult:
 
     def col(self, name: str) -> np.ndarray:
         return self.records[:, COLUMNS.index(name)]
-
-
-def make_controller(params: Params, gains: GainSet, reference: str | None,
-                    shape: bool = False) -> Controller:
-    """The runtime controller for ``reference`` (a name or CSV), which must ask no more
-    flow than the banks deliver, or with ``shape`` is played slower until it does
-    (``feedforward.fit_reference``; a refusal is a ConfigError naming the limit)."""
-    from ddhcd_rt.control.feedforward import fit_reference
-
-    ref, _ = fit_reference(params, position_reference(params, reference), shape)
-    return Controller(gains, params.ddm.chambers_per_bank, ref,
-                      params.control.rod_pressure_reference_pa, params.ddm.sample_period_s)
 
 
 def true_state(plant: Plant, gains: GainSet) -> np.ndarray:

@@ -6,7 +6,7 @@ control loop's thread until the swap: the loop takes a new set at its next sampl
 boundary (``runtime.swap.GainSwaps``) and the answer says from which sample it decides.
 
 Every write is checked here, off the loop: the MAC, the payload, then every check of
-``gains.validate`` and ``gains.check_model`` (schema, version, shapes, finite numbers,
+``gains.validate`` and ``model.check_model`` (schema, version, shapes, finite numbers,
 fingerprint, the closed loop with the controller's own design model stable). Activation
 persists the set first (atomic, the old one kept as previous), then hands it over.
 """
@@ -74,11 +74,11 @@ class GainServer:
 
 def make_check(params: Any, running: GainSet | None = None) -> Callable[[bytes], GainSet]:
     """The full check of a gain set for a controller with ``params``: every check of
-    ``gains.parse`` plus ``gains.check_model`` against its own design model. With
+    ``gains.parse`` plus ``model.check_model`` against its own design model. With
     ``running`` (the set it runs), a set must also have that set's structure (a swap keeps
     the state layout); without, the model of the set's own structure (a start)."""
-    from ddhcd_rt.control.gains import check_model, parse
-    from ddhcd_rt.control.model import build_model
+    from ddhcd_rt.control.gains import parse
+    from ddhcd_rt.control.model import build_model, check_model
 
     fp, ts = params.fingerprint(), params.ddm.sample_period_s
     models: dict[tuple[str, str, bool], Any] = {}

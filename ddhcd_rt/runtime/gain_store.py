@@ -49,7 +49,7 @@ class GainStore:
     """The gain sets under one state directory (created if missing, mode 0700).
 
     ``check`` (JSON bytes -> GainSet) is the controller's full check of a set, the same
-    as for an upload (``gainservice.make_check``): a persisted set is trusted no more
+    as for an upload (``gain_server.make_check``): a persisted set is trusted no more
     than a new one.
     """
 

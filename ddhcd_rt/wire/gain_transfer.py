@@ -161,6 +161,12 @@ def _sealed(head: bytes, body: bytes, key: bytes | None) -> bytes:
     return resp + response_mac(key, resp)
 
 
+def announce(payload: bytes) -> bytes:
+    """The body of a RequestDownload (34) of ``payload``: its size (4 bytes big-endian)
+    and its SHA-256."""
+    return len(payload).to_bytes(4, "big") + hashlib.sha256(payload).digest()
+
+
 def crc32(data: bytes) -> bytes:
     """CRC-32 (zlib's, ISO-HDLC) of a block, 4 bytes big-endian."""
     return (zlib.crc32(data) & 0xFFFFFFFF).to_bytes(4, "big")

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -178,9 +179,9 @@ def test_a_flood_crashes_nothing_and_the_run_recovers():
     assert r["injected"]["bus:flood"] > 1000
 
 
-def test_item3_a_gain_request_flood_is_dropped_counted_and_quiet():
-    """Random frames on the gain-request id at the flooder's full rate (issue 11, item 3:
-    they used to take the loop's GIL for 33-40 ms and write a log line each): the gain
+def test_a_gain_request_flood_is_dropped_counted_and_quiet():
+    """Random frames on the gain-request id at the flooder's full rate (they once took the
+    loop's GIL for 33-40 ms and wrote a log line each): the gain
     service hands on at most a transfer's rate, answers nothing malformed
     and logs a few lines. (What the flood costs the loop's deadlines is a benchmark
     figure, not asserted here: docs/operations.md, "Fault injection"; the kernel filter
@@ -212,6 +213,19 @@ def test_fault_command_prints_a_row_per_fault(tmp_path):
 
 
 def test_every_kind_has_a_test():
-    tested = {"kill-plant", "kill-controller", "stall-controller", "drop", "corrupt",
-              "replay", "delay", "foreign", "flood", "gain-flood"}
-    assert tested == set(KINDS)
+    """The kinds this module's tests run (``_run(KIND)``, ``Fault(KIND, ...)`` and the
+    kinds a test is parametrized with), read from its source: every kind of the registry
+    is one of them."""
+    import ast
+
+    tested = set()
+    for node in ast.walk(ast.parse(Path(__file__).read_text())):
+        if not isinstance(node, ast.Call):
+            continue
+        name = getattr(node.func, "id", getattr(node.func, "attr", ""))
+        if name in ("_run", "Fault") and node.args and isinstance(node.args[0], ast.Constant):
+            tested.add(node.args[0].value)
+        if name == "parametrize" and len(node.args) == 2 and getattr(
+                node.args[0], "value", None) == "kind":
+            tested |= {e.value for e in node.args[1].elts}
+    assert set(KINDS) <= tested, sorted(set(KINDS) - tested)

@@ -2,8 +2,9 @@
 handling and the gain-transfer receiver take random ids, DLCs and payloads without an
 exception; every frame is either decoded and valid or rejected and counted.
 
-Each example is a batch of frames, so the tests together put well over 100 000 random
-frames through (the counts are asserted at the end of the module, ``test_zz_...``).
+Each example is a batch of frames; each test counts the frames it put through and
+asserts its share (``PER_EXAMPLE``: the six together put over 100 000 random frames
+through), and the decoder test that every id of the DBC got its share.
 """
 
 from __future__ import annotations
@@ -18,9 +19,9 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ddhcd_rt.ops.simulate import make_controller
 from ddhcd_rt.runtime.gain_server import GainServer, make_check
 from ddhcd_rt.runtime.node import ControllerNode
+from ddhcd_rt.runtime.service import make_controller
 from ddhcd_rt.wire import gain_transfer as gp
 from ddhcd_rt.wire import protocol as P
 from plant_emulator.rig import RigNode
@@ -28,8 +29,6 @@ from plant_emulator.rig import RigNode
 CODEC = P.Codec()
 IDS = sorted(m.frame_id for m in CODEC.db.messages)
 KEY = bytes(range(32))  # the service's key: its answers are checked with it
-FRAMES = Counter()  # frames put through, by test
-PER_ID = Counter()  # frames through the decoder test, by id
 # seeded in the host tier (the same inputs every run); DDHCD_FUZZ_EXAMPLES=N makes a
 # longer, randomised run of every fuzzer: `DDHCD_FUZZ_EXAMPLES=5000 pytest -m fuzz`
 RANDOM = os.environ.get("DDHCD_FUZZ_EXAMPLES") is not None
@@ -37,6 +36,10 @@ FUZZ = settings(max_examples=int(os.environ.get("DDHCD_FUZZ_EXAMPLES", "200")), 
                 derandomize=not RANDOM,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 pytestmark = pytest.mark.fuzz
+#: frames (requests) each example of a fuzzer puts through at least, on average: a
+#: batch is 50-150 frames (20-60 requests)
+PER_EXAMPLE = 80
+DECODE_EXAMPLES = 400
 
 
 def _fix_crc(fid: int, data: bytes) -> bytes:
@@ -76,12 +79,18 @@ def _in_range(fid: int, signals: dict) -> bool:
     return True
 
 
-@settings(FUZZ, max_examples=400)
-@given(batches)
-def test_every_decoder_decodes_valid_or_rejects_with_a_class(frames):
+def test_every_decoder_decodes_valid_or_rejects_with_a_class():
+    per_id: Counter[int] = Counter()
+    n = DECODE_EXAMPLES if not RANDOM else FUZZ.max_examples
+    settings(FUZZ, max_examples=n)(given(frames=batches)(_decode))(per_id)
+    assert sum(per_id.values()) >= PER_EXAMPLE * n, per_id
+    # every id of the DBC met often enough to reach its decoder
+    assert all(per_id[i] >= 5 * n for i in IDS), {hex(i): per_id[i] for i in IDS}
+
+
+def _decode(per_id, frames):
     for m in frames:
-        FRAMES["decode"] += 1
-        PER_ID[m.arbitration_id] += 1
+        per_id[m.arbitration_id] += 1
         try:
             d = CODEC.decode(m)
         except P.FrameError as exc:
@@ -96,12 +105,25 @@ def test_every_decoder_decodes_valid_or_rejects_with_a_class(frames):
                                                      P.data_id(m.arbitration_id, d.counter))
 
 
-@FUZZ
-@given(batches, st.sampled_from([P.RIG_TO_CTRL, P.CTRL_TO_RIG]))
-def test_e2e_receiver_counts_every_frame(frames, accept):
+def _run(fuzzer, *args, share: float = 1.0) -> int:
+    """Every example of ``fuzzer`` (a function of a counter, ``args`` and then the drawn
+    values, which counts what it put through in the counter's ``n``), asserting that
+    they put ``share`` of PER_EXAMPLE through per example; the count."""
+    seen: Counter[str] = Counter()
+    FUZZ(fuzzer)(seen, *args)
+    assert seen["n"] >= PER_EXAMPLE * FUZZ.max_examples * share, (fuzzer, seen)
+    return seen["n"]
+
+
+def test_e2e_receiver_counts_every_frame():
+    _run(_e2e)
+
+
+@given(frames=batches, accept=st.sampled_from([P.RIG_TO_CTRL, P.CTRL_TO_RIG]))
+def _e2e(seen, frames, accept):
     rx = P.E2EReceiver(CODEC, accept)
     for m in frames:
-        FRAMES["e2e"] += 1
+        seen["n"] += 1
         rx.accept(m)
     assert rx.accepted + rx.total_rejected + rx.ignored == len(frames)
     assert set(rx.rejected) <= set(P.REJECT_CLASSES)
@@ -116,10 +138,16 @@ def _stream(k: int, counters: P.AliveCounters) -> list[can.Message]:
             CODEC.position(k, 0.1, counters.next(P.POSITION))]
 
 
-@FUZZ
-@given(st.lists(st.one_of(frame(), st.just(None)), min_size=50, max_size=150))
 def test_controller_node_takes_any_frames_and_only_decides_on_genuine_samples(
-        params, gains, fake_bus, items):
+        params, gains, fake_bus):
+    """Random frames between the genuine samples (``None`` marks where a genuine sample
+    goes): no exception; each frame is accepted, rejected and counted, ignored, or an
+    error frame; every command sent is idle or a decision on a complete sample."""
+    _run(_controller, params, gains, fake_bus)
+
+
+@given(items=st.lists(st.one_of(frame(), st.just(None)), min_size=50, max_size=150))
+def _controller(seen, params, gains, fake_bus, items):
     """Random frames between the genuine samples (``None`` marks where a genuine sample
     goes): no exception; each frame is accepted, rejected and counted, ignored, or an
     error frame; every command sent is idle or a decision on a complete sample."""
@@ -137,7 +165,7 @@ def test_controller_node_takes_any_frames_and_only_decides_on_genuine_samples(
             gain_frames += (m.arbitration_id == P.GAIN_REQ and not m.is_extended_id
                             and not m.is_error_frame)
             node.on_frame(m)
-    FRAMES["controller"] += n
+    seen["n"] += n
     rx = node.rx
     assert node.error_frames == errors
     # each frame exactly once: accepted, rejected, ignored (a gain request among them: the
@@ -154,12 +182,15 @@ def test_controller_node_takes_any_frames_and_only_decides_on_genuine_samples(
     node.bus.shutdown()
 
 
-@FUZZ
-@given(batches)
-def test_rig_takes_any_frames_and_applies_only_valid_commands(params, fake_bus, frames):
+def test_rig_takes_any_frames_and_applies_only_valid_commands(params, fake_bus):
+    _run(_rig, params, fake_bus)
+
+
+@given(frames=batches)
+def _rig(seen, params, fake_bus, frames):
     rig = RigNode(params, fake_bus(), realtime=False, duration_s=0.01)
     for i, m in enumerate(frames):
-        FRAMES["rig"] += 1
+        seen["n"] += 1
         rig._on_frame(m, k_next=i // 10)
         if i % 10 == 9:
             rig._latch(i // 10)
@@ -184,14 +215,17 @@ gain_frames = st.lists(st.binary(min_size=0, max_size=8).map(
                           is_extended_id=False)), min_size=50, max_size=150)
 
 
-@FUZZ
-@given(gain_frames)
-def test_gain_transfer_receiver_takes_any_frames(service, frames):
+def test_gain_transfer_receiver_takes_any_frames(service):
     """Random ISO-TP frames into the service's own transport stack, each completed
     request into its handler: no exception, every answer a well-formed response, and no
     random request ever stages or activates a gain set."""
+    _run(_gain_transfer, service)
+
+
+@given(frames=gain_frames)
+def _gain_transfer(seen, service, frames):
     for m in frames:
-        FRAMES["gain_transfer"] += 1
+        seen["n"] += 1
         service.transport.bus.inbox.append(m)
         service.transport.stack.process(rx_timeout=0)
         while (req := service.transport.stack.recv()) is not None:
@@ -216,26 +250,20 @@ def _well_formed(req: bytes, resp: bytes | None) -> None:
     assert ok is not None
 
 
-@FUZZ
-@given(st.lists(st.tuples(st.sampled_from([gp.SID_SECURITY, gp.SID_READ, gp.SID_DOWNLOAD,
-                                           gp.SID_TRANSFER, gp.SID_EXIT, gp.SID_ROUTINE,
-                                           0x10, 0x3E]),
-                          st.binary(max_size=64)), min_size=20, max_size=60))
-def test_gain_service_handler_refuses_random_requests(service, reqs):
+def test_gain_service_handler_refuses_random_requests(service):
+    _run(_gain_requests, service, share=0.35)   # 20-60 requests an example
+
+
+@given(reqs=st.lists(st.tuples(st.sampled_from([gp.SID_SECURITY, gp.SID_READ,
+                                                gp.SID_DOWNLOAD, gp.SID_TRANSFER,
+                                                gp.SID_EXIT, gp.SID_ROUTINE, 0x10, 0x3E]),
+                               st.binary(max_size=64)), min_size=20, max_size=60))
+def _gain_requests(seen, service, reqs):
     for sid, tail in reqs:
-        FRAMES["gain_requests"] += 1
+        seen["n"] += 1
         req = bytes([sid]) + tail
         resp = service.service.answer(req)
         _well_formed(req, resp)
         if resp is not None and sid in (gp.SID_DOWNLOAD, gp.SID_EXIT, gp.SID_ROUTINE):
             assert resp[0] == gp.NEGATIVE  # no MAC over a fresh seed: never accepted
     assert service.service.swaps.switches == [] and not _staged(service)
-
-
-def test_zz_at_least_100000_frames_went_through():
-    """Run last in this module (pytest keeps file order): the total of the above."""
-    if len(FRAMES) < 5:
-        pytest.skip("run with the whole module")
-    print(f"fuzzed frames: {sum(FRAMES.values())} {dict(FRAMES)}")
-    assert sum(FRAMES.values()) >= 100_000, FRAMES
-    assert all(PER_ID[i] >= 2000 for i in IDS), {hex(i): PER_ID[i] for i in IDS}

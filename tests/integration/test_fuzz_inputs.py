@@ -1,4 +1,4 @@
-"""Fuzzing what a user or the bus hands in besides frames (issue 30, item 6): the gain
+"""Fuzzing what a user or the bus hands in besides frames: the gain
 JSON loader, the reference CSV, the config TOML, the udp_multicast datagram unpacking,
 and the live view's and ``ddhcd status``' decoders. Each input is refused with the
 product's own error (GainError, ConfigError, MalformedFrame) or taken, never an

@@ -1,4 +1,4 @@
-"""Stateful fuzzing of the rig's latch (issue 30, item 6): hypothesis'
+"""Stateful fuzzing of the rig's latch: hypothesis'
 ``RuleBasedStateMachine`` interleaves the samples the rig latches with valve commands
 for any sample (near the rig's, far ahead, far behind, wrapped), any counter, any plan
 length and modes, a valid CRC on each (what any node on the bus can send), and the

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from ddhcd_rt.ops.loopback import loopback
-from ddhcd_rt.ops.simulate import make_controller, simulate
+from ddhcd_rt.ops.simulate import simulate
 from ddhcd_rt.runtime.node import ControllerNode
+from ddhcd_rt.runtime.service import make_controller
 from ddhcd_rt.wire import protocol as P
 from ddhcd_rt.wire.bus import open_bus
 from plant_emulator.rig import RigNode

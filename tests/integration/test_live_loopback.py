@@ -18,7 +18,7 @@ import time
 import cantools
 import pytest
 
-from ddhcd_rt.ops.loopback import finish, spawn_ready
+from ddhcd_rt.ops.harness import finish, spawn_ready
 from ddhcd_rt.wire.bus import open_bus
 from ddhcd_rt.wire.protocol import CTRL_LOG, POSITION, dbc_path
 

@@ -1,6 +1,7 @@
-"""Issue 11 items that need the nodes running (threads, processes, a udp bus): a malformed
-datagram in a running loop, a fault run whose rig does not start, a loopback at 1200 rpm.
-The rest of the issue's tests are in tests/unit/test_hardening.py."""
+"""Bad input and odd drives with the nodes running (threads, processes, a udp bus): a
+malformed datagram in a running loop, a fault run whose rig does not start, a loopback at
+1200 rpm, a 40-chamber drive, a loopback on a 500 kbit/s wire. The same kinds of checks
+without running nodes are in tests/unit/test_hardening.py."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ from ddhcd_rt.wire import protocol as P
 from ddhcd_rt.wire.bus import open_bus
 
 
-def test_item4_a_malformed_datagram_is_one_rejected_frame_not_a_bus_outage(params, gains):
+def test_a_malformed_datagram_is_one_rejected_frame_not_a_bus_outage(params, gains):
     """On udp_multicast, datagrams that are not packed frames: each is one rejected frame
     (``malformed``), the loop does not hold for a bus error nor sleep."""
     import random
@@ -46,11 +47,11 @@ def test_item4_a_malformed_datagram_is_one_rejected_frame_not_a_bus_outage(param
     assert c.rejected_frames.get("malformed", 0) >= 4000
     assert not [tr for tr in c.transitions if tr[2] == "bus_error"]
 
-def test_item6_a_fault_run_whose_rig_does_not_start_leaves_nothing_running(monkeypatch):
-    from ddhcd_rt.ops import faults, loopback
+def test_a_fault_run_whose_rig_does_not_start_leaves_nothing_running(monkeypatch):
+    from ddhcd_rt.ops import faults, harness
 
     started = []
-    real = loopback.Nodes.start_controller
+    real = harness.Nodes.start_controller
 
     def start_controller(self):
         p = real(self)
@@ -60,13 +61,13 @@ def test_item6_a_fault_run_whose_rig_does_not_start_leaves_nothing_running(monke
     def start_rig(self, duration_s):
         raise RuntimeError("rig did not start (on purpose)")
 
-    monkeypatch.setattr(loopback.Nodes, "start_controller", start_controller)
-    monkeypatch.setattr(loopback.Nodes, "start_rig", start_rig)
+    monkeypatch.setattr(harness.Nodes, "start_controller", start_controller)
+    monkeypatch.setattr(harness.Nodes, "start_rig", start_rig)
     with pytest.raises(RuntimeError, match="on purpose"):
         faults.run_fault(faults.Fault("drop"), duration_s=1.0)
     assert started and all(p.poll() is not None for p in started)
 
-def test_item6_a_loopback_at_1200_rpm_keeps_the_dbc_cycles(tmp_path):
+def test_a_loopback_at_1200_rpm_keeps_the_dbc_cycles(tmp_path):
     """Speed-bound constants are gone: at 1200 rpm (T_s = 2.5 ms) the loop runs, the rig
     sends its status frames every 100 ms (40 samples) and the accumulator every 10 ms."""
     from ddhcd_rt.ops.loopback import loopback
@@ -129,10 +130,10 @@ def test_a_loopback_on_the_wire_time_of_a_500k_bus():
     assert covered >= 0.8 * r["samples"], a
 
 
-def test_item2_a_40_chamber_drive_runs_now_that_commands_carry_modes(tmp_path):
-    """Issue 11 item 2 found `chambers_per_bank = 40` passing `ddhcd config` and the
-    controller dying on its first encode (the chamber number did not fit VALVE_CMD). The
-    commands now carry modes (the chamber follows from the sample), so such a drive is
+def test_a_40_chamber_drive_runs_now_that_commands_carry_modes(tmp_path):
+    """A drive with `chambers_per_bank = 40` (its chamber numbers do not fit a VALVE_CMD
+    field, which once killed the controller on its first encode): the commands carry
+    modes (the chamber follows from the sample), so such a drive is
     carried: designed for, run in lock-step over a bus, equal to its offline run."""
     cfg = tmp_path / "c40.toml"
     # (four frames in every 1 ms sample: 572 kbit/s, which a 500 kbit/s bus cannot take)

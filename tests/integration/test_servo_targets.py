@@ -1,4 +1,4 @@
-"""The servo form's targets (#14), measured as ``ddhcd simulate --json`` measures them:
+"""The servo form's targets, measured as ``ddhcd simulate --json`` measures them:
 the default sine, estimated state, the non-linear plant, 10 s."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from ddhcd_rt.design.lqr import design  # noqa: E402
 
 
 def test_the_servo_form_tracks_ten_times_better_than_the_papers_law(params):
-    """The issue's targets on the default sine (estimated state, non-linear plant)."""
+    """The servo form's targets on the default sine (estimated state, non-linear plant)."""
     fp, ts = params.fingerprint(), params.ddm.sample_period_s
     paper = simulate(params, validate(design(params, tracking="paper"), fp, ts), None, 10.0)
     servo = simulate(params, validate(design(params, tracking="servo"), fp, ts), None, 10.0)

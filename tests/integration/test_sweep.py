@@ -1,4 +1,4 @@
-"""``ddhcd robustness`` and ``ddhcd sweep`` (#14): the servo gains against plants that are
+"""``ddhcd robustness`` and ``ddhcd sweep``: the servo gains against plants that are
 not their design model, and a grid of designs x plants on a dask.distributed cluster that
 the test starts (its client is a concurrent.futures executor)."""
 

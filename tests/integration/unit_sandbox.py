@@ -5,7 +5,7 @@ machines have no systemd as PID 1): its ``SystemCallFilter=`` (groups expanded b
 ``NoNewPrivileges=`` and ``MemoryDenyWriteExecute=`` (the kernel's PR_SET_MDWE, which
 refuses the same mappings). The filter is built with libseccomp, which systemd uses too.
 
-    python tests/unit_sandbox.py UNIT -- COMMAND [ARGS...]
+    python tests/integration/unit_sandbox.py UNIT -- COMMAND [ARGS...]
 """
 
 from __future__ import annotations

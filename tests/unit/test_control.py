@@ -234,3 +234,12 @@ def test_phase_lag_measures_a_known_delay():
     r = 0.1 + 0.04 * np.sin(2 * np.pi * 0.2 * t)
     y = 0.1 + 0.035 * np.sin(2 * np.pi * 0.2 * (t - 0.173)) + 1e-4 * np.cos(40 * t)
     assert phase_lag_s(t, r, y, 0.2) == pytest.approx(0.173, abs=2e-3)
+
+
+def test_shipped_gains_fit_the_defaults(params, gains):
+    from ddhcd_rt.design.lqr import design
+
+    g = gains
+    fresh = design(params, "full")
+    assert g.n_states == fresh["model"]["states"]
+    assert np.allclose(g.K_s, np.array(fresh["gains"]["K_s"]), rtol=1e-6, atol=1e-9)

@@ -1,14 +1,11 @@
-"""The energy case (#16): the valve-controlled drives on their own, and the saving computed
+"""The energy case: the valve-controlled drives on their own, and the saving computed
 from the balances. Each drive's balance must close; the physics each supply stands for
 must show (a blocked valve sends the whole pump flow over the relief, a load-sensing
 pump follows the load)."""
 
 from __future__ import annotations
 
-import json
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -105,18 +102,3 @@ def test_the_saving_is_what_the_balances_give():
     assert all(math.isfinite(d["rms_error_m"]) for d in drives.values())
 
 
-def test_ddhcd_energy_cli_writes_the_report(tmp_path):
-    """``ddhcd energy --json --out DIR`` in a fresh process: the table, the files."""
-    out = tmp_path / "energy"
-    r = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "energy", "--duration", "1",
-                        "--loads", "heavy", "--kp", "10", "--out", str(out), "--json"],
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    res = json.loads(r.stdout)
-    (point,) = res["points"]
-    assert point["name"] == "heavy" and point["load_force_n"] == 10e3
-    assert set(point["drives"]) == {"ddhcd", "valve_load_sensing", "valve_constant_pressure"}
-    for f in ("energy.json", "summary.md", "energy_losses.png", "energy_pressures.png"):
-        assert (out / f).stat().st_size > 0, f
-    assert json.loads((out / "energy.json").read_text())["points"][0]["name"] == "heavy"
-    assert "Saving of the D-DHCD" in (out / "summary.md").read_text()

@@ -1,16 +1,14 @@
-"""Gain upload over CAN (ISO-TP, UDS-style services, HMAC with a one-time seed): each
-class of bad upload is refused with its reason and the running set stays; a good one is
-persisted, swapped without a bump, shown, rolled back; the store survives a kill."""
+"""The gain service's rules without a bus (``GainService.answer`` through a
+``GainSession`` whose link is the service itself): seeds, signed requests, blocks and
+their CRCs, staging per tool, activation and a loop that does not take a set; the ISO-TP
+guard, the transport's rate limit, the key file. Uploads to a running node over a bus are
+in tests/integration/test_upload_bus.py."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
-import subprocess
-import sys
-import threading
 import time
 import uuid
 from collections import deque
@@ -20,16 +18,14 @@ import isotp
 import numpy as np
 import pytest
 
-from ddhcd_rt.config.params import load_params
 from ddhcd_rt.control.gains import default_gains_path, gain_set_id
-from ddhcd_rt.ops.gain_client import GainClient, GainSession
-from ddhcd_rt.ops.simulate import make_controller
-from ddhcd_rt.runtime.gain_server import gain_service, make_check
+from ddhcd_rt.ops.gain_client import GainSession
+from ddhcd_rt.runtime.gain_server import make_check
 from ddhcd_rt.runtime.gain_store import GainStore
 from ddhcd_rt.runtime.node import ControllerNode
+from ddhcd_rt.runtime.service import make_controller
 from ddhcd_rt.runtime.swap import GainSwaps
 from ddhcd_rt.wire import gain_transfer as gp
-from ddhcd_rt.wire.bus import open_bus
 
 DEFAULT = json.loads(default_gains_path().read_text())
 
@@ -64,116 +60,21 @@ def _session(svc, key=None, client=None):
     return GainSession(ServiceLink(svc), key=key, timeout_s=1.0, client=client)
 
 
-def _announce(payload):
-    """The body of a RequestDownload of ``payload``: its size and SHA-256."""
-    return len(payload).to_bytes(4, "big") + hashlib.sha256(payload).digest()
-
-
-class Controller:
-    """A controller node with its gain service on a private virtual bus, in a thread."""
-
-    def __init__(self, params, gains, tmp_path, key_file):
-        self.channel = f"virtual:gains-{uuid.uuid4().hex[:8]}"
-        g = gains
-        self.bus = can.Bus(interface="virtual", channel=self.channel.split(":", 1)[1])
-        self.store = GainStore(tmp_path / "state")
-        ctl, swaps = make_controller(params, g, None), GainSwaps()
-        self.service = gain_service(make_check(params, g), self.store, key_file,
-                                    "file:default", self.channel, swaps, lambda: ctl.g)
-        self.node = ControllerNode(ctl, self.bus, hil=params.hil,
-                                   sample_period_s=params.ddm.sample_period_s,
-                                   gain_service=self.service, swaps=swaps)
-        self.t = threading.Thread(target=self.node.run)
-
-    def __enter__(self):
-        self.t.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.node.stop()
-        self.t.join(timeout=10)
-        self.bus.shutdown()
-
-
-@pytest.fixture
-def ctl(params, gains, tmp_path):
-    key_file = tmp_path / "key"
-    key = _key(key_file)
-    with Controller(params, gains, tmp_path, str(key_file)) as c:
-        c.key = key
-        yield c
-
-
-def _redo_id(doc):
-    doc = json.loads(json.dumps(doc))
-    doc["id"] = gain_set_id(doc)
-    return doc
-
-
-def _refused(ctl, fn, nrc, words, key=None):
-    before = ctl.node.ctl.g.id
-    with GainClient(ctl.channel, timeout_s=10, key=ctl.key if key is None else key) as c:
-        with pytest.raises(gp.Refused) as ei:
-            fn(c)
-        c.key = ctl.key
-        info = c.show()
-    assert ei.value.nrc == nrc, ei.value
-    assert words in ei.value.reason, ei.value.reason
-    assert ctl.node.ctl.g.id == before == info["active_id"]  # the running set stays
-    assert sum(info["refused"].values()) >= 1 and info["last_refusal"]
-    return ei.value
-
-
-def test_good_upload_is_persisted_swapped_shown_and_rolled_back(ctl, soft_doc):
-    with GainClient(ctl.channel, key=ctl.key) as c:
-        out = c.upload(soft_doc)
-        assert out["id"] == soft_doc["id"] and out["previous_id"] == DEFAULT["id"]
-        info = c.show()
-        assert info["active_id"] == soft_doc["id"] and info["source"] == "upload"
-        assert ctl.node.ctl.g.id == soft_doc["id"]
-        assert json.loads(ctl.store.active_path.read_text())["id"] == soft_doc["id"]
-        assert json.loads((ctl.store.dir / "previous.json").read_text())["id"] == DEFAULT["id"]
-        back = c.rollback()
-        assert back["id"] == DEFAULT["id"] and c.show()["source"] == "rollback"
-    assert ctl.node.ctl.g.id == DEFAULT["id"]
-    assert json.loads((ctl.store.dir / "previous.json").read_text())["id"] == soft_doc["id"]
-    assert [s["id"] for s in ctl.node.swaps.switches] == [soft_doc["id"], DEFAULT["id"]]
-    assert ctl.store.last_activation()["source"] == "rollback"
-
-
-def test_wrong_key_is_refused(ctl, soft_doc, tmp_path):
+def test_a_download_signed_with_another_key_is_refused(svc, soft_doc, tmp_path):
     other = _key(tmp_path / "other")
-    with GainClient(ctl.channel, timeout_s=10, key=other) as c, \
-            pytest.raises(gp.Refused) as ei:
-        c.upload(soft_doc)
-    # the controller's answers are signed with its key: a tool with another key cannot
-    # trust even the seed, and says so
-    assert ei.value.nrc == "not_authentic"
-    assert ctl.node.ctl.g.id == DEFAULT["id"]
-    # a download signed with another key is refused by the controller
-    svc = ctl.service.service
     tool = _session(svc, key=other)
     seed = _session(svc, client=tool.client).seed()   # the seed's answer taken on trust
-    req = tool.build(DOWNLOAD, _announce(gp.pack_gains(soft_doc)), signed=True, seed=seed)
+    req = tool.build(DOWNLOAD, gp.announce(gp.pack_gains(soft_doc)), signed=True, seed=seed)
     pos, body = gp.open_response(req, svc.answer(req), svc.key)  # read with the right key
     assert not pos and body[0] == gp.NRC["invalid_key"]
     assert b"authentication failed: wrong key" in body
-    assert ctl.node.ctl.g.id == DEFAULT["id"]
+    assert svc.active().id == DEFAULT["id"]
 
 
-def test_tampered_payload_is_refused(ctl, soft_doc):
-    def tampered(c):
-        req = bytearray(c.build(DOWNLOAD, _announce(gp.pack_gains(soft_doc)), signed=True))
-        req[-5] ^= 0x01  # one bit of the announced SHA-256 changed on the way
-        c.send(bytes(req))
-
-    _refused(ctl, tampered, "invalid_key", "request was changed")
-
-
-def test_a_changed_block_is_sent_again_and_a_forged_one_refused(ctl, soft_doc):
+def test_a_changed_block_is_sent_again_and_a_forged_one_refused(svc, soft_doc):
     payload = gp.pack_gains(soft_doc)
-    tool = _session(ctl.service.service, key=ctl.key)
-    tool.request(DOWNLOAD, _announce(payload), signed=True)
+    tool = _session(svc, key=svc.key_bytes)
+    tool.request(DOWNLOAD, gp.announce(payload), signed=True)
     block = payload[:gp.BLOCK_BYTES]
     changed = bytes([block[0] ^ 0x10]) + block[1:]
     with pytest.raises(gp.Refused, match="arrived changed") as ei:
@@ -187,110 +88,13 @@ def test_a_changed_block_is_sent_again_and_a_forged_one_refused(ctl, soft_doc):
         tool.request(bytes([gp.SID_TRANSFER, i + 2]), gp.crc32(b) + b)
     with pytest.raises(gp.Refused, match=r"not the one announced \(SHA-256\)"):
         tool.request(bytes([gp.SID_EXIT]))
-    assert ctl.node.ctl.g.id == DEFAULT["id"]
+    assert svc.active().id == DEFAULT["id"]
 
 
-def test_replayed_upload_is_refused(ctl, soft_doc):
-    def replay(c):
-        req = c.build(DOWNLOAD, _announce(gp.pack_gains(soft_doc)), signed=True)
-        c.send(req)  # accepted once
-        c.send(req)  # the same bytes again: the seed is used up
-
-    _refused(ctl, replay, "request_sequence_error", "no seed for this client")
-
-
-def test_truncated_payload_is_refused(ctl, soft_doc):
-    def truncated(c):
-        c.write(gp.pack_gains(soft_doc)[:-200])  # authentic, but cut short
-
-    _refused(ctl, truncated, "request_out_of_range", "truncated")
-
-
-def test_truncated_transfer_is_detected_and_counted(ctl):
-    """An ISO-TP transfer that stops after its first frames: the controller times the
-    transfer out, counts it, and answers the next request normally."""
-    bus = open_bus(ctl.channel, receive_ids=(gp.GAIN_RESP,))
-    try:
-        # First Frame announcing 100 bytes, then one Consecutive Frame, then silence
-        bus.send(can.Message(arbitration_id=0x700, data=bytes([0x10, 100, 0x2E, 0xD1, 0x02,
-                                                              0, 0, 0]), is_extended_id=False))
-        m = bus.recv(timeout=5)  # the controller's Flow Control: it started receiving
-        assert m is not None and m.arbitration_id == 0x708 and m.data[0] >> 4 == 3
-        bus.send(can.Message(arbitration_id=0x700, data=bytes([0x21] + [0] * 7),
-                             is_extended_id=False))
-    finally:
-        bus.shutdown()
-    t_end = time.monotonic() + 10
-    while not ctl.service.transport.transfer_errors and time.monotonic() < t_end:
-        ctl.service.transport._stop.wait(0.01)  # the controller's receive timeout is 1 s
-    with GainClient(ctl.channel, key=ctl.key) as c:
-        info = c.show()
-    assert info["transfer_errors"] == {"transfer_incomplete": 1}
-    assert "transfer_incomplete" in info["last_refusal"]
-    assert info["active_id"] == DEFAULT["id"]
-
-
-@pytest.mark.parametrize("edit, words", [
-    (lambda d: d["gains"]["K_s"][0].__setitem__(0, float("nan")), "non-finite"),
-    (lambda d: [row.pop() for row in d["gains"]["K_s"]], "wrong shape"),
-    (lambda d: d["gains"].__setitem__("K_s", (-np.array(d["gains"]["K_s"])).tolist()),
-     "unstable"),
-    (lambda d: d.__setitem__("version", 99), "unknown version"),
-], ids=["nan", "wrong_shape", "unstable", "version"])
-def test_bad_gain_sets_are_refused_with_the_reason(ctl, edit, words):
-    doc = json.loads(json.dumps(DEFAULT))
-    edit(doc)
-    _refused(ctl, lambda c: c.upload(_redo_id(doc)), "request_out_of_range", words)
-
-
-def test_foreign_fingerprint_is_refused(ctl, tmp_path):
-    from ddhcd_rt.design.lqr import design
-
-    (tmp_path / "heavy.toml").write_text("[cylinder]\nmass_kg = 2000\n")
-    doc = design(load_params(tmp_path / "heavy.toml"))
-    _refused(ctl, lambda c: c.upload(doc), "request_out_of_range", "fingerprint")
-
-
-def test_foreign_design_model_is_refused(ctl):
-    doc = json.loads(json.dumps(DEFAULT))
-    doc["design"]["Ap"][0][0] *= 1.001  # a different plant smuggled in with the gains
-    _refused(ctl, lambda c: c.upload(_redo_id(doc)), "request_out_of_range",
-             "design.Ap differs")
-
-
-def test_controller_without_a_key_refuses_all_uploads(params, gains, tmp_path, soft_doc):
-    loose = tmp_path / "loose.key"
-    loose.write_text(os.urandom(32).hex())
-    loose.chmod(0o644)  # readable by others: not a secret any more
-    with Controller(params, gains, tmp_path, str(loose)) as c:
-        with GainClient(c.channel, timeout_s=10) as cl:  # no key: unsigned answers taken
-            with pytest.raises(gp.Refused) as ei:
-                cl.seed()
-            assert ei.value.nrc == "security_access_denied"
-            assert "readable by group or others" in ei.value.reason
-            assert "no usable key" in ei.value.reason
-            info = cl.show()
-            assert info["key"] is False and info["active_id"] == DEFAULT["id"]
-        with GainClient(c.channel, timeout_s=10, key=gp.load_key(default_key(tmp_path))) as cl:
-            with pytest.raises(gp.Refused) as ei:
-                cl.upload(soft_doc)
-            assert ei.value.nrc == "not_authentic"  # this controller signs nothing
-
-
-def default_key(tmp_path):
-    p = tmp_path / "k"
-    if not p.exists():
-        gp.write_key(p)
-    return p
-
-
-def test_rollback_without_a_previous_set_is_refused(ctl):
-    with GainClient(ctl.channel, key=ctl.key) as c, \
-            pytest.raises(gp.Refused, match="there is no previous set"):
-        c.rollback()  # the tool sees none in `show`
-    # and the controller refuses a rollback request that names one anyway
-    _refused(ctl, lambda c: c.routine(gp.RID_ROLLBACK, DEFAULT["id"]),
-             "conditions_not_correct", "no previous set")
+def _redo_id(doc):
+    doc = json.loads(json.dumps(doc))
+    doc["id"] = gain_set_id(doc)
+    return doc
 
 
 def test_adopt_is_bumpless(params, gains, soft_doc):
@@ -310,44 +114,10 @@ def test_adopt_is_bumpless(params, gains, soft_doc):
     assert c.g.id == soft_doc["id"]
 
 
-KILL_AT = r"""
-import os, signal, sys, json
-from ddhcd_rt.runtime.gain_store import GainStore
-n, which = int(sys.argv[2]), sys.argv[3]
-real = getattr(os, which)
-calls = [0]
-def hooked(*a, **k):
-    calls[0] += 1
-    if calls[0] == n:
-        os.kill(os.getpid(), signal.SIGKILL)
-    return real(*a, **k)
-setattr(os, which, hooked)
-GainStore(sys.argv[1]).commit(json.loads(sys.stdin.read()), "upload")
-"""
-
-
-@pytest.mark.parametrize("which, n", [("fsync", 1), ("replace", 1), ("fsync", 2),
-                                      ("fsync", 3), ("replace", 2), ("fsync", 4)])
-def test_a_kill_while_persisting_leaves_a_valid_active_set(params, tmp_path, soft_doc,
-                                                            which, n):
-    store = GainStore(tmp_path / "state")
-    store.commit(DEFAULT, "file")
-    p = subprocess.run([sys.executable, "-c", KILL_AT, str(store.dir), str(n), which],
-                       input=json.dumps(soft_doc), text=True)
-    assert p.returncode == -9  # it was killed where asked
-    g = store.load_active(make_check(params))
-    assert g is not None and g.id in (DEFAULT["id"], soft_doc["id"])
-    # a later commit still works over whatever the kill left
-    store.commit(soft_doc, "upload")
-    assert store.load_active(make_check(params)).id == soft_doc["id"]
-
-
 def test_isotp_address_is_the_dbc_pair():
     a, b = gp.controller_address(), gp.tool_address()
     assert a.get_tx_arbitration_id(isotp.TargetAddressType.Physical) == 0x708
     assert b.get_tx_arbitration_id(isotp.TargetAddressType.Physical) == 0x700
-
-
 
 
 class _StalledLoop(GainSwaps):
@@ -389,7 +159,7 @@ def test_a_swap_the_loop_never_takes_is_withdrawn(params, gains, soft_doc):
         assert node.ctl.g.id == g0.id and node.swaps.switches == []
 
 
-# -- issue 11, item 3: the gain-upload protocol under a second tool and a hostile bus -------
+# -- the gain-upload protocol under a second tool and a hostile bus -----------------------
 @pytest.fixture
 def svc(params, gains, tmp_path, adopting_loop):
     """A gain service on its own (no loop): swaps are recorded, the loop takes each."""
@@ -406,7 +176,7 @@ def svc(params, gains, tmp_path, adopting_loop):
     return s
 
 
-def test_item3_activation_activates_the_set_its_sender_staged(svc, soft_doc):
+def test_activation_activates_the_set_its_sender_staged(svc, soft_doc):
     """Operator 1 stages A, operator 2 stages B, operator 1 activates: A is live (the MAC
     binds the id of the set it activates; staging is per tool)."""
     op1, op2 = _session(svc, key=svc.key_bytes), _session(svc, key=svc.key_bytes)
@@ -426,9 +196,9 @@ def test_item3_activation_activates_the_set_its_sender_staged(svc, soft_doc):
     assert svc.active().id == b["id"]
 
 
-def test_item3_a_foreign_seed_request_does_not_break_an_operators_write(svc, soft_doc):
+def test_a_foreign_seed_request_does_not_break_an_operators_write(svc, soft_doc):
     op, stranger = _session(svc, key=svc.key_bytes), _session(svc)
-    announce = _announce(gp.pack_gains(soft_doc))
+    announce = gp.announce(gp.pack_gains(soft_doc))
     seed = op.seed()
     assert len(stranger.seed()) == gp.SEED_LEN  # any node may ask for a seed: its own
     op.send(op.build(DOWNLOAD, announce, signed=True, seed=seed))  # still good
@@ -441,7 +211,7 @@ def test_item3_a_foreign_seed_request_does_not_break_an_operators_write(svc, sof
     assert ei.value.nrc == "request_sequence_error"
 
 
-def test_item3_answers_are_matched_to_their_request_and_authenticated(svc):
+def test_answers_are_matched_to_their_request_and_authenticated(svc):
     tool = _session(svc, key=svc.key_bytes)
     req = tool.build(SEED)
     resp = svc.answer(req)
@@ -467,20 +237,7 @@ def test_item3_answers_are_matched_to_their_request_and_authenticated(svc):
         gp.open_response(req, bytes(bad), svc.key_bytes)
 
 
-def test_item3_two_tools_on_one_bus_each_get_their_own_answers(ctl, soft_doc):
-    """Two tools on the same bus: each takes only the answers to its requests (each sees
-    the other's on 0x708 and drops them)."""
-    with GainClient(ctl.channel, key=ctl.key) as a, GainClient(ctl.channel, key=ctl.key) as b:
-        sa, sb = a.seed(), b.seed()
-        assert sa != sb and len(sa) == len(sb) == gp.SEED_LEN
-        info_a = a.show()
-        assert b.show()["active_id"] == info_a["active_id"]
-        assert a.ignored >= 1 and b.ignored >= 1   # each saw the other's answers
-        a.upload(soft_doc)
-    assert ctl.node.ctl.g.id == soft_doc["id"]
-
-
-def test_item3_malformed_requests_are_not_answered_and_logs_are_bounded(params, gains, tmp_path,
+def test_malformed_requests_are_not_answered_and_logs_are_bounded(params, gains, tmp_path,
                                                                          caplog, adopting_loop):
     from ddhcd_rt.runtime.gain_service import GainService
 
@@ -499,7 +256,7 @@ def test_item3_malformed_requests_are_not_answered_and_logs_are_bounded(params, 
     assert len(lines) <= 10, lines  # one line per kind of event per 10 s
 
 
-def test_item3_gain_frames_beyond_a_transfers_rate_are_dropped_and_counted(params, gains,
+def test_gain_frames_beyond_a_transfers_rate_are_dropped_and_counted(params, gains,
                                                                            adopting_loop):
     from ddhcd_rt.runtime.gain_server import GainServer
     from ddhcd_rt.runtime.gain_transport import RATE_BURST
@@ -539,35 +296,7 @@ def test_item3_gain_frames_beyond_a_transfers_rate_are_dropped_and_counted(param
     assert slow <= RATE_BURST + 2000 * sent_in + 1, (slow, sent_in)
 
 
-def test_item3_stray_consecutive_frames_do_not_break_an_upload(ctl, soft_doc):
-    """A foreign node sends an ISO-TP consecutive frame on 0x700 every 50 ms during the
-    upload (it used to fail every upload: the receiver aborted on the wrong sequence
-    number)."""
-    stop = threading.Event()
-
-    def babble():
-        with open_bus(ctl.channel) as bus:
-            sn = 0
-            while not stop.wait(0.05):
-                sn = (sn + 5) & 0xF
-                bus.send(can.Message(arbitration_id=gp.GAIN_REQ,
-                                     data=bytes([0x20 | sn]) + os.urandom(7),
-                                     is_extended_id=False))
-
-    t = threading.Thread(target=babble)
-    t.start()
-    try:
-        with GainClient(ctl.channel, key=ctl.key) as c:
-            out = c.upload(soft_doc)
-            info = c.show()
-    finally:
-        stop.set()
-        t.join()
-    assert out["id"] == soft_doc["id"] == ctl.node.ctl.g.id
-    assert info["dropped_frames"].get("stray", 0) >= 1
-
-
-def test_item3_isotp_guard_follows_a_transfer():
+def test_isotp_guard_follows_a_transfer():
     g = gp.IsoTpGuard()
     assert g.admit(bytes([0x10, 20]) + bytes(6), 0.0)        # FF of 20 bytes: 6 in it
     assert not g.admit(bytes([0x22]) + bytes(7), 0.0)        # SN 2 before 1: dropped
@@ -582,7 +311,7 @@ def test_item3_isotp_guard_follows_a_transfer():
 
 
 @pytest.mark.parametrize("key", [bytes(32), b"\xab" * 32, bytes(range(4)) * 8])
-def test_item3_a_low_entropy_key_is_refused(tmp_path, key):
+def test_a_low_entropy_key_is_refused(tmp_path, key):
     f = tmp_path / "k"
     f.write_text(key.hex())
     f.chmod(0o600)

@@ -1,4 +1,4 @@
-"""Inputs that crashed (issue 30, item 4): each now gets one line that says what is
+"""Inputs that once crashed a command: each gets one line that says what is
 wrong (exit 2 for a bad argument or config, 3 for a gain set), or is taken as it is;
 no traceback."""
 

@@ -91,3 +91,25 @@ def test_poppet_constant_acceleration_profile():
     assert v[0] == pytest.approx(0, abs=0.05) and v[-1] == pytest.approx(0, abs=0.05)
     a = np.gradient(v, s)
     assert np.allclose(a[5:45], 4.0, atol=1e-6) and np.allclose(a[56:95], -4.0, atol=1e-6)
+
+
+def test_the_bulk_modulus_table_of_the_docs_is_what_the_model_gives(capsys):
+    """docs/model.md gives beta at six gauge pressures; ``plant-emulator beta`` computes
+    them from the parameters: the page and the model agree."""
+    import json
+    import re
+    from pathlib import Path
+
+    from plant_emulator.cli import main
+
+    assert main(["beta", "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    page = (Path(__file__).resolve().parents[2] / "docs" / "model.md").read_text()
+    m = re.search(r"the\s+chambers\s+have\s+([\d/\s]+),\s+the\s+cylinder\s+side\s+([\d/\s]+)",
+                  page)
+    assert m, "the table's sentence moved"
+
+    def row(text):
+        return [int(v) for v in text.split("/")]
+    assert got["chambers_bar"] == row(m.group(1))
+    assert got["cylinder_side_bar"] == row(m.group(2))

@@ -1,4 +1,4 @@
-"""Command plans (issue 13): the plan a command carries is what the controller itself
+"""Command plans: the plan a command carries is what the controller itself
 would decide on the predicted measurements; the rig latches fresh > newest covering plan >
 idle and says what it applied; the controller's state follows what was applied; the node
 catches up on samples it was too late for, and holds when the rig idled."""
@@ -14,8 +14,8 @@ import pytest
 
 from ddhcd_rt.control.law import DeltaSigma, Sample
 from ddhcd_rt.core.timing import IDLE, MOTOR, PUMP, motor_slot, pump_slot
-from ddhcd_rt.ops.simulate import make_controller
 from ddhcd_rt.runtime.node import PHASES, ControllerNode
+from ddhcd_rt.runtime.service import make_controller
 from ddhcd_rt.wire import protocol as P
 from plant_emulator.model import Plant
 from plant_emulator.rig import RigNode

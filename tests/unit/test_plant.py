@@ -239,7 +239,7 @@ def test_karnopp_sticks_below_break_away_and_slides_above_it():
 
 @pytest.mark.parametrize("law,creeps", [("tanh", True), ("karnopp", False)])
 def test_a_pumped_load_stands_with_every_chamber_idle_only_with_stiction(law, creeps):
-    """The issue's check: a 0.3 s pump pulse, then 3 s with every chamber idle. The tanh
+    """A 0.3 s pump pulse, then 3 s with every chamber idle. The tanh
     law gives way under the force left over (0.1-1 mm/s of creep); with the Karnopp law
     the piston stands (creep <= 1e-6 m/s), and no stroke starts in either."""
     from ddhcd_rt.config.params import load_params

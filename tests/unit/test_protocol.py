@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import can
@@ -31,21 +29,6 @@ def test_packaged_dbc_is_the_repository_dbc():
     assert P.dbc_path().read_bytes() == (ROOT / "dbc" / "ddhcd.dbc").read_bytes()
 
 
-def test_dbc_loads_in_cantools_and_dumps_cleanly():
-    out = subprocess.run([sys.executable, "-m", "cantools", "dump", str(ROOT / "dbc/ddhcd.dbc")],
-                         capture_output=True, text=True, check=True)
-    assert "VALVE_CMD" in out.stdout and "Cycle time:     2 ms" in out.stdout
-    db = cantools.database.load_file(str(ROOT / "dbc/ddhcd.dbc"), strict=True)
-    ids = {m.name: m.frame_id for m in db.messages}
-    assert ids == {"VALVE_CMD": P.VALVE_CMD, "SHAFT": P.SHAFT, "PRESSURE": P.PRESSURE,
-                   "POSITION": P.POSITION, "ACCUMULATOR": P.ACCUMULATOR,
-                   "CTRL_STATUS": P.CTRL_STATUS, "RIG_STATUS": P.RIG_STATUS,
-                   "GAIN_REQ": P.GAIN_REQ, "GAIN_RESP": P.GAIN_RESP,
-                   "CTRL_INFO": P.CTRL_INFO, "RIG_INFO": P.RIG_INFO,
-                   "CTRL_LOG": P.CTRL_LOG}
-    # every frame a decision depends on is E2E protected
-    for fid in (P.VALVE_CMD, P.SHAFT, P.PRESSURE, P.POSITION):
-        assert fid in CODEC.e2e_ids
 
 
 def _signal_values(msg: cantools.database.Message):

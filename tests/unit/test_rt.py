@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import os
 import struct
-import subprocess
-import sys
 
 import pytest
 
@@ -44,23 +42,6 @@ def test_a_device_it_may_not_open_is_reported(tmp_path):
         rt.hold_cpu_latency(-1, str(tmp_path / "missing"))
 
 
-@pytest.mark.skipif(not os.access(rt.CPU_LATENCY_DEV, os.R_OK | os.W_OK),
-                    reason="needs /dev/cpu_dma_latency (root)")
-def test_the_kernel_takes_the_request_while_the_process_lives():
-    """The kernel's aggregate (reading the device) is 0 while a process holds 0, and back
-    to what it was when the process is gone (in a child: this one keeps its CPUs)."""
-    def current() -> int:
-        with open(rt.CPU_LATENCY_DEV, "rb") as fh:
-            return struct.unpack("i", fh.read(4))[0]
-
-    before = current()
-    code = ("import struct, sys; from ddhcd_rt.core import rt\n"
-            "print(rt.hold_cpu_latency(0))\n"
-            f"print(struct.unpack('i', open({rt.CPU_LATENCY_DEV!r}, 'rb').read(4))[0])\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True).stdout.split("\n")
-    assert out[0] == "CPU wake-up latency <= 0 us" and int(out[1]) == 0
-    assert current() == before
 
 
 def test_one_cpus_limit_is_written_and_put_back(tmp_path):

@@ -1,12 +1,10 @@
-"""The controller as a systemd service: the units verify, the settings file is strict,
-READY=1 and the watchdog pings come from the loop, and stop when the loop is stalled."""
+"""The controller as a systemd service, read and called in process: the units' settings
+(capabilities, restart rules), the settings file is strict, the watchdog pings only
+while the loop keeps its deadlines. systemd-analyze and the sandboxed processes are in
+tests/integration/test_service_processes.py."""
 
 from __future__ import annotations
 
-import os
-import shutil
-import subprocess
-import sys
 import uuid
 from pathlib import Path
 
@@ -17,38 +15,6 @@ from ddhcd_rt.runtime.systemd import read_settings
 
 ROOT = Path(__file__).resolve().parents[2]
 UNITS = ("ddhcd-controller.service", "ddhcd-plant-emulator.service", "ddhcd-vcan.service")
-
-
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="no systemd-analyze")
-def test_units_verify(tmp_path):
-    """``systemd-analyze verify`` is clean for every unit (with ExecStart pointing at this
-    checkout's venv, as deploy/install.sh installs them)."""
-    for name in UNITS:
-        text = (ROOT / "deploy" / name).read_text()
-        (tmp_path / name).write_text(text.replace("/opt/ddhcd/venv", sys.prefix))
-    p = subprocess.run(["systemd-analyze", "verify", *(str(tmp_path / n) for n in UNITS)],
-                       capture_output=True, text=True)
-    assert p.returncode == 0 and not p.stderr.strip(), p.stderr
-
-
-SANDBOX = ROOT / "tests" / "integration" / "unit_sandbox.py"
-
-
-def _exposure(unit: Path) -> float:
-    out = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(unit)],
-                         capture_output=True, text=True)
-    line = [ln for ln in out.stdout.splitlines() if "Overall exposure level" in ln]
-    assert line, out.stdout + out.stderr
-    return float(line[0].split(":")[1].split()[0])
-
-
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="no systemd-analyze")
-@pytest.mark.parametrize("name", ["ddhcd-controller.service", "ddhcd-plant-emulator.service",
-                                  "ddhcd-vcan.service"])
-def test_item5_units_expose_at_most_2_5(tmp_path, name):
-    """``systemd-analyze security --offline=yes`` (issue 11, item 5: it was 3.6 and 5.1;
-    issue 30, item 5: the vcan unit ran as root with none, 9.5)."""
-    assert _exposure(ROOT / "deploy" / name) <= 2.5
 
 
 def test_the_vcan_unit_has_only_net_admin():
@@ -63,8 +29,8 @@ def test_the_vcan_unit_has_only_net_admin():
 @pytest.mark.parametrize("name, codes", [("ddhcd-controller.service", {2, 3}),
                                          ("ddhcd-plant-emulator.service", {2})])
 def test_a_refusal_stops_the_unit_instead_of_a_restart_loop(name, codes):
-    """Issue 30, item 5: ``Restart=on-failure`` with no exception restarted a bad config
-    or gain set every second forever. The refusal codes (docs/operations.md, exit codes:
+    """``Restart=on-failure`` with no exception would restart a bad config or gain set
+    every second forever. The refusal codes (docs/operations.md, exit codes:
     2 a bad argument, config or bus; 3 a gain set) end the unit; a crash still restarts."""
     from ddhcd_rt.core.errors import BusError, ConfigError, GainError, UsageError
 
@@ -76,49 +42,6 @@ def test_a_refusal_stops_the_unit_instead_of_a_restart_loop(name, codes):
     if "controller" in name:
         refusals.add(GainError.exit_code)
     assert refusals == codes
-
-
-
-
-@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("useradd") is None,
-                    reason="installs as root, with a system user")
-def test_item5_the_documented_install_lets_the_service_user_read_its_config(tmp_path):
-    """deploy/install.sh (named in both units): /etc/ddhcd root:ddhcd 0750 and its files
-    0640, so the service user reads controller.toml and the gains (it could not: the
-    directory was root:root 0750 and Restart= looped), but not the upload key."""
-    import tempfile
-
-    user = f"ddhcdt{uuid.uuid4().hex[:6]}"
-    base = Path(tempfile.mkdtemp(prefix="ddhcd-install-", dir="/tmp"))
-    base.chmod(0o755)  # the service user must be able to walk to its config
-    etc, units = base / "etc-ddhcd", base / "units"
-    try:
-        p = subprocess.run(["bash", str(ROOT / "deploy" / "install.sh"), "--etc", str(etc),
-                            "--user", user, "--units", str(units), "--prefix",
-                            "/opt/ddhcd-test", "--no-venv", "--no-systemd", "--with-emulator"],
-                           capture_output=True, text=True, timeout=120)
-        assert p.returncode == 0, p.stderr
-        assert (etc.stat().st_mode & 0o777) == 0o750
-        assert ((etc / "gain.key").stat().st_mode & 0o777) == 0o600
-        read = ("import sys; from ddhcd_rt.runtime.systemd import read_settings; "
-                "s = read_settings(sys.argv[1]); open(s['gains']).read(); print(s['bus'])")
-        as_user = ["setpriv", f"--reuid={user}", f"--regid={user}", "--clear-groups"]
-        r = subprocess.run([*as_user, sys.executable, "-c", read, str(etc)],
-                           capture_output=True, text=True, env={**os.environ, "HOME": "/"})
-        assert r.returncode == 0 and r.stdout.strip() == "socketcan:can0", r.stderr
-        key = subprocess.run([*as_user, "cat", str(etc / "gain.key")], capture_output=True)
-        assert key.returncode != 0  # the key stays root's: the unit hands it over
-        for u in ("ddhcd-controller.service", "ddhcd-plant-emulator.service"):
-            text = (units / u).read_text()
-            assert f"User={user}" in text and "ExecStart=/opt/ddhcd-test/venv/bin/" in text
-        again = subprocess.run(["bash", str(ROOT / "deploy" / "install.sh"), "--etc", str(etc),
-                                "--user", user, "--units", str(units), "--no-venv",
-                                "--no-systemd"], capture_output=True, text=True, timeout=120)
-        assert again.returncode == 0 and "made a new upload key" not in again.stdout
-    finally:
-        subprocess.run(["userdel", user], capture_output=True)
-        subprocess.run(["groupdel", user], capture_output=True)
-        shutil.rmtree(base, ignore_errors=True)
 
 
 def test_controller_unit_has_the_settings_the_issue_asks_for():
@@ -147,17 +70,11 @@ def test_settings_file_is_strict(tmp_path):
         read_settings(tmp_path)
 
 
-
-
-
-
-
-
 def test_watchdog_pings_only_while_deadlines_are_kept(params, gains):
     import can
 
-    from ddhcd_rt.ops.simulate import make_controller
     from ddhcd_rt.runtime.node import ControllerNode
+    from ddhcd_rt.runtime.service import make_controller
 
     g = gains
     sent = []

@@ -60,8 +60,8 @@ def test_both_nodes_send_their_rejections_by_class(params, gains, fake_bus):
     """What the nodes really send: every class counter reaches ``ddhcd status``."""
     from collections import Counter
 
-    from ddhcd_rt.ops.simulate import make_controller
     from ddhcd_rt.runtime.node import ControllerNode
+    from ddhcd_rt.runtime.service import make_controller
     from plant_emulator.rig import RigNode
 
     g = gains

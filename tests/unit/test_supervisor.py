@@ -1,15 +1,14 @@
 """The controller's pure parts, with plain calls: the supervisor's states and books
 (``runtime.supervisor``), the gain-swap hand-off (``runtime.swap``) and the typed summary
-(``runtime.summary``). No bus, no clock, no thread but the one a swap request waits in."""
+(``runtime.summary``). No bus, no clock, no thread (a swap handed across threads is in
+tests/integration/test_commands.py)."""
 
 from __future__ import annotations
 
-import threading
 from types import SimpleNamespace
 
 import pytest
 
-from ddhcd_rt.core.errors import GainError
 from ddhcd_rt.runtime.summary import ControllerSummary
 from ddhcd_rt.runtime.supervisor import IDLED_WINDOW, Action, Supervisor
 from ddhcd_rt.runtime.swap import GainSwaps
@@ -89,34 +88,6 @@ def _gains(gid: str) -> SimpleNamespace:
     return SimpleNamespace(id=gid)
 
 
-def test_a_swap_is_answered_with_its_first_sample_or_its_error():
-    swaps, got = GainSwaps(), {}
-
-    def service(gid):
-        try:
-            got[gid] = swaps.request(_gains(gid), "upload", timeout_s=30)
-        except GainError as exc:
-            got[gid] = str(exc)
-
-    t = threading.Thread(target=service, args=("a1",))
-    t.start()
-    while not swaps.pending:   # the service thread has asked (its own event, no sleep)
-        t.join(0.001)
-    req = swaps.take()
-    assert not swaps.pending and req.gains.id == "a1" and req.source == "upload"
-    swaps.adopted(req, 120, previous="00", bump=0.01)
-    t.join()
-    assert got["a1"] == 120
-    assert swaps.switches == [{"sample": 120, "id": "a1", "previous": "00",
-                               "source": "upload", "bump": 0.01}]
-    t = threading.Thread(target=service, args=("b2",))
-    t.start()
-    while not swaps.pending:
-        t.join(0.001)
-    swaps.failed(swaps.take(), "ValueError: wrong size")
-    t.join()
-    assert "could not adopt set b2: ValueError: wrong size" in got["b2"]
-    assert len(swaps.switches) == 1
 
 
 def test_a_swap_the_loop_never_takes_is_withdrawn():

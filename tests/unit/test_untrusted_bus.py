@@ -1,4 +1,4 @@
-"""A bus the rig cannot trust (issue 30, item 1): the rig carries out a command only for
+"""A bus the rig cannot trust: the rig carries out a command only for
 a sample it can still apply, from the next sample to the reach of the command's plan;
 a counter error that lost frames do not explain, or the controller's heartbeat lost,
 drops every stored command. Nothing strokes that a controller did not decide for that
@@ -34,7 +34,8 @@ def _latch(rig, k):
 
 def _far_ahead(codec, first, counter0):
     """16 CRC-valid commands, counters counter0+1.. (the 4-bit counter wraps), PlanLength
-    8, pumping and motoring, for samples first, first+8, ...: the attack of the issue."""
+    8, pumping and motoring, for samples first, first+8, ...: commands far ahead, from
+    any node on the bus."""
     return [codec.valve_cmd(first + 8 * i, [PUMP, MOTOR] * 4, [MOTOR, PUMP] * 4,
                             (counter0 + 1 + i) & 0xF) for i in range(16)]
 

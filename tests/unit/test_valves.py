@@ -1,4 +1,4 @@
-"""The rig's valves and its energy balance (#15): pressure-driven openings, a limited
+"""The rig's valves and its energy balance: pressure-driven openings, a limited
 holding force, the motor -> pump transition, and a balance that closes term by term.
 Each test compares against what the paper's literal valve model does, so a change that
 undid the physics would fail."""

@@ -10,7 +10,8 @@ import time
 import can
 import pytest
 
-from ddhcd_rt.ops.loopback import loopback, spawn_ready
+from ddhcd_rt.ops.harness import spawn_ready
+from ddhcd_rt.ops.loopback import loopback
 from ddhcd_rt.wire import protocol as P
 from ddhcd_rt.wire.bus import open_bus
 
@@ -94,8 +95,8 @@ def test_a_loop_over_socketcan_falls_back_to_the_plans(params, gains, fake_bus):
     controller reads the reports and never idles or holds for it."""
     import threading
 
-    from ddhcd_rt.ops.simulate import make_controller
     from ddhcd_rt.runtime.node import ControllerNode
+    from ddhcd_rt.runtime.service import make_controller
     from plant_emulator.rig import RigNode
 
     kept = {"commands": 0, "dropped": []}

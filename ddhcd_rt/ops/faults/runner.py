@@ -94,7 +94,7 @@ class Run:
     def cleanup(self) -> None:
         """Nothing left running, whatever failed: a SCHED_FIFO controller would otherwise
         wait out its time limit."""
-        from ddhcd_rt.ops.loopback import finish
+        from ddhcd_rt.ops.harness import finish
 
         for p in [*self.procs.values(), *self.extra]:
             if p.poll() is None:
@@ -108,7 +108,7 @@ def run_fault(fault: Fault, bus: str | None = None, duration_s: float = 3.0,
               startup_timeout_s: float = 900.0) -> dict[str, Any]:
     """One real-time loopback with ``fault``; its row of the table."""
     from ddhcd_rt.config.params import load_params
-    from ddhcd_rt.ops.loopback import Nodes, _resolve_gains, controller_cpu_polls, finish
+    from ddhcd_rt.ops.harness import Nodes, controller_cpu_polls, finish, resolve_gains
 
     kind: FaultKind = REGISTRY[fault.kind](fault)
     if kind.one_bus:  # nothing to change on the way: one bus, a watching gateway
@@ -123,7 +123,7 @@ def run_fault(fault: Fault, bus: str | None = None, duration_s: float = 3.0,
     log.info("fault %s: controller on %s, rig on %s (%s)", fault.kind, ctl_bus, rig_bus, why)
     with tempfile.TemporaryDirectory(prefix="ddhcd-fault-") as td:
         tmp = Path(td)
-        gains = _resolve_gains(gains_path, config, tmp)
+        gains = resolve_gains(gains_path, config, tmp)
         nodes = Nodes(tmp, ctl_bus=ctl_bus, rig_bus=rig_bus, lockstep=False, gains=gains,
                       config=config, reference=None,
                       ctl_limit_s=3 * duration_s + startup_timeout_s + 60,
@@ -368,7 +368,7 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: ControllerS
     # recovered: both ran to the end, and after the window the controller ran (its
     # heartbeat said RUN) for RECOVERY_S of the rig's samples; ``end_state`` says how the
     # stream ended (a machine that stalls the nodes may hold the controller again on a
-    # late sample now and then, and it comes back: #27's issue, not this fault's)
+    # late sample now and then, and it comes back: the platform's stalls, not this fault)
     after = gw.get("samples_after_recovery")
     recovered = (rig_exit == 0 and controller_exit == 0 and after is not None
                  and after * ts >= RECOVERY_S)
