@@ -53,6 +53,7 @@ class GainSession:
         self.key = key
         self.client = client or os.urandom(gp.CLIENT_LEN)
         self.ignored = 0          # answers that were not for this tool's requests
+        self.forged = 0           # answers to its requests that were not authentic
         self.resent = 0           # blocks sent again (changed on the way, or unanswered)
 
     # -- requests -----------------------------------------------------------------------
@@ -70,17 +71,28 @@ class GainSession:
         return gp.build_request(head, self.client, nonce, body, tag)
 
     def send(self, req: bytes, timeout_s: float | None = None) -> bytes:
-        """Send ``req``; the body of the controller's positive answer to it, or raise."""
+        """Send ``req``; the body of the controller's positive answer to it, or raise. An
+        answer to it that is not authentic (its MAC does not match the key: a node
+        answering in the controller's place, or a wrong key) is counted (``forged``) and
+        the wait goes on for the controller's own; when none came, that is the error."""
         self.link.send(req)
         t_end = time.monotonic() + (self.timeout if timeout_s is None else timeout_s)
+        forged: TransferRefused | None = None
         while (rem := t_end - time.monotonic()) > 0:
             resp = self.link.recv(rem)
-            answer = gp.open_response(req, resp, self.key)
+            try:
+                answer = gp.open_response(req, resp, self.key)
+            except TransferRefused as exc:
+                self.forged += 1
+                forged = exc
+                continue
             if answer is None:
                 if resp is not None:
                     self.ignored += 1
                 continue
             return gp.check_response(req, answer)
+        if forged is not None:
+            raise forged
         raise TransferRefused("no_response", "no response from the controller (is it "
                                              "running on this bus?)")
 
@@ -197,7 +209,7 @@ class IsoTpLink:
         self.bus = open_bus(bus_spec, receive_ids=(GAIN_RESP,))
         self.stack = isotp.TransportLayer(rxfn=self._rx, txfn=self._tx,
                                           address=gp.tool_address(),
-                                          params=dict(gp.ISOTP_PARAMS), read_timeout=0.02)
+                                          params=dict(gp.TOOL_ISOTP), read_timeout=0.02)
         self.stack.start()
 
     def send(self, req: bytes) -> None:

@@ -97,6 +97,11 @@ class _Client:
         self.staged: GainSet | None = None
         self.t = time.monotonic()
 
+    @property
+    def holds(self) -> bool:
+        """A staged set or a download in progress: more than a seed to lose."""
+        return self.staged is not None or self.download is not None
+
 
 class GainService:
     """The services of one controller. ``check``: JSON bytes -> GainSet (raises
@@ -163,11 +168,26 @@ class GainService:
         return Reply(body)
 
     def _client(self, cid: bytes) -> _Client:
+        """The entry of tool ``cid`` (made if new), the table kept at MAX_CLIENTS: first
+        entries whose seed expired and that hold nothing else go; then the newest entry
+        that holds only a seed (not ``cid``'s): a flood of seed requests under random ids
+        evicts its own entries, never a tool that staged a set or is downloading one, nor
+        one whose seed is older than the flood; only when every entry holds more, the
+        oldest."""
         c = self.clients.pop(cid, None) or _Client()
-        c.t = time.monotonic()
+        now = c.t = time.monotonic()
         self.clients[cid] = c           # most recent last
+        if len(self.clients) <= MAX_CLIENTS:
+            return c
+        for k, x in list(self.clients.items()):
+            if k != cid and not x.holds and now - x.seed_t > SEED_LIFETIME_S:
+                del self.clients[k]
         while len(self.clients) > MAX_CLIENTS:
-            self.clients.popitem(last=False)
+            seed_only = [k for k, x in self.clients.items() if k != cid and not x.holds]
+            if seed_only:
+                del self.clients[seed_only[-1]]
+            else:
+                self.clients.popitem(last=False)
         return c
 
     def handle(self, req: gp.Request) -> Reply:
@@ -195,19 +215,22 @@ class GainService:
         return self._yes(req, c.seed)
 
     def _authentic(self, req: gp.Request, tag: bytes, body: bytes) -> tuple[str, str] | None:
-        """None if the MAC is right for the seed issued to this client, else (NRC, what
-        happened). The seed is used up either way."""
+        """None if the MAC is right for the seed issued to this client (the seed is used
+        up: a replay finds none), else (NRC, what happened). A request whose MAC is wrong
+        leaves the seed as it was: anyone on the bus can send one under a tool's client
+        id, and must not spend the seed that tool is about to sign with."""
         if self.key is None:
             return ("security_access_denied",
                     f"this controller has no usable key ({self.key_problem})")
         c = self.clients.get(req.client)
         seed, replaced = (c.seed, c.replaced) if c else (None, None)
-        if c is not None:
-            c.seed = c.replaced = None
         fresh = seed is not None and time.monotonic() - c.seed_t <= SEED_LIFETIME_S
         if fresh and hmac.compare_digest(tag, gp.mac(self.key, seed, req.head, req.client,
                                                      req.nonce, body)):
+            c.seed = c.replaced = None
             return None
+        if c is not None and seed is not None and not fresh:
+            c.seed = None
         if replaced is not None and hmac.compare_digest(
                 tag, gp.mac(self.key, replaced, req.head, req.client, req.nonce, body)):
             return ("request_sequence_error",

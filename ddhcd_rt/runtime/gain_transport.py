@@ -87,7 +87,7 @@ class IsoTpTransport:
         self.stack = isotp.TransportLayer(rxfn=self._rx, txfn=self._tx,
                                           address=gp.controller_address(),
                                           error_handler=self._isotp_error,
-                                          params=dict(gp.ISOTP_PARAMS), read_timeout=0.05)
+                                          params=dict(gp.CONTROLLER_ISOTP), read_timeout=0.05)
         self._thread = threading.Thread(target=self._serve, name="gain-service", daemon=True)
 
     # -- frames in and out (isotp's threads) --------------------------------------------------

@@ -89,9 +89,16 @@ NRC_NAME = {v: k for k, v in NRC.items()}
 # per millisecond (about 13 % of a 500 kbit/s bus) to the control traffic.
 ISOTP_PARAMS: dict[str, Any] = {
     "stmin": 1, "blocksize": 16, "tx_padding": 0xCC, "tx_data_min_length": 8,
-    "max_frame_size": 4 * MAX_GAIN_BYTES, "rx_flowcontrol_timeout": 1000,
-    "rx_consecutive_frame_timeout": 1000,
+    "rx_flowcontrol_timeout": 1000, "rx_consecutive_frame_timeout": 1000,
 }
+#: the longest request (a TransferData block: 36 SEQ, CLIENT, NONCE, CRC-32, the block)
+#: and the longest answer (a gain set read back, packed): what each side's ISO-TP
+#: receiver accepts. A First Frame that announces more is refused at once (overflow)
+#: and counted, before any buffer of that size is kept.
+MAX_REQUEST_BYTES = 2 + CLIENT_LEN + NONCE_LEN + 4 + BLOCK_BYTES
+MAX_ANSWER_BYTES = 3 + CLIENT_LEN + NONCE_LEN + 1 + MAX_GAIN_BYTES + MAC_LEN
+CONTROLLER_ISOTP = {**ISOTP_PARAMS, "max_frame_size": MAX_REQUEST_BYTES}
+TOOL_ISOTP = {**ISOTP_PARAMS, "max_frame_size": MAX_ANSWER_BYTES}
 
 
 def controller_address() -> isotp.Address:

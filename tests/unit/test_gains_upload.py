@@ -335,3 +335,74 @@ def test_a_servo_set_with_a_feedforward_not_of_this_drive_is_refused(params, key
     no_coulomb = json.loads(json.dumps(DEFAULT))
     no_coulomb["feedforward"]["coulomb_n"] = 0.0  # designed without it: a choice, taken
     assert check(json.dumps(_redo_id(no_coulomb)).encode()).feedforward["coulomb_n"] == 0.0
+
+
+# -- a hostile bus: what it must not be able to take from an operator ------------------------
+def test_a_first_frame_announcing_more_than_a_request_is_refused_at_once(fake_bus):
+    """The controller's ISO-TP receiver takes at most the longest request (a TransferData
+    block): a First Frame announcing more is answered with an overflow and counted; one
+    within it is let in (clear to send)."""
+    from ddhcd_rt.runtime.gain_transport import IsoTpTransport
+
+    def first_frame(n):
+        return can.Message(arbitration_id=gp.GAIN_REQ, is_extended_id=False,
+                           data=bytes([0x10 | (n >> 8), n & 0xFF, 1, 2, 3, 4, 5, 6]))
+
+    for n, flow, errors in ((gp.MAX_REQUEST_BYTES + 1, 0x32, {"transfer_too_long": 1}),
+                            (gp.MAX_REQUEST_BYTES, 0x30, {})):
+        t = IsoTpTransport(fake_bus(), lambda raw: None)
+        t.bus.inbox.append(first_frame(n))
+        t.stack.process(rx_timeout=0)
+        assert [m.data[0] for m in t.bus.sent] == [flow], (n, t.bus.sent)
+        assert t.transfer_errors == errors
+        t.bus.shutdown()
+
+
+def test_a_forged_request_under_an_operators_id_does_not_spend_its_seed(svc, soft_doc):
+    op = _session(svc, key=svc.key_bytes)
+    seed = op.seed()
+    payload = gp.pack_gains(soft_doc)
+    forger = _session(svc, key=os.urandom(32), client=op.client)   # the id, not the key
+    req = forger.build(DOWNLOAD, gp.announce(payload), signed=True, seed=seed)
+    pos, body = gp.open_response(req, svc.answer(req), svc.key_bytes)
+    assert not pos and body[0] == gp.NRC["invalid_key"]
+    op.send(op.build(DOWNLOAD, gp.announce(payload), signed=True, seed=seed))  # still good
+
+
+def test_a_flood_of_seed_requests_evicts_no_operator(svc, soft_doc):
+    """More seed requests under random ids than the table holds: the operator who staged
+    a set and the one whose seed is older than the flood both go on."""
+    staged, waiting = _session(svc, key=svc.key_bytes), _session(svc, key=svc.key_bytes)
+    assert staged.write(gp.pack_gains(soft_doc)) == soft_doc["id"]
+    seed = waiting.seed()
+    for _ in range(10 * 16):
+        _session(svc).seed()
+    waiting.send(waiting.build(DOWNLOAD, gp.announce(gp.pack_gains(DEFAULT)), signed=True,
+                               seed=seed))
+    assert staged.routine(gp.RID_ACTIVATE, soft_doc["id"])["id"] == soft_doc["id"]
+    assert svc.active().id == soft_doc["id"]
+
+
+class _ForgingLink(ServiceLink):
+    """A link on which another node answers each request first, in the controller's
+    place (signed with a key of its own), and then (``honest``) the controller does."""
+
+    def __init__(self, svc, honest=True):
+        super().__init__(svc)
+        self.honest, self.key = honest, os.urandom(32)
+
+    def send(self, req):
+        self.answers.append(gp.positive(gp.parse_request(req), b"\x00" * gp.SEED_LEN,
+                                        self.key))
+        if self.honest:
+            super().send(req)
+
+
+def test_a_forged_answer_first_does_not_end_the_tools_wait(svc):
+    tool = GainSession(_ForgingLink(svc), key=svc.key_bytes, timeout_s=1.0)
+    seed = tool.seed()
+    assert seed != b"\x00" * gp.SEED_LEN and tool.forged == 1
+    alone = GainSession(_ForgingLink(svc, honest=False), key=svc.key_bytes, timeout_s=0.2)
+    with pytest.raises(gp.Refused) as ei:
+        alone.send(alone.build(SEED))
+    assert ei.value.nrc == "not_authentic" and alone.forged == 1
