@@ -207,6 +207,8 @@ class RigNode(Node):
         receive timestamp), for the latch of sample ``k_next`` on: a heartbeat is timed,
         a command offered to the latch (``CommandLatch.offer``: kept only while it can
         still be applied), a counter error reported to it."""
+        if t_rx is None:
+            t_rx = received_at(msg)
         d = self.rx.accept(msg)
         if d is None:
             if msg.arbitration_id == proto.VALVE_CMD and self.rx.failed in (
@@ -214,8 +216,7 @@ class RigNode(Node):
                 self.latch.counter_error(self.rx.last_rejected, k_next)
             return
         if d.frame_id == proto.CTRL_STATUS:
-            t = received_at(msg) if t_rx is None else t_rx
-            self._hb_t = t if self._hb_t is None else max(self._hb_t, t)
+            self._hb_t = t_rx if self._hb_t is None else max(self._hb_t, t_rx)
             return
         if d.frame_id != proto.VALVE_CMD:
             return
@@ -230,8 +231,7 @@ class RigNode(Node):
                 self.rx.reject("stale", f"VALVE_CMD for sample {full}: its plan ends before "
                                         f"{k_next}")
         else:
-            t = received_at(msg) if t_rx is None else t_rx
-            self.stats.latency_us.append((t - self._t_pub) * 1e6)
+            self.stats.latency_us.append((t_rx - self._t_pub) * 1e6)
 
     @property
     def pending(self) -> dict[int, proto.Decoded]:

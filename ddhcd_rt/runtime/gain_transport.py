@@ -82,7 +82,6 @@ class IsoTpTransport:
         self.guard = gp.IsoTpGuard()
         self.transfer_errors: Counter[str] = Counter()
         self.dropped: Counter[str] = Counter()   # frames not handed on: rate, queue, stray
-        self.last_error = ""
         self._stop = threading.Event()
         self.stack = isotp.TransportLayer(rxfn=self._rx, txfn=self._tx,
                                           address=gp.controller_address(),
@@ -164,9 +163,8 @@ class IsoTpTransport:
                 "FrameTooLongError": "transfer_too_long"}.get(type(exc).__name__,
                                                               type(exc).__name__)
         self.transfer_errors[kind] += 1
-        self.last_error = f"{kind}: {exc}"
         if self.on_error is not None:
-            self.on_error(self.last_error)
+            self.on_error(f"{kind}: {exc}")
         self.limited(kind, f"gain transfer: {kind} ({exc})")
 
     # -- the server thread -------------------------------------------------------------------

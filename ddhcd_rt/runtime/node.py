@@ -102,6 +102,9 @@ class ControllerNode(Node):
         self.asm = A.SampleAssembler(max(self.timeout_s, hil.plan_horizon * sample_period_s)
                                      if realtime else math.inf)
         self.recorder = _recorder(record) if record else None
+        # an MF4 recording writes its batches in the slack after a command
+        self._flush_due = getattr(self.recorder, "flush_due", None)
+        self.status_cycle_s = self.codec.cycle_s(proto.CTRL_STATUS)
         self.notify = notify
         self.watchdog = _Watchdog(watchdog_interval_s)
         self.books = _Books()
@@ -160,9 +163,8 @@ class ControllerNode(Node):
         clk.phase[3] = time.perf_counter()
         self.send(msg, deadline=t + self.ts - self.hil.valve_margin_s)
         clk.t_out = time.perf_counter()  # the command is out: the controller's time ends
-        flush = getattr(self.recorder, "flush_due", None)
-        if flush is not None:  # an MF4 recording writes its batch in the slack
-            flush()
+        if self._flush_due is not None:
+            self._flush_due()
 
     def _idle(self, k: int) -> None:
         """Idle for sample k and, as its plan, for the samples after it (the horizon): a
@@ -192,7 +194,7 @@ class ControllerNode(Node):
         """Heartbeat and info at their DBC cycle, by the clock: they also go out while no
         samples come; the watchdog ping while the loop keeps its deadlines."""
         clk = self._clock
-        if now - clk.hb_last >= self.codec.cycle_s(proto.CTRL_STATUS):
+        if now - clk.hb_last >= self.status_cycle_s:
             clk.hb_last = now
             self.heartbeat()
             self.info()
