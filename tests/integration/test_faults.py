@@ -105,8 +105,14 @@ def test_a_stall_shorter_than_the_plans_reach_costs_nothing():
         r["timeline_ms"]
     assert why["ignored"] == 0 and why["within_allowance"] == 0, r["idle_causes"]
     assert sum(why.values()) == r["idled_in_window"], r["idle_causes"]
+    # the machine stalled the loop if a link overran its allowance on the way of an idled
+    # sample, if the rig itself was late over a period in the window, or if the rig idled
+    # before the stop began (the controller was late already, and the stop on top of it
+    # takes it past the plans' reach: a hold for a late sample after SIGCONT)
     stalled = why["controller"] + why["rig"] + why["gateway_to_controller"] \
-        + why["gateway_to_rig"]
+        + why["gateway_to_rig"] + r["idled_late_in_window"] \
+        + sum(1 for e in r["timeline_ms"] if e[1] == "rig" and e[0] < 0
+              and e[3].startswith("idle ("))
     holds = [e for e in r["timeline_ms"] if e[1] == "controller" and "HOLD" in e[3]
              and 0 <= e[0] <= window * 1e3 + 20]
     if not stalled:

@@ -113,15 +113,19 @@ def test_a_loopback_on_the_wire_time_of_a_500k_bus():
     w = r["wire"]
     assert w["bitrate"] == 500000 and r["worked"]
     d = w["queue_delay_us"]
-    # POSITION waits for SHAFT and PRESSURE on the wire (2 x 270 us) less the time the
-    # rig took to queue it after SHAFT, which is inside its publish (a slow day's rig
-    # took 45 us more to get there: 494.7 us)
+    # SHAFT, the first of its sample, waits only for what the controller had on the wire
+    # or queued before it (0x080 wins the arbitration): nothing on a machine that keeps
+    # time; a controller late on a slow machine sends its command about the sample
+    # instant: at most its command and one more
+    assert d["0x100"]["p50"] <= 2 * 270 + 20
+    # POSITION waits for SHAFT and PRESSURE of its own sample on the wire (2 x 270 us)
+    # less the time the rig took to queue it after SHAFT, which is inside its publish (a
+    # slow day's rig took 45 us more to get there), and at most one command of the
+    # controller's that was queued meanwhile; the arbitration itself is
+    # tests/unit/test_wiretime.py's
     publish = r["rig"]["publish_us"]["p50"]
-    # ... and behind a command of the controller's where one was queued meanwhile (0x080
-    # wins the arbitration): a slow day's controller, late, had one there at most
-    # samples (800 us); the arbitration itself is tests/unit/test_wiretime.py's
-    assert 2 * 270 - publish <= d["0x102"]["p50"] <= 3 * 270 + 20
-    assert d["0x100"]["p50"] <= 20                    # first of its sample
+    behind = d["0x102"]["p50"] - d["0x100"]["p50"]
+    assert 2 * 270 - publish <= behind <= 3 * 270 + 20, d
     assert d["0x080"]["p50"] <= 270                   # at most the frame on the wire
     # the DBC's cyclic frames at 500 kbit/s, worst-case stuffing: ~0.57
     assert 0.45 <= w["load"] <= 0.70, w

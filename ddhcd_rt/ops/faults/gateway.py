@@ -71,6 +71,7 @@ class Gateway(threading.Thread):
         self.trace: list[tuple[float, float]] = []  # (t, x mm) while nobody drives
         self._drifting = False
         self._delayed: list[tuple[float, int, str, can.Message]] = []
+        self._held_until: dict[str, float] = {}  # the newest held frame's due time, by way
         self._seq = 0
         self._history = {"to_ctl": deque(maxlen=2000), "to_rig": deque(maxlen=2000)}
         # the way of each sample through the gateway: the rig's SHAFT of sample k towards
@@ -106,9 +107,24 @@ class Gateway(threading.Thread):
         self._send(direction, m)
 
     def later(self, direction: str, m: can.Message, delay_s: float) -> None:
-        """Forward ``m`` ``delay_s`` from now."""
+        """Forward ``m`` ``delay_s`` from now, and never before a frame held that way
+        earlier: a link that delays is a queue, first in, first out."""
+        self._hold(direction, m, max(time.monotonic() + delay_s,
+                                     self._held_until.get(direction, -math.inf)))
+
+    def _hold(self, direction: str, m: can.Message, due: float) -> None:
         self._seq += 1
-        heapq.heappush(self._delayed, (time.monotonic() + delay_s, self._seq, direction, m))
+        self._held_until[direction] = due
+        heapq.heappush(self._delayed, (due, self._seq, direction, m))
+
+    def _forward(self, direction: str, m: can.Message) -> None:
+        """Forward ``m`` now, or, while frames of that way are still held (a delay that
+        just ended), behind them: the link keeps the order its frames came in."""
+        due = self._held_until.get(direction, -math.inf)
+        if due > time.monotonic() and any(d == direction for _, _, d, _ in self._delayed):
+            self._hold(direction, m, due)
+        else:
+            self._send(direction, m)
 
     def recorded(self, direction: str, ids: tuple[int, ...], k_max: int) -> can.Message | None:
         """The newest frame forwarded that way with one of ``ids`` at rig sample <= k_max."""
@@ -242,7 +258,7 @@ class Gateway(threading.Thread):
                 self._t_in = None
             if out is None:
                 return
-        self._send(direction, out)
+        self._forward(direction, out)
         if active and direction == "to_ctl" and fid == proto.SHAFT:
             self.kind.per_sample(self)
 
