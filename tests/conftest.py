@@ -26,9 +26,16 @@ HERE = Path(__file__).resolve().parent
 
 
 def pytest_collection_modifyitems(config, items):
+    """Marks the integration tier; of it, every test not marked ``offline`` (one that runs
+    nodes in real time) goes to the xdist group ``realtime``: one worker runs them one
+    after another, as a machine that runs a loop runs nothing else in real time beside
+    it, while the other worker takes the unit tier and the offline checks (the other
+    core loaded: what the real-time tests must stand)."""
     for item in items:
         if (HERE / "integration") in Path(str(item.fspath)).parents:
             item.add_marker(pytest.mark.integration)
+            if item.get_closest_marker("offline") is None:
+                item.add_marker(pytest.mark.xdist_group("realtime"))
 
 
 class FakeBus(can.BusABC):

@@ -24,6 +24,8 @@ from ddhcd_rt.runtime.swap import GainSwaps
 from ddhcd_rt.wire import protocol as P
 from ddhcd_rt.wire.protocol import Codec
 
+pytestmark = pytest.mark.offline  # runs no node in real time
+
 ROOT = Path(__file__).resolve().parents[2]
 CODEC = Codec()
 FAST = sorted(CODEC.compiled_ids)

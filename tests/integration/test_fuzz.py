@@ -35,7 +35,7 @@ RANDOM = os.environ.get("DDHCD_FUZZ_EXAMPLES") is not None
 FUZZ = settings(max_examples=int(os.environ.get("DDHCD_FUZZ_EXAMPLES", "200")), deadline=None,
                 derandomize=not RANDOM,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-pytestmark = pytest.mark.fuzz
+pytestmark = [pytest.mark.fuzz, pytest.mark.offline]
 #: frames (requests) each example of a fuzzer puts through at least, on average: a
 #: batch is 50-150 frames (20-60 requests)
 PER_EXAMPLE = 80

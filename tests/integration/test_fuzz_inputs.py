@@ -25,7 +25,7 @@ from ddhcd_rt.control.references import position_reference
 from ddhcd_rt.core.errors import ConfigError, GainError
 from ddhcd_rt.wire import protocol as P
 
-pytestmark = pytest.mark.fuzz
+pytestmark = [pytest.mark.fuzz, pytest.mark.offline]
 RANDOM = os.environ.get("DDHCD_FUZZ_EXAMPLES") is not None
 FUZZ = settings(max_examples=int(os.environ.get("DDHCD_FUZZ_EXAMPLES", "150")), deadline=None,
                 derandomize=not RANDOM,

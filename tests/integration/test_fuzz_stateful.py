@@ -27,7 +27,7 @@ from ddhcd_rt.core.timing import IDLE, MOTOR, PUMP
 from ddhcd_rt.wire import protocol as P
 from plant_emulator.rig import RigNode
 
-pytestmark = pytest.mark.fuzz
+pytestmark = [pytest.mark.fuzz, pytest.mark.offline]
 
 MODES = st.sampled_from([PUMP, IDLE, MOTOR])
 EXAMPLES = int(os.environ.get("DDHCD_FUZZ_EXAMPLES", "60"))

@@ -8,6 +8,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.offline  # runs no node in real time
+
 ROOT = Path(__file__).resolve().parents[2]
 
 

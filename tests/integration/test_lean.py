@@ -9,7 +9,11 @@ import subprocess
 import sys
 import uuid
 
+import pytest
+
 from ddhcd_rt.control.gains import default_gains_path
+
+pytestmark = pytest.mark.offline  # runs no node in real time
 
 # asammdf and pandas: python-can loads them at `import can` where installed; ddhcd_rt defers
 # them to the processes that write or read MF4 (ddhcd_rt/__init__.py)

@@ -11,6 +11,8 @@ import pytest
 from plant_emulator import kernel as K
 from plant_emulator.model import Plant
 
+pytestmark = pytest.mark.offline  # runs no node in real time
+
 
 @pytest.mark.parametrize(("law", "valves"), [("karnopp", "physical"), ("tanh", "paper")])
 def test_fixed_step_agrees_with_reference_solver(law, valves):

@@ -11,6 +11,8 @@ from ddhcd_rt.ops.simulate import simulate
 pytest.importorskip("control")
 from ddhcd_rt.design.lqr import design  # noqa: E402
 
+pytestmark = pytest.mark.offline  # runs no node in real time
+
 
 def test_the_servo_form_tracks_ten_times_better_than_the_papers_law(params):
     """The servo form's targets on the default sine (estimated state, non-linear plant)."""

@@ -11,6 +11,8 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.offline  # runs no node in real time
+
 pytest.importorskip("control")
 
 
