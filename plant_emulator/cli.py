@@ -17,6 +17,7 @@ from ddhcd_rt.config.args import (
     bus_spec,
     cpu_index,
     dispatch,
+    finish_parser,
     nonneg_int,
     out_file,
     positive_float,
@@ -130,7 +131,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="plant-emulator", description=__doc__.splitlines()[0])
     add_verbosity(ap)
-    sub = ap.add_subparsers(dest="cmd", required=True)
+    sub = ap.add_subparsers(dest="cmd")
     o = sub.add_parser("openloop", help="run the rig open loop with fixed decisions")
     o.add_argument("--piston", choices=("pump", "idle", "motor"), default="pump")
     o.add_argument("--rod", choices=("pump", "idle", "motor"), default="motor")
@@ -190,11 +191,17 @@ def build_parser() -> argparse.ArgumentParser:
     add_ready_fd(r)
     _add_config(r)
     r.set_defaults(func=cmd_run)
+    finish_parser(ap, sub)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
-    return dispatch("plant-emulator", build_parser().parse_args(argv))
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    if args.cmd is None:  # a bare ``plant-emulator``: what there is to run
+        ap.print_help()
+        return 0
+    return dispatch("plant-emulator", args)
 
 
 if __name__ == "__main__":

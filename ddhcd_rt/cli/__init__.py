@@ -12,7 +12,7 @@ import argparse
 import importlib
 import sys
 
-from ddhcd_rt.config.args import add_verbosity, dispatch
+from ddhcd_rt.config.args import add_verbosity, dispatch, finish_parser
 
 MODULES = ("config", "design", "simulate", "reproduce", "bench", "run", "loopback", "protocol",
            "gains", "status", "live", "plot", "robustness", "energy")
@@ -21,14 +21,20 @@ MODULES = ("config", "design", "simulate", "reproduce", "bench", "run", "loopbac
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="ddhcd", description=__doc__.splitlines()[0])
     add_verbosity(ap)
-    sub = ap.add_subparsers(dest="cmd", required=True)
+    sub = ap.add_subparsers(dest="cmd")
     for name in MODULES:
         importlib.import_module(f"{__name__}.{name}").add_subparser(sub)
+    finish_parser(ap, sub)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
-    return dispatch("ddhcd", build_parser().parse_args(argv))
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    if args.cmd is None:  # a bare ``ddhcd``: what there is to run
+        ap.print_help()
+        return 0
+    return dispatch("ddhcd", args)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,9 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
+import threading
+import time
 
 from ddhcd_rt.config.args import (
     bus_spec,
@@ -27,8 +30,9 @@ def run(args: argparse.Namespace) -> int:
                          "the law (its recovery is what it measures): drop one")
     if args.fault:
         return _faults(args)
-    from ddhcd_rt.ops.loopback import loopback
+    from ddhcd_rt.ops.loopback import loopback, summary_lines, verdict
 
+    on_tty = not args.json and sys.stderr.isatty()
     with _stress(args.stress) as burner:
         out = loopback(bus=args.bus, duration_s=args.duration or 10.0,
                        reference=args.reference, lockstep=args.lockstep,
@@ -36,7 +40,9 @@ def run(args: argparse.Namespace) -> int:
                        extra_rig_args=(("--bitrate", str(args.bitrate)) if args.bitrate
                                        else ()),
                        extra_ctl_args=(("--record", args.record) if args.record else ()),
-                       shape=args.shape, timing_floor=args.timing_floor)
+                       shape=args.shape, timing_floor=args.timing_floor,
+                       watch=(lambda bus: _Progress(bus, args.duration or 10.0))
+                       if on_tty else None)
     if burner is not None:
         out["stress"] = burner
     if args.record:
@@ -44,12 +50,10 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print_result(out, True)
     else:
-        print_result({k: v for k, v in out.items() if k not in ("controller", "rig")}, False)
-    if out.get("targets_missed"):
-        log.warning("the loop ran, and missed these targets on this machine: %s "
-                    "(docs/protocol.md, \"Figures\")", ", ".join(out["targets_missed"]))
-    # the exit code says the loop ran; ``ok`` in the result says it also met its targets
-    return 0 if out["worked"] else 1
+        print("\n".join(summary_lines(out)))
+    # 0: worked and met its targets; MISSED_TARGET_EXIT: worked, missed one (the verdict
+    # says which, docs/protocol.md "Figures"); 1: did not work
+    return verdict(out)[1]
 
 
 def _faults(args: argparse.Namespace) -> int:
@@ -73,6 +77,59 @@ def _faults(args: argparse.Namespace) -> int:
     else:
         print(format_table(rows))
     return 0 if all(r["recovered"] and not r["crashed"] for r in rows) else 1
+
+
+class _Progress:
+    """A progress line on stderr while the nodes run (a terminal only): seconds of the
+    run, the rig's samples and how many of them idled, the controller's state, from the
+    nodes' own status and info frames (a passive listener: ``ddhcd status``'s)."""
+
+    def __init__(self, bus: str, duration_s: float) -> None:
+        self.bus, self.duration_s = bus, duration_s
+        self._halt = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="loopback-progress",
+                                        daemon=True)
+
+    def __enter__(self) -> _Progress:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._halt.set()
+        self._thread.join(timeout=2.0)
+
+    def _run(self) -> None:
+        from tqdm import tqdm
+
+        from ddhcd_rt.ops.status import StatusListener
+        from ddhcd_rt.wire import protocol as proto
+        from ddhcd_rt.wire.bus import MalformedFrame, open_bus
+
+        try:
+            bus = open_bus(self.bus, receive_ids=proto.STATUS_FRAMES)
+        except Exception:  # a progress line is not worth a failed run
+            return
+        heard = StatusListener(bus)
+        bar = tqdm(total=round(self.duration_s, 1), unit="s", desc="loopback", leave=False,
+                   bar_format="{desc}: {n:.0f}/{total:.0f} s |{bar}| {postfix}")
+        t0 = time.monotonic()
+        try:
+            while not self._halt.is_set():
+                try:
+                    m = bus.recv(timeout=0.25)
+                except MalformedFrame:
+                    continue
+                if m is not None:
+                    heard.feed(m)
+                rig, ctl = heard.nodes["rig"], heard.nodes["controller"]
+                bar.n = min(time.monotonic() - t0, bar.total)
+                bar.set_postfix_str(f"samples {rig.get('samples', 0)}, idled "
+                                    f"{rig.get('idled_samples', 0)}, controller "
+                                    f"{ctl.get('state', '-')}", refresh=False)
+                bar.refresh()
+        finally:
+            bar.close()
+            bus.shutdown()
 
 
 class _stress:

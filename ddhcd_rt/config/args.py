@@ -241,9 +241,36 @@ class _Stderr(logging.StreamHandler):
 
 
 def add_verbosity(p: argparse.ArgumentParser) -> None:
-    """``-v``/``-q``: more or less on stderr (default: state changes and refusals)."""
+    """``-v``/``-q``: more or less on stderr (default: state changes and refusals);
+    ``--version``: the installed package's."""
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log lines")
     p.add_argument("-q", "--quiet", action="count", default=0, help="fewer log lines")
+    p.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
+
+
+def package_version() -> str:
+    """The installed ddhcd's version (``unknown`` when it runs from a checkout that was
+    never installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("ddhcd")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def finish_parser(ap: argparse.ArgumentParser, sub: argparse._SubParsersAction) -> None:
+    """What every subcommand takes besides its own options: ``-v``/``-q`` after it too
+    (``ddhcd run -v``; given there, they count from there), a description (its help line
+    where it has none)."""
+    for name, p in sub.choices.items():
+        if p.description is None:
+            p.description = next((a.help for a in sub._choices_actions if a.dest == name),
+                                 None)
+        p.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
+                       help="more log lines")
+        p.add_argument("-q", "--quiet", action="count", default=argparse.SUPPRESS,
+                       help="fewer log lines")
 
 
 def setup_logging(verbose: int = 0, quiet: int = 0) -> None:
@@ -258,6 +285,15 @@ def setup_logging(verbose: int = 0, quiet: int = 0) -> None:
     # replace an earlier set-up of ours (a command run twice in one process), keep others'
     root.handlers[:] = [h for h in root.handlers if not isinstance(h, _Stderr)] + [handler]
     root.setLevel(level)
+    # the libraries' own chatter (python-can's interfaces say their configuration,
+    # can-isotp each flow-control timeout, numexpr its thread count) only with -v:
+    # their warnings still come
+    for name in NOISY_LIBRARIES:
+        logging.getLogger(name).setLevel(level if verbose else max(level, logging.WARNING))
+
+
+#: libraries whose INFO lines are theirs, not the command's
+NOISY_LIBRARIES = ("can", "isotp", "numexpr", "numba", "distributed", "asammdf")
 
 
 # -- errors -> exit codes ----------------------------------------------------------------------
@@ -270,7 +306,17 @@ def dispatch(prog: str, args: Any) -> int:
                                      getattr(args, "action", None)) if w)
     setup_logging(getattr(args, "verbose", 0), getattr(args, "quiet", 0))
     try:
-        return args.func(args)
+        rc = args.func(args)
+        sys.stdout.flush()  # here, where a closed pipe is caught, not at the exit
+        return rc
+    except BrokenPipeError:
+        # the reader went away (``| head``): nothing more to say to it, and no traceback;
+        # stdout to /dev/null so the interpreter's own flush at exit finds no pipe either
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (AttributeError, OSError, ValueError):  # stdout is no file (a capture)
+            pass
+        return 141  # as a shell reports a command that SIGPIPE ended
     except DdhcdError as exc:
         print(f"{name}: {exc.what}: {exc}", file=sys.stderr)
         return exc.exit_code

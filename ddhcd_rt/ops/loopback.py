@@ -4,10 +4,13 @@ stopped cleanly, and one summary (with the same reference through the offline lo
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import tempfile
 import time
+from collections.abc import Callable
+from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Any
 
@@ -26,11 +29,15 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
              offline: bool = True, extra_rig_args: tuple[str, ...] = (),
              extra_ctl_args: tuple[str, ...] = (),
              startup_timeout_s: float = 900.0, shape: bool = False,
-             timing_floor: bool = False) -> dict[str, Any]:
+             timing_floor: bool = False,
+             watch: Callable[[str], AbstractContextManager[Any]] | None = None
+             ) -> dict[str, Any]:
     """One loopback run and its summary (``report``, ``judge``). ``timing_floor``: the
     controller leaves its law out and commands every sample idle (``ddhcd run
     --timing-floor``): the timing figures are then the floor this machine and bus give any
-    control law; nothing is tracked, so there is no offline run and no RMS target."""
+    control law; nothing is tracked, so there is no offline run and no RMS target.
+    ``watch(bus)``: a context entered while the nodes run (``ddhcd loopback``'s progress
+    line, a passive listener on the bus)."""
     why = "given"
     if shape:
         extra_ctl_args = (*extra_ctl_args, "--shape")
@@ -53,7 +60,8 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
                       extra_ctl_args=extra_ctl_args, extra_rig_args=extra_rig_args,
                       startup_timeout_s=startup_timeout_s)
         t0 = time.monotonic()
-        with controller_cpu_polls(lockstep) as cpu_latency:
+        with controller_cpu_polls(lockstep) as cpu_latency, \
+                (watch(bus) if watch is not None else contextlib.nullcontext()):
             ctl = nodes.start_controller()
             try:
                 rig = nodes.start_rig(duration_s)
@@ -164,3 +172,104 @@ def offline_rms(config: str | None, gains_path: str | Path, reference: str | Non
     r = simulate(params, g, reference, duration_s, start_sample=start_sample or 0,
                  wire=True, shape=shape)
     return r.metrics["rms_position_error_run_m"]
+
+
+# -- what a person reads ------------------------------------------------------------------
+#: the exit code of a run that worked and missed a target of its own (the verdict names
+#: which): ``ddhcd loopback``'s 0 is "worked and met its targets", 1 "did not work"
+MISSED_TARGET_EXIT = 6
+
+_TARGET_TEXT = {"idled_samples": ("idled samples", "", 0),
+                "command_latency_p99_us": ("command latency p99", " us", 0),
+                "controller_time_p99_us": ("controller time p99", " us", 0),
+                "rms_vs_offline": ("RMS against offline", " %", 1)}
+
+
+def verdict(out: dict[str, Any]) -> tuple[str, int]:
+    """The run in one line and its exit code: ``OK`` (0) when it worked and met its
+    targets, ``MISSED`` (``MISSED_TARGET_EXIT``) with each missed target's figure, or
+    ``FAILED`` (1) with why it did not work."""
+    if not out["worked"]:
+        why = [f"{n} exited {out[f'{n}_exit']}" for n in ("rig", "controller")
+               if out.get(f"{n}_exit")]
+        if not out.get("samples"):
+            why.append("the rig ran no sample")
+        elif not out.get("controller", {}).get("samples_run"):
+            why.append("the controller never ran the law")
+        return "FAILED: " + ("; ".join(why) or "no tracking figure"), 1
+    missed = []
+    for name in out.get("targets_missed", []):
+        t = out["targets"][name]
+        label, unit, nd = _TARGET_TEXT.get(name, (name, "", 3))
+        scale = 100.0 if name == "rms_vs_offline" else 1.0
+        missed.append(f"{label} {t['value'] * scale:.{nd}f}{unit} > "
+                      f"{t['target'] * scale:.{nd}f}{unit}")
+    if missed:
+        return "MISSED: " + "; ".join(missed), MISSED_TARGET_EXIT
+    return "OK: worked and met its targets", 0
+
+
+def _us(d: dict[str, float] | None) -> str:
+    if not d or d.get("p50") is None:
+        return "-"
+    return f"p50 {d['p50']:.0f} us, p99 {d['p99']:.0f} us"
+
+
+def _counts(d: dict[str, int]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in sorted(d.items()) if v) or "none"
+
+
+def summary_lines(out: dict[str, Any]) -> list[str]:
+    """The run as a person reads it: about ten aligned lines, rounded, with units (the
+    whole record is the JSON's). The first line is the verdict."""
+    line = [f"{'verdict':10s} {verdict(out)[0]}"]
+    add = line.append
+    add(f"{'bus':10s} {out['bus']} ({out['bus_choice']})")
+    first = out.get("first_run_sample")
+    add(f"{'run':10s} {out['duration_s']:g} s {out['mode']}, {out['samples']} samples of "
+        f"the rig" + (f", the law from sample {first}" if first is not None else
+                      ", the law never ran"))
+    a = out.get("applied", {})
+    served = [f"fresh {a.get('fresh', 0)}", f"planned {a.get('planned', 0)}",
+              f"idled {a.get('idled', 0)}"]
+    if a.get("idled_while_the_rig_was_late"):
+        served.append(f"(of them {a['idled_while_the_rig_was_late']} while the rig itself "
+                      "was late)")
+    if a.get("before_a_controller"):
+        served.append(f"before the first command {a['before_a_controller']}")
+    add(f"{'samples':10s} " + ", ".join(served))
+    rms, off = out.get("rms_position_error_m"), out.get("offline_rms_position_error_m")
+    if out.get("timing_floor"):
+        add(f"{'tracking':10s} none: --timing-floor leaves the law out (the figures below "
+            "are this machine's floor)")
+    elif rms is not None:
+        text = f"RMS {rms * 1e3:.3f} mm"
+        if off:
+            text += f" (offline {off * 1e3:.3f} mm, {100 * (rms - off) / off:+.1f} %)"
+        if out.get("max_position_error_m") is not None:
+            text += f", max {out['max_position_error_m'] * 1e3:.2f} mm"
+        if out.get("max_pressure_error_bar") is not None:
+            text += f"; pressure max {out['max_pressure_error_bar']:.1f} bar"
+        add(f"{'tracking':10s} {text}")
+    add(f"{'latency':10s} command {_us(out.get('command_latency_us'))}; controller "
+        f"{_us(out.get('controller_compute_us'))}")
+    # the holds of the run: the end of the rig's stream is a silence, and the controller's
+    # hold on its sample timeout then (before its shutdown) is not the run's
+    during = [(st, why) for _, st, why in out.get("controller", {}).get("transitions", [])
+              if why != "shutdown"]
+    if during and during[-1] == ("HOLD", "sample_timeout"):
+        during.pop()
+    holds: dict[str, int] = {}
+    for state, why in during:
+        if state == "HOLD":
+            holds[why] = holds.get(why, 0) + 1
+    add(f"{'holds':10s} {_counts(holds)}")
+    rej = out.get("rejected_frames", {})
+    add(f"{'rejected':10s} controller: {_counts(rej.get('controller', {}))}; rig: "
+        f"{_counts(rej.get('rig', {}))}")
+    load = out.get("bus_load", {})
+    if load:
+        add(f"{'bus load':10s} " + ", ".join(
+            f"{100 * v:.0f} % at {float(k) / 1e3:g} kbit/s" for k, v in load.items()))
+    add("(the whole record: --json)")
+    return line

@@ -60,8 +60,9 @@ def startup_gains(params: Params, state_dir: str | Path | None, gains_file: str 
         raise GainError("no gain set: give --gains FILE (the state directory has none)")
     try:
         return check_any(read_bytes(gains_file)), f"file:{gains_file}", store
-    except GainError as exc:
-        raise GainError(f"{gains_file}: {exc}") from None
+    except GainError as exc:  # named once: the loader's message may name it already
+        msg = str(exc)
+        raise GainError(msg if str(gains_file) in msg else f"{gains_file}: {msg}") from None
 
 
 @dataclass(frozen=True)

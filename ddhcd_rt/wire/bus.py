@@ -74,6 +74,12 @@ def open_bus(spec: str, receive_ids: tuple[int, ...] | None = None) -> can.BusAB
                        can_filters=filters, **kw)
     except (OSError, can.CanError, ValueError) as exc:
         raise BusError(f"cannot open {spec}: {_why(interface, exc)}") from None
+    except (ImportError, NameError, AttributeError) as exc:
+        # a vendor interface whose driver library is missing: python-can's kvaser, for
+        # one, fails on a name its absent library would have defined
+        raise BusError(f"cannot open {spec}: python-can's {interface} interface could not "
+                       f"load its driver (is the vendor's library installed?): "
+                       f"{type(exc).__name__}: {exc}") from None
 
 
 def multicast_scope(channel: str) -> dict[str, int]:

@@ -205,6 +205,8 @@ MIN_DISTINCT_KEY_BYTES = 8
 class KeyFileError(ConfigError):
     """A key file that cannot be used; the message says why."""
 
+    what = "cannot use the key"
+
 
 def load_key(path: str | Path) -> bytes:
     """Read a gain-upload key: hex text of 16..64 bytes, in a regular file that neither

@@ -140,3 +140,17 @@ def test_a_swap_is_answered_with_its_first_sample_or_its_error():
     t.join()
     assert "could not adopt set b2: ValueError: wrong size" in got["b2"]
     assert len(swaps.switches) == 1
+
+
+def test_a_reader_that_went_away_ends_the_command_quietly():
+    """``ddhcd protocol --bus-load | head -0``: stdout a pipe whose reader is gone before
+    the first line; the command ends with 141 (as SIGPIPE would) and writes nothing on
+    stderr (it once ended in a BrokenPipeError traceback)."""
+    r, w = os.pipe()
+    os.close(r)                       # the reader is gone before the command writes
+    try:
+        p = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "protocol", "--bus-load"],
+                           stdout=w, stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(w)
+    assert p.returncode == 141 and p.stderr == "", p.stderr

@@ -1,0 +1,70 @@
+"""One CLI grammar: ``--version``, a bare command prints its help, ``-v``/``-q`` after
+the subcommand too, a closed pipe ends a command quietly, a vendor interface without its
+driver is one line that says so, and a file named once in its error."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+import pytest
+
+from ddhcd_rt.cli import main
+from ddhcd_rt.config.args import dispatch
+from ddhcd_rt.core.errors import BusError
+from ddhcd_rt.wire.bus import open_bus
+from plant_emulator.cli import main as emulator_main
+
+
+@pytest.mark.parametrize(("entry", "prog"), [(main, "ddhcd"), (emulator_main, "plant-emulator")])
+def test_version_and_a_bare_command(entry, prog, capsys):
+    with pytest.raises(SystemExit) as e:
+        entry(["--version"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out.startswith(f"{prog} ")
+    assert entry([]) == 0                      # a bare command: its help, not an error
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: {prog}") and "--version" in out
+
+
+def test_verbosity_after_the_subcommand(capsys):
+    assert main(["protocol", "--bus-load", "-v"]) == 0
+    assert logging.getLogger().level == logging.DEBUG
+    assert main(["protocol", "--bus-load", "-qq"]) == 0
+    assert logging.getLogger().level == logging.ERROR
+    assert main(["-v", "protocol", "--bus-load"]) == 0   # before it, as ever
+    assert logging.getLogger().level == logging.DEBUG
+    # python-can's own INFO lines only with -v
+    assert main(["protocol", "--bus-load"]) == 0
+    assert logging.getLogger("can").getEffectiveLevel() == logging.WARNING
+
+
+def test_every_subcommand_has_a_description(capsys):
+    from ddhcd_rt.cli import build_parser
+
+    ap = build_parser()
+    sub = next(a for a in ap._actions if isinstance(a, argparse._SubParsersAction))
+    assert all(p.description for p in sub.choices.values()), \
+        [n for n, p in sub.choices.items() if not p.description]
+
+
+def test_a_closed_pipe_ends_quietly(capsys):
+    def writes_to_a_reader_gone(args):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    args = argparse.Namespace(cmd="config", func=writes_to_a_reader_gone)
+    assert dispatch("ddhcd", args) == 141
+    assert capsys.readouterr().err == ""
+
+
+def test_a_vendor_interface_without_its_driver_is_a_bus_error():
+    """python-can's kvaser interface without Kvaser's canlib fails on a NameError; with
+    it and no device, on a CanError: either way one line naming the bus."""
+    with pytest.raises(BusError, match="kvaser:0"):
+        open_bus("kvaser:0")
+
+
+def test_a_missing_gain_file_is_named_once(capsys):
+    assert main(["run", "--gains", "/nonexistent/g.json", "--bus", "virtual:grammar"]) == 3
+    err = capsys.readouterr().err
+    assert err.count("/nonexistent/g.json") == 1, err
