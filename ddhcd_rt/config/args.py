@@ -6,6 +6,7 @@ where errors become an exit code."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
@@ -312,10 +313,8 @@ def dispatch(prog: str, args: Any) -> int:
     except BrokenPipeError:
         # the reader went away (``| head``): nothing more to say to it, and no traceback;
         # stdout to /dev/null so the interpreter's own flush at exit finds no pipe either
-        try:
+        with contextlib.suppress(AttributeError, OSError, ValueError):  # no file: a capture
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        except (AttributeError, OSError, ValueError):  # stdout is no file (a capture)
-            pass
         return 141  # as a shell reports a command that SIGPIPE ended
     except DdhcdError as exc:
         print(f"{name}: {exc.what}: {exc}", file=sys.stderr)

@@ -18,7 +18,7 @@ import isotp
 
 from ddhcd_rt.core.errors import TransferRefused
 from ddhcd_rt.wire import gain_transfer as gp
-from ddhcd_rt.wire.bus import MalformedFrame, open_bus
+from ddhcd_rt.wire.bus import MalformedFrame, open_bus, received_at
 from ddhcd_rt.wire.protocol import GAIN_RESP
 
 TRIES = 4                # sends of one request that may be sent again
@@ -233,7 +233,7 @@ class IsoTpLink:
             if m is None:
                 return None
             data = bytes(m.data)
-            if self.guard.admit(data, time.monotonic()):
+            if self.guard.admit(data, received_at(m)):
                 return isotp.CanMessage(arbitration_id=m.arbitration_id, data=data,
                                         dlc=len(data), extended_id=m.is_extended_id)
         return None

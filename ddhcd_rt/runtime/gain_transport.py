@@ -127,7 +127,7 @@ class IsoTpTransport:
         """A GAIN_REQ frame for the ISO-TP receiver, or None: dropped (counted) by the
         guard as one that cannot belong to the transfer in progress."""
         data = bytes(m.data)
-        if self.guard.admit(data, time.monotonic()):
+        if self.guard.admit(data, received_at(m)):
             return isotp.CanMessage(arbitration_id=m.arbitration_id, data=data,
                                     dlc=len(data), extended_id=m.is_extended_id)
         self.dropped["stray"] += 1

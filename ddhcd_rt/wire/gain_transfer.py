@@ -197,9 +197,16 @@ def unpack_gains(blob: bytes) -> bytes:
     return out
 
 
-# a random key of 16 bytes has 15.7 distinct byte values on average, and fewer than 8 with
-# a probability below 1e-12; a key with fewer was typed or derived, not drawn
+# a random key of n bytes (16..64) has nearly n distinct byte values (15.5 of 16, 30.2 of
+# 32, 56.9 of 64 on average), and fewer than n / 2 with a probability below 1e-12; a key
+# with fewer, or one that repeats a shorter block, was typed or derived, not drawn
 MIN_DISTINCT_KEY_BYTES = 8
+
+
+def _period(key: bytes) -> int:
+    """The shortest p such that ``key`` is a block of p bytes repeated (len: none)."""
+    return next(p for p in range(1, len(key) + 1)
+                if all(key[i] == key[i - p] for i in range(p, len(key))))
 
 
 class KeyFileError(ConfigError):
@@ -218,6 +225,11 @@ def load_key(path: str | Path) -> bytes:
         raise KeyFileError(f"key file {p}: {exc.strerror}") from None
     if not stat.S_ISREG(st.st_mode):
         raise KeyFileError(f"key file {p}: not a regular file")
+    if st.st_uid not in (0, os.geteuid()):
+        # another user could have written it, or could rewrite it: the key is only
+        # secret while this process's user (or root) alone owns it
+        raise KeyFileError(f"key file {p}: owned by uid {st.st_uid}, not by this user "
+                           f"(uid {os.geteuid()}) or root")
     if st.st_mode & 0o077:
         raise KeyFileError(f"key file {p}: readable by group or others (mode "
                         f"{stat.S_IMODE(st.st_mode):04o}); chmod 600 it")
@@ -227,10 +239,12 @@ def load_key(path: str | Path) -> bytes:
         raise KeyFileError(f"key file {p}: not hex text") from None
     if not 16 <= len(key) <= 64:
         raise KeyFileError(f"key file {p}: {len(key)} bytes, need 16..64")
-    if len(set(key)) < MIN_DISTINCT_KEY_BYTES:
-        raise KeyFileError(f"key file {p}: {len(set(key))} distinct byte values in "
-                           f"{len(key)}: not a random key (make one with ddhcd gains "
-                           "keygen)")
+    distinct, period = len(set(key)), _period(key)
+    if distinct < max(MIN_DISTINCT_KEY_BYTES, len(key) // 2) or period < len(key):
+        why = (f"a block of {period} bytes repeated" if period < len(key)
+               else f"{distinct} distinct byte values in {len(key)}")
+        raise KeyFileError(f"key file {p}: {why}: not a random key (make one with ddhcd "
+                           "gains keygen)")
     return key
 
 
@@ -295,6 +309,14 @@ def check_response(req: bytes, answer: tuple[bool, bytes]) -> bytes:
     return body
 
 
+#: the longest a segmented transfer may fall silent between two of its frames (s): a
+#: sender keeps the receiver's pace (STmin 1 ms, a flow control every 16 frames, answered
+#: at once), so a gap this long means it gave up, or never meant to finish (a node
+#: without the key that holds the receiver with a consecutive frame now and then); the
+#: guard then lets the next first or single frame begin a new transfer
+PACE_S = 0.25
+
+
 class IsoTpGuard:
     """A filter in front of an ISO-TP receiver (both sides of the gain transfer): while a
     segmented message is being received, frames that cannot belong to it are dropped
@@ -305,12 +327,15 @@ class IsoTpGuard:
     sends such frames (a stray CF every 50 ms) then makes every transfer fail. The guard
     follows the transfer (length from the first frame, sequence numbers) and passes only
     the next expected CF; a SF or FF during a transfer is dropped too, unless the transfer
-    has been silent for ``stale_s`` (the sender gave up). Flow-control frames always pass.
+    has been silent for ``stale_s`` (``PACE_S``: the sender fell behind the pace, gave
+    up or never meant to finish). ``now``: the frame's arrival (its receive timestamp),
+    so that a reader that was away does not take its own delay for the sender's.
+    Flow-control frames always pass.
     A frame that the guard passes but does not belong (a stray CF with the right number)
     corrupts the payload, which the MAC then refuses. ``dropped`` counts what was held
     back."""
 
-    def __init__(self, stale_s: float = 1.0) -> None:
+    def __init__(self, stale_s: float = PACE_S) -> None:
         self.stale_s = stale_s
         self.remaining = 0       # payload bytes still to come in the transfer in progress
         self.next_sn = 0

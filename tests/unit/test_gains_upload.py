@@ -310,12 +310,62 @@ def test_isotp_guard_follows_a_transfer():
     assert g.admit(bytes([0x02, 1, 2]), 3.0)                 # stale transfer: given up
 
 
-@pytest.mark.parametrize("key", [bytes(32), b"\xab" * 32, bytes(range(4)) * 8])
+def test_a_transfer_that_falls_behind_the_pace_is_given_up():
+    """A node without the key announces a long request and sends a consecutive frame
+    now and then (every 0.8 s held the receiver for 11 s): once a gap is longer than the
+    pace, the next first frame (the operator's tool) begins a new transfer; a sender on
+    the pace is never cut off, however long its transfer."""
+    g = gp.IsoTpGuard()
+    t = 0.0
+    assert g.admit(bytes([0x10, 200]) + bytes(6), t)          # FF: 200 bytes
+    t += gp.PACE_S * 0.9
+    assert g.admit(bytes([0x21]) + bytes(7), t)               # within the pace
+    assert not g.admit(bytes([0x10, 20]) + bytes(6), t)       # another FF: held back
+    t += gp.PACE_S * 1.1                                      # fell behind
+    assert g.admit(bytes([0x10, 20]) + bytes(6), t)           # the tool's FF begins
+    for sn in range(1, 3):                                    # ... and completes
+        t += 1e-3
+        assert g.admit(bytes([0x20 | sn]) + bytes(7), t)
+    assert g.remaining <= 0
+
+
+@pytest.mark.parametrize("key", [bytes(32), b"\xab" * 32, bytes(range(4)) * 8,
+                                 bytes(range(8)) * 4,          # 8 distinct, repeated
+                                 bytes(range(16)) + bytes(range(16)),   # a block twice
+                                 bytes(range(12)) * 2 + bytes(8)])      # 12 of 32 distinct
 def test_a_low_entropy_key_is_refused(tmp_path, key):
     f = tmp_path / "k"
     f.write_text(key.hex())
     f.chmod(0o600)
     with pytest.raises(gp.KeyFileError, match="not a random key"):
+        gp.load_key(f)
+
+
+def test_a_drawn_key_is_taken(tmp_path):
+    f = tmp_path / "k"
+    gp.write_key(f)
+    assert len(gp.load_key(f)) == 32
+
+
+def test_a_key_file_of_another_user_is_refused(tmp_path, monkeypatch):
+    """The key is secret only while this user (or root) alone owns its file: one another
+    user owns could be read or rewritten by them."""
+    import os
+
+    f = tmp_path / "k"
+    gp.write_key(f)
+    real = os.stat
+
+    class _St:
+        def __init__(self, st):
+            self._st = st
+
+        def __getattr__(self, name):
+            return 4321 if name == "st_uid" else getattr(self._st, name)
+
+    monkeypatch.setattr(gp.Path, "stat", lambda self, **kw: _St(real(self)))
+    monkeypatch.setattr(os, "geteuid", lambda: 1000)
+    with pytest.raises(gp.KeyFileError, match="owned by uid 4321"):
         gp.load_key(f)
 
 
