@@ -184,10 +184,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--cpu-latency", type=nonneg_int, default=None, metavar="US",
                    help="keep the CPUs out of idle states slower to leave than US "
                         "microseconds while it runs (0: they poll; PM QoS)")
-    r.add_argument("--bitrate", type=positive_int, default=None, metavar="BIT_S",
-                   help="play a classic CAN bus at this bit rate too: this node's frames and "
-                        "the controller's through one wire, each for its worst-case bit "
-                        "time, arbitration by id (docs/protocol.md, \"Wire time\")")
+    r.add_argument("--wire-time", "--bitrate", dest="bitrate", type=positive_int,
+                   default=None, metavar="BIT_S",
+                   help="play the time of a classic CAN bus at BIT_S bit/s too: this node's "
+                        "frames and the controller's through one wire, each for its "
+                        "worst-case bit time, arbitration by id (docs/protocol.md, \"Wire "
+                        "time\"); not the adapter's bit rate (--bus-option bitrate=N)")
     add_ready_fd(r)
     _add_config(r)
     r.set_defaults(func=cmd_run)

@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
         out = loopback(bus=args.bus, duration_s=args.duration or 10.0,
                        reference=args.reference, lockstep=args.lockstep,
                        gains_path=args.gains, config=args.config, offline=not args.no_offline,
-                       extra_rig_args=(("--bitrate", str(args.bitrate)) if args.bitrate
+                       extra_rig_args=(("--wire-time", str(args.bitrate)) if args.bitrate
                                        else ()),
                        extra_ctl_args=(("--record", args.record) if args.record else ()),
                        shape=args.shape, timing_floor=args.timing_floor,
@@ -196,10 +196,12 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="the rig's sample at which the fault begins (default 500)")
     p.add_argument("--fault-window", type=positive_float, default=0.5, metavar="S",
                    help="how long the fault lasts, s (default 0.5)")
-    p.add_argument("--bitrate", type=positive_int, default=None, metavar="BIT_S",
-                   help="the time of a real CAN bus at this bit rate: every frame serialised "
-                        "for its worst-case bit time, arbitration by id (played by the "
-                        "emulator: plant-emulator run --bitrate)")
+    p.add_argument("--wire-time", "--bitrate", dest="bitrate", type=positive_int,
+                   default=None, metavar="BIT_S",
+                   help="give the bus the time of a classic CAN bus at BIT_S bit/s: every "
+                        "frame serialised for its worst-case bit time, arbitration by id "
+                        "(played by the emulator: plant-emulator run --wire-time; a real "
+                        "adapter's bit rate is --bus-option bitrate=N of ddhcd run)")
     p.add_argument("--record", metavar="LOG|DIR", type=log_file_or_dir,
                    help="keep the run's frames, both directions, as the controller hears "
                         "them (.asc, .blf, .log, .mf4 by the extension; a directory: "

@@ -272,6 +272,39 @@ def finish_parser(ap: argparse.ArgumentParser, sub: argparse._SubParsersAction) 
                        help="more log lines")
         p.add_argument("-q", "--quiet", action="count", default=argparse.SUPPRESS,
                        help="fewer log lines")
+        _add_bus_option(p)
+
+
+def _add_bus_option(p: argparse.ArgumentParser) -> None:
+    """``--bus-option KEY=VALUE`` beside every ``--bus`` (in nested subcommands too)."""
+    for a in p._actions:
+        if isinstance(a, argparse._SubParsersAction):
+            for child in a.choices.values():
+                _add_bus_option(child)
+    if any("--bus" in a.option_strings for a in p._actions) and not any(
+            "--bus-option" in a.option_strings for a in p._actions):
+        p.add_argument("--bus-option", action="append", type=bus_option, default=[],
+                       metavar="KEY=VALUE",
+                       help="a python-can keyword argument for the bus's interface, e.g. "
+                            "bitrate=1000000 for a real adapter (repeatable; python-can's "
+                            "~/.canrc and CAN_* variables are read too)")
+
+
+def bus_option(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` -> (key, value): an integer, a float, true/false, or the text."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.isidentifier():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE, e.g. bitrate=500000")
+    value: Any = raw
+    for conv in (int, float):
+        try:
+            value = conv(raw)
+            break
+        except ValueError:
+            continue
+    else:
+        value = {"true": True, "false": False}.get(raw.lower(), raw)
+    return key, value
 
 
 def setup_logging(verbose: int = 0, quiet: int = 0) -> None:
@@ -307,6 +340,10 @@ def dispatch(prog: str, args: Any) -> int:
                                      getattr(args, "action", None)) if w)
     setup_logging(getattr(args, "verbose", 0), getattr(args, "quiet", 0))
     try:
+        if getattr(args, "bus_option", None):
+            from ddhcd_rt.wire.bus import set_bus_options
+
+            set_bus_options(dict(args.bus_option))
         rc = args.func(args)
         sys.stdout.flush()  # here, where a closed pipe is caught, not at the exit
         return rc

@@ -52,6 +52,24 @@ def parse(spec: str) -> tuple[str, str]:
     return interface, channel
 
 
+#: python-can keyword arguments for every bus this process opens (``--bus-option``)
+_BUS_OPTIONS: dict[str, object] = {}
+
+#: what ddhcd itself sets and an option may not change
+_OWN = frozenset({"interface", "channel", "can_filters"})
+
+
+def set_bus_options(options: dict[str, object]) -> None:
+    """Keyword arguments (``bitrate=1000000``, ...) that ``open_bus`` hands to python-can's
+    interface for every bus of this process (``--bus-option``)."""
+    bad = set(options) & _OWN
+    if bad:
+        raise BusError(f"--bus-option {', '.join(sorted(bad))}: set by --bus and ddhcd "
+                       "itself, not an option")
+    _BUS_OPTIONS.clear()
+    _BUS_OPTIONS.update(options)
+
+
 def open_bus(spec: str, receive_ids: tuple[int, ...] | None = None) -> can.BusABC:
     """Open a bus; on socketcan and udp_multicast the kernel filters to ``receive_ids``
     (standard ids), and python-can checks every frame against them too (ddhcd's
@@ -69,10 +87,11 @@ def open_bus(spec: str, receive_ids: tuple[int, ...] | None = None) -> can.BusAB
     if interface == "udp_multicast":
         kw["fd"] = False
         kw.update(multicast_scope(channel))
+    kw.update(_BUS_OPTIONS)
     try:
         return can.Bus(interface=BACKENDS.get(interface, interface), channel=channel,
                        can_filters=filters, **kw)
-    except (OSError, can.CanError, ValueError) as exc:
+    except (OSError, can.CanError, ValueError, TypeError) as exc:
         raise BusError(f"cannot open {spec}: {_why(interface, exc)}") from None
     except (ImportError, NameError, AttributeError) as exc:
         # a vendor interface whose driver library is missing: python-can's kvaser, for

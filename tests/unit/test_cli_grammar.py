@@ -68,3 +68,45 @@ def test_a_missing_gain_file_is_named_once(capsys):
     assert main(["run", "--gains", "/nonexistent/g.json", "--bus", "virtual:grammar"]) == 3
     err = capsys.readouterr().err
     assert err.count("/nonexistent/g.json") == 1, err
+
+
+def test_bus_options_reach_python_can_and_the_own_keys_stay_ddhcds():
+    """``--bus-option KEY=VALUE``: typed (int, float, bool, text) and handed to the
+    interface of every bus the process opens; what --bus and ddhcd set is refused."""
+    from ddhcd_rt.config.args import bus_option
+    from ddhcd_rt.wire import bus as B
+
+    assert bus_option("bitrate=1000000") == ("bitrate", 1000000)
+    assert bus_option("data_bitrate=2e6") == ("data_bitrate", 2e6)
+    assert bus_option("fd=TRUE") == ("fd", True)
+    assert bus_option("device=PCAN_USBBUS1") == ("device", "PCAN_USBBUS1")
+    for bad in ("bitrate", "=5", "two words=1"):
+        with pytest.raises(argparse.ArgumentTypeError, match="KEY=VALUE"):
+            bus_option(bad)
+    try:
+        B.set_bus_options({"receive_own_messages": True})
+        with open_bus("virtual:grammar-options") as bus:
+            assert bus.receive_own_messages is True
+        with pytest.raises(BusError, match="channel"):
+            B.set_bus_options({"channel": "other"})
+    finally:
+        B.set_bus_options({})
+    with open_bus("virtual:grammar-options") as bus:
+        assert bus.receive_own_messages is False
+
+
+def test_every_command_with_a_bus_takes_bus_options(capsys):
+    from ddhcd_rt.cli import build_parser
+
+    def walk(p):
+        yield p
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for child in a.choices.values():
+                    yield from walk(child)
+
+    with_bus = [p for p in walk(build_parser())
+                if any("--bus" in a.option_strings for a in p._actions)]
+    assert len(with_bus) >= 6
+    assert all(any("--bus-option" in a.option_strings for a in p._actions)
+               for p in with_bus), [p.prog for p in with_bus]
