@@ -100,14 +100,14 @@ def test_a_loopback_at_1200_rpm_keeps_the_dbc_cycles(tmp_path):
 
 
 def test_a_loopback_on_the_wire_time_of_a_500k_bus():
-    """``--bitrate 500000``: the emulator serialises every frame for its worst-case bit
+    """``--wire-time 500000``: the emulator serialises every frame for its worst-case bit
     time (270 us), each node's in order, arbitration by id: POSITION is off the wire two
     frames after SHAFT, the command waits at most for the frame on the wire; the loop
     still runs, the late commands bridged by their plans. (The share of samples the rig
     had a command or plan for depends on the machine's stalls: a bound loose enough for a
     loaded CI machine; the benchmark figures are in docs/protocol.md.)"""
     out = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "loopback", "--duration",
-                          "3", "--bitrate", "500000", "--json", "--no-offline"],
+                          "3", "--wire-time", "500000", "--json", "--no-offline"],
                          capture_output=True, text=True, timeout=900)
     # it worked; whether this machine met the timing targets is its own (the exit code
     # says which: 0 met, MISSED_TARGET_EXIT missed, and the JSON names them)

@@ -110,3 +110,15 @@ def test_every_command_with_a_bus_takes_bus_options(capsys):
     assert len(with_bus) >= 6
     assert all(any("--bus-option" in a.option_strings for a in p._actions)
                for p in with_bus), [p.prog for p in with_bus]
+
+
+def test_wire_time_is_the_emulated_bus_and_bitrate_its_old_name():
+    from ddhcd_rt.cli import build_parser
+    from plant_emulator.cli import build_parser as emulator_parser
+
+    ap = build_parser()
+    assert ap.parse_args(["loopback", "--wire-time", "500000"]).bitrate == 500000
+    assert ap.parse_args(["loopback", "--bitrate", "250000"]).bitrate == 250000
+    ep = emulator_parser()
+    assert ep.parse_args(["run", "--bus", "virtual:x", "--wire-time", "1000000"]
+                         ).bitrate == 1000000
