@@ -43,6 +43,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                         "feedforward (docs/control.md; default: control.tracking)")
     p.add_argument("--no-coulomb", action="store_true",
                    help="servo: leave the Coulomb friction out of the feedforward")
-    p.add_argument("-o", "--output", metavar="GAINS.json", required=True, type=out_file)
+    p.add_argument("-o", "--out", "--output", dest="output", metavar="GAINS.json",
+                   required=True, type=out_file, help="the gain file to write")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ddhcd_rt.config.args import out_dir, positive_float
+from ddhcd_rt.config.args import out_dir, positive_float, print_result
 
 
 def run(args: argparse.Namespace) -> int:
@@ -13,8 +13,11 @@ def run(args: argparse.Namespace) -> int:
 
     params = load_params(args.config)
     out = out_dir(args.out)
-    reproduce(params, out, args.duration, args.reference)
-    print((out / "summary.md").read_text())
+    summary = reproduce(params, out, args.duration, args.reference, quiet=args.json)
+    if args.json:
+        print_result(summary, True)
+    else:
+        print((out / "summary.md").read_text())
     return 0
 
 
@@ -25,4 +28,6 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=positive_float, default=10.0,
                    help="model seconds per run")
     p.add_argument("--reference", default="sine")
+    p.add_argument("--json", action="store_true",
+                   help="print the summary as JSON (it is in DIR/summary.json too)")
     p.set_defaults(func=run)

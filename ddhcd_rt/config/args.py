@@ -169,6 +169,7 @@ def progress(items: Any, *, desc: str, unit: str = "it", quiet: bool = False,
         return items
     from tqdm import tqdm
 
+    # (items None: a bar that the caller advances, or None where there is no terminal)
     return tqdm(items, desc=desc, unit=unit, leave=False, total=total)
 
 

@@ -105,7 +105,9 @@ def plot_errors(path: Path, errors: dict[str, tuple[np.ndarray, np.ndarray]]) ->
 
 
 def reproduce(params: Params, out: Path, duration_s: float = 10.0,
-              reference: str = "sine") -> dict[str, Any]:
+              reference: str = "sine", quiet: bool = False) -> dict[str, Any]:
+    """The figures and the summary into ``out``; one progress bar on a terminal for the
+    three closed-loop runs (none with ``quiet``)."""
     out.mkdir(parents=True, exist_ok=True)
     ts = params.ddm.sample_period_s
     omega = np.logspace(-1, math.log10(math.pi / ts), 400)
@@ -119,6 +121,10 @@ def reproduce(params: Params, out: Path, duration_s: float = 10.0,
                "Figure 11, the paper's model (instantaneous valves, no accumulators)")
     runs: dict[str, dict[str, float]] = {}
     errors: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    from ddhcd_rt.config.args import progress
+
+    n = 3 * round(duration_s / ts)
+    bar = progress(None, desc="reproduce", unit="sample", quiet=quiet, total=n)
     for key, kind, tracking, fig, title in (
             ("reduced", "reduced", "paper", "figure12",
              "Figure 12: the paper's law, without the DDM dynamics in the design"),
@@ -129,10 +135,12 @@ def reproduce(params: Params, out: Path, duration_s: float = 10.0,
         doc = design(params, kind, tracking=tracking)
         dump(doc, out / f"gains_{key}.json")
         g = validate(doc, params.fingerprint(), ts)
-        res = simulate(params, g, reference, duration_s, progress=True)  # a bar on a tty
+        res = simulate(params, g, reference, duration_s, progress=bar or False)
         plot(res, str(out / f"{fig}.png"), f"{title} ({g.n_states} states)")
         runs[key] = dict(res.metrics, states=g.n_states, spectral_radius=doc["spectral_radius"])
         errors[key] = (res.col("t_s"), res.col("position_m") - res.col("reference_m"))
+    if bar is not None:
+        bar.close()
     plot_errors(out / "errors.png", errors)
     summary = {"agreement_rad_s": {"singular_values_1db": w_sv, "response_10pct": w_resp,
                                    "paper_model_singular_values_1db": w_sv_paper,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import sys
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -55,7 +56,7 @@ def true_state(plant: Plant, gains: GainSet) -> np.ndarray:
 
 
 def simulate(params: Params, gains: GainSet, reference: str | None = None,
-             duration_s: float = 10.0, full_state: bool = False, progress: bool = False,
+             duration_s: float = 10.0, full_state: bool = False, progress: Any = False,
              start_sample: int = 0, wire: bool = False, shape: bool = False,
              controller_params: Params | None = None,
              snapshot_s: float | None = None) -> SimResult:
@@ -68,6 +69,8 @@ def simulate(params: Params, gains: GainSet, reference: str | None = None,
     measurements pass through the CAN codec (quantised to the DBC's resolution) exactly as
     the HIL controller receives them. ``snapshot_s``: keep the plant's totals at the sample
     at that time too (``SimResult.snapshot``; a window's energies are the difference).
+    ``progress``: True for a bar of its own on a terminal, or a bar (tqdm) of the
+    caller's that the run advances by its samples (several runs, one bar).
     """
     plant = Plant(params)
     ctl = make_controller(controller_params or params, gains, reference, shape)
@@ -78,8 +81,8 @@ def simulate(params: Params, gains: GainSet, reference: str | None = None,
         codec = Codec()
     n = int(round(duration_s / plant.sample_period_s))
     rec = np.empty((n, len(COLUMNS)))
-    bar = None
-    if progress and sys.stderr.isatty():
+    bar, own_bar = (progress, False) if hasattr(progress, "update") else (None, True)
+    if progress is True and sys.stderr.isatty():
         from tqdm import tqdm
 
         bar = tqdm(total=n, unit="sample", desc="simulate", leave=False)
@@ -114,7 +117,7 @@ def simulate(params: Params, gains: GainSet, reference: str | None = None,
                   d.u_piston, d.u_rod, d.mode_piston, d.mode_rod, q[0], q[1])
         if bar is not None and k % 50 == 0:
             bar.update(50)
-    if bar is not None:
+    if bar is not None and own_bar:
         bar.close()
     if k_snap == n:   # a snapshot at the end
         snapshot = plant.totals()

@@ -154,3 +154,16 @@ def test_a_reader_that_went_away_ends_the_command_quietly():
     finally:
         os.close(w)
     assert p.returncode == 141 and p.stderr == "", p.stderr
+
+
+def test_reproduce_prints_its_summary_as_json(tmp_path):
+    """``ddhcd reproduce --json``: the summary the markdown is made from, on stdout; the
+    files are written as without it."""
+    p = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "reproduce", "--duration",
+                        "0.3", "--out", str(tmp_path), "--json"], capture_output=True,
+                       text=True, timeout=900)
+    assert p.returncode == 0, p.stderr[-2000:]
+    s = json.loads(p.stdout)
+    assert set(s) >= {"agreement_rad_s", "without_ddm", "with_ddm", "servo"}
+    assert s == json.loads((tmp_path / "summary.json").read_text())
+    assert (tmp_path / "summary.md").read_text().startswith("# Reproduction")
