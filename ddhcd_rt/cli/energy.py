@@ -48,7 +48,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                        "(constant pressure, load sensing): energy by kind, tracking, saving")
     p.add_argument("--config", metavar="FILE")
     p.add_argument("--reference", metavar="NAME|FILE.csv", default=None,
-                   help="the motion (default: reference.name); played slower where the "
+                   help="the motion: sine, move, step, trapezoid, hold or a CSV "
+                        "t_s,position_m (default: reference.name); played slower where the "
                         "D-DHCD's banks cannot give what it asks, for every drive alike")
     p.add_argument("--duration", type=positive_float, default=None,
                    help="model seconds (default: two periods of a periodic reference as "

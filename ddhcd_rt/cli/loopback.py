@@ -178,7 +178,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bus", default=None, metavar="INTERFACE:CHANNEL", type=bus_spec,
                    help="default: socketcan:vcan0 where it is up, else udp_multicast")
     p.add_argument("--duration", type=positive_float, default=None,
-                   help="seconds (default 10; 3 per fault with --fault)")
+                   help="wall seconds of the run, real time (default 10; 3 per fault "
+                        "with --fault)")
     p.add_argument("--reference", default=None)
     p.add_argument("--shape", action="store_true",
                    help="play a reference that asks more flow than the banks deliver slower")

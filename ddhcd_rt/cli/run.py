@@ -86,7 +86,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    "$CREDENTIALS_DIRECTORY/gain-key); without one, uploads are refused")
     p.add_argument("--record", metavar="LOG", type=log_file,
                    help="python-can log of the bus (.asc/.blf/.log)")
-    p.add_argument("--duration", type=positive_float, default=None, help="stop after S seconds")
+    p.add_argument("--duration", type=positive_float, default=None,
+                   help="stop after S wall seconds")
     p.add_argument("--end-after-silence", type=positive_float, default=None, metavar="S",
                    help="stop when no frame came for S seconds after the stream began")
     p.add_argument("--summary", metavar="FILE.json", type=out_file,

@@ -36,8 +36,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--shape", action="store_true",
                    help="a reference that asks more flow than the banks deliver is played "
                         "slower until it fits (default: refused, naming the limit)")
-    p.add_argument("--reference", metavar="NAME|FILE.csv", default=None,
-                   help="sine, trapezoid, step, hold or a CSV t_s,position_m")
+    p.add_argument("--reference", metavar="NAME|FILE.csv", default=None)
     p.add_argument("--duration", type=positive_float, default=10.0, help="model seconds")
     p.add_argument("--full-state", action="store_true",
                    help="feed back the true plant state instead of the estimate")

@@ -274,6 +274,35 @@ def finish_parser(ap: argparse.ArgumentParser, sub: argparse._SubParsersAction) 
         p.add_argument("-q", "--quiet", action="count", default=argparse.SUPPRESS,
                        help="fewer log lines")
         _add_bus_option(p)
+        _standard_help(p)
+
+
+#: the reference names (``control.references.NAMES``, which needs numpy: here so that
+#: ``--help`` stays light; a unit test keeps the two equal)
+REFERENCE_NAMES = ("sine", "move", "step", "trapezoid", "hold")
+
+#: the help of the options many commands share, where a command gave none
+STANDARD_HELP = {
+    "--config": "a TOML config file (default: the built-in parameters; docs/operations.md, "
+                "\"Configuration\")",
+    "--json": "print the result as JSON (sorted keys) instead of the table",
+    "--bus": "INTERFACE:CHANNEL, the python-can way (socketcan:can0, "
+             "udp_multicast:239.255.10.20, pcan:PCAN_USBBUS1)",
+    "--reference": f"{', '.join(REFERENCE_NAMES)}, or a CSV file t_s,position_m",
+    "--gains": "a gain file (ddhcd design -o; default: the shipped "
+               "ddhcd_rt/data/gains_default.json)",
+    "--out": "where to write (a directory where the command writes several files)",
+}
+
+
+def _standard_help(p: argparse.ArgumentParser) -> None:
+    for a in p._actions:
+        if isinstance(a, argparse._SubParsersAction):
+            for child in a.choices.values():
+                _standard_help(child)
+        elif a.help is None:
+            a.help = next((STANDARD_HELP[o] for o in a.option_strings if o in STANDARD_HELP),
+                          None)
 
 
 def _add_bus_option(p: argparse.ArgumentParser) -> None:

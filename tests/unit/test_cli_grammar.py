@@ -122,3 +122,28 @@ def test_wire_time_is_the_emulated_bus_and_bitrate_its_old_name():
     ep = emulator_parser()
     assert ep.parse_args(["run", "--bus", "virtual:x", "--wire-time", "1000000"]
                          ).bitrate == 1000000
+
+
+def test_the_shared_options_say_what_they_take():
+    """--config, --json, --bus, --reference, --gains, --out have a help line wherever they
+    appear, and --reference names every reference there is."""
+    from ddhcd_rt.cli import build_parser
+    from ddhcd_rt.config.args import REFERENCE_NAMES
+    from ddhcd_rt.control.references import NAMES
+
+    assert set(REFERENCE_NAMES) == set(NAMES)
+
+    def walk(p):
+        yield p
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for child in a.choices.values():
+                    yield from walk(child)
+
+    shared = ("--config", "--json", "--bus", "--reference", "--gains", "--out")
+    for p in walk(build_parser()):
+        for a in p._actions:
+            if set(a.option_strings) & set(shared):
+                assert a.help, (p.prog, a.option_strings)
+                if "--reference" in a.option_strings:
+                    assert all(n in a.help for n in NAMES), (p.prog, a.help)
