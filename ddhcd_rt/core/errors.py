@@ -16,7 +16,7 @@ DesignError         5     the control design has no usable (stable) solution
 
 ``FrameError`` (a received frame is rejected) never reaches a CLI: the nodes count it.
 Not an error, and not 0 either: ``ddhcd loopback`` exits 6 when the run worked and missed
-one of its targets (``ops.loopback.MISSED_TARGET_EXIT``; 1 when it did not work).
+a tracking target (``ops.loopback.MISSED_TARGET_EXIT``; 1 when it did not work).
 """
 
 from __future__ import annotations

@@ -152,3 +152,28 @@ def announce_ready(fd: int | None) -> None:
         os.write(fd, b"READY\n")
     finally:
         os.close(fd)
+
+
+def cpu_ticks(path: str = "/proc/stat") -> tuple[int, int] | None:
+    """(steal, total) clock ticks of all CPUs since boot, from the kernel's ``cpu`` line
+    (user nice system idle iowait irq softirq steal ...); None where there is none. Steal
+    is the time the hypervisor ran something else while this guest's vCPU wanted to
+    run: the platform taking the machine away, which no program here can help."""
+    try:
+        with open(path) as fh:
+            fields = fh.readline().split()
+    except OSError:
+        return None
+    if len(fields) < 9 or fields[0] != "cpu":
+        return None
+    ticks = [int(v) for v in fields[1:9]]
+    return ticks[7], sum(ticks)
+
+
+def steal_share(before: tuple[int, int] | None, after: tuple[int, int] | None
+                ) -> float | None:
+    """The share (0..1) of the CPUs' time between two ``cpu_ticks`` that the host
+    stole; None without both."""
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return (after[0] - before[0]) / (after[1] - before[1])

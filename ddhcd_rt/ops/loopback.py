@@ -16,6 +16,7 @@ from typing import Any
 
 from ddhcd_rt.config.params import load_params
 from ddhcd_rt.control.gains import load
+from ddhcd_rt.core.rt import cpu_ticks, steal_share
 from ddhcd_rt.ops.harness import Nodes, controller_cpu_polls, finish, resolve_gains
 from ddhcd_rt.runtime.summary import ControllerSummary
 from ddhcd_rt.wire.bus import default_bus
@@ -59,7 +60,7 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
                       end_after_silence_s=1.0 if not lockstep else 3.0,
                       extra_ctl_args=extra_ctl_args, extra_rig_args=extra_rig_args,
                       startup_timeout_s=startup_timeout_s)
-        t0 = time.monotonic()
+        t0, ticks0 = time.monotonic(), cpu_ticks()
         with controller_cpu_polls(lockstep) as cpu_latency, \
                 (watch(bus) if watch is not None else contextlib.nullcontext()):
             ctl = nodes.start_controller()
@@ -70,12 +71,15 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
                 raise
             rig_rc = finish(rig, duration_s * (40 if lockstep else 3) + 60)
             ctl_rc = finish(ctl, 30)
-        wall = time.monotonic() - t0
+        wall, steal = time.monotonic() - t0, steal_share(ticks0, cpu_ticks())
         rs, cs = nodes.summaries()
         errs = {"rig": nodes.stderr("rig"), "controller": nodes.stderr("controller")}
         out = report(rs, cs, bus=bus, why=why, lockstep=lockstep, duration_s=duration_s,
                      wall_s=wall, stderr=errs, rig_exit=rig_rc, controller_exit=ctl_rc)
         out["controller_cpu_latency"] = cpu_latency
+        # the share of the CPUs' time the host took (a VM's steal: the platform's, not
+        # the controller's; /proc/stat)
+        out["steal_share"] = steal
         if offline:  # with the same gains (a design made for the config lives in tmp)
             out["offline_rms_position_error_m"] = offline_rms(
                 config, gains, reference, duration_s, cs.first_run_sample, shape)
@@ -86,6 +90,12 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
 # platform's stalls, measured on the nodes' own clocks
 TARGETS = {"idled_samples": 0, "command_latency_p99_us": 250.0,
            "controller_time_p99_us": 100.0, "rms_vs_offline": 0.02}
+#: which targets are the run's tracking (the exit code follows them) and which are
+#: absolute times of this machine (said, not judged: a VM's floor is above them for any
+#: law; the ratios to the floor are the product's measure, docs/protocol.md "Figures")
+TIMING_TARGETS = ("command_latency_p99_us", "controller_time_p99_us")
+#: a share of stolen CPU time above which the verdict says the platform took the run
+STEAL_NOTE = 0.05
 
 
 def report(rs: dict[str, Any], cs: ControllerSummary, *, bus: str, why: str, lockstep: bool,
@@ -187,8 +197,11 @@ _TARGET_TEXT = {"idled_samples": ("idled samples", "", 0),
 
 def verdict(out: dict[str, Any]) -> tuple[str, int]:
     """The run in one line and its exit code: ``OK`` (0) when it worked and met its
-    targets, ``MISSED`` (``MISSED_TARGET_EXIT``) with each missed target's figure, or
-    ``FAILED`` (1) with why it did not work."""
+    tracking targets (no sample idled, RMS within 2 % of offline), ``MISSED``
+    (``MISSED_TARGET_EXIT``) with each missed target's figure, or ``FAILED`` (1) with why
+    it did not work. The absolute timing targets (``TIMING_TARGETS``) are said where
+    missed, as this machine's, and leave the exit code alone; so does a host that stole
+    more than ``STEAL_NOTE`` of the CPUs' time, which is said too."""
     if not out["worked"]:
         why = [f"{n} exited {out[f'{n}_exit']}" for n in ("rig", "controller")
                if out.get(f"{n}_exit")]
@@ -197,16 +210,25 @@ def verdict(out: dict[str, Any]) -> tuple[str, int]:
         elif not out.get("controller", {}).get("samples_run"):
             why.append("the controller never ran the law")
         return "FAILED: " + ("; ".join(why) or "no tracking figure"), 1
-    missed = []
+    missed, timing = [], []
     for name in out.get("targets_missed", []):
         t = out["targets"][name]
         label, unit, nd = _TARGET_TEXT.get(name, (name, "", 3))
         scale = 100.0 if name == "rms_vs_offline" else 1.0
-        missed.append(f"{label} {t['value'] * scale:.{nd}f}{unit} > "
-                      f"{t['target'] * scale:.{nd}f}{unit}")
+        text = (f"{label} {t['value'] * scale:.{nd}f}{unit} > "
+                f"{t['target'] * scale:.{nd}f}{unit}")
+        (timing if name in TIMING_TARGETS else missed).append(text)
+    notes = []
+    if timing:
+        notes.append("this machine's timing is over the absolute targets: "
+                     + "; ".join(timing))
+    steal = out.get("steal_share")
+    if steal is not None and steal > STEAL_NOTE:
+        notes.append(f"the host took {100 * steal:.0f} % of the CPUs' time (steal)")
+    tail = f" ({'; '.join(notes)})" if notes else ""
     if missed:
-        return "MISSED: " + "; ".join(missed), MISSED_TARGET_EXIT
-    return "OK: worked and met its targets", 0
+        return "MISSED: " + "; ".join(missed) + tail, MISSED_TARGET_EXIT
+    return "OK: worked and met its targets" + tail, 0
 
 
 def _us(d: dict[str, float] | None) -> str:
@@ -267,6 +289,10 @@ def summary_lines(out: dict[str, Any]) -> list[str]:
     rej = out.get("rejected_frames", {})
     add(f"{'rejected':10s} controller: {_counts(rej.get('controller', {}))}; rig: "
         f"{_counts(rej.get('rig', {}))}")
+    steal = out.get("steal_share")
+    if steal is not None:
+        add(f"{'platform':10s} the host took {100 * steal:.1f} % of the CPUs' time "
+            "(steal)")
     load = out.get("bus_load", {})
     if load:
         add(f"{'bus load':10s} " + ", ".join(

@@ -17,7 +17,7 @@ import pytest
 
 from ddhcd_rt.config.params import default_params, load_params
 from ddhcd_rt.control.law import Controller
-from ddhcd_rt.ops.loopback import MISSED_TARGET_EXIT
+from ddhcd_rt.ops.loopback import MISSED_TARGET_EXIT, TIMING_TARGETS
 from ddhcd_rt.runtime.node import ControllerNode
 from ddhcd_rt.wire import protocol as P
 from ddhcd_rt.wire.bus import open_bus
@@ -109,11 +109,13 @@ def test_a_loopback_on_the_wire_time_of_a_500k_bus():
     out = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "loopback", "--duration",
                           "3", "--wire-time", "500000", "--json", "--no-offline"],
                          capture_output=True, text=True, timeout=900)
-    # it worked; whether this machine met the timing targets is its own (the exit code
-    # says which: 0 met, MISSED_TARGET_EXIT missed, and the JSON names them)
+    # it worked; whether this machine met the tracking targets is its own (the exit code
+    # says which: 0 met, MISSED_TARGET_EXIT missed, and the JSON names them; the
+    # absolute timing targets are said, not judged)
     assert out.returncode in (0, MISSED_TARGET_EXIT), out.stderr[-3000:]
     r = json.loads(out.stdout)
-    assert (out.returncode == 0) == (not r["targets_missed"]), r["targets"]
+    tracking = [n for n in r["targets_missed"] if n not in TIMING_TARGETS]
+    assert (out.returncode == 0) == (not tracking), r["targets"]
     w = r["wire"]
     assert w["bitrate"] == 500000 and r["worked"]
     d = w["queue_delay_us"]

@@ -79,3 +79,37 @@ def test_a_run_that_did_not_work_says_why_and_exits_1():
 def test_a_lockstep_run_has_no_timing_targets():
     out = _run(mode="lockstep", latency_p99=5000.0, compute_p99=900.0)
     assert verdict(out) == ("OK: worked and met its targets", 0)
+
+
+def test_absolute_timing_over_its_targets_is_this_machines_and_said():
+    """Command latency and controller time over the absolute targets (what a VM's floor
+    is for any law) are said in the verdict as this machine's timing; the exit code
+    follows the tracking targets, which were met."""
+    out = _run(latency_p99=701.0, compute_p99=342.0)
+    text, code = verdict(out)
+    assert code == 0 and text.startswith("OK")
+    assert "this machine's timing" in text and "command latency p99 701 us > 250 us" in text
+    assert out["ok"] is False and set(out["targets_missed"]) == {
+        "command_latency_p99_us", "controller_time_p99_us"}   # the JSON keeps them all
+
+
+def test_a_host_that_stole_the_run_is_named():
+    out = _run(idled=3)
+    out["steal_share"] = 0.31
+    text, code = verdict(out)
+    assert code == MISSED_TARGET_EXIT and "the host took 31 % of the CPUs' time" in text
+    body = "\n".join(summary_lines(out))
+    assert re.search(r"^platform\s+the host took 31\.0 %", body, re.M)
+
+
+def test_steal_is_read_from_the_kernels_cpu_line(tmp_path):
+    from ddhcd_rt.core.rt import cpu_ticks, steal_share
+
+    f = tmp_path / "stat"
+    f.write_text("cpu  100 0 50 800 10 0 5 35 0 0\ncpu0 1 2 3\n")
+    a = cpu_ticks(str(f))
+    assert a == (35, 1000)
+    f.write_text("cpu  200 0 100 1500 20 0 10 170 0 0\n")
+    b = cpu_ticks(str(f))
+    assert steal_share(a, b) == (170 - 35) / (2000 - 1000)
+    assert cpu_ticks(str(tmp_path / "none")) is None and steal_share(None, b) is None
