@@ -98,7 +98,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from plant_emulator.openloop import bench
 
     params = load_params(args.config)
-    _print(bench(params, model_seconds=args.seconds, reference_seconds=args.reference_seconds),
+    _print(bench(params, model_seconds=args.seconds, reference_seconds=args.reference_seconds,
+                 quiet=args.json),
            args.json)
     return 0
 

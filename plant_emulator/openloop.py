@@ -152,9 +152,11 @@ def alternating_decisions(k: int, period_samples: int = 125) -> tuple[int, int]:
     return (PUMP, MOTOR) if (k // period_samples) % 2 == 0 else (MOTOR, PUMP)
 
 
-def bench(params: Params, model_seconds: float = 3.0, reference_seconds: float = 0.2
-          ) -> dict[str, float]:
-    """Measure the fixed-step plant against wall time and against the reference solver."""
+def bench(params: Params, model_seconds: float = 3.0, reference_seconds: float = 0.2,
+          quiet: bool = False) -> dict[str, float]:
+    """Measure the fixed-step plant against wall time and against the reference solver
+    (a progress bar on a terminal for the reference's run, the long one; none with
+    ``quiet``)."""
     from plant_emulator.stiff_reference import ReferenceSolver
 
     pl = Plant(params)
@@ -176,9 +178,14 @@ def bench(params: Params, model_seconds: float = 3.0, reference_seconds: float =
         fixed.advance_samples(1)
     fixed_wall = time.perf_counter() - t1
     ref = ReferenceSolver(params)
+    from ddhcd_rt.config.args import progress
+
+    bar = progress(None, desc="stiff reference", unit="sample", quiet=quiet, total=nr)
     t2 = time.perf_counter()
-    rt = ref.run(nr * pl.sample_period_s, alternating_decisions)
+    rt = ref.run(nr * pl.sample_period_s, alternating_decisions, progress=bar)
     ref_wall = time.perf_counter() - t2
+    if bar is not None:
+        bar.close()
     ft = fixed.totals()
     errs = [abs(ft[key] - rt[key]) / abs(rt[key])
             for key in ("volume_piston_bank_m3", "volume_rod_bank_m3")]

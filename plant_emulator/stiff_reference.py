@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -367,10 +368,11 @@ class ReferenceSolver:
         return t + float(remaining[moving].min())
 
     # -- run ----------------------------------------------------------------------------
-    def run(self, duration_s: float, decide: Decide) -> dict[str, float]:
+    def run(self, duration_s: float, decide: Decide, progress: Any = None
+            ) -> dict[str, float]:
         """Integrate ``duration_s`` seconds; ``decide(k)`` gives (u_piston, u_rod) for
         sample ``k`` like :meth:`Plant.apply_sample_decisions`, asked at sample ``k-1``.
-        Returns totals."""
+        ``progress``: a bar (tqdm) advanced by the samples integrated. Returns totals."""
         P, n = self.P, self.n
         pl = self.plant
         pl.reset()
@@ -404,6 +406,8 @@ class ReferenceSolver:
                 if order == -1:
                     up, ur = decide(a + 1)
                     pl.apply_sample_decisions(a + 1, up, ur)
+                    if progress is not None and a:
+                        progress.update(1)
                 else:
                     self._angle_event(t, y, a, kd)
                 ei += 1

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
+import logging
 
 from ddhcd_rt.config.args import dumps, out_dir, positive_float, print_result
+
+log = logging.getLogger(__name__)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -21,10 +23,13 @@ def run(args: argparse.Namespace) -> int:
     m = dict(res.metrics)
     m["gains_id"] = gains.id
     (out / "metrics.json").write_text(dumps(m) + "\n")  # strict JSON: NaN -> null
-    with contextlib.suppress(ImportError):  # without matplotlib: metrics only
+    try:
         plot(res, str(out / "simulate.png"),
              f"{gains.kind} design ({gains.n_states} states), reference "
              f"{args.reference or params.reference.name}")
+    except ImportError:  # without matplotlib: the metrics, and what the plot needs
+        log.warning("no %s: the metrics only; the plot needs pip install 'ddhcd[design]'",
+                    out / "simulate.png")
     print_result(m, args.json)
     return 0
 
