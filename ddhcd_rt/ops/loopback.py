@@ -267,7 +267,8 @@ def summary_lines(out: dict[str, Any]) -> list[str]:
     elif rms is not None:
         text = f"RMS {rms * 1e3:.3f} mm"
         if off:
-            text += f" (offline {off * 1e3:.3f} mm, {100 * (rms - off) / off:+.1f} %)"
+            rel = round(100 * (rms - off) / off, 1) + 0.0   # + 0.0: no "-0.0 %"
+            text += f" (offline {off * 1e3:.3f} mm, {rel:+.1f} %)"
         if out.get("max_position_error_m") is not None:
             text += f", max {out['max_position_error_m'] * 1e3:.2f} mm"
         if out.get("max_pressure_error_bar") is not None:

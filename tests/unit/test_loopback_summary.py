@@ -41,6 +41,9 @@ def test_a_run_that_met_its_targets_reads_ok_in_about_ten_lines():
     assert len(lines) <= 12 and lines[0].startswith("verdict") and "OK" in lines[0]
     body = "\n".join(lines)
     assert "RMS 0.110 mm (offline 0.110 mm, +0.0 %)" in body
+    # a difference that rounds to nothing reads +0.0, never -0.0
+    lower = "\n".join(summary_lines(_run(rms=1.1e-4 - 1e-12, offline=1.1e-4)))
+    assert "+0.0 %" in lower and "-0.0" not in lower
     assert "command p50 120 us, p99 180 us" in body
     assert "pressure max 3.1 bar" in body and "60 % at 500 kbit/s" in body
     assert "rig: stale 2" in body
