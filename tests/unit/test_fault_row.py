@@ -200,3 +200,19 @@ def test_a_command_a_stopped_controller_never_sent_is_the_stops_while_it_lasts()
     _only(_why(stopped, share=_stop(0.012).link_share_s), "within_allowance")
     # a 6 ms stop: the controller's 6 ms more are the platform's
     _only(_why(stopped, share=_stop(0.006).link_share_s), "controller")
+
+
+def test_the_gain_log_count_sees_every_module_of_the_gain_service():
+    """The row's ``gain_log_lines`` (the gain flood test bounds it) counts the lines of
+    every module the gain service logs from; it once counted only the wiring's after
+    the service and the transport moved to modules of their own."""
+    import logging
+
+    from ddhcd_rt.ops.faults.runner import GAIN_LOG
+    from ddhcd_rt.runtime import gain_server, gain_service, gain_store, gain_transport
+
+    for mod in (gain_server, gain_service, gain_store, gain_transport):
+        name = mod.log.name
+        assert isinstance(mod.log, logging.Logger)
+        assert GAIN_LOG.search(f"{name}: a line"), name
+    assert not GAIN_LOG.search("ddhcd_rt.runtime.node: a line")

@@ -12,6 +12,7 @@ import math
 import os
 import queue
 import random
+import re
 import signal
 import subprocess
 import tempfile
@@ -453,8 +454,10 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: ControllerS
         "rig_samples": rs["samples"], "samples_run": cs.samples_run,
         "exits": {"rig": rig_exit, "controller": controller_exit}, "crashed": crashed,
         "log_lines": {w: len(text.splitlines()) for w, text in stderr.items()},
+        # the gain service's lines (its modules: the wiring, the service, the transport,
+        # the store)
         "gain_log_lines": sum(1 for line in stderr["controller"].splitlines()
-                              if "ddhcd_rt.runtime.gain_server:" in line),
+                              if GAIN_LOG.search(line)),
         "gateway_error": gw["error"], "wall_s": round(wall_s, 2), "buses": list(buses),
         "params": asdict(fault),
         "timeline_ms": timeline,  # reactions from 10 ms before to 50 ms after the start
@@ -462,6 +465,9 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: ControllerS
            else {}),
     }
 
+
+#: a log line of the gain service (any of its modules)
+GAIN_LOG = re.compile(r"\bddhcd_rt\.runtime\.gain_(server|service|transport|store): ")
 
 RIG_REACTION = {"planned": "plan (no fresh command)", "idled": "idle (no valid command)",
                 "idled_late": "idle (the rig itself late)",
