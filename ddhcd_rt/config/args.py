@@ -215,7 +215,32 @@ def write_summary(summary: dict[str, Any], path: str | None) -> None:
 
 
 # -- logging --------------------------------------------------------------------------------
-class _JournalFormatter(logging.Formatter):
+#: the environment variable that puts the logger's name into every line (the tools that
+#: read a node's log by the module it came from set it: the fault runner)
+LOG_NAMES_ENV = "DDHCD_LOG_NAMES"
+
+
+class _Prefix(logging.Formatter):
+    """``PROG: message`` (``ddhcd run: gain set ab12 ...``): the process, as a user knows
+    it, not the module path. A library's line keeps its logger's name after the process
+    (``ddhcd status can.kvaser: ...``: it is the library's); with ``names`` every line
+    has it (``-v``, or $DDHCD_LOG_NAMES=1)."""
+
+    OWN = ("ddhcd_rt", "plant_emulator", "__main__")
+
+    def __init__(self, prog: str, names: bool) -> None:
+        super().__init__("%(message)s")
+        self.prog, self.names = prog, names
+
+    def prefix(self, record: logging.LogRecord) -> str:
+        own = record.name.split(".")[0] in self.OWN
+        return f"{self.prog} {record.name}: " if self.names or not own else f"{self.prog}: "
+
+    def format(self, record: logging.LogRecord) -> str:
+        return self.prefix(record) + super().format(record)
+
+
+class _JournalFormatter(_Prefix):
     """Under systemd (stderr connected to the journal: $JOURNAL_STREAM) a line starts with
     its syslog priority, ``<6>``, which journald takes as the level; no time stamp (the
     journal has its own)."""
@@ -337,14 +362,14 @@ def bus_option(text: str) -> tuple[str, Any]:
     return key, value
 
 
-def setup_logging(verbose: int = 0, quiet: int = 0) -> None:
-    """Log lines to stderr, ``name: message``; stdout stays for a command's result."""
+def setup_logging(verbose: int = 0, quiet: int = 0, prog: str = "ddhcd") -> None:
+    """Log lines to stderr, ``PROG: message`` (``_Prefix``); stdout stays for a command's
+    result."""
     level = min(max(logging.INFO - 10 * verbose + 10 * quiet, logging.DEBUG), logging.CRITICAL)
+    names = bool(verbose) or os.environ.get(LOG_NAMES_ENV) == "1"
     handler = _Stderr()
-    if os.environ.get("JOURNAL_STREAM"):
-        handler.setFormatter(_JournalFormatter("%(name)s: %(message)s"))
-    else:
-        handler.setFormatter(logging.Formatter("%(name)s: %(message)s"))
+    fmt = _JournalFormatter if os.environ.get("JOURNAL_STREAM") else _Prefix
+    handler.setFormatter(fmt(prog, names))
     root = logging.getLogger()
     # replace an earlier set-up of ours (a command run twice in one process), keep others'
     root.handlers[:] = [h for h in root.handlers if not isinstance(h, _Stderr)] + [handler]
@@ -368,7 +393,7 @@ def dispatch(prog: str, args: Any) -> int:
     else is a bug and keeps its traceback."""
     name = " ".join(str(w) for w in (prog, getattr(args, "cmd", None),
                                      getattr(args, "action", None)) if w)
-    setup_logging(getattr(args, "verbose", 0), getattr(args, "quiet", 0))
+    setup_logging(getattr(args, "verbose", 0), getattr(args, "quiet", 0), name)
     try:
         if getattr(args, "bus_option", None):
             from ddhcd_rt.wire.bus import set_bus_options

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ddhcd_rt.config.args import LOG_NAMES_ENV
 from ddhcd_rt.config.params import default_params, load_params
 from ddhcd_rt.control.gains import default_gains_path, load
 from ddhcd_rt.runtime.summary import ControllerSummary
@@ -89,7 +90,8 @@ class Nodes:
         self.tmp = tmp
         common = ["--config", config] if config else []
         ref = ["--reference", reference] if reference else []
-        self.env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # each log line with its module (the fault runner counts the gain service's)
+        self.env = dict(os.environ, PYTHONUNBUFFERED="1", **{LOG_NAMES_ENV: "1"})
         self.startup_timeout_s = startup_timeout_s
         self.ctl_cmd = [sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", ctl_bus,
                         "--gains", str(gains), "--summary", str(tmp / "ctl.json"),

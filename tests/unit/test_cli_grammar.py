@@ -147,3 +147,28 @@ def test_the_shared_options_say_what_they_take():
                 assert a.help, (p.prog, a.option_strings)
                 if "--reference" in a.option_strings:
                     assert all(n in a.help for n in NAMES), (p.prog, a.help)
+
+
+def test_log_lines_begin_with_the_process_not_the_module(capsys, monkeypatch):
+    """``ddhcd run: message``; a library's line keeps its logger's name (it is the
+    library's); -v, or $DDHCD_LOG_NAMES=1, puts the module into every line; under the
+    journal each line starts with its priority."""
+    from ddhcd_rt.config.args import LOG_NAMES_ENV, setup_logging
+
+    monkeypatch.delenv(LOG_NAMES_ENV, raising=False)
+    monkeypatch.delenv("JOURNAL_STREAM", raising=False)
+    setup_logging(0, 0, "ddhcd run")
+    logging.getLogger("ddhcd_rt.runtime.gain_server").warning("gain uploads refused: x")
+    logging.getLogger("can.kvaser").warning("Kvaser canlib is unavailable.")
+    assert capsys.readouterr().err.splitlines() == [
+        "ddhcd run: gain uploads refused: x",
+        "ddhcd run can.kvaser: Kvaser canlib is unavailable."]
+    monkeypatch.setenv(LOG_NAMES_ENV, "1")
+    setup_logging(0, 0, "ddhcd run")
+    logging.getLogger("ddhcd_rt.runtime.gain_server").warning("y")
+    assert capsys.readouterr().err == "ddhcd run ddhcd_rt.runtime.gain_server: y\n"
+    monkeypatch.delenv(LOG_NAMES_ENV)
+    monkeypatch.setenv("JOURNAL_STREAM", "8:1234")
+    setup_logging(0, 0, "ddhcd run")
+    logging.getLogger("ddhcd_rt.runtime.node").info("sample 5: RUN -> HOLD (e2e_error)")
+    assert capsys.readouterr().err == "<6>ddhcd run: sample 5: RUN -> HOLD (e2e_error)\n"
