@@ -14,6 +14,7 @@ from typing import Any
 from ddhcd_rt.config.args import (
     add_ready_fd,
     add_verbosity,
+    add_wire_time,
     bus_spec,
     cpu_index,
     dispatch,
@@ -21,7 +22,6 @@ from ddhcd_rt.config.args import (
     nonneg_int,
     out_file,
     positive_float,
-    positive_int,
 )
 from ddhcd_rt.config.params import load_params
 
@@ -185,12 +185,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--cpu-latency", type=nonneg_int, default=None, metavar="US",
                    help="keep the CPUs out of idle states slower to leave than US "
                         "microseconds while it runs (0: they poll; PM QoS)")
-    r.add_argument("--wire-time", "--bitrate", dest="bitrate", type=positive_int,
-                   default=None, metavar="BIT_S",
-                   help="play the time of a classic CAN bus at BIT_S bit/s too: this node's "
-                        "frames and the controller's through one wire, each for its "
-                        "worst-case bit time, arbitration by id (docs/protocol.md, \"Wire "
-                        "time\"); not the adapter's bit rate (--bus-option bitrate=N)")
+    add_wire_time(r, "play the time of a classic CAN bus at BIT_S bit/s too: this node's "
+                     "frames and the controller's through one wire, each for its "
+                     "worst-case bit time, arbitration by id (docs/protocol.md, \"Wire "
+                     "time\"); not the adapter's bit rate (--bus-option bitrate=N)")
     add_ready_fd(r)
     _add_config(r)
     r.set_defaults(func=cmd_run)

@@ -12,10 +12,10 @@ import threading
 import time
 
 from ddhcd_rt.config.args import (
+    add_wire_time,
     bus_spec,
     log_file_or_dir,
     positive_float,
-    positive_int,
     print_result,
     progress,
 )
@@ -197,12 +197,10 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="the rig's sample at which the fault begins (default 500)")
     p.add_argument("--fault-window", type=positive_float, default=0.5, metavar="S",
                    help="how long the fault lasts, s (default 0.5)")
-    p.add_argument("--wire-time", "--bitrate", dest="bitrate", type=positive_int,
-                   default=None, metavar="BIT_S",
-                   help="give the bus the time of a classic CAN bus at BIT_S bit/s: every "
-                        "frame serialised for its worst-case bit time, arbitration by id "
-                        "(played by the emulator: plant-emulator run --wire-time; a real "
-                        "adapter's bit rate is --bus-option bitrate=N of ddhcd run)")
+    add_wire_time(p, "give the bus the time of a classic CAN bus at BIT_S bit/s: every "
+                     "frame serialised for its worst-case bit time, arbitration by id "
+                     "(played by the emulator: plant-emulator run --wire-time; a real "
+                     "adapter's bit rate is --bus-option bitrate=N of ddhcd run)")
     p.add_argument("--record", metavar="LOG|DIR", type=log_file_or_dir,
                    help="keep the run's frames, both directions, as the controller hears "
                         "them (.asc, .blf, .log, .mf4 by the extension; a directory: "

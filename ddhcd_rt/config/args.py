@@ -12,6 +12,7 @@ import logging
 import math
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -320,24 +321,36 @@ STANDARD_HELP = {
 }
 
 
-def _standard_help(p: argparse.ArgumentParser) -> None:
+def _standard_help(root: argparse.ArgumentParser) -> None:
+    for p in all_parsers(root):
+        for a in p._actions:
+            if a.help is None:
+                a.help = next((STANDARD_HELP[o] for o in a.option_strings
+                               if o in STANDARD_HELP), None)
+
+
+def all_parsers(p: argparse.ArgumentParser) -> Iterator[argparse.ArgumentParser]:
+    """``p`` and the parser of every subcommand below it, nested ones too."""
+    yield p
     for a in p._actions:
         if isinstance(a, argparse._SubParsersAction):
             for child in a.choices.values():
-                _standard_help(child)
-        elif a.help is None:
-            a.help = next((STANDARD_HELP[o] for o in a.option_strings if o in STANDARD_HELP),
-                          None)
+                yield from all_parsers(child)
 
 
-def _add_bus_option(p: argparse.ArgumentParser) -> None:
+def add_wire_time(p: argparse.ArgumentParser, help_text: str) -> None:
+    """``--wire-time BIT_S`` (``--bitrate``, its old name): the emulated time of a classic
+    CAN bus at that rate, not an adapter's bit rate (``--bus-option bitrate=N``)."""
+    p.add_argument("--wire-time", "--bitrate", dest="bitrate", type=positive_int,
+                   default=None, metavar="BIT_S", help=help_text)
+
+
+def _add_bus_option(root: argparse.ArgumentParser) -> None:
     """``--bus-option KEY=VALUE`` beside every ``--bus`` (in nested subcommands too)."""
-    for a in p._actions:
-        if isinstance(a, argparse._SubParsersAction):
-            for child in a.choices.values():
-                _add_bus_option(child)
-    if any("--bus" in a.option_strings for a in p._actions) and not any(
-            "--bus-option" in a.option_strings for a in p._actions):
+    for p in all_parsers(root):
+        if not any("--bus" in a.option_strings for a in p._actions) or any(
+                "--bus-option" in a.option_strings for a in p._actions):
+            continue
         p.add_argument("--bus-option", action="append", type=bus_option, default=[],
                        metavar="KEY=VALUE",
                        help="a python-can keyword argument for the bus's interface, e.g. "

@@ -10,7 +10,7 @@ import logging
 import pytest
 
 from ddhcd_rt.cli import main
-from ddhcd_rt.config.args import dispatch
+from ddhcd_rt.config.args import all_parsers, dispatch
 from ddhcd_rt.core.errors import BusError
 from ddhcd_rt.wire.bus import open_bus
 from plant_emulator.cli import main as emulator_main
@@ -98,14 +98,7 @@ def test_bus_options_reach_python_can_and_the_own_keys_stay_ddhcds():
 def test_every_command_with_a_bus_takes_bus_options(capsys):
     from ddhcd_rt.cli import build_parser
 
-    def walk(p):
-        yield p
-        for a in p._actions:
-            if isinstance(a, argparse._SubParsersAction):
-                for child in a.choices.values():
-                    yield from walk(child)
-
-    with_bus = [p for p in walk(build_parser())
+    with_bus = [p for p in all_parsers(build_parser())
                 if any("--bus" in a.option_strings for a in p._actions)]
     assert len(with_bus) >= 6
     assert all(any("--bus-option" in a.option_strings for a in p._actions)
@@ -133,15 +126,8 @@ def test_the_shared_options_say_what_they_take():
 
     assert set(REFERENCE_NAMES) == set(NAMES)
 
-    def walk(p):
-        yield p
-        for a in p._actions:
-            if isinstance(a, argparse._SubParsersAction):
-                for child in a.choices.values():
-                    yield from walk(child)
-
     shared = ("--config", "--json", "--bus", "--reference", "--gains", "--out")
-    for p in walk(build_parser()):
+    for p in all_parsers(build_parser()):
         for a in p._actions:
             if set(a.option_strings) & set(shared):
                 assert a.help, (p.prog, a.option_strings)
