@@ -14,6 +14,7 @@ valve drive is 1 - E_DDHCD / E_valve of the prime movers' work.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -109,13 +110,16 @@ def _valve_summary(run: Any, window: tuple[float, float]) -> dict[str, Any]:
 
 
 def _tuned(params: Params, supply: str, jet: Any, duration_s: float,
-           window: tuple[float, float], kps: tuple[float, ...], **kw: Any) -> Any:
-    """The run with the lowest RMS error over the window among the gains ``kps``."""
+           window: tuple[float, float], kps: tuple[float, ...],
+           tick: Callable[[str], None] = lambda what: None, **kw: Any) -> Any:
+    """The run with the lowest RMS error over the window among the gains ``kps``
+    (``tick(what)`` after each run)."""
     from plant_emulator.valve_drive import ValveDrive
 
     best = None
     for kp in kps:
         run = ValveDrive(params, supply, kp, **kw).run(jet, duration_s, window)
+        tick(f"{supply} kp {kp:g}")
         rms = _tracking(run.t, run.error, window)["rms_error_m"]
         if best is None or rms < best[0]:
             best = (rms, run)
@@ -132,11 +136,12 @@ def peak_pump_flow(params: Params, jet: Any, duration_s: float, n: int = 4000) -
 
 
 def operating_point(config: str | None, name: str, force_n: float, reference: str | None,
-                    duration_s: float | None, kps: tuple[float, ...] = KP_GRID
-                    ) -> dict[str, Any]:
+                    duration_s: float | None, kps: tuple[float, ...] = KP_GRID,
+                    tick: Callable[[str], None] = lambda what: None) -> dict[str, Any]:
     """One load: the three drives, their balances, tracking and the savings.
     ``duration_s`` None: two periods of the reference as it is played (the window is the
-    second), or 10 s for one that does not repeat."""
+    second), or 10 s for one that does not repeat. ``tick(what)`` after each of its
+    ``runs_per_point(kps)`` runs."""
     from ddhcd_rt.control.feedforward import fit_reference
     from ddhcd_rt.control.references import position_reference
 
@@ -146,13 +151,14 @@ def operating_point(config: str | None, name: str, force_n: float, reference: st
         duration_s = 2.0 * ref.period if getattr(ref, "period", None) else 10.0
     window = window_for(ref, duration_s)
     dd = ddhcd_drive(params, reference, duration_s, window)
-    ls = _valve_summary(_tuned(params, "load_sensing", ref.jet, duration_s, window, kps),
-                        window)
+    tick("D-DHCD")
+    ls = _valve_summary(_tuned(params, "load_sensing", ref.jet, duration_s, window, kps,
+                               tick=tick), window)
     vd = params.valve_drive
     relief = ls["max_supply_pa"] + vd.relief_margin_pa
     q_pump = vd.pump_flow_margin * peak_pump_flow(params, ref.jet, duration_s)
     cp = _valve_summary(_tuned(params, "constant_pressure", ref.jet, duration_s, window, kps,
-                               relief_pa=relief, pump_flow_m3_s=q_pump), window)
+                               tick=tick, relief_pa=relief, pump_flow_m3_s=q_pump), window)
     drives = {"ddhcd": dd, "valve_load_sensing": ls, "valve_constant_pressure": cp}
     return {
         "name": name, "load_force_n": force_n, "duration_s": duration_s,
@@ -163,6 +169,12 @@ def operating_point(config: str | None, name: str, force_n: float, reference: st
     }
 
 
+def runs_per_point(kps: tuple[float, ...]) -> int:
+    """The closed-loop runs of one operating point: the D-DHCD's, and each gain of
+    ``kps`` for each of the two valve drives."""
+    return 1 + 2 * len(kps)
+
+
 def saving(e_ddhcd: float, e_valve: float) -> float:
     """1 - E_DDHCD / E_valve: the fraction of the valve drive's input the D-DHCD saves."""
     return 1.0 - e_ddhcd / e_valve
@@ -171,11 +183,23 @@ def saving(e_ddhcd: float, e_valve: float) -> float:
 def energy_case(config: str | None = None, reference: str | None = None,
                 duration_s: float | None = None, loads: tuple[str, ...] = tuple(LOADS),
                 kps: tuple[float, ...] = KP_GRID, progress: bool = False) -> dict[str, Any]:
-    """Every operating point in ``loads`` (names of :data:`LOADS`)."""
-    from ddhcd_rt.config.args import progress as bar
+    """Every operating point in ``loads`` (names of :data:`LOADS`); with ``progress``, a
+    bar on a terminal over all their runs (the D-DHCD's and each valve drive's gain)."""
+    from ddhcd_rt.config.args import progress as bar_of
 
-    points = [operating_point(config, name, LOADS[name], reference, duration_s, kps)
-              for name in bar(list(loads), desc="loads", unit="point", quiet=not progress)]
+    bar = bar_of(None, desc="energy", unit="run", quiet=not progress,
+                 total=len(loads) * runs_per_point(kps))
+    points = []
+    for name in loads:
+        def tick(what: str, name: str = name) -> None:
+            if bar is not None:
+                bar.set_postfix_str(f"{name}: {what}", refresh=False)
+                bar.update(1)
+
+        points.append(operating_point(config, name, LOADS[name], reference, duration_s, kps,
+                                      tick=tick))
+    if bar is not None:
+        bar.close()
     return {"reference": reference or load_params(config).reference.name,
             "points": points}
 

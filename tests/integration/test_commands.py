@@ -167,3 +167,18 @@ def test_reproduce_prints_its_summary_as_json(tmp_path):
     assert set(s) >= {"agreement_rad_s", "without_ddm", "with_ddm", "servo"}
     assert s == json.loads((tmp_path / "summary.json").read_text())
     assert (tmp_path / "summary.md").read_text().startswith("# Reproduction")
+
+
+def test_an_operating_point_reports_each_of_its_runs():
+    """``ddhcd energy``'s bar counts runs, not loads (a tick per load in 142 s): one
+    operating point makes ``runs_per_point`` closed-loop runs and says each."""
+    from ddhcd_rt.ops.energy import LOADS, operating_point, runs_per_point
+
+    said: list[str] = []
+    kps = (10.0, 40.0)
+    p = operating_point(None, "nominal", LOADS["nominal"], "sine", 0.4, kps, tick=said.append)
+    assert len(said) == runs_per_point(kps) == 5
+    assert said[0] == "D-DHCD" and said[1:] == [
+        "load_sensing kp 10", "load_sensing kp 40",
+        "constant_pressure kp 10", "constant_pressure kp 40"]
+    assert set(p["drives"]) == {"ddhcd", "valve_load_sensing", "valve_constant_pressure"}
