@@ -7,8 +7,11 @@ import argparse
 import concurrent.futures as cf
 import contextlib
 from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
 
 from ddhcd_rt.config.args import out_dir, positive_float, positive_int, print_result
+from ddhcd_rt.core.errors import ClusterError, UsageError
 
 
 def floats(text: str) -> list[float]:
@@ -23,15 +26,48 @@ def floats(text: str) -> list[float]:
     return vals
 
 
+def security(scheduler: str, ca: str | None, cert: str | None, key: str | None) -> Any:
+    """dask's ``Security`` for a ``tls://`` scheduler (the cluster's CA, this client's
+    certificate and key; encryption required), None for a plain ``tcp://`` one. A
+    ``tls://`` address without the three files, or the files without one, is refused."""
+    files = {"--tls-ca": ca, "--tls-cert": cert, "--tls-key": key}
+    if not scheduler.startswith("tls://"):
+        if any(files.values()):
+            raise UsageError("--tls-ca/--tls-cert/--tls-key: the scheduler's address must "
+                             f"be tls://, not {scheduler!r}")
+        return None
+    missing = [k for k, v in files.items() if not v]
+    if missing:
+        raise UsageError(f"--scheduler {scheduler}: a TLS cluster needs {', '.join(missing)} "
+                         "(its CA, this client's certificate and key)")
+    for k, v in files.items():
+        if not Path(str(v)).is_file():
+            raise UsageError(f"{k} {v}: no such file")
+    from distributed.security import Security
+
+    return Security(tls_ca_file=ca, tls_client_cert=cert, tls_client_key=key,
+                    require_encryption=True)
+
+
 @contextlib.contextmanager
-def executor(scheduler: str | None) -> Iterator[cf.Executor | None]:
-    """A dask.distributed cluster's executor at ``scheduler`` (host:port), or None."""
+def executor(scheduler: str | None, tls_ca: str | None = None, tls_cert: str | None = None,
+             tls_key: str | None = None) -> Iterator[cf.Executor | None]:
+    """A dask.distributed cluster's executor at ``scheduler`` (tcp://host:port, or tls://
+    with the three files), or None. A cluster runs its workers' code, and their results
+    are unpickled here: connect only to your own (docs/operations.md)."""
     if not scheduler:
+        if any((tls_ca, tls_cert, tls_key)):
+            raise UsageError("--tls-ca/--tls-cert/--tls-key go with --scheduler tls://...")
         yield None
         return
+    sec = security(scheduler, tls_ca, tls_cert, tls_key)
     from distributed import Client
 
-    client = Client(scheduler, timeout=30)
+    try:
+        client = Client(scheduler, timeout=30, security=sec)
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise ClusterError(f"cannot reach the scheduler {scheduler}: {type(exc).__name__}: "
+                           f"{exc}") from None
     try:
         yield client.get_executor()
     finally:
@@ -41,7 +77,7 @@ def executor(scheduler: str | None) -> Iterator[cf.Executor | None]:
 def run_robustness(args: argparse.Namespace) -> int:
     from ddhcd_rt.ops.robustness import robustness, table_md
 
-    with executor(args.scheduler) as ex:
+    with executor(args.scheduler, args.tls_ca, args.tls_cert, args.tls_key) as ex:
         res = robustness(args.config, args.duration, args.reference, args.tracking,
                          workers=args.workers, executor=ex, progress=not args.json)
     if args.json:
@@ -57,7 +93,7 @@ def run_robustness(args: argparse.Namespace) -> int:
 def run_sweep(args: argparse.Namespace) -> int:
     from ddhcd_rt.ops.robustness import sweep, write_sweep
 
-    with executor(args.scheduler) as ex:
+    with executor(args.scheduler, args.tls_ca, args.tls_cert, args.tls_key) as ex:
         res = sweep(args.config, args.q, args.r, args.volume_l, args.precharge, args.duration,
                     args.reference, args.tracking, workers=args.workers, executor=ex,
                     progress=not args.json)
@@ -78,8 +114,12 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=positive_int, default=1,
                    help="local processes (default 1: in this one)")
     p.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                   help="a dask.distributed scheduler (host:port) to run the points on "
-                        "(pip install '.[sweep]')")
+                   help="a dask.distributed scheduler (tcp://host:port, or tls://host:port "
+                        "with the three --tls- files) to run the points on: your own "
+                        "cluster only, it runs its workers' code (pip install '.[sweep]')")
+    p.add_argument("--tls-ca", metavar="FILE", help="the TLS cluster's CA certificate")
+    p.add_argument("--tls-cert", metavar="FILE", help="this client's TLS certificate")
+    p.add_argument("--tls-key", metavar="FILE", help="this client's TLS private key")
     p.add_argument("--json", action="store_true")
 
 

@@ -10,6 +10,7 @@ ConfigError         2     a configuration file or value is wrong
 BusError            2     the bus cannot be opened as given
 GainError           3     a gain set is refused (file, upload, persisted set)
 TransferRefused     3     the controller refused a gain request (or nobody answered)
+ClusterError        1     a dask cluster unreachable, or a worker's result refused
 MissingExtra        4     an optional dependency of this subcommand is not installed
 DesignError         5     the control design has no usable (stable) solution
 ==================  ====  =====================================================
@@ -50,6 +51,14 @@ class BusError(DdhcdError):
 
     exit_code = 2
     what = "bus"
+
+
+class ClusterError(DdhcdError):
+    """A dask cluster that cannot be reached, or whose workers returned what is not a
+    result (``ddhcd sweep``/``robustness --scheduler``)."""
+
+    exit_code = 1
+    what = "cluster"
 
 
 class GainError(DdhcdError, ValueError):

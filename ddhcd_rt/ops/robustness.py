@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from ddhcd_rt.core.errors import ClusterError
+
 # (name, the plant's overrides) — the design stays the nominal one
 CASES: tuple[tuple[str, dict[str, dict[str, Any]]], ...] = (
     ("nominal", {}),
@@ -116,6 +118,40 @@ def run_point(point: dict[str, Any]) -> dict[str, Any]:
                 spectral_radius=g.spectral_radius)
 
 
+def _plain(v: Any) -> bool:
+    """JSON-like data: what a row may hold."""
+    if v is None or isinstance(v, bool | int | float | str):
+        return True
+    if isinstance(v, list | tuple):
+        return all(_plain(x) for x in v)
+    if isinstance(v, dict):
+        return all(isinstance(k, str) and _plain(x) for k, x in v.items())
+    return False
+
+
+def check_row(point: dict[str, Any], row: Any) -> dict[str, Any]:
+    """``row`` as a result of ``point``, or ClusterError: a dict of plain data, with
+    ``stable`` a bool, echoing the point's own fields. A cluster's worker runs what its
+    owner put there, and a result is unpickled here before anything can look at it: this
+    check keeps a wrong answer from being taken (and from a traceback later), it does not
+    make a stranger's cluster safe (docs/operations.md, "Sweeps on a cluster")."""
+    def refuse(why: str) -> ClusterError:
+        return ClusterError(f"a worker returned {why}, not the result of its point: the run "
+                            "is refused (a cluster runs its workers' code: use only your own)")
+
+    if not isinstance(row, dict):
+        raise refuse(f"a {type(row).__name__}")
+    if not _plain(row):
+        bad = next(k for k, v in row.items() if not isinstance(k, str) or not _plain(v))
+        raise refuse(f"a row whose {bad!r} is not plain data")
+    if not isinstance(row.get("stable"), bool):
+        raise refuse("a row without a 'stable' flag")
+    for k, v in point.items():
+        if k not in ("design", "plant") and row.get(k) != v:
+            raise refuse(f"a row for another point ({k}: {row.get(k)!r}, asked {v!r})")
+    return row
+
+
 def run_points(points: list[dict[str, Any]], workers: int = 1,
                executor: cf.Executor | None = None, progress: bool = False
                ) -> list[dict[str, Any]]:
@@ -134,7 +170,15 @@ def run_points(points: list[dict[str, Any]], workers: int = 1,
         for _ in bar(cf.as_completed(futures), desc="runs", unit="run", quiet=quiet,
                      total=len(futures)):
             pass
-        return [f.result() for f in futures]
+        rows = []
+        for p, f in zip(points, futures, strict=True):
+            try:
+                row = f.result()
+            except Exception as exc:  # a worker's failure, as its cluster reports it
+                raise ClusterError(f"a point failed on its worker: {type(exc).__name__}: "
+                                   f"{exc}") from None
+            rows.append(check_row(p, row))
+        return rows
     finally:
         if own is not None:
             own.shutdown()

@@ -62,3 +62,34 @@ def test_a_sweep_runs_on_a_dask_cluster_and_writes_its_table_and_plot(tmp_path):
     assert (tmp_path / "sweep.png").read_bytes()[:4] == b"\x89PNG"
     lines = (tmp_path / "sweep.csv").read_text().splitlines()
     assert len(lines) == 9 and "rms_position_error_m" in lines[0]
+
+
+def test_a_sweep_runs_on_a_tls_cluster_with_its_files(tmp_path):
+    """``--scheduler tls://...`` with the cluster's CA and this client's certificate and
+    key: the points run there, encrypted (a self-signed certificate made by openssl
+    serves as CA and for every side)."""
+    distributed = pytest.importorskip("distributed")
+    from distributed.security import Security
+
+    key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout",
+                    str(key), "-out", str(cert), "-days", "1", "-subj", "/CN=localhost",
+                    "-addext", "basicConstraints=critical,CA:TRUE"],
+                   check=True, capture_output=True, timeout=120)
+    c, k = str(cert), str(key)
+    sec = Security(tls_ca_file=c, tls_scheduler_cert=c, tls_scheduler_key=k,
+                   tls_worker_cert=c, tls_worker_key=k, tls_client_cert=c, tls_client_key=k,
+                   require_encryption=True)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                  protocol="tls://", security=sec,
+                                  dashboard_address=None) as cluster:
+        assert cluster.scheduler_address.startswith("tls://")
+        out = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "sweep", "--scheduler",
+                              cluster.scheduler_address, "--tls-ca", c, "--tls-cert", c,
+                              "--tls-key", k, "--q", "5", "--volume-l", "1.5",
+                              "--precharge", "1", "--duration", "0.5", "--out",
+                              str(tmp_path / "out"), "--json"], capture_output=True,
+                             text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    res = json.loads(out.stdout)
+    assert res["points"] == 1 and res["rows"][0]["worker_pid"] != os.getpid()
