@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from ddhcd_rt.config.args import out_dir, positive_float, print_result
+from ddhcd_rt.config.args import REFERENCE_NAMES, out_dir, positive_float, print_result
 
 
 def _loads(text: str) -> tuple[str, ...]:
@@ -48,7 +48,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                        "(constant pressure, load sensing): energy by kind, tracking, saving")
     p.add_argument("--config", metavar="FILE")
     p.add_argument("--reference", metavar="NAME|FILE.csv", default=None,
-                   help="the motion: sine, move, step, trapezoid, hold or a CSV "
+                   help=f"the motion: {', '.join(REFERENCE_NAMES)} or a CSV "
                         "t_s,position_m (default: reference.name); played slower where the "
                         "D-DHCD's banks cannot give what it asks, for every drive alike")
     p.add_argument("--duration", type=positive_float, default=None,

@@ -101,13 +101,14 @@ class _Progress:
     def _run(self) -> None:
         from tqdm import tqdm
 
+        from ddhcd_rt.core.errors import BusError
         from ddhcd_rt.ops.status import StatusListener
         from ddhcd_rt.wire import protocol as proto
         from ddhcd_rt.wire.bus import MalformedFrame, open_bus
 
         try:
             bus = open_bus(self.bus, receive_ids=proto.STATUS_FRAMES)
-        except Exception:  # a progress line is not worth a failed run
+        except BusError:  # a progress line is not worth a failed run
             return
         heard = StatusListener(bus)
         bar = tqdm(total=round(self.duration_s, 1), unit="s", desc="loopback", leave=False,

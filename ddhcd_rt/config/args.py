@@ -315,7 +315,7 @@ STANDARD_HELP = {
     "--bus": "INTERFACE:CHANNEL, the python-can way (socketcan:can0, "
              "udp_multicast:239.255.10.20, pcan:PCAN_USBBUS1)",
     "--reference": f"{', '.join(REFERENCE_NAMES)}, or a CSV file t_s,position_m",
-    "--gains": "a gain file (ddhcd design -o; default: the shipped "
+    "--gains": "a gain file (ddhcd design -o writes one; the shipped set is "
                "ddhcd_rt/data/gains_default.json)",
     "--out": "where to write (a directory where the command writes several files)",
 }

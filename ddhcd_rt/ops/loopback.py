@@ -9,6 +9,7 @@ import logging
 import math
 import tempfile
 import time
+from collections import Counter
 from collections.abc import Callable
 from contextlib import AbstractContextManager
 from pathlib import Path
@@ -18,7 +19,7 @@ from ddhcd_rt.config.params import load_params
 from ddhcd_rt.control.gains import load
 from ddhcd_rt.core.rt import cpu_ticks, steal_share
 from ddhcd_rt.ops.harness import Nodes, controller_cpu_polls, finish, resolve_gains
-from ddhcd_rt.runtime.summary import ControllerSummary
+from ddhcd_rt.runtime.summary import ControllerSummary, during_stream
 from ddhcd_rt.wire.bus import default_bus
 from ddhcd_rt.wire.protocol import Codec, bus_load
 
@@ -276,16 +277,9 @@ def summary_lines(out: dict[str, Any]) -> list[str]:
         add(f"{'tracking':10s} {text}")
     add(f"{'latency':10s} command {_us(out.get('command_latency_us'))}; controller "
         f"{_us(out.get('controller_compute_us'))}")
-    # the holds of the run: the end of the rig's stream is a silence, and the controller's
-    # hold on its sample timeout then (before its shutdown) is not the run's
-    during = [(st, why) for _, st, why in out.get("controller", {}).get("transitions", [])
-              if why != "shutdown"]
-    if during and during[-1] == ("HOLD", "sample_timeout"):
-        during.pop()
-    holds: dict[str, int] = {}
-    for state, why in during:
-        if state == "HOLD":
-            holds[why] = holds.get(why, 0) + 1
+    holds = Counter(why for state, why in
+                    during_stream(out.get("controller", {}).get("transitions", []))
+                    if state == "HOLD")
     add(f"{'holds':10s} {_counts(holds)}")
     rej = out.get("rejected_frames", {})
     add(f"{'rejected':10s} controller: {_counts(rej.get('controller', {}))}; rig: "

@@ -71,6 +71,10 @@ def _merge(a: dict[str, dict[str, Any]], b: dict[str, dict[str, Any]]
     return out
 
 
+#: the fields of a point its row does not carry (the overrides it ran with)
+NOT_ECHOED = ("design", "plant")
+
+
 def run_point(point: dict[str, Any]) -> dict[str, Any]:
     """One closed-loop run (a process of its own may run it: plain data in and out).
 
@@ -86,7 +90,7 @@ def run_point(point: dict[str, Any]) -> dict[str, Any]:
     from ddhcd_rt.design.lqr import design
     from ddhcd_rt.ops.simulate import simulate
 
-    row = {k: v for k, v in point.items() if k not in ("design", "plant")}
+    row = {k: v for k, v in point.items() if k not in NOT_ECHOED}
     row["worker_pid"] = os.getpid()
     dp = load_params(point.get("config"), point.get("design") or None)
     pp = load_params(point.get("config"), _merge(point.get("design") or {},
@@ -134,7 +138,7 @@ def check_row(point: dict[str, Any], row: Any) -> dict[str, Any]:
     ``stable`` a bool, echoing the point's own fields. A cluster's worker runs what its
     owner put there, and a result is unpickled here before anything can look at it: this
     check keeps a wrong answer from being taken (and from a traceback later), it does not
-    make a stranger's cluster safe (docs/operations.md, "Sweeps on a cluster")."""
+    make a stranger's cluster safe (docs/control.md, "A cluster is trusted, by design")."""
     def refuse(why: str) -> ClusterError:
         return ClusterError(f"a worker returned {why}, not the result of its point: the run "
                             "is refused (a cluster runs its workers' code: use only your own)")
@@ -147,7 +151,7 @@ def check_row(point: dict[str, Any], row: Any) -> dict[str, Any]:
     if not isinstance(row.get("stable"), bool):
         raise refuse("a row without a 'stable' flag")
     for k, v in point.items():
-        if k not in ("design", "plant") and row.get(k) != v:
+        if k not in NOT_ECHOED and row.get(k) != v:
             raise refuse(f"a row for another point ({k}: {row.get(k)!r}, asked {v!r})")
     return row
 

@@ -58,11 +58,11 @@ def startup_gains(params: Params, state_dir: str | Path | None, gains_file: str 
             return gains, "persisted", store
     if not gains_file:
         raise GainError("no gain set: give --gains FILE (the state directory has none)")
+    blob = read_bytes(gains_file)  # its refusals name the file
     try:
-        return check_any(read_bytes(gains_file)), f"file:{gains_file}", store
-    except GainError as exc:  # named once: the loader's message may name it already
-        msg = str(exc)
-        raise GainError(msg if str(gains_file) in msg else f"{gains_file}: {msg}") from None
+        return check_any(blob), f"file:{gains_file}", store
+    except GainError as exc:
+        raise GainError(f"{gains_file}: {exc}") from None
 
 
 @dataclass(frozen=True)

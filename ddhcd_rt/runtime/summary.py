@@ -73,10 +73,16 @@ class ControllerSummary:
         return s
 
     def state_at_stream_end(self) -> str:
-        """The controller's state when the rig's stream ended. The end of a stream is a
-        silence, so the controller's last change before its shutdown is a hold on the
-        sample timeout; that one is not the run's result and is passed over."""
-        during = [(st, why) for _, st, why in self.transitions if why != "shutdown"]
-        if during and during[-1][1] == "sample_timeout":
-            during.pop()
+        """The controller's state when the rig's stream ended (``during_stream``)."""
+        during = during_stream(self.transitions)
         return during[-1][0] if during else self.state
+
+
+def during_stream(transitions: list[TransitionRow]) -> list[tuple[str, str]]:
+    """(state, reason) of each change of a controller while the rig's stream ran. The end
+    of a stream is a silence, so the controller's last change before its shutdown is a
+    hold on the sample timeout; that one and the shutdown are not the run's."""
+    during = [(st, why) for _, st, why in transitions if why != "shutdown"]
+    if during and during[-1][1] == "sample_timeout":
+        during.pop()
+    return during
