@@ -203,10 +203,11 @@ def unpack_gains(blob: bytes) -> bytes:
 MIN_DISTINCT_KEY_BYTES = 8
 
 
-def _period(key: bytes) -> int:
-    """The shortest p such that ``key`` is a block of p bytes repeated (len: none)."""
-    return next(p for p in range(1, len(key) + 1)
-                if all(key[i] == key[i - p] for i in range(p, len(key))))
+def _repeated_block(key: bytes) -> int | None:
+    """The length of the shortest block that ``key`` repeats (twice or more: a key that
+    only ends as it began, its last byte its first, repeats nothing), else None."""
+    return next((p for p in range(1, len(key) // 2 + 1)
+                 if all(key[i] == key[i - p] for i in range(p, len(key)))), None)
 
 
 class KeyFileError(ConfigError):
@@ -239,9 +240,9 @@ def load_key(path: str | Path) -> bytes:
         raise KeyFileError(f"key file {p}: not hex text") from None
     if not 16 <= len(key) <= 64:
         raise KeyFileError(f"key file {p}: {len(key)} bytes, need 16..64")
-    distinct, period = len(set(key)), _period(key)
-    if distinct < max(MIN_DISTINCT_KEY_BYTES, len(key) // 2) or period < len(key):
-        why = (f"a block of {period} bytes repeated" if period < len(key)
+    distinct, block = len(set(key)), _repeated_block(key)
+    if distinct < max(MIN_DISTINCT_KEY_BYTES, len(key) // 2) or block is not None:
+        why = (f"a block of {block} bytes repeated" if block is not None
                else f"{distinct} distinct byte values in {len(key)}")
         raise KeyFileError(f"key file {p}: {why}: not a random key (make one with ddhcd "
                            "gains keygen)")

@@ -347,6 +347,21 @@ def test_a_drawn_key_is_taken(tmp_path):
     assert len(gp.load_key(f)) == 32
 
 
+def test_a_key_that_ends_as_it_began_repeats_nothing(tmp_path):
+    """A random key whose last byte is its first (1 in 256 of them) repeats no block: it
+    was refused as 'a block of 31 bytes repeated' (0.46 % of drawn keys)."""
+    import os
+
+    body = os.urandom(30)
+    while len(set(body)) < 24 or body[0] in body[1:]:
+        body = os.urandom(30)
+    key = body + bytes([body[5], body[0]])   # ends with its first byte
+    f = tmp_path / "k"
+    f.write_text(key.hex())
+    f.chmod(0o600)
+    assert gp.load_key(f) == key
+
+
 def test_a_key_file_of_another_user_is_refused(tmp_path, monkeypatch):
     """The key is secret only while this user (or root) alone owns its file: one another
     user owns could be read or rewritten by them."""
