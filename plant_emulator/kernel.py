@@ -56,6 +56,26 @@ N_CHF = 5
 LDIR, HDIR, LHOLD, HHOLD, PARM, PACT, MACT, PPEND, MPEND = range(9)
 N_INT = 9
 
+# --- per-chamber parameters: float64[2, N, N_CHP]. A rig's chambers are not identical
+# (a specimen's spread), and a chamber can fail (a fault injected at a time); the design
+# values are the defaults (Plant.reset_chambers). Physics, not flags: the controller never
+# reads them.
+(
+    CH_VD,       # displacement (m^3)
+    CH_GLEAK,    # leakage conductance chamber -> low pressure, laminar (m^3/s/Pa)
+    CH_TSL,      # LPV active travel time (s)
+    CH_TSH,      # HPV active travel time (s)
+    CH_DELAY,    # delay of an active travel after its command (s): the coil's current rise
+    CH_ACC,      # scale of the passive openings' acceleration (1: the design poppet)
+    CH_LSTUCK,   # 1: the LPV is stuck open (it closes no more: the chamber cannot pressurise)
+    CH_HSTUCK,   # 1: the HPV is stuck closed (it opens no more: no delivery)
+) = range(8)
+N_CHP = 8
+#: a chamber pressurised against a shut HPV (a stuck valve) is relieved to low pressure
+#: above this gauge pressure, through the relief conductance: a bound of the emulator, where
+#: a real chamber would be damaged (docs/model.md, "Chamber faults")
+CHAMBER_RELIEF_PA = 400e5
+
 # --- packed parameters: float64[N_PAR]
 (
     P_M, P_K, P_AP, P_AR, P_BC, P_FC, P_FS, P_VS, P_GAM, P_VP0, P_VR0, P_STROKE, P_KSTOP,
@@ -134,14 +154,28 @@ CLOSING, OPENING, REOPENING = -1, 1, 2
 
 
 @_jit
-def _start(chf, chi, b, i, which, direction, frac, dt, ts):
-    """Start an active poppet travel (CLOSING or REOPENING, t_s) of valve ``which``
-    (LS/HS) at step fraction ``frac``."""
+def _start(chf, chi, chp, b, i, which, direction, frac, dt):
+    """Start an active poppet travel (CLOSING or REOPENING, the chamber's own travel time)
+    of valve ``which`` (LS/HS) at step fraction ``frac``. A delay (CH_DELAY) is travel
+    progress beyond the end the poppet leaves from: progress outside [0, 1] is the poppet
+    still at its end (``_opening``), so the movement begins that much later."""
     d = LDIR if which == LS else HDIR
     chi[b, i, d] = direction
     chf[b, i, LU if which == LS else HU] = 0.0
+    ts = chp[b, i, CH_TSL] if which == LS else chp[b, i, CH_TSH]
+    sgn = 1.0 if direction > 0 else -1.0
+    # a travel from its end waits for the delay; one reversed mid-way has current already
+    if (sgn < 0.0 and chf[b, i, which] >= 1.0) or (sgn > 0.0 and chf[b, i, which] <= 0.0):
+        chf[b, i, which] = (1.0 if sgn < 0.0 else 0.0) - sgn * chp[b, i, CH_DELAY] / ts
     # pre-compensate the part of the step before the event; the regular update adds a full step
-    chf[b, i, which] -= (1.0 if direction > 0 else -1.0) * frac * dt / ts
+    chf[b, i, which] -= sgn * frac * dt / ts
+
+
+@_jit
+def _opening(s: float) -> float:
+    """Normalised opening of a poppet at travel progress ``s``; progress outside [0, 1]
+    (a delayed start) is the poppet at its end."""
+    return poppet_position(min(1.0, max(0.0, s)))
 
 
 # What starts at an angle event (the return value of ``angle_event``)
@@ -218,7 +252,7 @@ _angle_event = _jit(angle_event)
 
 
 @_jit
-def _event(chf, chi, acc, b, i, kind, f, dt, ts, physical):
+def _event(chf, chi, chp, acc, b, i, kind, f, dt, physical):
     """Apply angle event ``kind`` to chamber i of bank b at fraction f of the step."""
     if kind == P_A_LATCH_M or kind == P_A_LATCH_P:  # noqa: SIM109 (numba: no tuple in)
         acc[A_LATCHES] += 0.5  # one latch per slot: pump + motor = 1 decision
@@ -227,12 +261,13 @@ def _event(chf, chi, acc, b, i, kind, f, dt, ts, physical):
         acc[A_STROKES_M] += 1.0
     elif stroke == STROKE_PUMP:
         acc[A_STROKES_P] += 1.0
-    if start == START_LPV_CLOSE:
-        _start(chf, chi, b, i, LS, -1, f, dt, ts)
+    # a stuck LPV stays open; a stuck HPV goes on closing
+    if start == START_LPV_CLOSE and chp[b, i, CH_LSTUCK] == 0.0:
+        _start(chf, chi, chp, b, i, LS, -1, f, dt)
     elif start == START_HPV_CLOSE:
-        _start(chf, chi, b, i, HS, -1, f, dt, ts)
-    elif start == START_HPV_REOPEN:
-        _start(chf, chi, b, i, HS, REOPENING, f, dt, ts)
+        _start(chf, chi, chp, b, i, HS, -1, f, dt)
+    elif start == START_HPV_REOPEN and chp[b, i, CH_HSTUCK] == 0.0:
+        _start(chf, chi, chp, b, i, HS, REOPENING, f, dt)
 
 
 EVENT_KINDS = (P_A_LATCH_M, P_A_LATCH_P, P_A_LP, P_A_HP, P_A_HM)
@@ -273,12 +308,11 @@ def event_schedule(P: np.ndarray, n: int) -> np.ndarray:
 
 
 @_jit
-def _angle_events(chf, chi, acc, P, sched, ptr, theta_prev, theta, dt):
+def _angle_events(chf, chi, chp, acc, P, sched, ptr, theta_prev, theta, dt):
     """Apply every scheduled event at a shaft angle in (theta_prev, theta]. ``ptr``
     (int64[2]) holds the next row of ``sched`` and the revolutions done. Step angles come
     from the integer step index, so one step's end is bitwise the next one's start and
     every event falls in exactly one step."""
-    ts = P[P_TS]
     m = sched.shape[0]
     while True:
         row = ptr[0]
@@ -289,7 +323,7 @@ def _angle_events(chf, chi, acc, P, sched, ptr, theta_prev, theta, dt):
         i = int(sched[row, 1])
         kind = int(sched[row, 2])
         for b in range(2):
-            _event(chf, chi, acc, b, i, kind, f, dt, ts, P[P_POPPET] > 0.0)
+            _event(chf, chi, chp, acc, b, i, kind, f, dt, P[P_POPPET] > 0.0)
         ptr[0] = row + 1
         if ptr[0] == m:
             ptr[0] = 0
@@ -297,9 +331,10 @@ def _angle_events(chf, chi, acc, P, sched, ptr, theta_prev, theta, dt):
 
 
 @_jit
-def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_du, step0,
-            n_steps, dt, trace, trace_bank, trace_chamber):
+def advance(mech, chf, chi, chp, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_du,
+            step0, n_steps, dt, trace, trace_bank, trace_chamber):
     """Integrate ``n_steps`` steps of ``dt`` (s) from global step index ``step0``.
+    ``chp`` holds each chamber's own parameters (CH_*).
 
     Arrays are updated in place. ``trace`` (float64[n_steps, N_TR] or empty) receives one
     chamber's pressure, valve openings and flows per step. Returns the new step index.
@@ -307,8 +342,6 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
     n = chf.shape[1]
     omega = P[P_OMEGA]
     dtheta = omega * dt
-    ts = P[P_TS]
-    ds = dt / ts                 # an active closing, and every movement in the paper model
     poppet = P[P_POPPET] > 0.0   # passive openings by the poppets' force balance
     hacc = P[P_HACC]
     lacc = P[P_LACC]
@@ -323,9 +356,8 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
     crack = P[P_CRACK]
     patm = P[P_PATM]
     kfl = P[P_KFL]
-    vd = np.empty(2)
-    vd[0] = P[P_VDP]
-    vd[1] = P[P_VDR]
+    prel_ch = CHAMBER_RELIEF_PA
+    grel = P[P_GREL]
     # scratch per bank
     cap = np.empty(n)
     vdot = np.empty(n)
@@ -348,7 +380,7 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
         step += 1
         theta = P[P_THETA0] + dtheta * step
         # 1. angle events
-        _angle_events(chf, chi, acc, P, sched, ptr, theta_prev, theta, dt)
+        _angle_events(chf, chi, chp, acc, P, sched, ptr, theta_prev, theta, dt)
         # 2. poppet travel
         for b in range(2):
             pman = mech[PP] if b == 0 else mech[PR]
@@ -356,6 +388,9 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
                 for w in range(2):
                     k = LS if w == 0 else HS
                     d = LDIR if w == 0 else HDIR
+                    # an active movement, and every movement in the paper model, takes the
+                    # chamber's own travel time
+                    ds = dt / (chp[b, i, CH_TSL] if w == 0 else chp[b, i, CH_TSH])
                     if chi[b, i, d] < 0:
                         chf[b, i, k] = max(0.0, chf[b, i, k] - ds)
                     elif not poppet or chi[b, i, d] == REOPENING:
@@ -367,8 +402,9 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
                             a = poppet_opening_acceleration(pl - chf[b, i, CP], lacc, lspr)
                         else:
                             a = poppet_opening_acceleration(chf[b, i, CP] - pman, hacc, 0.0)
+                        a *= chp[b, i, CH_ACC]
                         vel = max(chf[b, i, u] + dt * a, 0.0)  # the flow holds it open
-                        y = poppet_position(chf[b, i, k]) + dt * vel
+                        y = _opening(chf[b, i, k]) + dt * vel
                         if y >= 1.0:
                             chf[b, i, k] = 1.0
                             chf[b, i, u] = 0.0
@@ -418,12 +454,13 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
                 # local angle theta_i = theta + 2 pi i / n, via the angle-sum identities
                 c = ct * cos_off[i] - st * sin_off[i]
                 s_ = st * cos_off[i] + ct * sin_off[i]
-                vol = 0.5 * vd[b] * (1.0 - c) + vd[b]
-                vdot[i] = 0.5 * vd[b] * omega * s_
+                vd = chp[b, i, CH_VD]
+                vol = 0.5 * vd * (1.0 - c) + vd
+                vdot[i] = 0.5 * vd * omega * s_
                 p_old[i] = chf[b, i, CP]
                 cap[i] = vol * _inv_beta(p_old[i] + patm, beta_ch, tab_u0, tab_du)
-                gh[i] = poppet_position(chf[b, i, HS]) / kf
-                gl[i] = poppet_position(chf[b, i, LS]) / kfl
+                gh[i] = _opening(chf[b, i, HS]) / kf
+                gl[i] = _opening(chf[b, i, LS]) / kfl
                 held[i] = chi[b, i, HDIR] < 0 and chi[b, i, HHOLD] != 0
             pm = pm_old
             for _newton in range(8):
@@ -438,6 +475,14 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
                     dl = 0.0
                     if gl[i] > 0.0:
                         ql, dl = _orifice(gl[i], pc - pl, dpl2)
+                    # the chamber's leakage to low pressure, and its relief (a shut HPV)
+                    gk = chp[b, i, CH_GLEAK]
+                    if gk > 0.0:
+                        ql += gk * (pc - pl)
+                        dl += gk
+                    if pc > prel_ch:
+                        ql += grel * (pc - prel_ch)
+                        dl += grel
                     qh_i[i] = qh
                     ql_i[i] = ql
                     den = cap[i] + dt * (dh + dl)
@@ -493,8 +538,8 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
                     r[TR_T] = step * dt
                     r[TR_ANGLE] = (theta + TWO_PI * i / n) % TWO_PI
                     r[TR_P] = pc
-                    r[TR_XL] = poppet_position(chf[b, i, LS])
-                    r[TR_XH] = poppet_position(chf[b, i, HS])
+                    r[TR_XL] = _opening(chf[b, i, LS])
+                    r[TR_XH] = _opening(chf[b, i, HS])
                     r[TR_QH] = qh
                     r[TR_QL] = ql
                     r[TR_PMAN] = pm
@@ -503,7 +548,7 @@ def advance(mech, chf, chi, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, tab_d
                     if chi[b, i, HHOLD]:
                         if chf[b, i, HS] <= 0.0 and pc < pm:
                             chi[b, i, HHOLD] = 0
-                    elif pc > pm + crack:
+                    elif pc > pm + crack and chp[b, i, CH_HSTUCK] == 0.0:
                         chi[b, i, HDIR] = 1
                         chf[b, i, HU] = 0.0
                         chi[b, i, LHOLD] = 0

@@ -23,7 +23,7 @@ from ddhcd_rt.core.physics import bulk_modulus, load_storage, static_piston_pres
 from ddhcd_rt.core.timing import IDLE, MODE_NAMES, MOTOR, PUMP, motor_slot, pump_slot
 from plant_emulator import kernel as K
 
-__all__ = ["PUMP", "IDLE", "MOTOR", "MODE_NAMES", "Plant", "Measurement"]
+__all__ = ["PUMP", "IDLE", "MOTOR", "MODE_NAMES", "Plant", "Measurement", "ChamberFault"]
 BANK_PISTON, BANK_ROD = 0, 1
 
 _TABLE_N = 4096
@@ -129,6 +129,68 @@ def accumulator_oil_at(p: float, v_acc: float, p_pre: float, kappa: float, p_atm
     return v_acc * (1.0 - ((p_pre + p_atm) / (p + p_atm)) ** (1.0 / kappa))
 
 
+#: the chambers' own parameters a specimen sets ([chambers] of a specimen file), each a
+#: list per bank: the kernel's column
+CHAMBER_KEYS = {
+    "displacement_m3": K.CH_VD,
+    "leakage_m3_per_s_pa": K.CH_GLEAK,
+    "lpv_time_s": K.CH_TSL,
+    "hpv_time_s": K.CH_TSH,
+    "valve_delay_s": K.CH_DELAY,
+}
+FAULT_KINDS = ("lpv-stuck-open", "hpv-stuck-closed", "slow", "leaking")
+#: a fault's size when it has none: slow valves take 3x the time; a leak of 5e-12
+#: m^3/s/Pa loses about 40 % of a piston-bank pump stroke at 50 bar
+FAULT_DEFAULTS = {"slow": 3.0, "leaking": 5e-12}
+BANKS = ("piston", "rod")
+
+
+@dataclass(frozen=True)
+class ChamberFault:
+    """A chamber fault of the rig: ``bank`` 0 (piston) or 1 (rod), ``index`` 0-based,
+    ``kind`` one of :data:`FAULT_KINDS`, from ``t_s`` (s) on; ``value`` its size (slow:
+    the factor on the valve times; leaking: m^3/s/Pa)."""
+
+    bank: int
+    index: int
+    kind: str
+    t_s: float = 0.0
+    value: float = 0.0
+
+    @classmethod
+    def parse(cls, text: str) -> ChamberFault:
+        """``BANK:INDEX:KIND[=VALUE][@T_S]``, e.g. ``piston:3:lpv-stuck-open@5``."""
+        body, _, at = text.partition("@")
+        parts = body.split(":")
+        if len(parts) != 3:
+            raise ValueError(f"chamber fault {text!r}: want BANK:INDEX:KIND[=VALUE][@T_S]")
+        bank_s, index_s, kind_s = parts
+        kind, _, val = kind_s.partition("=")
+        if bank_s not in BANKS:
+            raise ValueError(f"chamber fault {text!r}: bank must be piston or rod")
+        if kind not in FAULT_KINDS:
+            raise ValueError(f"chamber fault {text!r}: kind must be one of "
+                             f"{', '.join(FAULT_KINDS)}")
+        try:
+            index = int(index_s)
+            t = float(at) if at else 0.0
+            value = float(val) if val else FAULT_DEFAULTS.get(kind, 0.0)
+        except ValueError:
+            raise ValueError(f"chamber fault {text!r}: INDEX an integer, VALUE and T_S "
+                             "numbers") from None
+        if index < 0 or t < 0 or not math.isfinite(t) or not math.isfinite(value):
+            raise ValueError(f"chamber fault {text!r}: INDEX and T_S must be >= 0")
+        if kind == "slow" and value < 1.0:
+            raise ValueError(f"chamber fault {text!r}: slow needs a factor >= 1")
+        if kind == "leaking" and value <= 0.0:
+            raise ValueError(f"chamber fault {text!r}: leaking needs a coefficient > 0")
+        return cls(BANKS.index(bank_s), index, kind, t, value)
+
+    def as_dict(self) -> dict[str, object]:
+        return {"bank": BANKS[self.bank], "index": self.index, "kind": self.kind,
+                "t_s": self.t_s, "value": self.value}
+
+
 class Plant:
     """The full drive: cylinder, accumulators and two DDM banks of N_c chambers.
 
@@ -151,11 +213,66 @@ class Plant:
         self.chf = np.zeros((2, self.n, K.N_CHF))
         self.chi = np.zeros((2, self.n, K.N_INT), dtype=np.int8)
         self.acc = np.zeros(K.N_ACC)
+        self.chp = np.zeros((2, self.n, K.N_CHP))
+        self.reset_chambers()
+        #: chamber faults to come, (step, bank, index, kind, value), the earliest first
+        self._faults: list[tuple[int, int, int, str, float]] = []
+        #: the faults that have started: (sample, bank, index, kind)
+        self.faults_started: list[tuple[int, int, int, str]] = []
         self.sched = K.event_schedule(self.P, self.n)
         self.ptr = np.zeros(2, dtype=np.int64)
         self.step = 0
         self._empty_trace = np.zeros((0, K.N_TR))
         self.reset()
+
+    # -- the chambers' own parameters ---------------------------------------------------
+    def reset_chambers(self) -> None:
+        """Every chamber as designed: the bank's displacement, no leakage, t_s, no delay,
+        the design poppets, no fault."""
+        d = self.params.ddm
+        self.chp[:] = 0.0
+        self.chp[0, :, K.CH_VD] = d.displacement_piston_bank_m3
+        self.chp[1, :, K.CH_VD] = d.displacement_rod_bank_m3
+        self.chp[:, :, K.CH_TSL] = d.valve_time_s
+        self.chp[:, :, K.CH_TSH] = d.valve_time_s
+        self.chp[:, :, K.CH_ACC] = 1.0
+
+    def set_chambers(self, chambers: dict[str, np.ndarray]) -> None:
+        """Set the chambers' own parameters (a specimen's): ``chambers`` maps
+        :data:`CHAMBER_KEYS` names to float[2, N] arrays (bank 0 the piston bank)."""
+        for name, col in CHAMBER_KEYS.items():
+            if name in chambers:
+                a = np.asarray(chambers[name], dtype=float)
+                if a.shape != (2, self.n):
+                    raise ValueError(f"chambers.{name}: {a.shape}, want (2, {self.n})")
+                self.chp[:, :, col] = a
+
+    def add_fault(self, fault: ChamberFault) -> None:
+        """Schedule a chamber fault: from ``fault.t_s`` on, the chamber's physics change
+        (lpv-stuck-open, hpv-stuck-closed, slow, leaking: docs/model.md)."""
+        if not 0 <= fault.index < self.n:
+            raise ValueError(f"chamber index {fault.index} outside 0..{self.n - 1}")
+        step = max(0, round(fault.t_s / self.dt))
+        self._faults.append((step, fault.bank, fault.index, fault.kind, fault.value))
+        self._faults.sort()
+
+    def _start_fault(self, bank: int, i: int, kind: str, value: float) -> None:
+        c = self.chp[bank, i]
+        # a valve that sticks does so at its next movement: a stroke under way ends as it
+        # began (the LPV closes no more, the HPV opens no more)
+        if kind == "lpv-stuck-open":
+            c[K.CH_LSTUCK] = 1.0
+        elif kind == "hpv-stuck-closed":
+            c[K.CH_HSTUCK] = 1.0
+        elif kind == "slow":
+            c[K.CH_TSL] *= value
+            c[K.CH_TSH] *= value
+            c[K.CH_ACC] /= value * value   # the same travel, at 1/value of the pace
+        elif kind == "leaking":
+            c[K.CH_GLEAK] += value
+        else:  # ChamberFault checks the kind: unreachable
+            raise ValueError(kind)
+        self.faults_started.append((self.sample, bank, i, kind))
 
     # -- state ------------------------------------------------------------------------
     def reset(self, position_m: float | None = None, rod_pressure_pa: float | None = None
@@ -245,9 +362,24 @@ class Plant:
                       trace_bank: int = 0, trace_chamber: int = 0) -> None:
         """Integrate ``n_steps`` fixed steps."""
         tr = self._empty_trace if trace is None else trace
-        self.step = K.advance(self.mech, self.chf, self.chi, self.acc, self.P, self.sched,
-                              self.ptr, self._tab_ch, self._tab_cyl, self._u0, self._du,
-                              self.step, n_steps, self.dt, tr, trace_bank, trace_chamber)
+        start = self.step
+        end = start + n_steps
+        while self._faults and self._faults[0][0] < end:  # a fault starts within: split
+            at, bank, i, kind, value = self._faults.pop(0)
+            if at > self.step:
+                self._advance(at - self.step, tr[self.step - start:at - start]
+                              if tr.shape[0] else tr, trace_bank, trace_chamber)
+            self._start_fault(bank, i, kind, value)
+        if end > self.step:
+            self._advance(end - self.step, tr[self.step - start:] if tr.shape[0] else tr,
+                          trace_bank, trace_chamber)
+
+    def _advance(self, n_steps: int, tr: np.ndarray, trace_bank: int, trace_chamber: int
+                 ) -> None:
+        self.step = K.advance(self.mech, self.chf, self.chi, self.chp, self.acc, self.P,
+                              self.sched, self.ptr, self._tab_ch, self._tab_cyl, self._u0,
+                              self._du, self.step, n_steps, self.dt, tr, trace_bank,
+                              trace_chamber)
 
     def advance_samples(self, n: int = 1) -> None:
         """Advance to the sample instant ``n`` samples ahead."""
