@@ -13,6 +13,7 @@ from typing import Any
 
 from ddhcd_rt.config.args import (
     add_ready_fd,
+    add_rig_options,
     add_verbosity,
     add_wire_time,
     bus_spec,
@@ -117,12 +118,15 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         log.info("real-time: %s", realtime_setup(args.rt_priority or None, args.cpu,
                                                  cpu_latency_us=args.cpu_latency))
+    from plant_emulator.specimen import rig_setup
+
+    rig = rig_setup(args, params)
     # the bus opens after the warm-up (the compiled kernel loaded)
     node = RigNode(params, lambda: open_bus(args.bus, receive_ids=CTRL_TO_RIG),
                    realtime=not args.lockstep, duration_s=args.duration,
                    lockstep_timeout_s=args.lockstep_timeout,
                    record_strokes=args.strokes, ready_fd=args.ready_fd,
-                   bitrate=args.bitrate)
+                   bitrate=args.bitrate, rig=rig)
     summary = node.run()
     summary["bus"] = args.bus
     write_summary(summary, args.summary)
@@ -191,6 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
                      "time\"); not the adapter's bit rate (--bus-option bitrate=N)")
     add_ready_fd(r)
     _add_config(r)
+    add_rig_options(r)
     r.set_defaults(func=cmd_run)
     finish_parser(ap, sub)
     return ap

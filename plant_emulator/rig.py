@@ -39,7 +39,7 @@ from ddhcd_rt.wire.node import Node
 from ddhcd_rt.wire.protocol import Codec
 from ddhcd_rt.wire.wiretime import CanWire
 from plant_emulator.latch import CommandLatch
-from plant_emulator.model import Plant
+from plant_emulator.specimen import RigSetup
 
 HISTORY = 1 << 20
 HB_LOST_CYCLES = 3  # the controller's heartbeat is lost after this many of its cycles
@@ -95,11 +95,15 @@ class RigNode(Node):
                  realtime: bool = True,
                  duration_s: float = 10.0, lockstep_timeout_s: float = 1.0,
                  codec: Codec | None = None, record_strokes: bool = False,
-                 ready_fd: int | None = None, bitrate: float | None = None) -> None:
+                 ready_fd: int | None = None, bitrate: float | None = None,
+                 rig: RigSetup | None = None) -> None:
         super().__init__(bus, accept_ids=proto.CTRL_TO_RIG, codec=codec, ready_fd=ready_fd)
         self.params = params
         self.realtime = realtime
-        self.plant = Plant(params)
+        # the rig that is not its model: its specimen, its sensors, its chamber faults
+        self.rig = rig if rig is not None else RigSetup()
+        self.plant = self.rig.plant(params)
+        self.sensors = self.rig.sensors(self.plant.params)
         self.n = params.ddm.chambers_per_bank
         self.ts = params.ddm.sample_period_s
         self.n_samples = int(round(duration_s / self.ts))
@@ -160,7 +164,7 @@ class RigNode(Node):
         time.sleep(min(timeout, self.ts / 4))  # poll the dead bus, do not spin on it
 
     def publish(self, k: int) -> None:
-        m = self.plant.measure()
+        m = self.sensors.read(self.plant.measure())
         c = self.codec
         self._send(c.shaft(k, m.shaft_angle_rad, m.shaft_speed_rad_s, self.alive.next(proto.SHAFT)))
         self._send(c.pressure(k, m.pressure_piston_pa, m.pressure_rod_pa,
@@ -420,5 +424,9 @@ class RigNode(Node):
             **({"strokes": self.strokes} if self.record_strokes else {}),
             "tx_retries": self.tx_retries,
             "final_position_m": m.position_m, "totals": self.plant.totals(),
+            **self.rig.as_dict(self.params),
+            "chamber_faults_started": [
+                {"sample": k, "bank": ("piston", "rod")[b], "index": i, "kind": kind}
+                for k, b, i, kind in self.plant.faults_started],
             "wire": self.wire.report(time.monotonic()) if self.wire is not None else None,
         }

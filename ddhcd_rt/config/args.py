@@ -434,3 +434,24 @@ def dispatch(prog: str, args: Any) -> int:
         where = f" {exc.filename!r}" if exc.filename else ""
         print(f"{name}: error:{where} {exc.strerror or exc}", file=sys.stderr)
         return 1
+
+
+def add_rig_options(p: argparse.ArgumentParser, *, faults: bool = True) -> None:
+    """The options that make the emulated rig differ from its model (docs/model.md):
+    ``--sensors``, ``--seed``, ``--specimen`` and, with ``faults``, ``--chamber-fault``."""
+    g = p.add_argument_group("the rig (plant emulator), not its model")
+    g.add_argument("--sensors", choices=("default", "ideal"), default="default",
+                   help="the rig's sensors: [sensors] of the config (noise, lag, offsets, "
+                        "resolution), or ideal (the true signals)")
+    g.add_argument("--seed", type=nonneg_int, default=0, metavar="N",
+                   help="the sensor noise's seed (a run repeats)")
+    g.add_argument("--specimen", metavar="SEED|FILE", default=None,
+                   help="the rig's own parameters: drawn from the tolerance bands for an "
+                        "integer seed, or set by a TOML file (config sections and "
+                        "[chambers]); the controller never reads them")
+    if faults:
+        g.add_argument("--chamber-fault", action="append", default=[],
+                       metavar="BANK:INDEX:KIND[=VALUE][@T_S]",
+                       help="a chamber fault from T_S on (repeatable): BANK piston|rod, "
+                            "INDEX 0-based, KIND lpv-stuck-open | hpv-stuck-closed | "
+                            "slow[=FACTOR] | leaking[=M3_PER_S_PA]")

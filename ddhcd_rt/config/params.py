@@ -36,6 +36,7 @@ __all__ = [
     "Hil",
     "Valves",
     "ValveDrive",
+    "Sensors",
     "Params",
     "load_params",
     "default_params",
@@ -321,6 +322,26 @@ class Hil:
     #                                          must fit it (checked at load)
 
 @dataclass(frozen=True)
+class Sensors:
+    """The rig's sensors (docs/model.md, "Sensors"): what the emulator adds to the true
+    signals, and what the controller's estimator assumes of them (its measurement
+    covariance). Not in the fingerprint: like the LQR weights, a gain set designed for
+    other sensor figures is still for this drive. ``--sensors ideal`` switches the
+    emulator's off; the offsets are a specimen's (0 here: a calibrated sensor)."""
+
+    pressure_noise_pa: float = _nonneg()         # white noise, RMS, each transducer
+    pressure_bandwidth_hz: float = _pos()        # first-order lag of the transducer
+    pressure_offset_piston_pa: float = _any()    # zero offset of each transducer
+    pressure_offset_rod_pa: float = _any()
+    pressure_offset_acc_piston_pa: float = _any()
+    pressure_offset_acc_rod_pa: float = _any()
+    position_noise_m: float = _nonneg()          # white noise, RMS
+    position_resolution_m: float = _nonneg()     # the reading's step (0: continuous)
+    position_offset_m: float = _any()
+    encoder_counts_per_rev: int = _pos()         # the shaft encoder's counts (quadrature)
+
+
+@dataclass(frozen=True)
 class Params:
     """All parameters of one drive; ``fingerprint()`` identifies them for gain files."""
 
@@ -335,6 +356,7 @@ class Params:
     hil: Hil
     valves: Valves
     valve_drive: ValveDrive
+    sensors: Sensors
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Nested plain dict, TOML-shaped."""
@@ -448,6 +470,7 @@ _SECTIONS: dict[str, type] = {
     "hil": Hil,
     "valves": Valves,
     "valve_drive": ValveDrive,
+    "sensors": Sensors,
 }
 
 
