@@ -24,16 +24,31 @@ def weights(params: Params, model: DLTIModel) -> tuple[np.ndarray, np.ndarray]:
     return Q, np.diag([c.r_piston, c.r_rod])
 
 
+def measurement_variances(params: Params, pressure_step_pa: float, position_step_m: float
+                          ) -> tuple[float, float]:
+    """The variance of a pressure reading (Pa^2) and of a position reading (m^2) as the
+    controller receives them: the sensor's noise, its resolution and the signal's step on
+    the wire, each step a uniform error of step^2 / 12."""
+    s = params.sensors
+    var_p = s.pressure_noise_pa ** 2 + pressure_step_pa ** 2 / 12
+    var_x = (s.position_noise_m ** 2 + s.position_resolution_m ** 2 / 12
+             + position_step_m ** 2 / 12)
+    return var_p, var_x
+
+
 def observer_gain(model: DLTIModel, params: Params) -> np.ndarray:
     """Steady-state Kalman gain M (n_p x 3, current-estimate form) of the cylinder model,
     measured p_p, p_r, x.
 
     Process noise enters with the bank flows (the modulator's quantisation makes the
     flow about one chamber's increment uncertain per sample) and as a force on the piston
-    (friction); measurement noise: 0.05 bar on the pressures and 10 um on the position,
-    in normalised units.
+    (friction); measurement noise is the sensors' (``params.sensors``): each reading's
+    white noise, its resolution and the CAN signal's step (both uniform: step^2 / 12), in
+    normalised units (docs/control.md, "Estimator").
     """
     import control
+
+    from ddhcd_rt.wire.protocol import POSITION_LSB_M, PRESSURE_LSB_PA
 
     k_p, k_r = model.taps_p.max(), model.taps_r.max()
     n = model.norm
@@ -43,8 +58,9 @@ def observer_gain(model: DLTIModel, params: Params) -> np.ndarray:
     dv = c.coulomb_friction_n * model.ts / (c.mass_kg * n.velocity_m_s)
     G = np.hstack([model.Bp, np.eye(model.n_p)[:, [2]]])
     qn = np.diag([k_p ** 2, k_r ** 2, dv ** 2])
-    rn = np.diag([(5e3 / n.pressure_pa) ** 2, (5e3 / n.pressure_pa) ** 2,
-                  (1e-5 / n.position_m) ** 2])
+    var_p, var_x = measurement_variances(params, PRESSURE_LSB_PA, POSITION_LSB_M)
+    rn = np.diag([var_p / n.pressure_pa ** 2, var_p / n.pressure_pa ** 2,
+                  var_x / n.position_m ** 2])
     C = c_meas(model.n_p)
     _, P, _ = control.dlqe(model.Ap, G, C, qn, rn)
     P = np.asarray(P)

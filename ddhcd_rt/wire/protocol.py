@@ -63,6 +63,16 @@ def value_table(frame_id: int, signal: str) -> dict[str, int]:
 
 
 # the value tables of the DBC (the single source of truth; nothing here retypes them)
+def signal_step(frame_id: int, signal: str) -> float:
+    """The step of one signal's physical value (its DBC scale, in the DBC's unit)."""
+    return float(database().get_message_by_frame_id(frame_id).get_signal_by_name(
+        signal).scale)
+
+
+#: the steps of the measurements on the wire, SI (the DBC says bar and mm)
+PRESSURE_LSB_PA = signal_step(PRESSURE, "PressurePiston") * 1e5
+POSITION_LSB_M = signal_step(POSITION, "Position") * 1e-3
+
 STATE = value_table(CTRL_STATUS, "State")          # INIT READY RUN HOLD FAULT
 REASON = value_table(CTRL_STATUS, "Reason")        # why the controller is in its state
 RIG_STATE = value_table(RIG_STATUS, "State")       # INIT RUN NO_COMMANDS

@@ -188,8 +188,8 @@ def test_the_rod_pressure_reference_is_drawn_at_its_value(params, gains, monkeyp
 
     monkeypatch.setattr(matplotlib.axes.Axes, "axhline", axhline)
     plot(simulate(params, gains, "hold", 0.2), str(tmp_path / "f.png"), "t")
-    assert (params.control.rod_pressure_reference_pa / 1e5, "rod reference 40 bar") in lines
-    assert params.control.rod_pressure_reference_pa == 40e5
+    ref_bar = params.control.rod_pressure_reference_pa / 1e5
+    assert (ref_bar, f"rod reference {ref_bar:g} bar") in lines
 
 
 def test_transitions_keep_the_last_ones(params, gains):
