@@ -56,7 +56,8 @@ def run(args: argparse.Namespace) -> int:
     opts = RunOptions(duration_s=args.duration, end_after_silence_s=args.end_after_silence,
                       sample_timeout_s=args.sample_timeout, lockstep=args.lockstep,
                       timing_floor=args.timing_floor, record=args.record,
-                      ready_fd=args.ready_fd)
+                      ready_fd=args.ready_fd,
+                      health="detect" if args.no_isolation else "isolate")
     node = controller_node(params, ctl, bus_spec, source=source, store=store,
                            key_file=key_path(args.key, settings), opts=opts, notify=notify,
                            watchdog_interval_s=wd_interval)
@@ -107,6 +108,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="keep the CPUs out of idle states slower to leave than US "
                         "microseconds while the loop runs (0: they poll; PM QoS, "
                         "/dev/cpu_dma_latency; docs/operations.md)")
+    p.add_argument("--no-isolation", action="store_true",
+                   help="the chamber health monitor detects and reports failed chambers "
+                        "but keeps asking them to stroke (for comparison)")
     p.add_argument("--timing-floor", action="store_true",
                    help="a diagnostic: leave the control law out and command every sample "
                         "idle (the load holds); the controller's time and the command "

@@ -105,6 +105,13 @@ class Controller:
         self.ts = sample_period_s
         self.saturated = 0   # samples whose fractions were clipped to [-1, 1]
         self.faults = 0      # samples refused (a non-finite value), decided idle
+        # chamber isolation (docs/control.md, "Chamber health"): per bank the chambers
+        # never to be asked to stroke, the sample until which one may stroke once more (a
+        # probe), and the fraction limit of the reduced capacity
+        self.isolated: tuple[set[int], set[int]] = (set(), set())
+        self.probe_until: tuple[dict[int, int], dict[int, int]] = ({}, {})
+        self.limit = [1.0, 1.0]
+        self.skipped = 0     # decisions that went to an isolated chamber's slot: idled
         self._load(gains)
         self.reset()
 
@@ -168,6 +175,30 @@ class Controller:
             self._Kt = self._K[:, :n_t].copy()
         self._io = n_p + 2                                     # w(k+1) in M's output
         self._bq = (gains.Bp[:, 0] * gains.taps_p[0], gains.Bp[:, 1] * gains.taps_r[0])
+
+    def isolate(self, bank: int, chamber: int, on: bool = True) -> None:
+        """Never ask ``chamber`` of ``bank`` to stroke again (``on``), or again (not
+        ``on``). A decision that falls on its slot idles and the modulator's integrator
+        keeps it, so it goes to the next healthy chamber's slot; the fraction limit is the
+        healthy share of the bank (the mean flow of the rest at full duty)."""
+        iso = self.isolated[bank]
+        (iso.add if on else iso.discard)(chamber)
+        self.probe_until[bank].pop(chamber, None)
+        self.limit[bank] = (self.n - len(iso)) / self.n
+
+    def probe(self, bank: int, chamber: int, until_sample: int) -> None:
+        """Let an isolated chamber stroke where the modulator puts a decision on its slot
+        up to ``until_sample``: a probe of whether it has recovered (a function of the
+        sample, so a plan and the step agree)."""
+        if chamber in self.isolated[bank]:
+            self.probe_until[bank][chamber] = until_sample
+
+    def _blocked(self, bank: int, k: int, mode: int) -> bool:
+        """Whether the decision ``mode`` for sample k falls on an isolated chamber."""
+        c = decision_chamber(k, self.n, mode)
+        if c not in self.isolated[bank]:
+            return False
+        return k > self.probe_until[bank].get(c, -1)
 
     # -- the augmented state as one vector (design model layout, Eq. 31) -------------------
     @property
@@ -360,8 +391,9 @@ class Controller:
             r1 += float(c[1]) + b1
         if not (isfinite(r0) and isfinite(r1)):
             return None
-        u0 = 1.0 if r0 > 1.0 else (-1.0 if r0 < -1.0 else r0)
-        u1 = 1.0 if r1 > 1.0 else (-1.0 if r1 < -1.0 else r1)
+        m0, m1 = self.limit
+        u0 = m0 if r0 > m0 else (-m0 if r0 < -m0 else r0)
+        u1 = m1 if r1 > m1 else (-m1 if r1 < -m1 else r1)
         wn = out[self._io:]
         iv, ixi, iub = self._iv, self._ixi, self._iub
         # integral action, with anti-windup: frozen while a fraction saturates
@@ -375,6 +407,14 @@ class Controller:
         v1 = float(wn[iv + 1]) + u1
         ub0 = PUMP if v0 >= 0.5 else (MOTOR if v0 <= -0.5 else IDLE)
         ub1 = PUMP if v1 >= 0.5 else (MOTOR if v1 <= -0.5 else IDLE)
+        if self.isolated[0] or self.isolated[1]:
+            # a decision on an isolated chamber's slot idles; v keeps it for the next slot
+            if ub0 != IDLE and self._blocked(0, k + 1, ub0):
+                ub0 = IDLE
+                self.skipped += 1
+            if ub1 != IDLE and self._blocked(1, k + 1, ub1):
+                ub1 = IDLE
+                self.skipped += 1
         wn[iv], wn[iv + 1] = v0, v1
         wn[iub], wn[iub + 1] = ub0, ub1
         self.hist0 = (int(w[iub]), int(w[iub + 1]))  # what this controller assumes latched at k
@@ -419,7 +459,8 @@ class Controller:
         with the command, the rig falls back to it when a command comes late."""
         if horizon <= 1 or not self._started:
             return []
-        snap = (self.w.copy(), self.xp, self.u, self.r, self.saturated, self.k, self.hist0)
+        snap = (self.w.copy(), self.xp, self.u, self.r, self.saturated, self.k, self.hist0,
+                self.skipped)
         out = []
         core, nm0, nm1, nm3 = self._core, self._nm[0], self._nm[1], self._nm[3]
         try:
@@ -431,7 +472,8 @@ class Controller:
                     break  # no plan past a value the law refuses
                 out.append((got[0], got[1]))
         finally:
-            self.w, self.xp, self.u, self.r, self.saturated, self.k, self.hist0 = snap
+            (self.w, self.xp, self.u, self.r, self.saturated, self.k, self.hist0,
+             self.skipped) = snap
         return out
 
     def applied(self, k: int, modes: tuple[int, int]) -> None:

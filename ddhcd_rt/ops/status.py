@@ -18,7 +18,8 @@ RIG_STATE_NAME = {v: k for k, v in proto.RIG_STATE.items()}
 
 REJECTED = tuple(f"rejected.{c}" for c in proto.REJECT_SIGNALS)  # by class
 CTRL_FIELDS = ("state", "reason", "uptime_s", "samples", "deadline_misses", "e2e_rejected",
-               "sample_timeouts", "holds", "send_errors", "gains_id", *REJECTED)
+               "sample_timeouts", "holds", "send_errors", "gains_id",
+               "failed_piston", "failed_rod", *REJECTED)
 PLANNED = tuple(f"planned_age_{a}" for a in range(1, 8))
 RIG_FIELDS = ("state", "uptime_s", "samples", "missing_commands", "late_commands",
               "bad_commands", "fresh_commands", *PLANNED, "idled_samples", "rejected_frames",
@@ -67,6 +68,11 @@ class StatusListener:
                     node[INFO_FIELDS[d.frame_id][sig]] = int(v)
             if "GainsId" in s:
                 c["gains_id"] = f"{int(s['GainsId']):012x}"
+            for sig, key in (("FailedPiston", "failed_piston"), ("FailedRod", "failed_rod")):
+                if sig in s:   # the chambers declared failed, by index
+                    mask = int(s[sig])
+                    c[key] = ",".join(str(i) for i in range(mask.bit_length())
+                                      if mask >> i & 1) or "none"
 
     def complete(self) -> bool:
         return (all(k in self.nodes["controller"] for k in CTRL_FIELDS)

@@ -78,7 +78,7 @@ class ControllerNode(Node):
                  watchdog_interval_s: float = 0.5, ready_fd: int | None = None,
                  realtime: bool = True, timing_floor: bool = False,
                  gain_service: GainServer | None = None,
-                 swaps: GainSwaps | None = None) -> None:
+                 swaps: GainSwaps | None = None, health: Any = None) -> None:
         super().__init__(bus, accept_ids=proto.RIG_TO_CTRL, codec=codec, ready_fd=ready_fd)
         self.ctl = controller
         self.ts = sample_period_s
@@ -110,6 +110,12 @@ class ControllerNode(Node):
         self.books = _Books()
         self.transition_t: deque[float] = deque(maxlen=TRANSITIONS)  # monotonic s of each
         self._clock = _Clock()
+        # the chamber health monitor (control.health.ChamberGuard; None: none), a sample
+        # behind: what the rig applied at k comes with sample k + 1
+        self.health = health
+        self._hprev: Sample | None = None
+        self._applied_at: tuple[int, tuple[int, int]] = (-1, (IDLE, IDLE))
+        self._acc: tuple[int, tuple[float, float]] | None = None   # (SampleLow, Pa)
 
     # -- state ---------------------------------------------------------------------------
     @property
@@ -188,6 +194,13 @@ class ControllerNode(Node):
             return {"E2ERejected": self.rx.total_rejected,
                     "SampleTimeouts": self.sup.sample_timeouts,
                     "SendErrors": sum(self.send_errors.values())}
+        if mux == 7:   # the chamber health monitor's failed chambers, a bit each
+            masks = [0, 0]
+            if self.health is not None:
+                for b in (0, 1):
+                    for i in np.flatnonzero(self.health.health.failed[b]):
+                        masks[b] |= 1 << int(i)
+            return {"FailedPiston": masks[0], "FailedRod": masks[1]}
         return {"GainsId": int(self.ctl.g.id, 16)}
 
     def _periodic(self, now: float) -> None:
@@ -237,6 +250,11 @@ class ControllerNode(Node):
                 self._handle(self.asm.e2e_failure())
             return
         self._clock.last_rx = time.monotonic()
+        if d.frame_id == proto.ACCUMULATOR:   # the health monitor's accumulator reading
+            a = d.signals
+            self._acc = (int(a["SampleLow"]), (a["AccPressurePiston"] * 1e5,
+                                               a["AccPressureRod"] * 1e5))
+            return
         self._handle(self.asm.frame(d, received_age(msg)))
 
     def _handle(self, events: list[A.Event]) -> None:
@@ -267,9 +285,11 @@ class ControllerNode(Node):
         says so; an idled sample of this run is a deadline miss (``Supervisor``)."""
         source = proto.SOURCE_NAME.get(int(pos["AppliedSource"]), "none")
         self.books.applied_sources[source] += 1
+        modes = (proto.WIRE_MODE[int(pos["AppliedPiston"])],
+                 proto.WIRE_MODE[int(pos["AppliedRod"])])
+        self._applied_at = (k, modes)
         if self.sup.rig_applied(k, source, consecutive):
-            self.ctl.applied(k, (proto.WIRE_MODE[int(pos["AppliedPiston"])],
-                                 proto.WIRE_MODE[int(pos["AppliedRod"])]))
+            self.ctl.applied(k, modes)
 
     def _decide(self, s: Sample, t_in: float | None = None) -> None:
         """Run the law on sample s, send the command for s.k + 1, book the tracking (and
@@ -303,6 +323,28 @@ class ControllerNode(Node):
                                           float(self.ctl.x_hat[2]) * self.ctl.g.norm[2]))
         b.book_run(s, r, self.ctl.p_rod_ref)
         b.decisions.append((d.k, d.mode_piston, d.mode_rod))
+        if self.health is not None:
+            self._health_step(s)
+
+    def _health_step(self, s: Sample) -> None:
+        """The chamber health monitor on the sample before s (what the rig applied there
+        has come with s), after the command; a chamber it declares failed (or recovered)
+        is logged, and isolated by the monitor's controller."""
+        t0 = time.perf_counter()
+        prev, self._hprev = self._hprev, s
+        k_app, modes = self._applied_at
+        if prev is None or prev.k != s.k - 1 or k_app != prev.k:
+            return
+        acc = self._acc
+        reading = acc[1] if acc is not None and acc[0] == prev.k & 0xFF else None
+        for e in self.health.after_step(prev.k, prev.pressure_piston_pa,
+                                        prev.pressure_rod_pa, prev.position_m, modes,
+                                        reading):
+            log.warning("chamber %s:%d %s at sample %d: %s",
+                        ("piston", "rod")[e.bank], e.index,
+                        "recovered" if e.reason.startswith("recovered") else "failed",
+                        e.sample, e.reason)
+        self.books.health_us.append((time.perf_counter() - t0) * 1e6)
 
     def _book_phases(self, t_in: float | None) -> None:
         """The parts of a decided sample's time (``PHASES``), us, from ``t_in`` on."""
@@ -370,10 +412,10 @@ class ControllerNode(Node):
         """Run the control law and the codec once on a made-up sample, then reset: the
         first call of each pays for lazy initialisation (LAPACK, caches), which must not
         land on the first real deadline."""
-        s = Sample(0, 40e5, 40e5, 0.1)
+        s = Sample(0, 45e5, 45e5, 0.1)
         self.ctl.reset(s)
         for k in range(3):
-            self.ctl.step(Sample(k, 40e5, 40e5, 0.1))
+            self.ctl.step(Sample(k, 45e5, 45e5, 0.1))
         horizon = self.hil.plan_horizon
         self.ctl.plan(horizon)
         self.codec.decode(self.codec.valve_cmd(1, [IDLE] * horizon, [IDLE] * horizon, 0))
@@ -463,7 +505,13 @@ class ControllerNode(Node):
             gain_switches=list(self.swaps.switches),
             gain_service=self.service.info() if self.service is not None else None,
             plan_horizon=self.hil.plan_horizon, spins=b.spins,
-            timing_floor=self.timing_floor, watchdog_pings=self.watchdog.pings)
+            timing_floor=self.timing_floor, watchdog_pings=self.watchdog.pings,
+            chambers_failed=self.health.failed if self.health is not None else [],
+            health=(("isolate" if self.health.isolating else "detect")
+                    if self.health is not None else "off"),
+            chamber_fractions=(self.health.health.fractions() if self.health is not None
+                               else {}),
+            health_us=percentiles(b.health_us))
 
 
 class _Books:
@@ -479,6 +527,7 @@ class _Books:
         # of each decided sample's time (us): the frames' taking in up to the law, the
         # law's step, its plan, the command's encode, its send (the syscall's share)
         self.phase_us: deque[tuple[float, ...]] = deque(maxlen=HISTORY)
+        self.health_us: deque[float] = deque(maxlen=HISTORY)   # the health monitor, us
         self.errors: deque[float] = deque(maxlen=HISTORY)   # position error per RUN sample (m)
         self.pressure_errors: deque[float] = deque(maxlen=HISTORY)   # Pa
         self.decisions: deque[tuple[int, int, int]] = deque(maxlen=HISTORY)

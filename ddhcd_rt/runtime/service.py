@@ -72,7 +72,8 @@ class RunOptions:
     (HOLD after; default ``hil.sample_timeout_samples`` periods, 2 s in lock-step),
     ``lockstep`` (a rig that waits for each command: no deadlines), ``timing_floor``
     (the law left out: every sample idle), ``record`` (a python-can log), ``ready_fd``
-    (READY written there)."""
+    (READY written there), ``health`` (the chamber health monitor: "isolate" a chamber it
+    declares failed, only "detect" it, or "off")."""
 
     duration_s: float | None = None
     end_after_silence_s: float | None = None
@@ -81,6 +82,7 @@ class RunOptions:
     timing_floor: bool = False
     record: str | None = None
     ready_fd: int | None = None
+    health: str = "isolate"   # the chamber health monitor: isolate | detect | off
 
 
 def controller_node(params: Params, ctl: Controller, bus_spec: str, *, source: str,
@@ -99,6 +101,11 @@ def controller_node(params: Params, ctl: Controller, bus_spec: str, *, source: s
     receive_ids = loop_receive_ids(bus_spec, CTRL_RECEIVES)
     timeout = (opts.sample_timeout_s if opts.sample_timeout_s
                else LOCKSTEP_TIMEOUT_S if opts.lockstep else None)
+    guard = None
+    if opts.health != "off" and not opts.timing_floor:
+        from ddhcd_rt.control.health import ChamberGuard
+
+        guard = ChamberGuard(ctl, params, isolate=opts.health == "isolate")
     return ControllerNode(ctl, lambda: open_bus(bus_spec, receive_ids=receive_ids),
                           hil=params.hil, sample_period_s=ts, duration_s=opts.duration_s,
                           end_after_silence_s=opts.end_after_silence_s,
@@ -106,4 +113,4 @@ def controller_node(params: Params, ctl: Controller, bus_spec: str, *, source: s
                           realtime=not opts.lockstep, timing_floor=opts.timing_floor,
                           record=opts.record, notify=notify,
                           watchdog_interval_s=watchdog_interval_s, ready_fd=opts.ready_fd,
-                          gain_service=service, swaps=swaps)
+                          gain_service=service, swaps=swaps, health=guard)

@@ -51,6 +51,13 @@ class ControllerSummary:
     timing_floor: bool = False                # the law left out (a diagnostic run)
     watchdog_pings: int = 0
     bus: str | None = None                    # the bus it ran on (``ddhcd run``)
+    # the chamber health monitor: the chambers declared failed ({bank, index, sample,
+    # t_s, reason, strokes}), its state ("isolate", "detect" or "off") and per bank each
+    # chamber's delivered fraction; its time per sample (us, after the command)
+    chambers_failed: list[dict[str, Any]] = field(default_factory=list)
+    health: str = "off"
+    chamber_fractions: dict[str, list[float]] = field(default_factory=dict)
+    health_us: dict[str, float] = field(default_factory=dict)
     node: str = "controller"
 
     def to_dict(self) -> dict[str, Any]:

@@ -28,6 +28,7 @@ def test_listener_assembles_both_nodes_from_their_frames():
           for m in (4, 5, 6)),
         *(c.encode(P.RIG_INFO, {"Mux": m, **P.reject_group(m, {"bad_dlc": 2})})
           for m in (4, 5, 6)),
+        c.encode(P.CTRL_INFO, {"Mux": 7, "FailedPiston": 0b1001, "FailedRod": 0}),
         c.encode(P.RIG_INFO, {"Mux": 7, "FreshCommands": 6080, "IdledSamples": 3}),
         c.encode(P.RIG_INFO, {"Mux": 8, "PlannedAge1": 11, "PlannedAge2": 4, "PlannedAge3": 1}),
         c.encode(P.RIG_INFO, {"Mux": 9, "PlannedAge4": 1, "PlannedAge5": 0, "PlannedAge6": 0,
@@ -46,7 +47,8 @@ def test_listener_assembles_both_nodes_from_their_frames():
         f"rejected.{k}": 2 if k == "bad_dlc" else 0 for k in P.REJECT_SIGNALS}
     assert ctl == {"state": "HOLD", "reason": "e2e_error", "uptime_s": 12, "holds": 3,
                    "samples": 6000, "deadline_misses": 1, "e2e_rejected": 4,
-                   "sample_timeouts": 2, "send_errors": 0, "gains_id": "51aecccc85fc"}
+                   "sample_timeouts": 2, "send_errors": 0, "gains_id": "51aecccc85fc",
+                   "failed_piston": "0,3", "failed_rod": "none"}
     assert rig == {"state": "RUN", "uptime_s": 13, "rejected_frames": 0, "samples": 6100,
                    "missing_commands": 2, "late_commands": 0, "bad_commands": 0,
                    "lateness_max_us": 250, "send_errors": 5, "fresh_commands": 6080,

@@ -1,0 +1,438 @@
+"""Chamber health: what each chamber actually delivers, from what the sensors show.
+
+Each sample, each cylinder side's oil balance gives the volume its bank delivered over
+the last interval, from the measurements alone (docs/control.md, "Chamber health"):
+
+    dV_p = A_p dx + C_p(x, p_p) dp_p + T_s Q_Ap,   dV_r = -A_r dx + C_r(x, p_r) dp_r + T_s Q_Ar
+
+with C = V / beta(p) the side's oil capacity and Q_A the accumulator line's orifice flow.
+The accumulator pressure is its transducer's (the ACCUMULATOR frame, every 5 samples),
+carried between frames by the line's own flow into the gas (adiabatic); the estimator's
+linearised line is not good enough here (a balance 25 times worse, measured).
+
+What the applied strokes should have delivered is known: a stroke of chamber c decided
+for sample j moves mode V_d prof[i] in the interval [j + i, j + i + 1]
+(``stroke_profiles``). Per bank an exponentially weighted least-squares fit estimates
+theta_c, the fraction of its design volume each chamber delivers (1: healthy, 0: dead);
+each complete stroke is also judged alone (the fit's theta_c plus the matched filter of
+the residuals over its window). A chamber is declared failed when its own last
+``strikes`` strokes were weak, the fit puts it below ``threshold`` of the bank's median
+by ``evidence`` standard errors, and no healthy-looking neighbour in time is still
+within ``margin`` of it (strokes a sample apart overlap almost wholly; the fit tells them
+apart only as the modulator's patterns vary). A failed chamber's fraction is then frozen
+and the fit goes on without it.
+
+Plain numpy on a 20 x 20 system per bank; it runs after the command is out (off the
+critical path).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from ddhcd_rt.config.params import Params
+from ddhcd_rt.core.physics import bulk_modulus, orifice_flow
+from ddhcd_rt.core.timing import IDLE, MOTOR, PUMP, decision_chamber
+
+BANK_NAMES = ("piston", "rod")
+
+
+@dataclass(frozen=True)
+class Failure:
+    """A chamber declared failed (or recovered): bank 0 piston, 1 rod; the sample at which
+    it was declared and why."""
+
+    bank: int
+    index: int
+    sample: int
+    t_s: float
+    reason: str
+    strokes: int          # its strokes from the first weak one to the declaration
+
+    def as_dict(self) -> dict[str, object]:
+        return {"bank": BANK_NAMES[self.bank], "index": self.index, "sample": self.sample,
+                "t_s": round(self.t_s, 4), "reason": self.reason, "strokes": self.strokes}
+
+
+def stroke_profiles(params: Params) -> tuple[np.ndarray, np.ndarray]:
+    """The fraction of V_d a stroke decided for sample k moves between samples k + i and
+    k + i + 1, for a pump stroke and for a motor stroke (same length).
+
+    Motor: the design model's FIR (``fir_taps``: TDC to theta_HM from the decision
+    angle). Pump: the chamber at phi_m - pi delivers from BDC to the pumping HPV's
+    closing just after TDC, a window the design's FIR only approximates (it shifts the
+    tail by a sample; the emulator's single strokes agree with this one to 0.02 per
+    sample, docs/control.md)."""
+    from ddhcd_rt.control.model import fir_taps
+
+    d = params.ddm
+    motor = fir_taps(params, params.control.fir_timing)
+    ths = d.sample_angle_rad
+    a0 = (d.decision_angle_rad - math.pi) % (2 * math.pi)
+    lo_w = math.pi
+    hi_w = 2 * math.pi + math.radians(params.valves.hpv_pump_closed_deg)
+    pump = []
+    j = 0
+    while a0 + j * ths < hi_w:
+        lo, hi = a0 + j * ths, a0 + (j + 1) * ths
+        clo, chi = min(max(lo, lo_w), hi_w), min(max(hi, lo_w), hi_w)
+        pump.append(0.5 * (math.cos(chi) - math.cos(clo)))
+        j += 1
+    n = max(len(pump), len(motor))
+    return np.pad(np.array(pump), (0, n - len(pump))), np.pad(motor, (0, n - len(motor)))
+
+
+def _median(values: list[float]) -> float:
+    """The median of a short list (1.0 for none: the design's fraction); sorted() on 20
+    floats is some 30 times faster than numpy's median."""
+    if not values:
+        return 1.0
+    v = sorted(values)
+    n = len(v)
+    return v[n // 2] if n % 2 else 0.5 * (v[n // 2 - 1] + v[n // 2])
+
+
+class ChamberHealth:
+    """``update(k, ...)`` once per sample, with the measurement of sample k and the modes
+    applied at sample k; returns the chambers declared failed or recovered at k.
+
+    Two fits per bank on the same residuals. A slow one (exponentially weighted least
+    squares, ``forgetting`` per sample: a memory of some 25 revolutions) learns what each
+    chamber delivers, theta_c, and the bias; the patterns of the delta-sigma modulator
+    differ from revolution to revolution, so over that memory it tells neighbouring
+    chambers apart even though their strokes overlap. A fast test asks of every chamber
+    whether the residuals since a short while (``window``) carry its stroke signature
+    with a deficit: per chamber the least-squares deficit delta_c and its statistic
+    T_c = A_c^2 / (B_c sigma^2) (the generalised likelihood ratio of "c delivers
+    less since then"); the chamber with the largest T_c is declared failed when T_c >
+    ``evidence``, delta_c < ``threshold`` - 1 and at least ``strikes`` of its strokes
+    went in. The largest, not every one above: a dead chamber's deficit shows partly on
+    its neighbours' signatures too, and once it is explained the rest start again. A
+    failed chamber's fraction is then frozen at its estimate and the slow fit goes on
+    without it.
+
+    ``profiles``: (pump, motor) per-sample stroke fractions (``stroke_profiles``).
+    """
+
+    def __init__(self, params: Params, profiles: tuple[np.ndarray, np.ndarray], *,
+                 threshold: float = 0.5,
+                 strikes: int = 2, forgetting: float = 0.99,
+                 evidence: float = 3.0, recover: float = 0.8, prior: float = 0.01,
+                 acc_gain: float = 0.2, warmup_s: float = 2.0, margin: float = 0.3
+                 ) -> None:
+        c, a, o, d = params.cylinder, params.accumulator, params.oil, params.ddm
+        if not (0.0 < forgetting < 1.0 and strikes >= 1 and evidence > 0.0):
+            raise ValueError("health: forgetting in (0, 1), strikes >= 1, evidence > 0")
+        self.n = n = d.chambers_per_bank
+        self.ts = d.sample_period_s
+        pump, motor = (np.asarray(x, dtype=float) for x in profiles)
+        self.L = len(pump)
+        # by mode: PUMP (1) and MOTOR (-1) index their own profile
+        self.prof = {PUMP: pump, MOTOR: motor}
+        self._e2 = {PUMP: float(pump @ pump), MOTOR: float(motor @ motor)}
+        self.vd = (d.displacement_piston_bank_m3, d.displacement_rod_bank_m3)
+        self.area = (c.area_piston_m2, c.area_rod_m2)
+        self.dead = (c.dead_volume_piston_m3, c.dead_volume_rod_m3)
+        self.beta = (c.bulk_modulus_max_pa, o.air_fraction, o.air_reference_pressure_pa,
+                     o.air_polytropic_exponent)
+        self.patm = o.atmospheric_pressure_pa
+        self.kv = a.line_coefficient_m3_per_s_sqrt_pa
+        self.dpl2 = d.laminar_pressure_pa ** 2
+        self.acc = ((a.volume_piston_m3, a.precharge_piston_pa),
+                    (a.volume_rod_m3, a.precharge_rod_pa))
+        self.kappa = a.gas_exponent
+        self.p_acc: list[float] | None = None   # the accumulators' pressures (Pa, gauge)
+        self.acc_gain = acc_gain
+        self.threshold, self.strikes_needed, self.recover = threshold, strikes, recover
+        self.lam, self.h, self.margin = forgetting, evidence, margin
+        #: at most this many failed chambers per bank (more is the model's error), and no
+        #: judgement while the bank's median fraction is below ``min_median``
+        self.max_failed = n // 4
+        self.min_median = 0.6
+        self.max_spread = 0.3       # interquartile range of the healthy chambers' fractions
+        self.max_stroke_se = 0.25   # standard error of one stroke's share
+        self.unfit = [0, 0]   # tests skipped because the bank's median was that low
+        self.warmup = round(warmup_s / self.ts)
+        # no bias term: at full duty a dead chamber's deficit has a mean that a bias would
+        # take at once, and what it left would point at the wrong chamber; a common model
+        # error moves every chamber's fraction alike and the test is against their median
+        m = n
+        self.theta = np.ones((2, m))
+        # the slow fit in information form: R = sum lam^age phi phi^T, r = sum ... phi y
+        self.R = np.zeros((2, m, m))
+        self.r = np.zeros((2, m))
+        self._eps = np.eye(m) * prior
+        self._eps_prior = np.ones(n) * prior
+        self._phi = np.zeros(m)
+        self.var = np.full(2, 0.1 ** 2)   # the residual's variance per sample, per bank
+        self.var_gain = 1.0 / 500
+        # the strokes whose delivery is under way: (sample decided, chamber, mode)
+        self.strokes: tuple[deque, deque] = (deque(), deque())
+        self.resid: tuple[deque, deque] = (deque(maxlen=self.L + 2),
+                                           deque(maxlen=self.L + 2))
+        self.failed = np.zeros((2, n), dtype=bool)
+        self.weak = np.zeros((2, n), dtype=int)      # weak strokes in a row, per chamber
+        self.last_z = np.ones((2, n))                # the last stroke's delivered share
+        self.count = np.zeros((2, n), dtype=int)   # strokes completed, per chamber
+        # the samples each chamber was decided to stroke at, the last 1024 (reports)
+        self.decided = [[deque(maxlen=1024) for _ in range(n)] for _ in (0, 1)]
+        self.events: list[Failure] = []
+        self._last: tuple[float, float, float] | None = None
+        self.k = -1
+        self.fits = 0
+
+    # -- the oil balance --------------------------------------------------------------
+    def _capacity(self, bank: int, x: float, p: float) -> float:
+        """The cylinder side's oil capacity dV/dp (m^3/Pa) at position x and pressure p."""
+        vol = self.dead[bank] + (self.area[0] * x if bank == 0 else -self.area[1] * x)
+        beta = bulk_modulus(p + self.patm, *self.beta)
+        return max(vol, 1e-6) / beta
+
+    def _gas_capacity(self, b: int, p: float) -> float:
+        """dV_oil/dp (m^3/Pa) of accumulator b at gauge pressure p (0 while empty)."""
+        v, pre = self.acc[b]
+        if p <= pre:
+            return 0.0
+        pa, p0a = p + self.patm, pre + self.patm
+        return v * (p0a / pa) ** (1.0 / self.kappa) / (self.kappa * pa)
+
+    def delivered(self, x0: float, p0: tuple[float, float], x1: float,
+                  p1: tuple[float, float]) -> tuple[float, float]:
+        """Volume (m^3) each bank delivered into its side between two samples; carries
+        the accumulator pressures over the interval."""
+        dx = x1 - x0
+        out = []
+        pacc = self.p_acc
+        assert pacc is not None
+        for b in (0, 1):
+            pm = 0.5 * (p0[b] + p1[b])
+            geo = self.area[0] * dx if b == 0 else -self.area[1] * dx
+            comp = self._capacity(b, 0.5 * (x0 + x1), pm) * (p1[b] - p0[b])
+            q = orifice_flow(self.kv, pm - pacc[b], self.dpl2)
+            c = self._gas_capacity(b, pacc[b])
+            if c > 0.0:
+                pacc[b] += self.ts * q / c
+            elif q > 0.0:   # an empty accumulator takes oil once the line is above it
+                pacc[b] = min(pm, self.acc[b][1] + 1.0)
+            else:
+                q = 0.0     # ... and gives none
+            out.append(geo + comp + self.ts * q)
+        return out[0], out[1]
+
+    # -- per sample ---------------------------------------------------------------------
+    def update(self, k: int, p_piston: float, p_rod: float, x: float,
+               applied: tuple[int, int], p_acc: tuple[float, float] | None = None
+               ) -> list[Failure]:
+        """The measurement of sample k (SI, gauge), the modes applied at sample k (piston,
+        rod: PUMP, IDLE or MOTOR), and the accumulator pressures when a reading of them
+        came with this sample (else they are carried)."""
+        events: list[Failure] = []
+        last = self._last
+        self._last = (x, p_piston, p_rod)
+        if self.p_acc is None:
+            self.p_acc = [p_piston, p_rod]    # at rest the accumulators sit at the lines
+        if p_acc is not None and all(map(math.isfinite, p_acc)):
+            # a reading corrects the carried pressure by a share: its noise, through the
+            # steep orifice law at a small line drop, would dominate the balance
+            a = self.acc_gain
+            for b in (0, 1):
+                self.p_acc[b] += a * (float(p_acc[b]) - self.p_acc[b])
+        if last is not None and k == self.k + 1 and all(map(math.isfinite, self._last)):
+            y = self.delivered(last[0], (last[1], last[2]), x, (p_piston, p_rod))
+            for b in (0, 1):
+                events += self._fit(b, k, y[b] / self.vd[b])
+        elif last is not None and k != self.k + 1:
+            for q in self.strokes:   # a gap: what was under way cannot be attributed
+                q.clear()
+        self.k = k
+        for b in (0, 1):
+            if applied[b] != IDLE:
+                c = decision_chamber(k, self.n, applied[b])
+                self.strokes[b].append((k, c, applied[b]))
+                self.decided[b][c].append(k)
+        self.events += events
+        return events
+
+    def _fit(self, b: int, k: int, y: float) -> list[Failure]:
+        """Bank b's interval [k-1, k] (y in units of V_d): its residual against the slow
+        fit into both fits, then the test."""
+        n = self.n
+        phi = self._phi
+        phi[:] = 0.0
+        q = self.strokes[b]
+        done = []
+        for j, c, mode in q:
+            i = k - 1 - j
+            if 0 <= i < self.L:
+                phi[c] += mode * self.prof[mode][i]
+            if i >= self.L - 1:
+                done.append((j, c, mode))
+        res = y - float(phi @ self.theta[b])
+        self.resid[b].append((k, res))
+        self.var[b] += self.var_gain * (min(res * res, 25.0 * self.var[b]) - self.var[b])
+        # the slow fit learns the healthy chambers and the bias; a failed chamber's
+        # fraction is frozen (its column carries its known part into y)
+        fz = self.failed[b]
+        yf = y
+        if fz.any():
+            yf = y - float(phi[:n][fz] @ self.theta[b, :n][fz])
+            phi[:n][fz] = 0.0
+        R, r = self.R[b], self.r[b]
+        R *= self.lam
+        R += np.outer(phi, phi)
+        r *= self.lam
+        r += phi * yf
+        events = []
+        for j, c, mode in done:
+            q.remove((j, c, mode))
+            self.count[b, c] += 1
+            z = self._stroke_share(b, j, c, mode)
+            self.last_z[b, c] = z
+            # against what the bank's other chambers delivered in their last strokes:
+            # a moment when the balance misses for every chamber alike (an accumulator
+            # that is not the model's emptying) weakens none of them
+            now = _median([z for z, f in zip(self.last_z[b].tolist(),
+                                             self.failed[b].tolist(), strict=True) if not f])
+            now = max(now, 0.2)
+            if self.failed[b, c]:
+                events += self._probe_result(b, c, z / now, k)
+            else:
+                weak = z < self.threshold * now
+                self.weak[b, c] = self.weak[b, c] + 1 if weak else 0
+        if done:
+            th = np.linalg.solve(R + self._eps, r + self._eps_prior)
+            th[:n][fz] = self.theta[b, :n][fz]
+            self.theta[b] = th
+            self.fits += 1
+            if k >= self.warmup:
+                events += self._test(b, k)
+        return events
+
+    def _reference(self, b: int) -> float:
+        """The bank's median fraction over its healthy chambers (at least 0.2)."""
+        th = [t for t, f in zip(self.theta[b].tolist(), self.failed[b].tolist(), strict=True)
+              if not f]
+        return max(_median(th), 0.05)
+
+    def _test(self, b: int, k: int) -> list[Failure]:
+        """Declare at most one chamber of bank b: among those whose own last ``strikes``
+        strokes were weak, the one the fit says delivers least, if the fit puts it below
+        ``threshold`` of the median by ``evidence`` of its standard errors."""
+        cand = (~self.failed[b]) & (self.weak[b] >= self.strikes_needed)
+        if not cand.any() or self.failed[b].sum() >= self.max_failed:
+            return []
+        th = self.theta[b, :self.n]
+        ref = self._reference(b)
+        spread = np.subtract(*np.percentile(th[~self.failed[b]], [75, 25]))
+        if (ref < self.min_median or spread > self.max_spread
+                or math.sqrt(self.var[b] / self._e2[PUMP]) > self.max_stroke_se):
+            # the bank's chambers read low alike, or spread widely, or one stroke's share
+            # is too uncertain: the balance does not fit this rig well enough to judge a
+            # chamber (a model error, e.g. an accumulator that is not the design's, or
+            # pressure noise through the steep orifice law at a small line drop)
+            self.unfit[b] += 1
+            return []
+        se = np.sqrt(self.var[b] * np.diag(np.linalg.inv(self.R[b] + self._eps)))
+        cand &= (self.threshold * ref - th) > self.h * se
+        if not cand.any():
+            return []
+        c = int(np.flatnonzero(cand)[np.argmin(th[cand])])
+        ref = self._reference(b)
+        z = float(th[c]) / ref
+        if z >= self.threshold:
+            return []
+        # not while the fit cannot yet tell it from a neighbour in time (strokes a sample
+        # or two apart overlap almost wholly): a healthy-looking neighbour within
+        # ``margin`` of it means wait for more strokes
+        for dc in (-2, -1, 1, 2):
+            o = (c + dc) % self.n
+            zo = float(th[o]) / ref
+            if not self.failed[b, o] and self.threshold <= zo < z + self.margin:
+                return []
+        self.failed[b, c] = True
+        self.theta[b, c] = max(float(th[c]), 0.0)
+        strokes = int(self.weak[b, c])
+        sig = (self.threshold * ref - float(th[c])) / float(se[c])
+        return [Failure(b, c, k, k * self.ts, f"delivers {z:.2f} of the bank's median "
+                        f"({strokes} weak strokes in a row; {sig:.1f} standard errors "
+                        "below half)", strokes)]
+
+    def _stroke_share(self, b: int, j: int, c: int, mode: int) -> float:
+        """What one complete stroke of chamber c (decided at sample j) delivered, as a
+        share of its bank's median: the chamber's fraction in the slow fit plus the
+        matched filter of the residuals over its window (so it does not matter how much of
+        a change the slow fit has learnt already)."""
+        acc = 0.0
+        prof = self.prof[mode]
+        for kk, rr in self.resid[b]:
+            i = kk - 1 - j
+            if 0 <= i < self.L:
+                acc += rr * prof[i]
+        delivered = float(self.theta[b, c]) + mode * acc / self._e2[mode]
+        return delivered / self._reference(b)
+
+    def _probe_result(self, b: int, c: int, z: float, k: int) -> list[Failure]:
+        """A failed chamber's probe stroke is complete: back in service if it delivered."""
+        ref = self._reference(b)
+        if z < self.recover:
+            self.theta[b, c] = max(z * ref, 0.0)
+            return []
+        self.failed[b, c] = False
+        self.weak[b, c] = 0
+        self.theta[b, c] = 1.0
+        return [Failure(b, c, k, k * self.ts, f"recovered: a probe stroke delivered {z:.2f} "
+                        "of the bank's median", 1)]
+
+    def fractions(self) -> dict[str, list[float]]:
+        """theta per chamber, per bank (the delivered fraction of the design volume)."""
+        return {BANK_NAMES[b]: [round(float(v), 3) for v in self.theta[b, :self.n]]
+                for b in (0, 1)}
+
+
+class ChamberGuard:
+    """The health monitor wired to a controller: after each step, the update, and for a
+    chamber declared failed its isolation (``isolate``; False: detect and report only, the
+    ``--no-isolation`` comparison), and every ``probe_revs`` revolutions a probe: the
+    chamber may stroke once more; a probe that delivers brings it back."""
+
+    def __init__(self, ctl, params: Params, *, isolate: bool = True, probe_revs: int = 50,
+                 **health_kw) -> None:
+        self.ctl = ctl
+        self.health = ChamberHealth(params, stroke_profiles(params), **health_kw)
+        self.isolating = isolate
+        self.n = self.health.n
+        self.probe_every = probe_revs * self.n
+        self._next_probe: dict[tuple[int, int], int] = {}
+
+    def after_step(self, k: int, p_piston: float, p_rod: float, x: float,
+                   applied: tuple[int, int], p_acc: tuple[float, float] | None = None
+                   ) -> list[Failure]:
+        """The measurement of sample k, the modes applied at k and the accumulator
+        pressures if a reading came with sample k, after the step of k."""
+        events = self.health.update(k, p_piston, p_rod, x, applied, p_acc)
+        for e in events:
+            failed = not e.reason.startswith("recovered")
+            if self.isolating:
+                self.ctl.isolate(e.bank, e.index, failed)
+            if failed:
+                self._next_probe[(e.bank, e.index)] = k + self.probe_every
+            else:
+                self._next_probe.pop((e.bank, e.index), None)
+        if self.isolating:
+            for key, due in self._next_probe.items():
+                if k >= due:   # a revolution in which its slot may take a stroke
+                    self.ctl.probe(key[0], key[1], k + self.n + 1)
+                    self._next_probe[key] = k + self.probe_every
+        return events
+
+    @property
+    def failed(self) -> list[dict[str, object]]:
+        """The chambers declared failed and not recovered, with their declaration."""
+        last: dict[tuple[int, int], Failure] = {}
+        for e in self.health.events:
+            last[(e.bank, e.index)] = e
+        return [e.as_dict() for e in last.values() if not e.reason.startswith("recovered")]
