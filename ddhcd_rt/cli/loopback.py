@@ -12,6 +12,7 @@ import threading
 import time
 
 from ddhcd_rt.config.args import (
+    add_rig_options,
     add_wire_time,
     bus_spec,
     log_file_or_dir,
@@ -42,7 +43,9 @@ def run(args: argparse.Namespace) -> int:
                        extra_ctl_args=(("--record", args.record) if args.record else ()),
                        shape=args.shape, timing_floor=args.timing_floor,
                        watch=(lambda bus: _Progress(bus, args.duration or 10.0))
-                       if on_tty else None)
+                       if on_tty else None,
+                       rig={k: getattr(args, k) for k in ("sensors", "seed", "specimen",
+                                                          "chamber_fault")})
     if burner is not None:
         out["stress"] = burner
     if args.record:
@@ -214,4 +217,5 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                         "the timing figures are then the floor this machine and bus give "
                         "any control law (no tracking, no offline run)")
     p.add_argument("--json", action="store_true")
+    add_rig_options(p)
     p.set_defaults(func=run)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ddhcd_rt.config.args import dumps, out_dir, positive_float, print_result
+from ddhcd_rt.config.args import add_rig_options, dumps, out_dir, positive_float, print_result
 
 log = logging.getLogger(__name__)
 
@@ -13,15 +13,21 @@ log = logging.getLogger(__name__)
 def run(args: argparse.Namespace) -> int:
     from ddhcd_rt.config.params import load_params
     from ddhcd_rt.control.gains import load
-    from ddhcd_rt.ops.simulate import plot, simulate
+    from ddhcd_rt.ops.simulate import plot, rig_setup, simulate
 
     params = load_params(args.config)
     gains = load(args.gains, params.fingerprint(), params.ddm.sample_period_s)
+    rig = rig_setup(args, params)
     res = simulate(params, gains, args.reference, args.duration, args.full_state, progress=True,
-                   shape=args.shape)
+                   shape=args.shape, rig=rig,
+                   health="detect" if args.no_isolation else "isolate")
     out = out_dir(args.out)
     m = dict(res.metrics)
     m["gains_id"] = gains.id
+    m.update(res.health)
+    for e in res.health["chambers_failed"]:
+        log.warning("chamber %s:%d declared failed at %.3f s: %s", e["bank"], e["index"],
+                    e["t_s"], e["reason"])
     (out / "metrics.json").write_text(dumps(m) + "\n")  # strict JSON: NaN -> null
     try:
         plot(res, str(out / "simulate.png"),
@@ -45,6 +51,10 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=positive_float, default=10.0, help="model seconds")
     p.add_argument("--full-state", action="store_true",
                    help="feed back the true plant state instead of the estimate")
+    p.add_argument("--no-isolation", action="store_true",
+                   help="detect and report failed chambers, but keep asking them to stroke "
+                        "(the comparison for the chamber health monitor)")
     p.add_argument("--out", metavar="DIR", default="out/simulate")
     p.add_argument("--json", action="store_true")
+    add_rig_options(p)
     p.set_defaults(func=run)

@@ -32,15 +32,20 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
              extra_ctl_args: tuple[str, ...] = (),
              startup_timeout_s: float = 900.0, shape: bool = False,
              timing_floor: bool = False,
-             watch: Callable[[str], AbstractContextManager[Any]] | None = None
-             ) -> dict[str, Any]:
+             watch: Callable[[str], AbstractContextManager[Any]] | None = None,
+             rig: dict[str, Any] | None = None) -> dict[str, Any]:
     """One loopback run and its summary (``report``, ``judge``). ``timing_floor``: the
     controller leaves its law out and commands every sample idle (``ddhcd run
     --timing-floor``): the timing figures are then the floor this machine and bus give any
     control law; nothing is tracked, so there is no offline run and no RMS target.
     ``watch(bus)``: a context entered while the nodes run (``ddhcd loopback``'s progress
-    line, a passive listener on the bus)."""
+    line, a passive listener on the bus). ``rig``: the emulated rig's ``sensors``,
+    ``seed``, ``specimen`` and ``chamber_fault`` (as ``config.args.add_rig_options``
+    parses them); the offline run plays the same rig."""
     why = "given"
+    rig_opts = {"sensors": "default", "seed": 0, "specimen": None, "chamber_fault": [],
+                **(rig or {})}
+    extra_rig_args = (*extra_rig_args, *rig_arguments(rig_opts))
     if shape:
         extra_ctl_args = (*extra_ctl_args, "--shape")
     if timing_floor:
@@ -83,14 +88,15 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
         out["steal_share"] = steal
         if offline:  # with the same gains (a design made for the config lives in tmp)
             out["offline_rms_position_error_m"] = offline_rms(
-                config, gains, reference, duration_s, cs.first_run_sample, shape)
+                config, gains, reference, duration_s, cs.first_run_sample, shape, rig_opts)
     return judge(out)
 
 
 # the targets of a real-time run: what the controller can hold through the
 # platform's stalls, measured on the nodes' own clocks
 TARGETS = {"idled_samples": 0, "command_latency_p99_us": 250.0,
-           "controller_time_p99_us": 100.0, "rms_vs_offline": 0.02}
+           "controller_time_p99_us": 100.0, "rms_vs_offline": 0.02,
+           "false_detections": 0}
 #: which targets are the run's tracking (the exit code follows them) and which are
 #: absolute times of this machine (said, not judged: a VM's floor is above them for any
 #: law; the ratios to the floor are the product's measure, docs/protocol.md "Figures")
@@ -136,6 +142,7 @@ def report(rs: dict[str, Any], cs: ControllerSummary, *, bus: str, why: str, loc
                      if "real-time:" in line],
         "rig_exit": rig_exit, "controller_exit": controller_exit,
         "controller": cs.to_dict(), "rig": rs,
+        **chamber_report(cs, rs),
     }
     floor = cs.timing_floor
     out["timing_floor"] = floor
@@ -146,6 +153,20 @@ def report(rs: dict[str, Any], cs: ControllerSummary, *, bus: str, why: str, loc
     if not out["worked"]:
         out["stderr"] = {k: v[-2000:] for k, v in stderr.items()}
     return out
+
+
+def chamber_report(cs: ControllerSummary, rs: dict[str, Any]) -> dict[str, Any]:
+    """What the controller's chamber health monitor declared, against what the rig really
+    had: ``false_detections`` are chambers declared with no fault of theirs started by
+    then; ``specimen`` and the faults are the rig's."""
+    started = {(f["bank"], f["index"]): f["sample"]
+               for f in rs.get("chamber_faults_started", [])}
+    false = [e for e in cs.chambers_failed
+             if (e["bank"], e["index"]) not in started
+             or e["sample"] < started[(e["bank"], e["index"])]]
+    return {"chambers_failed": cs.chambers_failed, "false_detections": false,
+            "health": cs.health, "specimen": rs.get("specimen"),
+            "chamber_faults": rs.get("chamber_faults", []), "sensors": rs.get("sensors")}
 
 
 def judge(out: dict[str, Any]) -> dict[str, Any]:
@@ -160,7 +181,8 @@ def judge(out: dict[str, Any]) -> dict[str, Any]:
     figures = {"idled_samples": out["deadline_misses"],
                "command_latency_p99_us": out["command_latency_us"]["p99"],
                "controller_time_p99_us": out["controller_compute_us"]["p99"],
-               "rms_vs_offline": rel}
+               "rms_vs_offline": rel,
+               "false_detections": len(out.get("false_detections") or [])}
     targets = {}
     for name, limit in TARGETS.items():
         v = figures[name]
@@ -172,17 +194,36 @@ def judge(out: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def rig_arguments(rig: dict[str, Any]) -> list[str]:
+    """``plant-emulator run``'s options for the rig of ``loopback(rig=...)``."""
+    out = ["--sensors", rig["sensors"], "--seed", str(rig["seed"])]
+    if rig.get("specimen") is not None:
+        out += ["--specimen", str(rig["specimen"])]
+    for f in rig.get("chamber_fault") or ():
+        out += ["--chamber-fault", f]
+    return out
+
+
 def offline_rms(config: str | None, gains_path: str | Path, reference: str | None,
-                duration_s: float, start_sample: int | None, shape: bool = False) -> float:
+                duration_s: float, start_sample: int | None, shape: bool = False,
+                rig: dict[str, Any] | None = None) -> float:
     """The same reference through ``simulate`` (lock-step, no CAN, measurements quantised
-    as on the wire), scored over the samples the HIL controller ran."""
-    from ddhcd_rt.ops.simulate import simulate
+    as on the wire) and the same rig, scored over the samples the HIL controller ran."""
+    from types import SimpleNamespace
+
+    from ddhcd_rt.ops.simulate import rig_setup, simulate
 
     params = load_params(config)
     g = load(gains_path, params.fingerprint(), params.ddm.sample_period_s)
+    setup = rig_setup(SimpleNamespace(**{"sensors": "default", "seed": 0, "specimen": None,
+                                         "chamber_fault": [], **(rig or {})}), params)
+    # the node's health monitor acts only on a chamber it declares failed: without a
+    # chamber fault the offline run leaves it out (the same decisions, in half the time)
     r = simulate(params, g, reference, duration_s, start_sample=start_sample or 0,
-                 wire=True, shape=shape)
-    return r.metrics["rms_position_error_run_m"]
+                 wire=True, shape=shape, rig=setup,
+                 health="isolate" if setup.faults else "off")
+    # the HIL controller books the error of what its sensors read: compare like with like
+    return r.metrics["rms_position_error_run_measured_m"]
 
 
 # -- what a person reads ------------------------------------------------------------------
@@ -193,12 +234,14 @@ MISSED_TARGET_EXIT = 6
 _TARGET_TEXT = {"idled_samples": ("idled samples", "", 0),
                 "command_latency_p99_us": ("command latency p99", " us", 0),
                 "controller_time_p99_us": ("controller time p99", " us", 0),
-                "rms_vs_offline": ("RMS against offline", " %", 1)}
+                "rms_vs_offline": ("RMS against offline", " %", 1),
+                "false_detections": ("chambers declared failed that had no fault", "", 0)}
 
 
 def verdict(out: dict[str, Any]) -> tuple[str, int]:
     """The run in one line and its exit code: ``OK`` (0) when it worked and met its
-    tracking targets (no sample idled, RMS within 2 % of offline), ``MISSED``
+    tracking targets (no sample idled, RMS within 2 % of offline, no healthy chamber
+    declared failed), ``MISSED``
     (``MISSED_TARGET_EXIT``) with each missed target's figure, or ``FAILED`` (1) with why
     it did not work. The absolute timing targets (``TIMING_TARGETS``) are said where
     missed, as this machine's, and leave the exit code alone; so does a host that stole
@@ -281,6 +324,14 @@ def summary_lines(out: dict[str, Any]) -> list[str]:
                     during_stream(out.get("controller", {}).get("transitions", []))
                     if state == "HOLD")
     add(f"{'holds':10s} {_counts(holds)}")
+    failed = out.get("chambers_failed") or []
+    spec = out.get("specimen") or {}
+    add(f"{'chambers':10s} " + (", ".join(f"{e['bank']}:{e['index']} failed at {e['t_s']:.2f} s"
+                                          for e in failed) or "none declared failed")
+        + f" (rig: sensors {out.get('sensors') or 'default'}"
+        + (f", specimen {spec.get('source')}" if spec else "")
+        + (f", {len(out.get('chamber_faults') or [])} chamber faults"
+           if out.get("chamber_faults") else "") + ")")
     rej = out.get("rejected_frames", {})
     add(f"{'rejected':10s} controller: {_counts(rej.get('controller', {}))}; rig: "
         f"{_counts(rej.get('rig', {}))}")

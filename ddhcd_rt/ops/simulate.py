@@ -20,10 +20,13 @@ from ddhcd_rt.control.law import Decisions, Sample
 from ddhcd_rt.runtime.service import make_controller
 from plant_emulator import kernel as K
 from plant_emulator.model import Plant
+from plant_emulator.specimen import RigSetup, rig_setup
+
+__all__ = ["RigSetup", "rig_setup", "simulate", "SimResult"]
 
 COLUMNS = ("t_s", "position_m", "reference_m", "velocity_m_s", "velocity_est_m_s",
            "pressure_piston_pa", "pressure_rod_pa", "u_piston", "u_rod", "ubar_piston",
-           "ubar_rod", "flow_piston_m3s", "flow_rod_m3s")
+           "ubar_rod", "flow_piston_m3s", "flow_rod_m3s", "position_measured_m")
 TRANSIENT_S = 1.0
 
 
@@ -35,6 +38,7 @@ class SimResult:
     decisions: np.ndarray | None = None     # ubar for sample k+1, per row k
     rod_pressure_reference_pa: float = math.nan
     snapshot: dict[str, float] | None = None  # the totals at ``snapshot_s``
+    health: dict[str, Any] = field(default_factory=dict)  # health_report
 
     def col(self, name: str) -> np.ndarray:
         return self.records[:, COLUMNS.index(name)]
@@ -59,7 +63,8 @@ def simulate(params: Params, gains: GainSet, reference: str | None = None,
              duration_s: float = 10.0, full_state: bool = False, progress: Any = False,
              start_sample: int = 0, wire: bool = False, shape: bool = False,
              controller_params: Params | None = None,
-             snapshot_s: float | None = None) -> SimResult:
+             snapshot_s: float | None = None, rig: RigSetup | None = None,
+             health: str = "off") -> SimResult:
     """Run the closed loop for ``duration_s`` and compute the metrics.
 
     ``controller_params``: what the controller believes (its reference and the flow check
@@ -70,10 +75,24 @@ def simulate(params: Params, gains: GainSet, reference: str | None = None,
     the HIL controller receives them. ``snapshot_s``: keep the plant's totals at the sample
     at that time too (``SimResult.snapshot``; a window's energies are the difference).
     ``progress``: True for a bar of its own on a terminal, or a bar (tqdm) of the
-    caller's that the run advances by its samples (several runs, one bar).
+    caller's that the run advances by its samples (several runs, one bar). ``rig``: the
+    rig that is not its model (a specimen, sensors, chamber faults); the controller keeps
+    ``params`` (the design's) and never sees the rig's.
     """
-    plant = Plant(params)
+    rig = rig or RigSetup()
+    rig_params = rig.rig_params(params)
+    plant = rig.plant(params)
+    sensors = rig.sensors(rig_params)
     ctl = make_controller(controller_params or params, gains, reference, shape)
+    guard = None
+    if health != "off":
+        from ddhcd_rt.control.health import ChamberGuard
+
+        guard = ChamberGuard(ctl, controller_params or params, isolate=health == "isolate")
+    applied = (0, 0)
+    from ddhcd_rt.wire import protocol as proto
+
+    acc_every = proto.Codec().every_samples(proto.ACCUMULATOR, plant.sample_period_s)
     codec = None
     if wire:
         from ddhcd_rt.wire.protocol import Codec
@@ -91,7 +110,8 @@ def simulate(params: Params, gains: GainSet, reference: str | None = None,
     for k in range(n):
         if k == k_snap:
             snapshot = plant.totals()
-        m = plant.measure()
+        m_true = plant.measure()
+        m = sensors.read(m_true)
         if codec is not None:
             p = codec.decode(codec.pressure(k, m.pressure_piston_pa, m.pressure_rod_pa, 0))
             x = codec.decode(codec.position(k, m.position_m, 0)).signals["Position"] * 1e-3
@@ -108,13 +128,23 @@ def simulate(params: Params, gains: GainSet, reference: str | None = None,
             d = ctl.step(s, true_state(plant, gains) if full_state else None)
             plant.set_decision(0, d.chamber_piston, d.mode_piston)
             plant.set_decision(1, d.chamber_rod, d.mode_rod)
+            if guard is not None:
+                # the accumulators' transducers come at the ACCUMULATOR frame's cycle
+                p_acc = ((m.pressure_acc_piston_pa, m.pressure_acc_rod_pa)
+                         if k % acc_every == 0 else None)
+                guard.after_step(k, s.pressure_piston_pa, s.pressure_rod_pa, s.position_m,
+                                 applied, p_acc)
+        applied = (d.mode_piston, d.mode_rod)
         v0 = plant.acc[K.A_VOL_P], plant.acc[K.A_VOL_R]
         plant.advance_samples(1)
         q = ((plant.acc[K.A_VOL_P] - v0[0]) / plant.sample_period_s,
              (plant.acc[K.A_VOL_R] - v0[1]) / plant.sample_period_s)
-        rec[k] = (m.time_s, s.position_m, ctl.ref(m.time_s), m.velocity_m_s,
-                  ctl.x_hat[2] * gains.norm[2], m.pressure_piston_pa, m.pressure_rod_pa,
-                  d.u_piston, d.u_rod, d.mode_piston, d.mode_rod, q[0], q[1])
+        # the true signals: what the rig did, whatever its sensors read
+        rec[k] = (m.time_s, s.position_m if sensors.ideal else m_true.position_m,
+                  ctl.ref(m.time_s), m.velocity_m_s,
+                  ctl.x_hat[2] * gains.norm[2], m_true.pressure_piston_pa,
+                  m_true.pressure_rod_pa,
+                  d.u_piston, d.u_rod, d.mode_piston, d.mode_rod, q[0], q[1], s.position_m)
         if bar is not None and k % 50 == 0:
             bar.update(50)
     if bar is not None and own_bar:
@@ -129,8 +159,44 @@ def simulate(params: Params, gains: GainSet, reference: str | None = None,
     res.metrics["reference_time_scale"] = float(getattr(ctl.ref, "s", 1.0))
     e_run = (res.col("position_m") - res.col("reference_m"))[start_sample:]
     res.metrics["rms_position_error_run_m"] = float(np.sqrt(np.mean(e_run ** 2)))
+    # as the controller saw it (its sensors' reading): what a HIL controller books
+    e_seen = (res.col("position_measured_m") - res.col("reference_m"))[start_sample:]
+    res.metrics["rms_position_error_run_measured_m"] = float(np.sqrt(np.mean(e_seen ** 2)))
     res.decisions = rec[:, [COLUMNS.index("ubar_piston"), COLUMNS.index("ubar_rod")]]
+    res.health = health_report(guard, plant, rig, params)
     return res
+
+
+def health_report(guard: Any, plant: Plant, rig: RigSetup, params: Params
+                  ) -> dict[str, Any]:
+    """What the chamber health monitor found, against what the rig really had: the
+    chambers declared failed, the detections of a chamber without a fault, and per
+    faulty chamber the strokes from its fault to its detection."""
+    out: dict[str, Any] = {"chambers_failed": [], "false_detections": [],
+                           "detection_delay_strokes": {}, **rig.as_dict(params)}
+    if guard is None:
+        out["health"] = "off"
+        return out
+    out["health"] = "isolate" if guard.isolating else "detect"
+    h = guard.health
+    faulty = {(b, i): s for s, b, i, _ in plant.faults_started}
+    for e in h.events:
+        if e.reason.startswith("recovered"):
+            continue
+        d = e.as_dict()
+        out["chambers_failed"].append(d)
+        if (e.bank, e.index) not in faulty or e.sample < faulty[(e.bank, e.index)]:
+            out["false_detections"].append(d)
+    for (b, i), s0 in faulty.items():
+        key = f"{('piston', 'rod')[b]}:{i}"
+        hit = [e for e in h.events if (e.bank, e.index) == (b, i) and e.sample >= s0
+               and not e.reason.startswith("recovered")]
+        out["detection_delay_strokes"][key] = (
+            sum(1 for j in h.decided[b][i] if s0 <= j <= hit[0].sample) if hit else None)
+    out["skipped_decisions"] = guard.ctl.skipped
+    out["fractions"] = h.fractions()
+    out["unjudged_tests"] = {"piston": h.unfit[0], "rod": h.unfit[1]}
+    return out
 
 
 def _moving_average(x: np.ndarray, n: int) -> np.ndarray:
