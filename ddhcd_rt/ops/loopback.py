@@ -125,6 +125,9 @@ def report(rs: dict[str, Any], cs: ControllerSummary, *, bus: str, why: str, loc
         "rig_lateness_us": rs["lateness_us"],
         "controller_compute_us": cs.compute_us,
         "controller_compute_phases_us": cs.compute_phases_us,
+        # the chamber health monitor's time per sample, after the command (not in the
+        # controller's time: off the critical path)
+        "controller_health_us": cs.health_us,
         "controller_compute_overruns": cs.compute_overruns,
         "caught_up": cs.caught_up,
         # the modelled CAN bus (--bitrate): its load and each id's wait for the wire
@@ -318,8 +321,10 @@ def summary_lines(out: dict[str, Any]) -> list[str]:
         if out.get("max_pressure_error_bar") is not None:
             text += f"; pressure max {out['max_pressure_error_bar']:.1f} bar"
         add(f"{'tracking':10s} {text}")
+    health = out.get("controller_health_us") or {}
     add(f"{'latency':10s} command {_us(out.get('command_latency_us'))}; controller "
-        f"{_us(out.get('controller_compute_us'))}")
+        f"{_us(out.get('controller_compute_us'))}"
+        + (f"; health monitor after it {_us(health)}" if health.get("n") else ""))
     holds = Counter(why for state, why in
                     during_stream(out.get("controller", {}).get("transitions", []))
                     if state == "HOLD")

@@ -116,3 +116,26 @@ def test_steal_is_read_from_the_kernels_cpu_line(tmp_path):
     b = cpu_ticks(str(f))
     assert steal_share(a, b) == (170 - 35) / (2000 - 1000)
     assert cpu_ticks(str(tmp_path / "none")) is None and steal_share(None, b) is None
+
+
+def test_a_healthy_chamber_declared_failed_misses_a_target_and_is_named():
+    from ddhcd_rt.ops.loopback import chamber_report
+    from ddhcd_rt.runtime.summary import ControllerSummary
+
+    declared = {"bank": "piston", "index": 4, "sample": 2100, "t_s": 4.2, "reason": "x",
+                "strokes": 2}
+    cs = ControllerSummary(gains_id="0", state="RUN", samples_run=1, last_sample=1,
+                           chambers_failed=[declared], health="isolate")
+    faulty = {"chamber_faults_started": [{"sample": 2500, "bank": "piston", "index": 4,
+                                          "kind": "slow"}], "specimen": {"source": "seed 3"}}
+    # declared before its fault started: false; after it: found
+    assert chamber_report(cs, faulty)["false_detections"] == [declared]
+    faulty["chamber_faults_started"][0]["sample"] = 2000
+    assert chamber_report(cs, faulty)["false_detections"] == []
+    out = _run()
+    out.update(chamber_report(cs, {"specimen": {"source": "seed 3"}}))
+    out = judge(out)
+    text, code = verdict(out)
+    assert code == MISSED_TARGET_EXIT and "had no fault 1 > 0" in text
+    body = "\n".join(summary_lines(out))
+    assert "piston:4 failed at 4.20 s" in body and "specimen seed 3" in body
