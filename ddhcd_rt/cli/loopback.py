@@ -40,7 +40,8 @@ def run(args: argparse.Namespace) -> int:
                        gains_path=args.gains, config=args.config, offline=not args.no_offline,
                        extra_rig_args=(("--wire-time", str(args.bitrate)) if args.bitrate
                                        else ()),
-                       extra_ctl_args=(("--record", args.record) if args.record else ()),
+                       extra_ctl_args=((("--record", args.record) if args.record else ())
+                                       + (("--no-health",) if args.no_health else ())),
                        shape=args.shape, timing_floor=args.timing_floor,
                        watch=(lambda bus: _Progress(bus, args.duration or 10.0))
                        if on_tty else None,
@@ -216,6 +217,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="the controller leaves its law out and commands every sample idle: "
                         "the timing figures are then the floor this machine and bus give "
                         "any control law (no tracking, no offline run)")
+    p.add_argument("--no-health", action="store_true",
+                   help="the controller without its chamber health monitor (its time "
+                        "compared)")
     p.add_argument("--json", action="store_true")
     add_rig_options(p)
     p.set_defaults(func=run)

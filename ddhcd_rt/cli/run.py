@@ -57,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
                       sample_timeout_s=args.sample_timeout, lockstep=args.lockstep,
                       timing_floor=args.timing_floor, record=args.record,
                       ready_fd=args.ready_fd,
-                      health="detect" if args.no_isolation else "isolate")
+                      health=("off" if args.no_health else
+                              "detect" if args.no_isolation else "isolate"))
     node = controller_node(params, ctl, bus_spec, source=source, store=store,
                            key_file=key_path(args.key, settings), opts=opts, notify=notify,
                            watchdog_interval_s=wd_interval)
@@ -111,6 +112,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-isolation", action="store_true",
                    help="the chamber health monitor detects and reports failed chambers "
                         "but keeps asking them to stroke (for comparison)")
+    p.add_argument("--no-health", action="store_true",
+                   help="no chamber health monitor at all (the loop's time without it)")
     p.add_argument("--timing-floor", action="store_true",
                    help="a diagnostic: leave the control law out and command every sample "
                         "idle (the load holds); the controller's time and the command "

@@ -35,7 +35,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ddhcd_rt.config.params import Params
-from ddhcd_rt.core.physics import bulk_modulus, orifice_flow
 from ddhcd_rt.core.timing import IDLE, MOTOR, PUMP, decision_chamber
 
 BANK_NAMES = ("piston", "rod")
@@ -122,17 +121,19 @@ class ChamberHealth:
                  threshold: float = 0.5,
                  strikes: int = 2, forgetting: float = 0.99,
                  evidence: float = 3.0, recover: float = 0.8, prior: float = 0.01,
-                 acc_gain: float = 0.2, warmup_s: float = 2.0, margin: float = 0.3
-                 ) -> None:
+                 acc_gain: float = 0.2, warmup_s: float = 2.0, margin: float = 0.3,
+                 batch: int = 10) -> None:
         c, a, o, d = params.cylinder, params.accumulator, params.oil, params.ddm
-        if not (0.0 < forgetting < 1.0 and strikes >= 1 and evidence > 0.0):
-            raise ValueError("health: forgetting in (0, 1), strikes >= 1, evidence > 0")
+        if not (0.0 < forgetting < 1.0 and strikes >= 1 and evidence > 0.0 and batch >= 2):
+            raise ValueError("health: forgetting in (0, 1), strikes >= 1, evidence > 0, "
+                             "batch >= 2")
         self.n = n = d.chambers_per_bank
         self.ts = d.sample_period_s
         pump, motor = (np.asarray(x, dtype=float) for x in profiles)
         self.L = len(pump)
         # by mode: PUMP (1) and MOTOR (-1) index their own profile
         self.prof = {PUMP: pump, MOTOR: motor}
+        self._prof_list = {PUMP: pump.tolist(), MOTOR: motor.tolist()}
         self._e2 = {PUMP: float(pump @ pump), MOTOR: float(motor @ motor)}
         self.vd = (d.displacement_piston_bank_m3, d.displacement_rod_bank_m3)
         self.area = (c.area_piston_m2, c.area_rod_m2)
@@ -167,13 +168,23 @@ class ChamberHealth:
         self.r = np.zeros((2, m))
         self._eps = np.eye(m) * prior
         self._eps_prior = np.ones(n) * prior
-        self._phi = np.zeros(m)
+        self._th = [self.theta[0].tolist(), self.theta[1].tolist()]  # as floats
+        #: the fit's matrices are updated once per this many samples (the banks in turn)
+        self.batch = batch
+        self._rows: tuple[list, list] = ([], [])    # (row {chamber: phi}, y) per sample
+        self._judged = [False, False]   # strokes judged since the last solve
+        # the sample from which each bank's batch is due (the banks half a batch apart);
+        # a caller short of time defers it (``update(defer=True)``) to a later sample
+        self._due = [batch, batch + batch // 2]
+        self._defer = False
+        self._ref = [1.0, 1.0]          # the bank's median fraction, as of the last solve
+        self._now = [1.0, 1.0]          # the median of the last strokes' shares, likewise
         self.var = np.full(2, 0.1 ** 2)   # the residual's variance per sample, per bank
         self.var_gain = 1.0 / 500
         # the strokes whose delivery is under way: (sample decided, chamber, mode)
         self.strokes: tuple[deque, deque] = (deque(), deque())
-        self.resid: tuple[deque, deque] = (deque(maxlen=self.L + 2),
-                                           deque(maxlen=self.L + 2))
+        self.resid: tuple[deque, deque] = (deque(maxlen=self.L + batch + 2),
+                                           deque(maxlen=self.L + batch + 2))
         self.failed = np.zeros((2, n), dtype=bool)
         self.weak = np.zeros((2, n), dtype=int)      # weak strokes in a row, per chamber
         self.last_z = np.ones((2, n))                # the last stroke's delivered share
@@ -189,7 +200,13 @@ class ChamberHealth:
     def _capacity(self, bank: int, x: float, p: float) -> float:
         """The cylinder side's oil capacity dV/dp (m^3/Pa) at position x and pressure p."""
         vol = self.dead[bank] + (self.area[0] * x if bank == 0 else -self.area[1] * x)
-        beta = bulk_modulus(p + self.patm, *self.beta)
+        bf, eps, p0, kap = self.beta
+        pa = max(p + self.patm, 1e3)
+        # core.physics.bulk_modulus, in floats (numpy's scalars cost ten times as much)
+        e = math.exp((p0 - pa) / bf)
+        rr = p0 / pa
+        beta = (((1.0 - eps) * e + eps * rr ** (1.0 / kap))
+                / ((1.0 - eps) / bf * e + eps / (kap * p0) * rr ** ((kap + 1.0) / kap)))
         return max(vol, 1e-6) / beta
 
     def _gas_capacity(self, b: int, p: float) -> float:
@@ -212,7 +229,8 @@ class ChamberHealth:
             pm = 0.5 * (p0[b] + p1[b])
             geo = self.area[0] * dx if b == 0 else -self.area[1] * dx
             comp = self._capacity(b, 0.5 * (x0 + x1), pm) * (p1[b] - p0[b])
-            q = orifice_flow(self.kv, pm - pacc[b], self.dpl2)
+            dp = pm - pacc[b]
+            q = self.kv * dp / math.sqrt(math.sqrt(dp * dp + self.dpl2))   # orifice_flow
             c = self._gas_capacity(b, pacc[b])
             if c > 0.0:
                 pacc[b] += self.ts * q / c
@@ -225,11 +243,13 @@ class ChamberHealth:
 
     # -- per sample ---------------------------------------------------------------------
     def update(self, k: int, p_piston: float, p_rod: float, x: float,
-               applied: tuple[int, int], p_acc: tuple[float, float] | None = None
-               ) -> list[Failure]:
+               applied: tuple[int, int], p_acc: tuple[float, float] | None = None,
+               defer: bool = False) -> list[Failure]:
         """The measurement of sample k (SI, gauge), the modes applied at sample k (piston,
         rod: PUMP, IDLE or MOTOR), and the accumulator pressures when a reading of them
-        came with this sample (else they are carried)."""
+        came with this sample (else they are carried). ``defer``: leave the batch (the
+        matrices, some 100-300 us) to a later sample; the per-sample part is tens of us."""
+        self._defer = defer
         events: list[Failure] = []
         last = self._last
         self._last = (x, p_piston, p_rod)
@@ -248,6 +268,7 @@ class ChamberHealth:
         elif last is not None and k != self.k + 1:
             for q in self.strokes:   # a gap: what was under way cannot be attributed
                 q.clear()
+
         self.k = k
         for b in (0, 1):
             if applied[b] != IDLE:
@@ -258,65 +279,96 @@ class ChamberHealth:
         return events
 
     def _fit(self, b: int, k: int, y: float) -> list[Failure]:
-        """Bank b's interval [k-1, k] (y in units of V_d): its residual against the slow
-        fit into both fits, then the test."""
-        n = self.n
-        phi = self._phi
-        phi[:] = 0.0
-        q = self.strokes[b]
-        done = []
+        """Bank b's interval [k-1, k] (y in units of V_d): what the strokes under way
+        should have delivered, the residual against the fit, kept for the batch. Plain
+        floats: this runs every sample; the matrices once per ``batch`` samples."""
+        q, L, prof = self.strokes[b], self.L, self._prof_list
+        th = self._th[b]
+        row: dict[int, float] = {}
+        pred = 0.0
         for j, c, mode in q:
             i = k - 1 - j
-            if 0 <= i < self.L:
-                phi[c] += mode * self.prof[mode][i]
-            if i >= self.L - 1:
-                done.append((j, c, mode))
-        res = y - float(phi @ self.theta[b])
+            if 0 <= i < L:
+                v = mode * prof[mode][i]
+                row[c] = row.get(c, 0.0) + v
+                pred += v * th[c]
+        res = y - pred
         self.resid[b].append((k, res))
-        self.var[b] += self.var_gain * (min(res * res, 25.0 * self.var[b]) - self.var[b])
-        # the slow fit learns the healthy chambers and the bias; a failed chamber's
-        # fraction is frozen (its column carries its known part into y)
-        fz = self.failed[b]
-        yf = y
-        if fz.any():
-            yf = y - float(phi[:n][fz] @ self.theta[b, :n][fz])
-            phi[:n][fz] = 0.0
-        R, r = self.R[b], self.r[b]
-        R *= self.lam
-        R += np.outer(phi, phi)
-        r *= self.lam
-        r += phi * yf
-        events = []
-        for j, c, mode in done:
-            q.remove((j, c, mode))
-            self.count[b, c] += 1
-            z = self._stroke_share(b, j, c, mode)
-            self.last_z[b, c] = z
-            # against what the bank's other chambers delivered in their last strokes:
-            # a moment when the balance misses for every chamber alike (an accumulator
-            # that is not the model's emptying) weakens none of them
-            now = _median([z for z, f in zip(self.last_z[b].tolist(),
-                                             self.failed[b].tolist(), strict=True) if not f])
-            now = max(now, 0.2)
-            if self.failed[b, c]:
-                events += self._probe_result(b, c, z / now, k)
-            else:
-                weak = z < self.threshold * now
-                self.weak[b, c] = self.weak[b, c] + 1 if weak else 0
-        if done:
-            th = np.linalg.solve(R + self._eps, r + self._eps_prior)
-            th[:n][fz] = self.theta[b, :n][fz]
-            self.theta[b] = th
-            self.fits += 1
-            if k >= self.warmup:
-                events += self._test(b, k)
+        events: list[Failure] = []
+        while q and k - 1 - q[0][0] >= L - 1:   # delivered all it will: judged now
+            events += self._judge(b, *q.popleft(), k)
+        v = self.var[b]
+        self.var[b] = v + self.var_gain * (min(res * res, 25.0 * v) - v)
+        self._rows[b].append((row, y))
+        if k >= self._due[b] and not self._defer:
+            self._due[b] = k + self.batch
+            events += self._batch_fit(b, k)
         return events
 
+    def _judge(self, b: int, j: int, c: int, mode: int, k: int) -> list[Failure]:
+        """One complete stroke of chamber c (decided at sample j): weak or not, against
+        what the bank's other chambers delivered in their last strokes (``_now``, as of
+        the last batch): a moment when the balance misses for every chamber alike (an
+        accumulator that is not the model's emptying) weakens none of them. A failed
+        chamber's stroke is a probe."""
+        self.count[b, c] += 1
+        z = self._stroke_share(b, j, c, mode)
+        self.last_z[b, c] = z
+        now = self._now[b]
+        if self.failed[b, c]:
+            return self._probe_result(b, c, z / now, k)
+        self.weak[b, c] = self.weak[b, c] + 1 if z < self.threshold * now else 0
+        self._judged[b] = True
+        return []
+
+    def _batch_fit(self, b: int, k: int) -> list[Failure]:
+        """The batch into the fit (R = lam^m R + the rows' outer products, each weighted
+        by its age); if strokes were judged meanwhile, the fit solved and the test."""
+        n, rows = self.n, self._rows[b]
+        m = len(rows)
+        events: list[Failure] = []
+        if m:
+            Phi = np.zeros((m, n))
+            Y = np.empty(m)
+            for i, (row, y) in enumerate(rows):
+                for c, v in row.items():
+                    Phi[i, c] = v
+                Y[i] = y
+            rows.clear()
+            fz = self.failed[b]
+            if fz.any():   # a failed chamber's fraction is frozen: its part is known
+                Y -= Phi[:, fz] @ self.theta[b, fz]
+                Phi[:, fz] = 0.0
+            w = self.lam ** np.arange(m - 1, -1, -1.0)
+            Pw = Phi * w[:, None]
+            decay = self.lam ** m
+            R, r = self.R[b], self.r[b]
+            R *= decay
+            R += Pw.T @ Phi
+            r *= decay
+            r += Pw.T @ Y
+        if self._judged[b]:
+            self._judged[b] = False
+            fz = self.failed[b]
+            th = np.linalg.solve(self.R[b] + self._eps, self.r[b] + self._eps_prior)
+            th[fz] = self.theta[b, fz]
+            self.theta[b] = th
+            self.fits += 1
+            self._ref[b] = self._median_healthy(self.theta[b], b, 0.05)
+            if k >= self.warmup:
+                events += self._test(b, k)
+            self._now[b] = self._median_healthy(self.last_z[b], b, 0.2)
+            self._th[b] = self.theta[b].tolist()   # a declaration may have set one
+        return events
+
+    def _median_healthy(self, values: np.ndarray, b: int, floor: float) -> float:
+        """The median of ``values`` over bank b's healthy chambers, at least ``floor``."""
+        return max(_median([v for v, f in zip(values.tolist(), self.failed[b].tolist(),
+                                              strict=True) if not f]), floor)
+
     def _reference(self, b: int) -> float:
-        """The bank's median fraction over its healthy chambers (at least 0.2)."""
-        th = [t for t, f in zip(self.theta[b].tolist(), self.failed[b].tolist(), strict=True)
-              if not f]
-        return max(_median(th), 0.05)
+        """The bank's median fraction over its healthy chambers (as of the last solve)."""
+        return self._ref[b]
 
     def _test(self, b: int, k: int) -> list[Failure]:
         """Declare at most one chamber of bank b: among those whose own last ``strikes``
@@ -327,7 +379,9 @@ class ChamberHealth:
             return []
         th = self.theta[b, :self.n]
         ref = self._reference(b)
-        spread = np.subtract(*np.percentile(th[~self.failed[b]], [75, 25]))
+        ok = sorted(v for v, f in zip(th.tolist(), self.failed[b].tolist(), strict=True)
+                    if not f)
+        spread = ok[(3 * len(ok)) // 4] - ok[len(ok) // 4] if ok else 0.0   # about the IQR
         if (ref < self.min_median or spread > self.max_spread
                 or math.sqrt(self.var[b] / self._e2[PUMP]) > self.max_stroke_se):
             # the bank's chambers read low alike, or spread widely, or one stroke's share
@@ -367,7 +421,7 @@ class ChamberHealth:
         matched filter of the residuals over its window (so it does not matter how much of
         a change the slow fit has learnt already)."""
         acc = 0.0
-        prof = self.prof[mode]
+        prof = self._prof_list[mode]
         for kk, rr in self.resid[b]:
             i = kk - 1 - j
             if 0 <= i < self.L:
@@ -409,11 +463,12 @@ class ChamberGuard:
         self._next_probe: dict[tuple[int, int], int] = {}
 
     def after_step(self, k: int, p_piston: float, p_rod: float, x: float,
-                   applied: tuple[int, int], p_acc: tuple[float, float] | None = None
-                   ) -> list[Failure]:
+                   applied: tuple[int, int], p_acc: tuple[float, float] | None = None,
+                   defer: bool = False) -> list[Failure]:
         """The measurement of sample k, the modes applied at k and the accumulator
-        pressures if a reading came with sample k, after the step of k."""
-        events = self.health.update(k, p_piston, p_rod, x, applied, p_acc)
+        pressures if a reading came with sample k, after the step of k (``defer``: the
+        caller is short of time, ``ChamberHealth.update``)."""
+        events = self.health.update(k, p_piston, p_rod, x, applied, p_acc, defer)
         for e in events:
             failed = not e.reason.startswith("recovered")
             if self.isolating:

@@ -61,6 +61,11 @@ def _recorder(path: str) -> can.Listener:
 PHASES = ("take_in", "law_step", "plan", "encode", "send")
 
 
+#: the health monitor's batch runs only on a sample whose command went out within this
+#: share of the sample period since the sample came in
+HEALTH_SLACK = 0.4
+
+
 class ControllerNode(Node):
     """The controller on one bus: ``hil`` gives the loop's timing (the plans' reach, the
     valve margin, the resume and idled-hold rules); ``timeout_samples`` overrides its
@@ -337,9 +342,12 @@ class ControllerNode(Node):
             return
         acc = self._acc
         reading = acc[1] if acc is not None and acc[0] == prev.k & 0xFF else None
+        # the monitor's batch (its matrices) waits for a sample with time to spare: not
+        # when this one came in late in its period
+        late = time.monotonic() - self._clock.last_sample_t > HEALTH_SLACK * self.ts
         for e in self.health.after_step(prev.k, prev.pressure_piston_pa,
                                         prev.pressure_rod_pa, prev.position_m, modes,
-                                        reading):
+                                        reading, defer=late):
             log.warning("chamber %s:%d %s at sample %d: %s",
                         ("piston", "rod")[e.bank], e.index,
                         "recovered" if e.reason.startswith("recovered") else "failed",
