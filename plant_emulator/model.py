@@ -370,7 +370,7 @@ class Plant:
                 self._advance(at - self.step, tr[self.step - start:at - start]
                               if tr.shape[0] else tr, trace_bank, trace_chamber)
             self._start_fault(bank, i, kind, value)
-        if end > self.step:
+        if end > self.step or n_steps == 0:   # 0 steps: loads the compiled kernel (a warm-up)
             self._advance(end - self.step, tr[self.step - start:] if tr.shape[0] else tr,
                           trace_bank, trace_chamber)
 

@@ -179,8 +179,9 @@ def judge(out: dict[str, Any]) -> dict[str, Any]:
         return out
     rel = math.nan
     off = out.get("offline_rms_position_error_m")
-    if off:
-        rel = abs(out["rms_position_error_m"] - off) / off
+    rms = out.get("rms_position_error_m")
+    if off and rms is not None:   # a run that did not track has no ratio (not "worked")
+        rel = abs(rms - off) / off
     figures = {"idled_samples": out["deadline_misses"],
                "command_latency_p99_us": out["command_latency_us"]["p99"],
                "controller_time_p99_us": out["controller_compute_us"]["p99"],

@@ -161,3 +161,19 @@ def test_the_sensors_add_their_noise_offset_and_steps(params):
     assert again[0] == reads[0]
     q = 2 * math.pi / s.encoder_counts_per_rev
     assert reads[0].shaft_angle_rad / q == pytest.approx(round(reads[0].shaft_angle_rad / q))
+
+
+def test_advancing_no_step_still_calls_the_kernel(params, monkeypatch):
+    """The rig's warm-up (``advance_samples(0)``) loads the compiled kernel before its
+    clock starts: a first real sample that compiled it was half a second late."""
+    calls = []
+    real = K.advance
+
+    def spy(*a):
+        calls.append(a[-5])   # n_steps
+        return real(*a)
+
+    pl = Plant(params)
+    monkeypatch.setattr(K, "advance", spy)
+    pl.advance_samples(0)
+    assert calls == [0]
