@@ -87,7 +87,7 @@ class _Client:
     """What the server keeps for one tool (by its client id): its seeds, a download in
     progress and its staged set."""
 
-    __slots__ = ("seed", "seed_t", "replaced", "download", "staged", "t")
+    __slots__ = ("seed", "seed_t", "replaced", "download", "staged", "exited", "t")
 
     def __init__(self) -> None:
         self.seed: bytes | None = None
@@ -95,6 +95,7 @@ class _Client:
         self.replaced: bytes | None = None   # the seed a later seed request replaced
         self.download: _Download | None = None
         self.staged: GainSet | None = None
+        self.exited: str | None = None      # the id of the set its last exit staged
         self.t = time.monotonic()
 
     @property
@@ -322,17 +323,24 @@ class GainService:
         return self._yes(req, b"")
 
     def _exit(self, req: gp.Request) -> Reply:
-        """RequestTransferExit: the payload as announced, then every check; staged."""
+        """RequestTransferExit: the payload as announced, then every check; staged.
+
+        A 37 carries no MAC (anyone on the bus can send one under a tool's client id), so
+        it changes nothing it cannot finish: one before the whole payload is in leaves
+        the download as it was; one again after the set was staged answers the same.
+        The payload itself was announced, signed, by its SHA-256 (34)."""
         c = self.clients.get(req.client)
         dl = c.download if c else None
-        if dl is None:
-            return self._no(req, "request_sequence_error", "no download in progress")
         if req.rest:
             return self._no(req, "incorrect_length", "expected 37 CLIENT NONCE")
-        c.download = None
+        if dl is None:
+            if c is not None and c.staged is not None and c.exited == c.staged.id:
+                return self._yes(req, c.staged.id.encode())   # the same exit again
+            return self._no(req, "request_sequence_error", "no download in progress")
         if len(dl.buf) != dl.size:
             return self._no(req, "request_sequence_error",
                             f"{len(dl.buf)} of {dl.size} bytes received")
+        c.download = None
         if hashlib.sha256(dl.buf).digest() != dl.digest:
             return self._no(req, "request_out_of_range",
                             "the payload is not the one announced (SHA-256)")
@@ -340,7 +348,7 @@ class GainService:
             g = self.check(gp.unpack_gains(bytes(dl.buf)))
         except (GainError, ValueError) as exc:
             return self._no(req, "request_out_of_range", f"gain set refused: {exc}")
-        c.staged = g
+        c.staged, c.exited = g, g.id
         log.info("gain set %s passed every check; staged for tool %s", g.id, req.client.hex())
         return self._yes(req, g.id.encode())
 

@@ -471,3 +471,26 @@ def test_a_forged_answer_first_does_not_end_the_tools_wait(svc):
     with pytest.raises(gp.Refused) as ei:
         alone.send(alone.build(SEED))
     assert ei.value.nrc == "not_authentic" and alone.forged == 1
+
+
+def test_an_unsigned_exit_under_an_operators_id_loses_nothing(svc, soft_doc):
+    """A 37 (no MAC: anyone can send one under a tool's id, which is on the bus) before
+    the payload is in leaves the download as it was; after the operator's own exit, one
+    again answers the same staged set."""
+    op = _session(svc, key=svc.key_bytes)
+    payload = gp.pack_gains(soft_doc)
+    op.request(DOWNLOAD, gp.announce(payload), signed=True)
+    blocks = [payload[a:a + gp.BLOCK_BYTES] for a in range(0, len(payload), gp.BLOCK_BYTES)]
+    assert len(blocks) > 1
+    op.send(op.build(bytes([gp.SID_TRANSFER, 1]), gp.crc32(blocks[0]) + blocks[0]))
+    stranger = _session(svc, client=op.client)            # the id, no key
+    req = stranger.build(bytes([gp.SID_EXIT]))
+    pos, body = gp.open_response(req, svc.answer(req), None)
+    assert not pos and body[0] == gp.NRC["request_sequence_error"]
+    for i, block in enumerate(blocks[1:], start=2):       # the operator goes on
+        op.send(op.build(bytes([gp.SID_TRANSFER, i & 0xFF]), gp.crc32(block) + block))
+    assert op.send(op.build(bytes([gp.SID_EXIT]))).decode() == soft_doc["id"]
+    req = stranger.build(bytes([gp.SID_EXIT]))
+    pos, body = gp.open_response(req, svc.answer(req), None)
+    assert pos and body.decode() == soft_doc["id"]        # the same exit: nothing new
+    assert svc.clients[op.client].staged.id == soft_doc["id"]
