@@ -55,6 +55,7 @@ class GainSession:
         self.ignored = 0          # answers that were not for this tool's requests
         self.forged = 0           # answers to its requests that were not authentic
         self.resent = 0           # blocks sent again (changed on the way, or unanswered)
+        self.download_mac: bytes | None = None   # of its last accepted download request
 
     # -- requests -----------------------------------------------------------------------
     def build(self, head: bytes, body: bytes = b"", signed: bool = False,
@@ -96,6 +97,19 @@ class GainSession:
         raise TransferRefused("no_response", "no response from the controller (is it "
                                              "running on this bus?)")
 
+    def block(self, seq: int, data: bytes) -> bytes:
+        """A TransferData request for block ``seq`` of the download this tool's last
+        accepted download request (34) opened: its MAC under that download's session
+        key (gain_transfer.block_session)."""
+        if self.key is None or self.download_mac is None:
+            raise TransferRefused("request_sequence_error",
+                                  "no download of this tool to send a block of")
+        head = bytes([gp.SID_TRANSFER, seq & 0xFF])
+        nonce = os.urandom(gp.NONCE_LEN)
+        tag = gp.block_mac(gp.block_session(self.key, self.download_mac), head,
+                           self.client, nonce, data)
+        return gp.build_request(head, self.client, nonce, tag + data)
+
     def request(self, head: bytes, body: bytes = b"", signed: bool = False,
                 retry_on: tuple[str, ...] = ()) -> bytes:
         """Send a request, again (a new nonce, and a new seed if signed) while the answer
@@ -105,12 +119,19 @@ class GainSession:
         for attempt in range(tries):
             last = attempt == tries - 1
             wait = self.timeout if last else min(self.timeout, ANSWER_TIMEOUT_S)
+            req = self.build(head, body, signed)
             try:
-                return self.send(self.build(head, body, signed), timeout_s=wait)
+                out = self.send(req, timeout_s=wait)
             except TransferRefused as exc:
                 if exc.nrc not in retry_on or last:
                     raise
                 self.resent += 1
+                continue
+            if head[:1] == bytes([gp.SID_DOWNLOAD]):   # the session of its blocks
+                parsed = gp.parse_request(req)
+                assert parsed is not None
+                self.download_mac = parsed.rest[:gp.MAC_LEN]
+            return out
         raise AssertionError("unreachable")  # pragma: no cover
 
     def seed(self) -> bytes:
@@ -140,8 +161,7 @@ class GainSession:
         self.request(bytes([gp.SID_DOWNLOAD]), gp.announce(payload),
                      signed=True, retry_on=RESEND)
         for i, at in enumerate(range(0, len(payload), gp.BLOCK_BYTES)):
-            block = payload[at:at + gp.BLOCK_BYTES]
-            req = self.build(bytes([gp.SID_TRANSFER, (i + 1) & 0xFF]), gp.crc32(block) + block)
+            req = self.block(i + 1, payload[at:at + gp.BLOCK_BYTES])
             for attempt in range(BLOCK_TRIES):
                 try:
                     self.send(req, timeout_s=min(self.timeout, ANSWER_TIMEOUT_S))

@@ -73,13 +73,14 @@ class RateLimitedLog:
 class _Download:
     """A payload coming in blocks: announced size and SHA-256, what came so far."""
 
-    __slots__ = ("size", "digest", "buf", "seq", "last_crc", "t")
+    __slots__ = ("size", "digest", "session", "buf", "seq", "last_tag", "t")
 
-    def __init__(self, size: int, digest: bytes) -> None:
+    def __init__(self, size: int, digest: bytes, session: bytes) -> None:
         self.size, self.digest = size, digest
+        self.session = session    # the blocks' MAC key (gp.block_session)
         self.buf = bytearray()
         self.seq = 1              # the next block's sequence counter (UDS: from 1)
-        self.last_crc = b""
+        self.last_tag = b""
         self.t = time.monotonic()
 
 
@@ -293,33 +294,40 @@ class GainService:
         if not 0 < size <= gp.MAX_GAIN_BYTES:
             return self._no(req, "request_out_of_range",
                             f"size {size} outside 1..{gp.MAX_GAIN_BYTES} bytes")
-        self._client(req.client).download = _Download(size, body[4:])
+        assert self.key is not None   # _authentic passed
+        self._client(req.client).download = _Download(size, body[4:],
+                                                      gp.block_session(self.key, tag))
         return self._yes(req, gp.BLOCK_BYTES.to_bytes(2, "big"))
 
     def _transfer(self, req: gp.Request) -> Reply:
-        """TransferData: one block, checked by its CRC-32; a repeat of the last block (its
+        """TransferData: one block, checked by its MAC under the download's session key
+        (a changed or made-up block changes nothing); a repeat of the last block (its
         answer was lost) is acknowledged again and not appended."""
         c = self.clients.get(req.client)
         dl = c.download if c else None
         if dl is None or time.monotonic() - dl.t > SEED_LIFETIME_S:
             return self._no(req, "request_sequence_error",
                             "no download in progress for this tool: request one (34) first")
-        if len(req.rest) < 4 or len(req.rest) - 4 > gp.BLOCK_BYTES:
+        n_tag = gp.BLOCK_MAC_LEN
+        if len(req.rest) < n_tag or len(req.rest) - n_tag > gp.BLOCK_BYTES:
             return self._no(req, "incorrect_length",
-                            f"expected 36 SEQ CLIENT NONCE CRC32(4) DATA(<= {gp.BLOCK_BYTES})")
-        seq, crc, data = req.head[1], req.rest[:4], req.rest[4:]
-        if gp.crc32(data) != crc:
+                            f"expected 36 SEQ CLIENT NONCE BMAC({n_tag}) DATA(<= "
+                            f"{gp.BLOCK_BYTES})")
+        seq, tag, data = req.head[1], req.rest[:n_tag], req.rest[n_tag:]
+        if not hmac.compare_digest(tag, gp.block_mac(dl.session, req.head, req.client,
+                                                     req.nonce, data)):
             return self._no(req, "transfer_data_suspended",
-                            f"block {seq} arrived changed (CRC-32): send it again")
-        if seq == (dl.seq - 1) & 0xFF and crc == dl.last_crc:
-            return self._yes(req, b"")  # the same block again: already kept
+                            f"block {seq} arrived changed (its MAC does not match): send "
+                            "it again")
+        if seq == (dl.seq - 1) & 0xFF and tag == dl.last_tag:
+            return self._yes(req, b"")  # the same request again: already kept
         if seq != dl.seq:
             return self._no(req, "wrong_block_sequence_counter",
                             f"block {seq}, expected {dl.seq}")
         if len(dl.buf) + len(data) > dl.size:
             return self._no(req, "request_out_of_range", "more data than announced")
         dl.buf += data
-        dl.seq, dl.last_crc, dl.t = (dl.seq + 1) & 0xFF, crc, time.monotonic()
+        dl.seq, dl.last_tag, dl.t = (dl.seq + 1) & 0xFF, tag, time.monotonic()
         return self._yes(req, b"")
 
     def _exit(self, req: gp.Request) -> Reply:

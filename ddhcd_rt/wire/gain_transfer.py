@@ -16,7 +16,7 @@ request                                positive response (after CLIENT NONCE FLA
 22 D1 00 C N                           62 D1 00 ... JSON: active id, source, counters
 22 D1 02 C N                           62 D1 02 ... ZLIB(JSON): the active gain set
 34 C N MAC(32) SIZE(4) SHA256(32)      74 ... BLOCK(2): C may send SIZE bytes of a set
-36 SEQ C N CRC32(4) DATA               76 SEQ ...: block SEQ (1, 2, ..., 255, 0, 1...) kept
+36 SEQ C N BMAC(16) DATA              76 SEQ ...: block SEQ (1, 2, ..., 255, 0, 1...) kept
 37 C N                                 77 ... ID(12): the set (SHA-256 as announced)
                                        passed every check and is staged for C
 31 01 FF 00 C N MAC(32) ID(12)         71 01 FF 00 ... JSON: set ID (C's staged) active
@@ -24,10 +24,14 @@ request                                positive response (after CLIENT NONCE FLA
 =====================================  ==============================================
 
 A gain set goes in blocks of at most ``BLOCK_BYTES`` (UDS RequestDownload, TransferData,
-RequestTransferExit): each block is a short ISO-TP message with its own CRC-32, and one
-that arrives changed (a foreign frame got into it on a shared bus) is refused and sent
-again, so a stray frame costs one block, not the upload. The authenticated download
-request carries the size and SHA-256 of the whole payload; the exit checks both.
+RequestTransferExit): each block is a short ISO-TP message with its own MAC, BMAC =
+HMAC-SHA256(S, head | C | N | DATA) cut to 16 bytes, under the download's session key S =
+HMAC-SHA256(key, "ddhcd-gains-v2-block" | MAC of the accepted download request). A block
+that arrives changed (a foreign frame got into it on a shared bus) or that a node without
+the key made up is refused, changes nothing, and is sent again, so a stray frame costs one
+block, not the upload, and a stranger cannot put a block into another tool's download.
+The authenticated download request carries the size and SHA-256 of the whole payload; the
+exit checks both.
 
 FLAG is 1 when RMAC follows, else 0. A refusal is ``7F SID NRC C N FLAG`` then the
 reason as UTF-8 text (this project's addition to UDS), then RMAC. A request too short to
@@ -69,6 +73,8 @@ HEAD_LEN = {SID_SECURITY: 2, SID_READ: 3, SID_DOWNLOAD: 1, SID_TRANSFER: 2, SID_
 BLOCK_BYTES = 256   # payload bytes per TransferData block: 38 frames, ~40 ms at STmin 1 ms
 MAX_GAIN_BYTES = 1 << 20   # decompressed gain document, bytes (the default one is 27 kB)
 REQ_LABEL, RESP_LABEL = b"ddhcd-gains-v2", b"ddhcd-gains-v2-resp"
+BLOCK_LABEL = b"ddhcd-gains-v2-block"
+BLOCK_MAC_LEN = 16   # a block's MAC, cut (128 bits: no forgery in any transfer's life)
 
 NRC = {
     "service_not_supported": 0x11,
@@ -91,11 +97,11 @@ ISOTP_PARAMS: dict[str, Any] = {
     "stmin": 1, "blocksize": 16, "tx_padding": 0xCC, "tx_data_min_length": 8,
     "rx_flowcontrol_timeout": 1000, "rx_consecutive_frame_timeout": 1000,
 }
-#: the longest request (a TransferData block: 36 SEQ, CLIENT, NONCE, CRC-32, the block)
+#: the longest request (a TransferData block: 36 SEQ, CLIENT, NONCE, BMAC, the block)
 #: and the longest answer (a gain set read back, packed): what each side's ISO-TP
 #: receiver accepts. A First Frame that announces more is refused at once (overflow)
 #: and counted, before any buffer of that size is kept.
-MAX_REQUEST_BYTES = 2 + CLIENT_LEN + NONCE_LEN + 4 + BLOCK_BYTES
+MAX_REQUEST_BYTES = 2 + CLIENT_LEN + NONCE_LEN + BLOCK_MAC_LEN + BLOCK_BYTES
 MAX_ANSWER_BYTES = 3 + CLIENT_LEN + NONCE_LEN + 1 + MAX_GAIN_BYTES + MAC_LEN
 CONTROLLER_ISOTP = {**ISOTP_PARAMS, "max_frame_size": MAX_REQUEST_BYTES}
 TOOL_ISOTP = {**ISOTP_PARAMS, "max_frame_size": MAX_ANSWER_BYTES}
@@ -115,6 +121,19 @@ def mac(key: bytes, seed: bytes, head: bytes, client: bytes, nonce: bytes,
     identifier), the client id, the request nonce and the body."""
     return hmac.new(key, REQ_LABEL + seed + head + client + nonce + body,
                     hashlib.sha256).digest()
+
+
+def block_session(key: bytes, download_mac: bytes) -> bytes:
+    """The session key of one download: its blocks' MACs are under it (the download
+    request's own MAC, which only a holder of the key could make, names the session)."""
+    return hmac.new(key, BLOCK_LABEL + download_mac, hashlib.sha256).digest()
+
+
+def block_mac(session: bytes, head: bytes, client: bytes, nonce: bytes,
+              data: bytes) -> bytes:
+    """BMAC of a TransferData block: HMAC-SHA256 under the session key, 16 bytes."""
+    return hmac.new(session, head + client + nonce + data,
+                    hashlib.sha256).digest()[:BLOCK_MAC_LEN]
 
 
 def response_mac(key: bytes, resp: bytes) -> bytes:

@@ -77,18 +77,24 @@ def test_a_changed_block_is_sent_again_and_a_forged_one_refused(svc, soft_doc):
     tool.request(DOWNLOAD, gp.announce(payload), signed=True)
     block = payload[:gp.BLOCK_BYTES]
     changed = bytes([block[0] ^ 0x10]) + block[1:]
+    req = bytearray(tool.block(1, block))
+    req[-len(block)] ^= 0x10                       # changed on the way
     with pytest.raises(gp.Refused, match="arrived changed") as ei:
-        tool.request(bytes([gp.SID_TRANSFER, 1]), gp.crc32(block) + changed)
+        tool.send(bytes(req))
     assert ei.value.nrc == "transfer_data_suspended"
-    # an attacker who recomputes the CRC: the block is kept, but the exit checks the
-    # payload against the SHA-256 of the authenticated download request
-    tool.request(bytes([gp.SID_TRANSFER, 1]), gp.crc32(changed) + changed)
-    for i, at in enumerate(range(gp.BLOCK_BYTES, len(payload), gp.BLOCK_BYTES)):
-        b = payload[at:at + gp.BLOCK_BYTES]
-        tool.request(bytes([gp.SID_TRANSFER, i + 2]), gp.crc32(b) + b)
-    with pytest.raises(gp.Refused, match=r"not the one announced \(SHA-256\)"):
-        tool.request(bytes([gp.SID_EXIT]))
-    assert svc.active().id == DEFAULT["id"]
+    # a node without the key that makes up a block for this tool's download, with any
+    # MAC it can compute (the old CRC-32 was one): refused, and nothing of it kept
+    stranger = _session(svc, client=tool.client)
+    for tag in (gp.crc32(changed) + bytes(gp.BLOCK_MAC_LEN - 4),
+                gp.block_mac(os.urandom(32), bytes([gp.SID_TRANSFER, 1]), tool.client,
+                             bytes(gp.NONCE_LEN), changed)):
+        forged = stranger.build(bytes([gp.SID_TRANSFER, 1]), tag + changed)
+        pos, body = gp.open_response(forged, svc.answer(forged), None)
+        assert not pos and body[0] == gp.NRC["transfer_data_suspended"]
+    assert svc.clients[tool.client].download.buf == b""
+    for i, at in enumerate(range(0, len(payload), gp.BLOCK_BYTES)):
+        tool.send(tool.block(i + 1, payload[at:at + gp.BLOCK_BYTES]))
+    assert tool.send(tool.build(bytes([gp.SID_EXIT]))).decode() == soft_doc["id"]
 
 
 def _redo_id(doc):
@@ -482,13 +488,13 @@ def test_an_unsigned_exit_under_an_operators_id_loses_nothing(svc, soft_doc):
     op.request(DOWNLOAD, gp.announce(payload), signed=True)
     blocks = [payload[a:a + gp.BLOCK_BYTES] for a in range(0, len(payload), gp.BLOCK_BYTES)]
     assert len(blocks) > 1
-    op.send(op.build(bytes([gp.SID_TRANSFER, 1]), gp.crc32(blocks[0]) + blocks[0]))
+    op.send(op.block(1, blocks[0]))
     stranger = _session(svc, client=op.client)            # the id, no key
     req = stranger.build(bytes([gp.SID_EXIT]))
     pos, body = gp.open_response(req, svc.answer(req), None)
     assert not pos and body[0] == gp.NRC["request_sequence_error"]
     for i, block in enumerate(blocks[1:], start=2):       # the operator goes on
-        op.send(op.build(bytes([gp.SID_TRANSFER, i & 0xFF]), gp.crc32(block) + block))
+        op.send(op.block(i, block))
     assert op.send(op.build(bytes([gp.SID_EXIT]))).decode() == soft_doc["id"]
     req = stranger.build(bytes([gp.SID_EXIT]))
     pos, body = gp.open_response(req, svc.answer(req), None)
