@@ -27,7 +27,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--bus is required (or --write-layout FILE)")
 
     codec = proto.Codec()  # one compiled codec for the schemas and the decoder
-    server = LiveServer(args.port, args.host, args.mcap, codec=codec)
+    server = LiveServer(args.port, args.host, args.mcap, codec=codec,
+                        allowed_origins=tuple(args.allow_origin))
     dec = LiveDecoder(server.publish, codec)
     stop = False
 
@@ -67,6 +68,11 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                                                           "0: a free one)")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to serve on (default 127.0.0.1; 0.0.0.0 for other hosts)")
+    p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                   help="a web origin whose pages may connect (repeatable; e.g. "
+                        "https://app.foxglove.dev for Foxglove's web app). Default: none: "
+                        "only clients that send no Origin (the desktop app, scripts); a "
+                        "page of any other site in the operator's browser is refused")
     p.add_argument("--mcap", metavar="FILE.mcap", type=out_file,
                    help="also record every topic to this MCAP file")
     p.add_argument("--duration", type=positive_float, default=None, metavar="S",

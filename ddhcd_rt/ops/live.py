@@ -149,8 +149,11 @@ class LiveServer:
     ``mcap``, an MCAP file written by the same SDK)."""
 
     def __init__(self, port: int, host: str = "127.0.0.1", mcap: str | None = None,
-                 codec: proto.Codec | None = None) -> None:
+                 codec: proto.Codec | None = None, allowed_origins: tuple[str, ...] = ()
+                 ) -> None:
         import foxglove  # the `live` extra
+
+        from ddhcd_rt.ops.origin_gate import OriginGate
 
         self._fg = foxglove
         self.channels: dict[str, Any] = {}
@@ -161,18 +164,24 @@ class LiveServer:
         self.writer = foxglove.open_mcap(mcap, allow_overwrite=True) if mcap else None
         for topic, schema in self.schemas.items():  # advertised from the start
             self.channels[topic] = foxglove.Channel(topic, schema=schema)
+        # the SDK's server on an ephemeral loopback port, behind the Origin check on the
+        # user's address (the SDK has none: a page in the operator's browser could read
+        # every channel)
+        self.server = foxglove.start_server(name="ddhcd", host="127.0.0.1", port=0)
         try:
-            self.server = foxglove.start_server(name="ddhcd", host=host, port=port)
-        except RuntimeError as exc:  # the SDK's error: an address it cannot bind or find
+            self.gate = OriginGate(host, port, self.server.port, allowed_origins)
+        except OSError as exc:   # an address it cannot bind or find
+            self.server.stop()
             if self.writer is not None:
                 self.writer.close()
-            raise UsageError(f"cannot serve on {host}:{port}: {exc}") from None
-        self.port = self.server.port
+            raise UsageError(f"cannot serve on {host}:{port}: {exc.strerror or exc}") from None
+        self.port = self.gate.port
 
     def publish(self, topic: str, msg: dict[str, Any], t_ns: int) -> None:
         self.channels[topic].log(msg, log_time=t_ns)
 
     def close(self) -> None:
+        self.gate.close()
         self.server.stop()
         if self.writer is not None:
             self.writer.close()

@@ -93,3 +93,4 @@ def test_the_shipped_layout_is_the_generated_one_and_plots_only_served_fields():
         topic, field = path.rsplit(".", 1)
         assert field in schemas[topic]["properties"], path
     assert all(p in shipped.read_text() for p in paths)
+
