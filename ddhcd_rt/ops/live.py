@@ -151,9 +151,16 @@ class LiveServer:
     def __init__(self, port: int, host: str = "127.0.0.1", mcap: str | None = None,
                  codec: proto.Codec | None = None, allowed_origins: tuple[str, ...] = ()
                  ) -> None:
+        import socket
+
         import foxglove  # the `live` extra
 
         from ddhcd_rt.ops.origin_gate import OriginGate
+
+        try:   # an address that does not resolve: said before anything starts
+            socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+        except (socket.gaierror, UnicodeError) as exc:
+            raise UsageError(f"cannot serve on {host}:{port}: {exc}") from None
 
         self._fg = foxglove
         self.channels: dict[str, Any] = {}
