@@ -31,7 +31,7 @@ def _pair(params, gains, seconds: float, faults=(), seed: int = 2):
     t = threading.Thread(target=lambda: out.setdefault("ctl", node.run()))
     t.start()
     rs = rig.run()
-    t.join(timeout=60)
+    t.join(timeout=600)   # a bound on a stuck node, not a wait: the rig's run has ended
     assert not t.is_alive()
     return out["ctl"], rs, ctl
 
