@@ -177,6 +177,7 @@ class ChamberHealth:
         # a caller short of time defers it (``update(defer=True)``) to a later sample
         self._due = [batch, batch + batch // 2]
         self._defer = False
+        self._quiet_until = -1   # after a gap in the samples: no fit, no judgement before
         self._ref = [1.0, 1.0]          # the bank's median fraction, as of the last solve
         self._now = [1.0, 1.0]          # the median of the last strokes' shares, likewise
         self.var = np.full(2, 0.1 ** 2)   # the residual's variance per sample, per bank
@@ -268,6 +269,9 @@ class ChamberHealth:
         elif last is not None and k != self.k + 1:
             for q in self.strokes:   # a gap: what was under way cannot be attributed
                 q.clear()
+            # nor what the strokes decided in the gap deliver after it: no sample enters
+            # the fit, and no stroke decided before then is judged, for a stroke's length
+            self._quiet_until = k + self.L
 
         self.k = k
         for b in (0, 1):
@@ -295,8 +299,13 @@ class ChamberHealth:
         res = y - pred
         self.resid[b].append((k, res))
         events: list[Failure] = []
+        quiet = self._quiet_until
         while q and k - 1 - q[0][0] >= L - 1:   # delivered all it will: judged now
-            events += self._judge(b, *q.popleft(), k)
+            stroke = q.popleft()
+            if stroke[0] >= quiet:
+                events += self._judge(b, *stroke, k)
+        if k < quiet:
+            return events   # strokes of a gap still deliver: nothing to learn from this
         v = self.var[b]
         self.var[b] = v + self.var_gain * (min(res * res, 25.0 * v) - v)
         self._rows[b].append((row, y))

@@ -62,8 +62,9 @@ PHASES = ("take_in", "law_step", "plan", "encode", "send")
 
 
 #: the health monitor's batch runs only on a sample whose command went out within this
-#: share of the sample period since the sample came in
-HEALTH_SLACK = 0.4
+#: share of the sample period since the sample came in, and the monitor not at all on one
+#: whose command went out after HEALTH_SKIP of it
+HEALTH_SLACK, HEALTH_SKIP = 0.4, 0.6
 
 
 class ControllerNode(Node):
@@ -340,14 +341,21 @@ class ControllerNode(Node):
         k_app, modes = self._applied_at
         if prev is None or prev.k != s.k - 1 or k_app != prev.k:
             return
+        age = time.monotonic() - self._clock.last_sample_t
+        if age > HEALTH_SKIP * self.ts:
+            # the loop is behind: the monitor gives this sample up (the strokes under way
+            # are then not attributed: a gap, ChamberHealth.update) rather than the next
+            # sample its time
+            self.books.health_skipped += 1
+            self._hprev = None
+            return
         acc = self._acc
         reading = acc[1] if acc is not None and acc[0] == prev.k & 0xFF else None
         # the monitor's batch (its matrices) waits for a sample with time to spare: not
         # when this one came in late in its period
-        late = time.monotonic() - self._clock.last_sample_t > HEALTH_SLACK * self.ts
         for e in self.health.after_step(prev.k, prev.pressure_piston_pa,
                                         prev.pressure_rod_pa, prev.position_m, modes,
-                                        reading, defer=late):
+                                        reading, defer=age > HEALTH_SLACK * self.ts):
             log.warning("chamber %s:%d %s at sample %d: %s",
                         ("piston", "rod")[e.bank], e.index,
                         "recovered" if e.reason.startswith("recovered") else "failed",
@@ -519,7 +527,7 @@ class ControllerNode(Node):
                     if self.health is not None else "off"),
             chamber_fractions=(self.health.health.fractions() if self.health is not None
                                else {}),
-            health_us=percentiles(b.health_us))
+            health_us=percentiles(b.health_us), health_skipped=b.health_skipped)
 
 
 class _Books:
@@ -536,6 +544,7 @@ class _Books:
         # law's step, its plan, the command's encode, its send (the syscall's share)
         self.phase_us: deque[tuple[float, ...]] = deque(maxlen=HISTORY)
         self.health_us: deque[float] = deque(maxlen=HISTORY)   # the health monitor, us
+        self.health_skipped = 0   # samples the monitor gave up: the loop was behind
         self.errors: deque[float] = deque(maxlen=HISTORY)   # position error per RUN sample (m)
         self.pressure_errors: deque[float] = deque(maxlen=HISTORY)   # Pa
         self.decisions: deque[tuple[int, int, int]] = deque(maxlen=HISTORY)

@@ -58,6 +58,7 @@ class ControllerSummary:
     health: str = "off"
     chamber_fractions: dict[str, list[float]] = field(default_factory=dict)
     health_us: dict[str, float] = field(default_factory=dict)
+    health_skipped: int = 0                   # samples it gave up: the loop was behind
     node: str = "controller"
 
     def to_dict(self) -> dict[str, Any]:

@@ -115,3 +115,21 @@ def test_a_gap_in_the_samples_drops_what_was_under_way(params):
     h.update(5, 50e5, 45e5, 0.1, (IDLE, IDLE))   # samples 1-4 missing
     assert len(h.strokes[0]) == 0
     assert np.isfinite(h.theta).all()
+
+
+def test_after_a_gap_the_strokes_of_the_gap_are_not_held_against_anyone(params):
+    """The node gives samples up when the loop is behind: what the strokes decided then
+    deliver afterwards must neither enter the fit nor be held against a stroke."""
+    h = ChamberHealth(params, stroke_profiles(params))
+    for k in range(3):
+        h.update(k, 50e5, 45e5, 0.1, (IDLE, IDLE))
+    h.update(10, 50e5, 45e5, 0.1, (PUMP, IDLE))     # samples 3-9 given up
+    # the cylinder moves with what the gap's strokes deliver: no known stroke explains it
+    for k in range(11, 10 + h.L):
+        h.update(k, 50e5, 45e5, 0.1 + 1e-4 * (k - 10), (IDLE, IDLE))
+    assert len(h._rows[0]) == 2     # samples 1 and 2; nothing of the gap's aftermath
+    h.update(10 + h.L, 50e5, 45e5, 0.1 + 1e-4 * h.L, (IDLE, IDLE))
+    assert h.count.sum() == 0       # the stroke decided at 10 was not judged
+    # from here on the samples count again: this one went in, and with it the batch
+    # (due since sample 10) into the fit
+    assert not h._rows[0] and h._due[0] == 10 + h.L + h.batch
