@@ -341,7 +341,8 @@ class ControllerNode(Node):
         k_app, modes = self._applied_at
         if prev is None or prev.k != s.k - 1 or k_app != prev.k:
             return
-        age = time.monotonic() - self._clock.last_sample_t
+        # a rig in lock-step waits for the command: no sample is behind then
+        age = time.monotonic() - self._clock.last_sample_t if self.realtime else 0.0
         if age > HEALTH_SKIP * self.ts:
             # the loop is behind: the monitor gives this sample up (the strokes under way
             # are then not attributed: a gap, ChamberHealth.update) rather than the next
