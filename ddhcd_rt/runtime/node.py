@@ -173,7 +173,12 @@ class ControllerNode(Node):
         t = clk.last_sample_t or time.monotonic()
         msg = self.codec.valve_cmd(k, modes_p, modes_r, c)
         clk.phase[3] = time.perf_counter()
-        self.send(msg, deadline=t + self.ts - self.hil.valve_margin_s)
+        # a rig in lock-step waits for the command: a full queue is retried for a period
+        # from now, whatever the sample's age (on a slow host the age alone had used the
+        # time up, and each command met a full queue once and was given up)
+        deadline = (t + self.ts - self.hil.valve_margin_s if self.realtime
+                    else time.monotonic() + self.ts)
+        self.send(msg, deadline=deadline)
         clk.t_out = time.perf_counter()  # the command is out: the controller's time ends
         if self._flush_due is not None:
             self._flush_due()
