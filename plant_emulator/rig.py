@@ -32,7 +32,7 @@ import can
 
 from ddhcd_rt.config.params import Params
 from ddhcd_rt.core.stats import percentiles
-from ddhcd_rt.core.timing import IDLE, MOTOR, PUMP, motor_slot, pump_slot
+from ddhcd_rt.core.timing import BANK_NAMES, IDLE, MOTOR, PUMP, motor_slot, pump_slot
 from ddhcd_rt.wire import protocol as proto
 from ddhcd_rt.wire.bus import received_at
 from ddhcd_rt.wire.node import Node
@@ -426,7 +426,7 @@ class RigNode(Node):
             "final_position_m": m.position_m, "totals": self.plant.totals(),
             **self.rig.as_dict(self.params),
             "chamber_faults_started": [
-                {"sample": k, "bank": ("piston", "rod")[b], "index": i, "kind": kind}
+                {"sample": k, "bank": BANK_NAMES[b], "index": i, "kind": kind}
                 for k, b, i, kind in self.plant.faults_started],
             "wire": self.wire.report(time.monotonic()) if self.wire is not None else None,
         }

@@ -31,13 +31,12 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from ddhcd_rt.config.params import Params
-from ddhcd_rt.core.timing import IDLE, MOTOR, PUMP, decision_chamber
-
-BANK_NAMES = ("piston", "rod")
+from ddhcd_rt.core.timing import BANK_NAMES, IDLE, MOTOR, PUMP, decision_chamber
 
 
 @dataclass(frozen=True)
@@ -51,6 +50,7 @@ class Failure:
     t_s: float
     reason: str
     strokes: int          # its strokes from the first weak one to the declaration
+    recovered: bool = False   # True: a probe stroke brought it back
 
     def as_dict(self) -> dict[str, object]:
         return {"bank": BANK_NAMES[self.bank], "index": self.index, "sample": self.sample,
@@ -99,20 +99,17 @@ class ChamberHealth:
     """``update(k, ...)`` once per sample, with the measurement of sample k and the modes
     applied at sample k; returns the chambers declared failed or recovered at k.
 
-    Two fits per bank on the same residuals. A slow one (exponentially weighted least
-    squares, ``forgetting`` per sample: a memory of some 25 revolutions) learns what each
-    chamber delivers, theta_c, and the bias; the patterns of the delta-sigma modulator
-    differ from revolution to revolution, so over that memory it tells neighbouring
-    chambers apart even though their strokes overlap. A fast test asks of every chamber
-    whether the residuals since a short while (``window``) carry its stroke signature
-    with a deficit: per chamber the least-squares deficit delta_c and its statistic
-    T_c = A_c^2 / (B_c sigma^2) (the generalised likelihood ratio of "c delivers
-    less since then"); the chamber with the largest T_c is declared failed when T_c >
-    ``evidence``, delta_c < ``threshold`` - 1 and at least ``strikes`` of its strokes
-    went in. The largest, not every one above: a dead chamber's deficit shows partly on
-    its neighbours' signatures too, and once it is explained the rest start again. A
-    failed chamber's fraction is then frozen at its estimate and the slow fit goes on
-    without it.
+    Per bank an exponentially weighted least-squares fit (``forgetting`` per sample, in
+    information form with a weak ``prior`` at 1) learns what each chamber delivers,
+    theta_c; the delta-sigma modulator's patterns differ from revolution to revolution,
+    so over its memory the fit tells neighbouring chambers apart although their strokes
+    overlap. Each complete stroke is judged alone (``_stroke_share``): weak when it
+    delivered under ``threshold`` of what the bank's other chambers did in their last
+    strokes. A chamber whose own last ``strikes`` strokes were weak is declared failed
+    when the fit puts it ``evidence`` standard errors under ``threshold`` of the bank's
+    median and no healthy-looking neighbour in time is within ``margin`` of it
+    (``_test``, at most one a solve). Its fraction is then frozen and the fit goes on
+    without it; a probe stroke that delivers ``recover`` of the median brings it back.
 
     ``profiles``: (pump, motor) per-sample stroke fractions (``stroke_profiles``).
     """
@@ -131,8 +128,7 @@ class ChamberHealth:
         self.ts = d.sample_period_s
         pump, motor = (np.asarray(x, dtype=float) for x in profiles)
         self.L = len(pump)
-        # by mode: PUMP (1) and MOTOR (-1) index their own profile
-        self.prof = {PUMP: pump, MOTOR: motor}
+        # by mode: PUMP (1) and MOTOR (-1) index their own profile (floats: per sample)
         self._prof_list = {PUMP: pump.tolist(), MOTOR: motor.tolist()}
         self._e2 = {PUMP: float(pump @ pump), MOTOR: float(motor @ motor)}
         self.vd = (d.displacement_piston_bank_m3, d.displacement_rod_bank_m3)
@@ -161,12 +157,11 @@ class ChamberHealth:
         # no bias term: at full duty a dead chamber's deficit has a mean that a bias would
         # take at once, and what it left would point at the wrong chamber; a common model
         # error moves every chamber's fraction alike and the test is against their median
-        m = n
-        self.theta = np.ones((2, m))
-        # the slow fit in information form: R = sum lam^age phi phi^T, r = sum ... phi y
-        self.R = np.zeros((2, m, m))
-        self.r = np.zeros((2, m))
-        self._eps = np.eye(m) * prior
+        self.theta = np.ones((2, n))
+        # the fit in information form: R = sum lam^age phi phi^T, r = sum lam^age phi y
+        self.R = np.zeros((2, n, n))
+        self.r = np.zeros((2, n))
+        self._eps = np.eye(n) * prior
         self._eps_prior = np.ones(n) * prior
         self._th = [self.theta[0].tolist(), self.theta[1].tolist()]  # as floats
         #: the fit's matrices are updated once per this many samples (the banks in turn)
@@ -195,7 +190,6 @@ class ChamberHealth:
         self.events: list[Failure] = []
         self._last: tuple[float, float, float] | None = None
         self.k = -1
-        self.fits = 0
 
     # -- the oil balance --------------------------------------------------------------
     def _capacity(self, bank: int, x: float, p: float) -> float:
@@ -362,7 +356,6 @@ class ChamberHealth:
             th = np.linalg.solve(self.R[b] + self._eps, self.r[b] + self._eps_prior)
             th[fz] = self.theta[b, fz]
             self.theta[b] = th
-            self.fits += 1
             self._ref[b] = self._median_healthy(self.theta[b], b, 0.05)
             if k >= self.warmup:
                 events += self._test(b, k)
@@ -375,10 +368,6 @@ class ChamberHealth:
         return max(_median([v for v, f in zip(values.tolist(), self.failed[b].tolist(),
                                               strict=True) if not f]), floor)
 
-    def _reference(self, b: int) -> float:
-        """The bank's median fraction over its healthy chambers (as of the last solve)."""
-        return self._ref[b]
-
     def _test(self, b: int, k: int) -> list[Failure]:
         """Declare at most one chamber of bank b: among those whose own last ``strikes``
         strokes were weak, the one the fit says delivers least, if the fit puts it below
@@ -386,8 +375,8 @@ class ChamberHealth:
         cand = (~self.failed[b]) & (self.weak[b] >= self.strikes_needed)
         if not cand.any() or self.failed[b].sum() >= self.max_failed:
             return []
-        th = self.theta[b, :self.n]
-        ref = self._reference(b)
+        th = self.theta[b]
+        ref = self._ref[b]    # the bank's median fraction over its healthy chambers
         ok = sorted(v for v, f in zip(th.tolist(), self.failed[b].tolist(), strict=True)
                     if not f)
         spread = ok[(3 * len(ok)) // 4] - ok[len(ok) // 4] if ok else 0.0   # about the IQR
@@ -404,7 +393,6 @@ class ChamberHealth:
         if not cand.any():
             return []
         c = int(np.flatnonzero(cand)[np.argmin(th[cand])])
-        ref = self._reference(b)
         z = float(th[c]) / ref
         if z >= self.threshold:
             return []
@@ -436,24 +424,22 @@ class ChamberHealth:
             if 0 <= i < self.L:
                 acc += rr * prof[i]
         delivered = float(self.theta[b, c]) + mode * acc / self._e2[mode]
-        return delivered / self._reference(b)
+        return delivered / self._ref[b]
 
     def _probe_result(self, b: int, c: int, z: float, k: int) -> list[Failure]:
         """A failed chamber's probe stroke is complete: back in service if it delivered."""
-        ref = self._reference(b)
         if z < self.recover:
-            self.theta[b, c] = max(z * ref, 0.0)
+            self.theta[b, c] = max(z * self._ref[b], 0.0)
             return []
         self.failed[b, c] = False
         self.weak[b, c] = 0
         self.theta[b, c] = 1.0
         return [Failure(b, c, k, k * self.ts, f"recovered: a probe stroke delivered {z:.2f} "
-                        "of the bank's median", 1)]
+                        "of the bank's median", 1, recovered=True)]
 
     def fractions(self) -> dict[str, list[float]]:
         """theta per chamber, per bank (the delivered fraction of the design volume)."""
-        return {BANK_NAMES[b]: [round(float(v), 3) for v in self.theta[b, :self.n]]
-                for b in (0, 1)}
+        return {BANK_NAMES[b]: [round(float(v), 3) for v in self.theta[b]] for b in (0, 1)}
 
 
 class ChamberGuard:
@@ -479,13 +465,12 @@ class ChamberGuard:
         caller is short of time, ``ChamberHealth.update``)."""
         events = self.health.update(k, p_piston, p_rod, x, applied, p_acc, defer)
         for e in events:
-            failed = not e.reason.startswith("recovered")
             if self.isolating:
-                self.ctl.isolate(e.bank, e.index, failed)
-            if failed:
-                self._next_probe[(e.bank, e.index)] = k + self.probe_every
-            else:
+                self.ctl.isolate(e.bank, e.index, not e.recovered)
+            if e.recovered:
                 self._next_probe.pop((e.bank, e.index), None)
+            else:
+                self._next_probe[(e.bank, e.index)] = k + self.probe_every
         if self.isolating:
             for key, due in self._next_probe.items():
                 if k >= due:   # a revolution in which its slot may take a stroke
@@ -494,9 +479,29 @@ class ChamberGuard:
         return events
 
     @property
+    def mode(self) -> str:
+        """"isolate" or "detect" (``--no-isolation``)."""
+        return "isolate" if self.isolating else "detect"
+
+    @property
     def failed(self) -> list[dict[str, object]]:
         """The chambers declared failed and not recovered, with their declaration."""
         last: dict[tuple[int, int], Failure] = {}
         for e in self.health.events:
             last[(e.bank, e.index)] = e
-        return [e.as_dict() for e in last.values() if not e.reason.startswith("recovered")]
+        return [e.as_dict() for e in last.values() if not e.recovered]
+
+    def failed_masks(self) -> tuple[int, int]:
+        """Per bank, bit i set when chamber i is failed (CTRL_INFO's FailedPiston/Rod)."""
+        f = self.health.failed
+        return (sum(1 << int(i) for i in np.flatnonzero(f[0])),
+                sum(1 << int(i) for i in np.flatnonzero(f[1])))
+
+
+def false_detections(declared: list[dict[str, Any]], started: dict[tuple[str, int], int]
+                     ) -> list[dict[str, Any]]:
+    """Of the chambers ``declared`` failed ({bank, index, sample, ...}), those that had no
+    fault by then: ``started`` maps (bank name, index) to the sample its fault started."""
+    return [e for e in declared
+            if (e["bank"], e["index"]) not in started
+            or e["sample"] < started[(e["bank"], e["index"])]]

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 PUMP, IDLE, MOTOR = 1, 0, -1
 MODE_NAMES = {PUMP: "pump", IDLE: "idle", MOTOR: "motor"}
+#: the banks by index: 0 feeds the piston side, 1 the rod side
+BANK_NAMES = ("piston", "rod")
 
 
 def motor_slot(k: int, n_chambers: int) -> int:

@@ -17,6 +17,7 @@ from typing import Any
 
 from ddhcd_rt.config.params import load_params
 from ddhcd_rt.control.gains import load
+from ddhcd_rt.control.health import false_detections
 from ddhcd_rt.core.rt import cpu_ticks, steal_share
 from ddhcd_rt.ops.harness import Nodes, controller_cpu_polls, finish, resolve_gains
 from ddhcd_rt.runtime.summary import ControllerSummary, during_stream
@@ -43,8 +44,7 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
     ``seed``, ``specimen`` and ``chamber_fault`` (as ``config.args.add_rig_options``
     parses them); the offline run plays the same rig."""
     why = "given"
-    rig_opts = {"sensors": "default", "seed": 0, "specimen": None, "chamber_fault": [],
-                **(rig or {})}
+    rig_opts = {**RIG_DEFAULTS, **(rig or {})}
     extra_rig_args = (*extra_rig_args, *rig_arguments(rig_opts))
     if shape:
         extra_ctl_args = (*extra_ctl_args, "--shape")
@@ -164,10 +164,8 @@ def chamber_report(cs: ControllerSummary, rs: dict[str, Any]) -> dict[str, Any]:
     then; ``specimen`` and the faults are the rig's."""
     started = {(f["bank"], f["index"]): f["sample"]
                for f in rs.get("chamber_faults_started", [])}
-    false = [e for e in cs.chambers_failed
-             if (e["bank"], e["index"]) not in started
-             or e["sample"] < started[(e["bank"], e["index"])]]
-    return {"chambers_failed": cs.chambers_failed, "false_detections": false,
+    return {"chambers_failed": cs.chambers_failed,
+            "false_detections": false_detections(cs.chambers_failed, started),
             "health": cs.health, "specimen": rs.get("specimen"),
             "chamber_faults": rs.get("chamber_faults", []), "sensors": rs.get("sensors")}
 
@@ -198,6 +196,11 @@ def judge(out: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+#: the rig of a loopback unless told (``config.args.add_rig_options``' defaults)
+RIG_DEFAULTS: dict[str, Any] = {"sensors": "default", "seed": 0, "specimen": None,
+                                "chamber_fault": []}
+
+
 def rig_arguments(rig: dict[str, Any]) -> list[str]:
     """``plant-emulator run``'s options for the rig of ``loopback(rig=...)``."""
     out = ["--sensors", rig["sensors"], "--seed", str(rig["seed"])]
@@ -219,8 +222,7 @@ def offline_rms(config: str | None, gains_path: str | Path, reference: str | Non
 
     params = load_params(config)
     g = load(gains_path, params.fingerprint(), params.ddm.sample_period_s)
-    setup = rig_setup(SimpleNamespace(**{"sensors": "default", "seed": 0, "specimen": None,
-                                         "chamber_fault": [], **(rig or {})}), params)
+    setup = rig_setup(SimpleNamespace(**{**RIG_DEFAULTS, **(rig or {})}), params)
     # the node's health monitor acts only on a chamber it declares failed: without a
     # chamber fault the offline run leaves it out (the same decisions, in half the time)
     r = simulate(params, g, reference, duration_s, start_sample=start_sample or 0,

@@ -16,8 +16,11 @@ import numpy as np
 
 from ddhcd_rt.config.params import Params
 from ddhcd_rt.control.gains import GainSet
+from ddhcd_rt.control.health import ChamberGuard, false_detections
 from ddhcd_rt.control.law import Decisions, Sample
+from ddhcd_rt.core.timing import BANK_NAMES
 from ddhcd_rt.runtime.service import make_controller
+from ddhcd_rt.wire import protocol as proto
 from plant_emulator import kernel as K
 from plant_emulator.model import Plant
 from plant_emulator.specimen import RigSetup, rig_setup
@@ -86,18 +89,11 @@ def simulate(params: Params, gains: GainSet, reference: str | None = None,
     ctl = make_controller(controller_params or params, gains, reference, shape)
     guard = None
     if health != "off":
-        from ddhcd_rt.control.health import ChamberGuard
-
         guard = ChamberGuard(ctl, controller_params or params, isolate=health == "isolate")
     applied = (0, 0)
-    from ddhcd_rt.wire import protocol as proto
-
+    # the accumulators' readings come at the ACCUMULATOR frame's cycle, as from a rig
     acc_every = proto.Codec().every_samples(proto.ACCUMULATOR, plant.sample_period_s)
-    codec = None
-    if wire:
-        from ddhcd_rt.wire.protocol import Codec
-
-        codec = Codec()
+    codec = proto.Codec() if wire else None
     n = int(round(duration_s / plant.sample_period_s))
     rec = np.empty((n, len(COLUMNS)))
     bar, own_bar = (progress, False) if hasattr(progress, "update") else (None, True)
@@ -177,21 +173,16 @@ def health_report(guard: Any, plant: Plant, rig: RigSetup, params: Params
     if guard is None:
         out["health"] = "off"
         return out
-    out["health"] = "isolate" if guard.isolating else "detect"
+    out["health"] = guard.mode
     h = guard.health
-    faulty = {(b, i): s for s, b, i, _ in plant.faults_started}
-    for e in h.events:
-        if e.reason.startswith("recovered"):
-            continue
-        d = e.as_dict()
-        out["chambers_failed"].append(d)
-        if (e.bank, e.index) not in faulty or e.sample < faulty[(e.bank, e.index)]:
-            out["false_detections"].append(d)
-    for (b, i), s0 in faulty.items():
-        key = f"{('piston', 'rod')[b]}:{i}"
+    faulty = {(BANK_NAMES[b], i): s for s, b, i, _ in plant.faults_started}
+    out["chambers_failed"] = [e.as_dict() for e in h.events if not e.recovered]
+    out["false_detections"] = false_detections(out["chambers_failed"], faulty)
+    for (bank, i), s0 in faulty.items():
+        b = BANK_NAMES.index(bank)
         hit = [e for e in h.events if (e.bank, e.index) == (b, i) and e.sample >= s0
-               and not e.reason.startswith("recovered")]
-        out["detection_delay_strokes"][key] = (
+               and not e.recovered]
+        out["detection_delay_strokes"][f"{bank}:{i}"] = (
             sum(1 for j in h.decided[b][i] if s0 <= j <= hit[0].sample) if hit else None)
     out["skipped_decisions"] = guard.ctl.skipped
     out["fractions"] = h.fractions()

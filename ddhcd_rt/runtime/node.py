@@ -28,7 +28,7 @@ import numpy as np
 from ddhcd_rt.config.params import Hil
 from ddhcd_rt.control.law import Controller, Sample
 from ddhcd_rt.core.stats import percentiles
-from ddhcd_rt.core.timing import IDLE
+from ddhcd_rt.core.timing import BANK_NAMES, IDLE
 from ddhcd_rt.runtime import assembly as A
 from ddhcd_rt.runtime.summary import ControllerSummary
 from ddhcd_rt.runtime.supervisor import TRANSITIONS, Action, Supervisor, Transition
@@ -206,11 +206,7 @@ class ControllerNode(Node):
                     "SampleTimeouts": self.sup.sample_timeouts,
                     "SendErrors": sum(self.send_errors.values())}
         if mux == 7:   # the chamber health monitor's failed chambers, a bit each
-            masks = [0, 0]
-            if self.health is not None:
-                for b in (0, 1):
-                    for i in np.flatnonzero(self.health.health.failed[b]):
-                        masks[b] |= 1 << int(i)
+            masks = self.health.failed_masks() if self.health is not None else (0, 0)
             return {"FailedPiston": masks[0], "FailedRod": masks[1]}
         return {"GainsId": int(self.ctl.g.id, 16)}
 
@@ -362,10 +358,8 @@ class ControllerNode(Node):
         for e in self.health.after_step(prev.k, prev.pressure_piston_pa,
                                         prev.pressure_rod_pa, prev.position_m, modes,
                                         reading, defer=age > HEALTH_SLACK * self.ts):
-            log.warning("chamber %s:%d %s at sample %d: %s",
-                        ("piston", "rod")[e.bank], e.index,
-                        "recovered" if e.reason.startswith("recovered") else "failed",
-                        e.sample, e.reason)
+            log.warning("chamber %s:%d %s at sample %d: %s", BANK_NAMES[e.bank], e.index,
+                        "recovered" if e.recovered else "failed", e.sample, e.reason)
         self.books.health_us.append((time.perf_counter() - t0) * 1e6)
 
     def _book_phases(self, t_in: float | None) -> None:
@@ -529,8 +523,7 @@ class ControllerNode(Node):
             plan_horizon=self.hil.plan_horizon, spins=b.spins,
             timing_floor=self.timing_floor, watchdog_pings=self.watchdog.pings,
             chambers_failed=self.health.failed if self.health is not None else [],
-            health=(("isolate" if self.health.isolating else "detect")
-                    if self.health is not None else "off"),
+            health=self.health.mode if self.health is not None else "off",
             chamber_fractions=(self.health.health.fractions() if self.health is not None
                                else {}),
             health_us=percentiles(b.health_us), health_skipped=b.health_skipped)
