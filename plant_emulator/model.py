@@ -20,7 +20,7 @@ import numpy as np
 
 from ddhcd_rt.config.params import Params
 from ddhcd_rt.core.physics import bulk_modulus, load_storage, static_piston_pressure
-from ddhcd_rt.core.timing import IDLE, MODE_NAMES, MOTOR, PUMP, motor_slot, pump_slot
+from ddhcd_rt.core.timing import BANK_NAMES, IDLE, MODE_NAMES, MOTOR, PUMP, motor_slot, pump_slot
 from plant_emulator import kernel as K
 
 __all__ = ["PUMP", "IDLE", "MOTOR", "MODE_NAMES", "Plant", "Measurement", "ChamberFault"]
@@ -142,7 +142,18 @@ FAULT_KINDS = ("lpv-stuck-open", "hpv-stuck-closed", "slow", "leaking")
 #: a fault's size when it has none: slow valves take 3x the time; a leak of 5e-12
 #: m^3/s/Pa loses about 40 % of a piston-bank pump stroke at 50 bar
 FAULT_DEFAULTS = {"slow": 3.0, "leaking": 5e-12}
-BANKS = ("piston", "rod")
+BANKS = BANK_NAMES
+
+
+def design_chambers(params: Params) -> dict[str, np.ndarray]:
+    """The design's value of every :data:`CHAMBER_KEYS` parameter, float[2, N] each: the
+    bank's displacement, no leakage, t_s for both valves, no delay."""
+    d, n = params.ddm, params.ddm.chambers_per_bank
+    ts = np.full((2, n), d.valve_time_s)
+    return {"displacement_m3": np.array([[d.displacement_piston_bank_m3] * n,
+                                         [d.displacement_rod_bank_m3] * n]),
+            "leakage_m3_per_s_pa": np.zeros((2, n)), "lpv_time_s": ts,
+            "hpv_time_s": ts.copy(), "valve_delay_s": np.zeros((2, n))}
 
 
 @dataclass(frozen=True)
@@ -227,15 +238,10 @@ class Plant:
 
     # -- the chambers' own parameters ---------------------------------------------------
     def reset_chambers(self) -> None:
-        """Every chamber as designed: the bank's displacement, no leakage, t_s, no delay,
-        the design poppets, no fault."""
-        d = self.params.ddm
+        """Every chamber as designed (``design_chambers``), the design poppets, no fault."""
         self.chp[:] = 0.0
-        self.chp[0, :, K.CH_VD] = d.displacement_piston_bank_m3
-        self.chp[1, :, K.CH_VD] = d.displacement_rod_bank_m3
-        self.chp[:, :, K.CH_TSL] = d.valve_time_s
-        self.chp[:, :, K.CH_TSH] = d.valve_time_s
         self.chp[:, :, K.CH_ACC] = 1.0
+        self.set_chambers(design_chambers(self.params))
 
     def set_chambers(self, chambers: dict[str, np.ndarray]) -> None:
         """Set the chambers' own parameters (a specimen's): ``chambers`` maps

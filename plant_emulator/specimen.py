@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from ddhcd_rt.config.params import ConfigError, Params, load_params
-from plant_emulator.model import CHAMBER_KEYS, ChamberFault, Plant
+from plant_emulator.model import CHAMBER_KEYS, ChamberFault, Plant, design_chambers
 from plant_emulator.sensors import Sensors
 
 #: (section, key) -> (kind, low, high): "scale" multiplies the design value by a uniform
@@ -51,14 +51,6 @@ CHAMBER_BANDS: dict[str, tuple[str, float, float]] = {
 }
 
 
-def _design_chambers(params: Params) -> dict[str, np.ndarray]:
-    d, n = params.ddm, params.ddm.chambers_per_bank
-    vd = np.array([[d.displacement_piston_bank_m3] * n, [d.displacement_rod_bank_m3] * n])
-    ts = np.full((2, n), d.valve_time_s)
-    return {"displacement_m3": vd, "leakage_m3_per_s_pa": np.zeros((2, n)),
-            "lpv_time_s": ts, "hpv_time_s": ts.copy(), "valve_delay_s": np.zeros((2, n))}
-
-
 @dataclass
 class Specimen:
     """One rig: ``overrides`` of the config's sections (``{section: {key: value}}``) and
@@ -79,7 +71,7 @@ class Specimen:
             u = float(rng.uniform(lo, hi))
             over.setdefault(sec, {})[key] = (base * u if kind == "scale"
                                              else base + u if kind == "offset" else u)
-        design = _design_chambers(params)
+        design = design_chambers(params)
         ch = {}
         for key, (kind, lo, hi) in CHAMBER_BANDS.items():
             u = rng.uniform(lo, hi, size=design[key].shape)
@@ -140,7 +132,7 @@ class Specimen:
 
     def chamber_table(self, params: Params) -> dict[str, np.ndarray]:
         """Every chamber parameter, the design's where the specimen sets none."""
-        return {**_design_chambers(params), **self.chambers}
+        return {**design_chambers(params), **self.chambers}
 
     def as_dict(self, params: Params) -> dict[str, Any]:
         """Every parameter this specimen sets: the sections as in the config, and
@@ -159,10 +151,10 @@ class RigSetup:
     (plant_emulator.specimen), the ``sensors`` (on, with noise seeded by ``seed``, or
     ideal) and chamber ``faults`` (plant_emulator.model.ChamberFault)."""
 
-    specimen: Any = None
+    specimen: Specimen | None = None
     sensors_on: bool = False
     seed: int = 0
-    faults: tuple[Any, ...] = ()
+    faults: tuple[ChamberFault, ...] = ()
 
     def rig_params(self, params: Params) -> Params:
         return params if self.specimen is None else self.specimen.rig_params(params)

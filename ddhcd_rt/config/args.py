@@ -436,9 +436,9 @@ def dispatch(prog: str, args: Any) -> int:
         return 1
 
 
-def add_rig_options(p: argparse.ArgumentParser, *, faults: bool = True) -> None:
+def add_rig_options(p: argparse.ArgumentParser) -> None:
     """The options that make the emulated rig differ from its model (docs/model.md):
-    ``--sensors``, ``--seed``, ``--specimen`` and, with ``faults``, ``--chamber-fault``."""
+    ``--sensors``, ``--seed``, ``--specimen`` and ``--chamber-fault``."""
     g = p.add_argument_group("the rig (plant emulator), not its model")
     g.add_argument("--sensors", choices=("default", "ideal"), default="default",
                    help="the rig's sensors: [sensors] of the config (noise, lag, offsets, "
@@ -449,9 +449,8 @@ def add_rig_options(p: argparse.ArgumentParser, *, faults: bool = True) -> None:
                    help="the rig's own parameters: drawn from the tolerance bands for an "
                         "integer seed, or set by a TOML file (config sections and "
                         "[chambers]); the controller never reads them")
-    if faults:
-        g.add_argument("--chamber-fault", action="append", default=[],
-                       metavar="BANK:INDEX:KIND[=VALUE][@T_S]",
-                       help="a chamber fault from T_S on (repeatable): BANK piston|rod, "
-                            "INDEX 0-based, KIND lpv-stuck-open | hpv-stuck-closed | "
-                            "slow[=FACTOR] | leaking[=M3_PER_S_PA]")
+    g.add_argument("--chamber-fault", action="append", default=[],
+                   metavar="BANK:INDEX:KIND[=VALUE][@T_S]",
+                   help="a chamber fault from T_S on (repeatable): BANK piston|rod, INDEX "
+                        "0-based, KIND lpv-stuck-open | hpv-stuck-closed | slow[=FACTOR] | "
+                        "leaking[=M3_PER_S_PA]")
