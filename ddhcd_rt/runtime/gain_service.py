@@ -88,15 +88,14 @@ class _Client:
     """What the server keeps for one tool (by its client id): its seeds, a download in
     progress and its staged set."""
 
-    __slots__ = ("seed", "seed_t", "replaced", "download", "staged", "exited", "t")
+    __slots__ = ("seed", "seed_t", "replaced", "download", "staged", "t")
 
     def __init__(self) -> None:
         self.seed: bytes | None = None
         self.seed_t = 0.0
         self.replaced: bytes | None = None   # the seed a later seed request replaced
         self.download: _Download | None = None
-        self.staged: GainSet | None = None
-        self.exited: str | None = None      # the id of the set its last exit staged
+        self.staged: GainSet | None = None   # only an exit (37) stages a set
         self.t = time.monotonic()
 
     @property
@@ -342,8 +341,8 @@ class GainService:
         if req.rest:
             return self._no(req, "incorrect_length", "expected 37 CLIENT NONCE")
         if dl is None:
-            if c is not None and c.staged is not None and c.exited == c.staged.id:
-                return self._yes(req, c.staged.id.encode())   # the same exit again
+            if c is not None and c.staged is not None:   # the same exit again
+                return self._yes(req, c.staged.id.encode())
             return self._no(req, "request_sequence_error", "no download in progress")
         if len(dl.buf) != dl.size:
             return self._no(req, "request_sequence_error",
@@ -356,7 +355,7 @@ class GainService:
             g = self.check(gp.unpack_gains(bytes(dl.buf)))
         except (GainError, ValueError) as exc:
             return self._no(req, "request_out_of_range", f"gain set refused: {exc}")
-        c.staged, c.exited = g, g.id
+        c.staged = g
         log.info("gain set %s passed every check; staged for tool %s", g.id, req.client.hex())
         return self._yes(req, g.id.encode())
 

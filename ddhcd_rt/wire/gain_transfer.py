@@ -193,11 +193,6 @@ def announce(payload: bytes) -> bytes:
     return len(payload).to_bytes(4, "big") + hashlib.sha256(payload).digest()
 
 
-def crc32(data: bytes) -> bytes:
-    """CRC-32 (zlib's, ISO-HDLC) of a block, 4 bytes big-endian."""
-    return (zlib.crc32(data) & 0xFFFFFFFF).to_bytes(4, "big")
-
-
 def pack_gains(doc: dict[str, Any]) -> bytes:
     return zlib.compress(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode(), 9)
 

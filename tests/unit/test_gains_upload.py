@@ -11,6 +11,7 @@ import os
 import re
 import time
 import uuid
+import zlib
 from collections import deque
 
 import can
@@ -85,7 +86,7 @@ def test_a_changed_block_is_sent_again_and_a_forged_one_refused(svc, soft_doc):
     # a node without the key that makes up a block for this tool's download, with any
     # MAC it can compute (the old CRC-32 was one): refused, and nothing of it kept
     stranger = _session(svc, client=tool.client)
-    for tag in (gp.crc32(changed) + bytes(gp.BLOCK_MAC_LEN - 4),
+    for tag in (zlib.crc32(changed).to_bytes(4, "big") + bytes(gp.BLOCK_MAC_LEN - 4),
                 gp.block_mac(os.urandom(32), bytes([gp.SID_TRANSFER, 1]), tool.client,
                              bytes(gp.NONCE_LEN), changed)):
         forged = stranger.build(bytes([gp.SID_TRANSFER, 1]), tag + changed)
