@@ -37,6 +37,7 @@ import numpy as np
 
 from ddhcd_rt.config.params import Params
 from ddhcd_rt.core.timing import BANK_NAMES, IDLE, MOTOR, PUMP, decision_chamber
+from ddhcd_rt.wire.protocol import POSITION_LSB_M, PRESSURE_LSB_PA
 
 
 @dataclass(frozen=True)
@@ -119,7 +120,9 @@ class ChamberHealth:
                  strikes: int = 2, forgetting: float = 0.99,
                  evidence: float = 3.0, recover: float = 0.8, prior: float = 0.01,
                  acc_gain: float = 0.2, warmup_s: float = 2.0, margin: float = 0.3,
-                 batch: int = 10) -> None:
+                 batch: int = 10, isolation: float = 3.0, reach: int = 3,
+                 window: int = 160, settle: int = 40, company: int = 4,
+                 floor: float = 0.01, probes: int = 2) -> None:
         c, a, o, d = params.cylinder, params.accumulator, params.oil, params.ddm
         if not (0.0 < forgetting < 1.0 and strikes >= 1 and evidence > 0.0 and batch >= 2):
             raise ValueError("health: forgetting in (0, 1), strikes >= 1, evidence > 0, "
@@ -142,6 +145,13 @@ class ChamberHealth:
         self.acc = ((a.volume_piston_m3, a.precharge_piston_pa),
                     (a.volume_rod_m3, a.precharge_rod_pa))
         self.kappa = a.gas_exponent
+        # the readings' variances as the controller receives them (the config's sensor
+        # figures and the wire's resolution: a uniform step^2 / 12)
+        s = params.sensors
+        self.var_p = s.pressure_noise_pa ** 2 + PRESSURE_LSB_PA ** 2 / 12
+        self.var_x = (s.position_noise_m ** 2 + s.position_resolution_m ** 2 / 12
+                      + POSITION_LSB_M ** 2 / 12)
+        self.floor2 = ((floor * self.vd[0]) ** 2, (floor * self.vd[1]) ** 2)
         self.p_acc: list[float] | None = None   # the accumulators' pressures (Pa, gauge)
         self.acc_gain = acc_gain
         self.threshold, self.strikes_needed, self.recover = threshold, strikes, recover
@@ -151,7 +161,10 @@ class ChamberHealth:
         self.max_failed = n // 4
         self.min_median = 0.6
         self.max_spread = 0.3       # interquartile range of the healthy chambers' fractions
-        self.max_stroke_se = 0.25   # standard error of one stroke's share
+        self.max_stroke_se = 0.25   # standard error of one stroke's share, to judge it
+        self.iso, self.reach, self.window = isolation, reach, window
+        self.settle, self.company, self.probes_needed = settle, company, probes
+        self.tested = 4   # candidates the change test takes per solve, at most
         self.unfit = [0, 0]   # tests skipped because the bank's median was that low
         self.warmup = round(warmup_s / self.ts)
         # no bias term: at full duty a dead chamber's deficit has a mean that a bias would
@@ -166,7 +179,8 @@ class ChamberHealth:
         self._th = [self.theta[0].tolist(), self.theta[1].tolist()]  # as floats
         #: the fit's matrices are updated once per this many samples (the banks in turn)
         self.batch = batch
-        self._rows: tuple[list, list] = ([], [])    # (row {chamber: phi}, y) per sample
+        # (sample, row {chamber: phi}, y, weight) per sample since the last batch
+        self._rows: tuple[list, list] = ([], [])
         self._judged = [False, False]   # strokes judged since the last solve
         # the sample from which each bank's batch is due (the banks half a batch apart);
         # a caller short of time defers it (``update(defer=True)``) to a later sample
@@ -175,14 +189,31 @@ class ChamberHealth:
         self._quiet_until = -1   # after a gap in the samples: no fit, no judgement before
         self._ref = [1.0, 1.0]          # the bank's median fraction, as of the last solve
         self._now = [1.0, 1.0]          # the median of the last strokes' shares, likewise
-        self.var = np.full(2, 0.1 ** 2)   # the residual's variance per sample, per bank
+        # the residual's variance per sample over what the sensors' noise gives it, per
+        # bank (1: the balance is as good as its sensors; the model's error adds)
+        self.var = np.ones(2)
         self.var_gain = 1.0 / 500
         # the strokes whose delivery is under way: (sample decided, chamber, mode)
         self.strokes: tuple[deque, deque] = (deque(), deque())
         self.resid: tuple[deque, deque] = (deque(maxlen=self.L + batch + 2),
                                            deque(maxlen=self.L + batch + 2))
+        # the change test's window, a batch at a time: (samples, Phi, y, weights); and
+        # the fit's theta as of each solve, (sample, theta)
+        self._win: tuple[deque, deque] = (deque(maxlen=window // batch + 1),
+                                          deque(maxlen=window // batch + 1))
+        self._snaps: tuple[deque, deque] = (deque(maxlen=3 * window // batch),
+                                            deque(maxlen=3 * window // batch))
+        # per bank: the samples strokes were decided at lately, the last change of mode
+        self._recent: tuple[deque, deque] = (deque(maxlen=64), deque(maxlen=64))
+        self._mode = [IDLE, IDLE]
+        self._changed = [-(10 ** 9), -(10 ** 9)]
         self.failed = np.zeros((2, n), dtype=bool)
         self.weak = np.zeros((2, n), dtype=int)      # weak strokes in a row, per chamber
+        # the decision of its first weak stroke after two sound ones in a row, and its
+        # sound strokes in a row
+        self.weak_since = np.full((2, n), -1)
+        self.sound = np.full((2, n), 2)
+        self.good = np.zeros((2, n), dtype=int)      # a failed one's good probes in a row
         self.last_z = np.ones((2, n))                # the last stroke's delivered share
         self.count = np.zeros((2, n), dtype=int)   # strokes completed, per chamber
         # the samples each chamber was decided to stroke at, the last 1024 (reports)
@@ -213,19 +244,35 @@ class ChamberHealth:
         return v * (p0a / pa) ** (1.0 / self.kappa) / (self.kappa * pa)
 
     def delivered(self, x0: float, p0: tuple[float, float], x1: float,
-                  p1: tuple[float, float]) -> tuple[float, float]:
-        """Volume (m^3) each bank delivered into its side between two samples; carries
-        the accumulator pressures over the interval."""
+                  p1: tuple[float, float]) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Volume (m^3) each bank delivered into its side between two samples, and the
+        variance (m^6) the sensors' noise gives it; carries the accumulator pressures
+        over the interval.
+
+        The variance: the position's noise through the area, the pressure's through the
+        side's capacity and through the line's orifice law at the line's drop (the
+        steep one: a stroke whose oil goes into the accumulator across a drop within the
+        transducers' noise is all but unseen; one that moves the piston is seen to a
+        micrometre), and ``floor_m3`` of the model's own error."""
         dx = x1 - x0
         out = []
+        var = []
         pacc = self.p_acc
         assert pacc is not None
+        vx, vp = self.var_x, self.var_p
         for b in (0, 1):
             pm = 0.5 * (p0[b] + p1[b])
             geo = self.area[0] * dx if b == 0 else -self.area[1] * dx
-            comp = self._capacity(b, 0.5 * (x0 + x1), pm) * (p1[b] - p0[b])
+            cap = self._capacity(b, 0.5 * (x0 + x1), pm)
+            comp = cap * (p1[b] - p0[b])
             dp = pm - pacc[b]
             q = self.kv * dp / math.sqrt(math.sqrt(dp * dp + self.dpl2))   # orifice_flow
+            # the law's variance with the drop's noise s^2 (the mean of two readings):
+            # Kv^2 s^2 / (4 |dp|) far from zero (its slope), 0.8 Kv^2 s at zero (the
+            # square-root law of the noise alone); between, the two joined
+            s2 = 0.5 * vp
+            var_q = (self.kv * self.kv * s2
+                     / (4.0 * math.sqrt(dp * dp + 0.0977 * s2 + self.dpl2)))
             c = self._gas_capacity(b, pacc[b])
             if c > 0.0:
                 pacc[b] += self.ts * q / c
@@ -234,7 +281,9 @@ class ChamberHealth:
             else:
                 q = 0.0     # ... and gives none
             out.append(geo + comp + self.ts * q)
-        return out[0], out[1]
+            var.append(2.0 * vx * self.area[b] ** 2 + 2.0 * vp * cap * cap
+                       + self.ts * self.ts * var_q + self.floor2[b])
+        return (out[0], out[1]), (var[0], var[1])
 
     # -- per sample ---------------------------------------------------------------------
     def update(self, k: int, p_piston: float, p_rod: float, x: float,
@@ -257,9 +306,9 @@ class ChamberHealth:
             for b in (0, 1):
                 self.p_acc[b] += a * (float(p_acc[b]) - self.p_acc[b])
         if last is not None and k == self.k + 1 and all(map(math.isfinite, self._last)):
-            y = self.delivered(last[0], (last[1], last[2]), x, (p_piston, p_rod))
+            y, vy = self.delivered(last[0], (last[1], last[2]), x, (p_piston, p_rod))
             for b in (0, 1):
-                events += self._fit(b, k, y[b] / self.vd[b])
+                events += self._fit(b, k, y[b] / self.vd[b], self.vd[b] ** 2 / vy[b])
         elif last is not None and k != self.k + 1:
             for q in self.strokes:   # a gap: what was under way cannot be attributed
                 q.clear()
@@ -270,16 +319,20 @@ class ChamberHealth:
         self.k = k
         for b in (0, 1):
             if applied[b] != IDLE:
+                if applied[b] != self._mode[b]:
+                    self._mode[b], self._changed[b] = applied[b], k
+                self._recent[b].append(k)
                 c = decision_chamber(k, self.n, applied[b])
                 self.strokes[b].append((k, c, applied[b]))
                 self.decided[b][c].append(k)
         self.events += events
         return events
 
-    def _fit(self, b: int, k: int, y: float) -> list[Failure]:
-        """Bank b's interval [k-1, k] (y in units of V_d): what the strokes under way
-        should have delivered, the residual against the fit, kept for the batch. Plain
-        floats: this runs every sample; the matrices once per ``batch`` samples."""
+    def _fit(self, b: int, k: int, y: float, w: float) -> list[Failure]:
+        """Bank b's interval [k-1, k] (y in units of V_d, w the inverse of its noise
+        variance in V_d^2): what the strokes under way should have delivered, the
+        residual against the fit, kept for the batch. Plain floats: this runs every
+        sample; the matrices once per ``batch`` samples."""
         q, L, prof = self.strokes[b], self.L, self._prof_list
         th = self._th[b]
         row: dict[int, float] = {}
@@ -291,7 +344,7 @@ class ChamberHealth:
                 row[c] = row.get(c, 0.0) + v
                 pred += v * th[c]
         res = y - pred
-        self.resid[b].append((k, res))
+        self.resid[b].append((k, res, w))
         events: list[Failure] = []
         quiet = self._quiet_until
         while q and k - 1 - q[0][0] >= L - 1:   # delivered all it will: judged now
@@ -301,8 +354,8 @@ class ChamberHealth:
         if k < quiet:
             return events   # strokes of a gap still deliver: nothing to learn from this
         v = self.var[b]
-        self.var[b] = v + self.var_gain * (min(res * res, 25.0 * v) - v)
-        self._rows[b].append((row, y))
+        self.var[b] = v + self.var_gain * (min(w * res * res, 25.0 * v) - v)
+        self._rows[b].append((k, row, y, w))
         if k >= self._due[b] and not self._defer:
             self._due[b] = k + self.batch
             events += self._batch_fit(b, k)
@@ -315,12 +368,28 @@ class ChamberHealth:
         accumulator that is not the model's emptying) weakens none of them. A failed
         chamber's stroke is a probe."""
         self.count[b, c] += 1
-        z = self._stroke_share(b, j, c, mode)
+        # not judged: a stroke within ``settle`` samples of the bank's change of mode
+        # (its first strokes each way read low alike), one with fewer than ``company``
+        # other strokes of its bank around it (the balance's error, a share of the
+        # bank's flow, is then all its own), one the sensors see too poorly
+        company = sum(1 for jj in self._recent[b] if j - self.L <= jj <= j + self.L) - 1
+        if j - self._changed[b] < self.settle or company < self.company:
+            return []
+        z, se = self._stroke_share(b, j, c, mode)
+        if se > self.max_stroke_se:
+            return []
         self.last_z[b, c] = z
         now = self._now[b]
         if self.failed[b, c]:
             return self._probe_result(b, c, z / now, k)
-        self.weak[b, c] = self.weak[b, c] + 1 if z < self.threshold * now else 0
+        if z < self.threshold * now:
+            if self.sound[b, c] >= 2:   # weak after two sound strokes: a change from here
+                self.weak_since[b, c] = j
+            self.sound[b, c] = 0
+            self.weak[b, c] += 1
+        else:
+            self.sound[b, c] += 1
+            self.weak[b, c] = 0
         self._judged[b] = True
         return []
 
@@ -333,16 +402,21 @@ class ChamberHealth:
         if m:
             Phi = np.zeros((m, n))
             Y = np.empty(m)
-            for i, (row, y) in enumerate(rows):
+            W = np.empty(m)
+            K = np.empty(m, dtype=np.int64)
+            for i, (kk, row, y, wt) in enumerate(rows):
                 for c, v in row.items():
                     Phi[i, c] = v
                 Y[i] = y
+                W[i] = wt
+                K[i] = kk
             rows.clear()
+            self._win[b].append((K, Phi.copy(), Y.copy(), W))
             fz = self.failed[b]
             if fz.any():   # a failed chamber's fraction is frozen: its part is known
                 Y -= Phi[:, fz] @ self.theta[b, fz]
                 Phi[:, fz] = 0.0
-            w = self.lam ** np.arange(m - 1, -1, -1.0)
+            w = self.lam ** np.arange(m - 1, -1, -1.0) * W
             Pw = Phi * w[:, None]
             decay = self.lam ** m
             R, r = self.R[b], self.r[b]
@@ -356,6 +430,7 @@ class ChamberHealth:
             th = np.linalg.solve(self.R[b] + self._eps, self.r[b] + self._eps_prior)
             th[fz] = self.theta[b, fz]
             self.theta[b] = th
+            self._snaps[b].append((k, th.copy()))
             self._ref[b] = self._median_healthy(self.theta[b], b, 0.05)
             if k >= self.warmup:
                 events += self._test(b, k)
@@ -380,12 +455,19 @@ class ChamberHealth:
         ok = sorted(v for v, f in zip(th.tolist(), self.failed[b].tolist(), strict=True)
                     if not f)
         spread = ok[(3 * len(ok)) // 4] - ok[len(ok) // 4] if ok else 0.0   # about the IQR
-        if (ref < self.min_median or spread > self.max_spread
-                or math.sqrt(self.var[b] / self._e2[PUMP]) > self.max_stroke_se):
-            # the bank's chambers read low alike, or spread widely, or one stroke's share
-            # is too uncertain: the balance does not fit this rig well enough to judge a
-            # chamber (a model error, e.g. an accumulator that is not the design's, or
-            # pressure noise through the steep orifice law at a small line drop)
+        if ref < self.min_median:
+            # the bank's chambers read low alike: the balance does not fit this rig well
+            # enough to judge a chamber (a model error, e.g. an accumulator that is not
+            # the design's)
+            self.unfit[b] += 1
+            return []
+        events = self._change_test(b, k, cand)
+        if events:
+            return events
+        if spread > self.max_spread:
+            # the fit's fractions spread widely: at full duty a deficit smears over the
+            # bank (the pattern alternating from chamber to chamber is all but
+            # unobservable) and the slow test cannot point at one chamber
             self.unfit[b] += 1
             return []
         se = np.sqrt(self.var[b] * np.diag(np.linalg.inv(self.R[b] + self._eps)))
@@ -412,30 +494,124 @@ class ChamberHealth:
                         f"({strokes} weak strokes in a row; {sig:.1f} standard errors "
                         "below half)", strokes)]
 
-    def _stroke_share(self, b: int, j: int, c: int, mode: int) -> float:
+    def _change_test(self, b: int, k: int, cand: np.ndarray) -> list[Failure]:
+        """The fast test: a chamber whose last strokes were weak, against the hypothesis
+        that it changed at its first weak stroke (a generalised likelihood ratio).
+
+        Over the samples since then, the residuals against the fit as it stood before
+        (failed chambers at their frozen fractions) are regressed on the candidate's
+        strokes alone: its new fraction, and how much better that explains them than the
+        same change of any neighbour within ``reach`` (whose strokes overlap its own),
+        than a change common to the bank's strokes or a constant. Declared when the new
+        fraction is ``evidence`` standard errors below ``threshold`` of the median and it
+        explains the residuals better than every alternative by ``isolation``^2 (the
+        likelihood ratio's log, times two). Some strokes after a fault instead of the slow
+        fit's ten or more; the slow test stays for what this one cannot isolate."""
+        n, ref = self.n, self._ref[b]
+        best: tuple[float, Failure] | None = None
+        if not self._win[b]:
+            return []
+        Ks, Ps, Ys, Ws = (np.concatenate(a) for a in zip(*self._win[b], strict=True))
+        Ks, Ps, Ys, Ws = Ks[-self.window:], Ps[-self.window:], Ys[-self.window:], Ws[-self.window:]
+        # at most ``tested`` of them (a bound on the time): the longest weak runs, the
+        # weakest last stroke first
+        order = sorted(np.flatnonzero(cand).tolist(),
+                       key=lambda c: (-int(self.weak[b, c]), float(self.last_z[b, c])))
+        for c in order[:self.tested]:
+            j0 = int(self.weak_since[b, c])
+            snap = None
+            for ks, th in self._snaps[b]:
+                if ks <= j0:
+                    snap = th
+            if snap is None:
+                continue   # the window holds no fit from before its first weak stroke
+            sel = Ks > j0
+            m = int(sel.sum())
+            if m < self.L:
+                continue
+            Phi, Y, W = Ps[sel], Ys[sel], Ws[sel]
+            base = snap.copy()
+            fz = self.failed[b]
+            base[fz] = self.theta[b, fz]
+            r = (Y - Phi @ base) * W
+            g = Phi.T @ r
+            e = (Phi * Phi).T @ W
+            if e[c] <= 0.0:
+                continue
+            rss = float(r @ (Y - Phi @ base))
+            # the noise's scale: the fit's, or this window's if it fits worse
+            var = max(float(self.var[b]), (rss - g[c] ** 2 / e[c]) / (m - 1))
+            frac = float(base[c] + g[c] / e[c])
+            se = math.sqrt(var / e[c])
+            sig = (self.threshold * ref - frac) / se
+            if sig <= self.h or frac >= self.threshold * ref:
+                continue
+            gain_c = g[c] ** 2 / e[c]
+            alt = 0.0
+            for dc in range(-self.reach, self.reach + 1):
+                o = (c + dc) % n
+                if dc and e[o] > 0.0 and g[o] < 0.0:   # a failed one's, too: off its value
+                    alt = max(alt, g[o] ** 2 / e[o])
+            every = Phi.sum(axis=1)
+            for reg in (every, every - Phi[:, c], np.ones(m)):
+                ee = float((reg * reg) @ W)
+                if ee > 0.0:
+                    alt = max(alt, float(reg @ r) ** 2 / ee)
+            gap = (gain_c - alt) / var
+            if gap <= self.iso ** 2:
+                continue
+            z = frac / ref
+            strokes = int(self.weak[b, c])
+            f = Failure(b, c, k, k * self.ts, f"delivers {z:.2f} of the bank's median "
+                        f"({strokes} weak strokes in a row; {sig:.1f} standard errors "
+                        f"below half, {math.sqrt(gap):.1f} better than any other "
+                        "explanation)", strokes)
+            if best is None or gain_c > best[0]:
+                best = (gain_c, f, frac)
+        if best is None:
+            return []
+        _, f, frac = best
+        self.failed[b, f.index] = True
+        self.theta[b, f.index] = max(frac, 0.0)
+        return [f]
+
+    def _stroke_share(self, b: int, j: int, c: int, mode: int) -> tuple[float, float]:
         """What one complete stroke of chamber c (decided at sample j) delivered, as a
-        share of its bank's median: the chamber's fraction in the slow fit plus the
-        matched filter of the residuals over its window (so it does not matter how much of
-        a change the slow fit has learnt already)."""
+        share of its bank's median, and its standard error: the chamber's fraction in the
+        slow fit plus the weighted matched filter of the residuals over its window (so it
+        does not matter how much of a change the slow fit has learnt already)."""
         acc = 0.0
+        e = 0.0
         prof = self._prof_list[mode]
-        for kk, rr in self.resid[b]:
+        for kk, rr, w in self.resid[b]:
             i = kk - 1 - j
             if 0 <= i < self.L:
-                acc += rr * prof[i]
-        delivered = float(self.theta[b, c]) + mode * acc / self._e2[mode]
-        return delivered / self._ref[b]
+                acc += w * rr * prof[i]
+                e += w * prof[i] * prof[i]
+        if e <= 0.0:
+            return 1.0, math.inf
+        delivered = float(self.theta[b, c]) + mode * acc / e
+        ref = self._ref[b]
+        return delivered / ref, math.sqrt(self.var[b] / e) / ref
 
     def _probe_result(self, b: int, c: int, z: float, k: int) -> list[Failure]:
         """A failed chamber's probe stroke is complete: back in service if it delivered."""
         if z < self.recover:
-            self.theta[b, c] = max(z * self._ref[b], 0.0)
+            self.good[b, c] = 0
+            # its frozen fraction follows its probes, a share at a time (one stroke's
+            # share is noisy, and the fit takes the rest as known)
+            t = float(self.theta[b, c])
+            self.theta[b, c] = t + 0.3 * (max(z * self._ref[b], 0.0) - t)
+            return []
+        self.good[b, c] += 1
+        if self.good[b, c] < self.probes_needed:
             return []
         self.failed[b, c] = False
-        self.weak[b, c] = 0
+        self.weak[b, c] = self.good[b, c] = 0
         self.theta[b, c] = 1.0
-        return [Failure(b, c, k, k * self.ts, f"recovered: a probe stroke delivered {z:.2f} "
-                        "of the bank's median", 1, recovered=True)]
+        return [Failure(b, c, k, k * self.ts, f"recovered: {self.probes_needed} probe "
+                        f"strokes in a row delivered, the last {z:.2f} of the bank's median",
+                        1, recovered=True)]
 
     def fractions(self) -> dict[str, list[float]]:
         """theta per chamber, per bank (the delivered fraction of the design volume)."""
@@ -446,7 +622,9 @@ class ChamberGuard:
     """The health monitor wired to a controller: after each step, the update, and for a
     chamber declared failed its isolation (``isolate``; False: detect and report only, the
     ``--no-isolation`` comparison), and every ``probe_revs`` revolutions a probe: the
-    chamber may stroke once more; a probe that delivers brings it back."""
+    chamber may stroke once more; a probe that delivers is followed by another in the next
+    revolution, and ``probes`` of them in a row (``ChamberHealth``) bring it back.
+    ``retest()`` (any thread) asks for a probe of the failed chambers at the next sample."""
 
     def __init__(self, ctl, params: Params, *, isolate: bool = True, probe_revs: int = 50,
                  **health_kw) -> None:
@@ -456,6 +634,8 @@ class ChamberGuard:
         self.n = self.health.n
         self.probe_every = probe_revs * self.n
         self._next_probe: dict[tuple[int, int], int] = {}
+        self._followed: dict[tuple[int, int], int] = {}   # good probes already followed
+        self._retest: deque = deque()   # (bank or None, index or None) from other threads
 
     def after_step(self, k: int, p_piston: float, p_rod: float, x: float,
                    applied: tuple[int, int], p_acc: tuple[float, float] | None = None,
@@ -471,12 +651,33 @@ class ChamberGuard:
                 self._next_probe.pop((e.bank, e.index), None)
             else:
                 self._next_probe[(e.bank, e.index)] = k + self.probe_every
+        while self._retest:
+            want = self._retest.popleft()
+            for key in self._next_probe:
+                if want[0] in (None, key[0]) and want[1] in (None, key[1]):
+                    self._next_probe[key] = k
+        good = self.health.good
+        for key in self._next_probe:
+            g = int(good[key])
+            if g > self._followed.get(key, 0):   # a probe delivered: the next one now
+                self._next_probe[key] = k
+            self._followed[key] = g
         if self.isolating:
             for key, due in self._next_probe.items():
                 if k >= due:   # a revolution in which its slot may take a stroke
                     self.ctl.probe(key[0], key[1], k + self.n + 1)
                     self._next_probe[key] = k + self.probe_every
         return events
+
+    def retest(self, bank: int | None = None, index: int | None = None
+               ) -> list[dict[str, object]]:
+        """Ask for a probe of the failed chambers (of ``bank``, and ``index``; None: all)
+        at the next sample, from any thread (``ddhcd chambers retest``); returns those it
+        applies to as of now."""
+        self._retest.append((bank, index))
+        return [e for e in self.failed
+                if bank in (None, BANK_NAMES.index(str(e["bank"])))
+                and index in (None, e["index"])]
 
     @property
     def mode(self) -> str:

@@ -98,7 +98,9 @@ def test_a_dead_piston_chamber_is_found_named_and_isolated(params, gains):
     assert h["false_detections"] == []
     e = h["chambers_failed"][0]
     assert e["t_s"] > 2.0 and "median" in e["reason"]
-    assert h["detection_delay_strokes"]["piston:3"] >= 2
+    # the change test: two weak strokes, and the third decided meanwhile
+    assert 2 <= h["detection_delay_strokes"]["piston:3"] <= 3
+    assert "better than any other explanation" in e["reason"]
     assert h["skipped_decisions"] > 0            # its slot's decisions went elsewhere
     assert h["fractions"]["piston"][3] < 0.3
 
@@ -133,3 +135,63 @@ def test_after_a_gap_the_strokes_of_the_gap_are_not_held_against_anyone(params):
     # from here on the samples count again: this one went in, and with it the batch
     # (due since sample 10) into the fit
     assert not h._rows[0] and h._due[0] == 10 + h.L + h.batch
+
+
+def test_the_balance_noise_model_matches_the_sensors_noise(params):
+    """``delivered``'s variance is what the pressure and position noise do to the balance:
+    on a moving piston the observed spread of the noisy balance around the clean one is
+    within a factor of 1.5 of the predicted one (the piston side: the oil moves the
+    piston), and near a still line it is the orifice law's (the rod side: larger)."""
+    rng = np.random.default_rng(7)
+    clean = ChamberHealth(params, stroke_profiles(params))
+    noisy = ChamberHealth(params, stroke_profiles(params))
+    sp, sx = params.sensors.pressure_noise_pa, params.sensors.position_noise_m
+    clean.p_acc, noisy.p_acc = [90e5, 45e5], [90e5, 45e5]
+    d, v = [], []
+    prev = None
+    for k in range(3000):
+        t = k * clean.ts
+        x = 0.1 + 0.03 * math.sin(2 * math.pi * 0.5 * t)
+        p = (90e5 + 3e5 * math.sin(2 * math.pi * 3 * t), 45e5 + 0.2e5 * math.sin(t))
+        pn = (p[0] + rng.normal(0, sp), p[1] + rng.normal(0, sp))
+        xn = x + rng.normal(0, sx)
+        if prev is not None:
+            y0, _ = clean.delivered(prev[0], prev[1], x, p)
+            y1, var = noisy.delivered(prev[2], prev[3], xn, pn)
+            d.append([y1[0] - y0[0], y1[1] - y0[1]])
+            v.append(var)
+        prev = (x, p, xn, pn)
+    d, v = np.array(d[100:]), np.array(v[100:])
+    ratio = d.var(axis=0) / v.mean(axis=0)
+    assert 1 / 1.5 < ratio[0] < 1.5
+    assert 1 / 3 < ratio[1] < 3
+    assert v[:, 1].mean() / clean.vd[1] ** 2 > 4 * v[:, 0].mean() / clean.vd[0] ** 2
+
+
+@pytest.mark.parametrize("settle, judged", [(40, False), (0, True)])
+def test_strokes_right_after_a_change_of_mode_are_not_judged(params, settle, judged):
+    """A stroke decided within ``settle`` samples of its bank's change of mode is not held
+    against its chamber (the first strokes each way read low alike); past it, the same
+    stroke that delivered nothing counts as weak."""
+    h = ChamberHealth(params, stroke_profiles(params), settle=settle, company=0)
+    h.update(0, 80e5, 45e5, 0.1, (IDLE, IDLE))
+    h.update(1, 80e5, 45e5, 0.1, (PUMP, IDLE))
+    # the cylinder stands still: the stroke delivered nothing
+    for k in range(2, 2 + h.L + 2):
+        h.update(k, 80e5, 45e5, 0.1, (IDLE, IDLE))
+    assert h.count[0].sum() == 1
+    assert h.weak[0].sum() == (1 if judged else 0)
+
+
+def test_one_good_probe_does_not_bring_a_chamber_back_two_do(params):
+    h = ChamberHealth(params, stroke_profiles(params), probes=2)
+    h.failed[0, 3] = True
+    h.theta[0, 3] = 0.0
+    h._ref[0] = h._now[0] = 1.0
+    assert h._probe_result(0, 3, 1.0, 100) == []
+    assert h.failed[0, 3] and h.good[0, 3] == 1
+    assert h._probe_result(0, 3, 0.2, 120) == []          # a weak one starts again
+    assert h.good[0, 3] == 0 and h.theta[0, 3] == pytest.approx(0.3 * 0.2)
+    h._probe_result(0, 3, 0.95, 140)
+    out = h._probe_result(0, 3, 0.9, 160)
+    assert [(e.index, e.recovered) for e in out] == [(3, True)] and not h.failed[0, 3]
