@@ -199,6 +199,14 @@ class GainSession:
             return {"id": set_id, "sample": done[-1]["sample"],
                     "previous_id": done[-1]["previous"], "source": done[-1]["source"]}
 
+    def retest(self, bank: int | None = None, index: int | None = None) -> dict[str, Any]:
+        """Ask the controller to probe its failed chambers (of ``bank``: 0 piston, 1 rod;
+        ``index``; None: all) at the next sample; returns {"probing": [the chambers]}.
+        Whether a probe brings one back shows in ``ddhcd status`` a few revolutions on."""
+        head = bytes([gp.SID_ROUTINE, 0x01]) + gp.RID_RETEST.to_bytes(2, "big")
+        sel = bytes([gp.ANY if bank is None else bank, gp.ANY if index is None else index])
+        return json.loads(self.request(head, sel, signed=True, retry_on=("invalid_key",)))
+
     def upload(self, doc: dict[str, Any]) -> dict[str, Any]:
         """Write, activate, read back; returns the activation (id, sample, previous_id).
 

@@ -131,6 +131,8 @@ class GainService:
         self.malformed = 0                        # requests not answered
         self.accepted = 0
         self.last_refusal = ""
+        #: the chamber health monitor's retest (``ChamberGuard.retest``; None: no monitor)
+        self.retest: Callable[[int | None, int | None], list[dict[str, Any]]] | None = None
         self._packed_for: tuple[str, bytes] = ("", b"")
 
     def note_refusal(self, text: str) -> None:
@@ -359,7 +361,32 @@ class GainService:
         log.info("gain set %s passed every check; staged for tool %s", g.id, req.client.hex())
         return self._yes(req, g.id.encode())
 
+    def _retest(self, req: gp.Request) -> Reply:
+        """The failed chambers (of BANK, INDEX; 0xFF: all) are probed at the next sample."""
+        if len(req.rest) != gp.MAC_LEN + 2:
+            return self._no(req, "incorrect_length",
+                            "expected 31 01 FF 02 CLIENT NONCE MAC(32) BANK INDEX")
+        tag, sel = req.rest[:gp.MAC_LEN], req.rest[gp.MAC_LEN:]
+        why = self._authentic(req, tag, sel)
+        if why:
+            return self._no(req, *why)
+        bank = None if sel[0] == gp.ANY else sel[0]
+        index = None if sel[1] == gp.ANY else sel[1]
+        if bank not in (None, 0, 1):
+            return self._no(req, "request_out_of_range",
+                            f"bank {sel[0]}: 0 (piston), 1 (rod) or 0xFF (both)")
+        if self.retest is None:
+            return self._no(req, "conditions_not_correct",
+                            "this controller runs no chamber health monitor (--no-health)")
+        chambers = self.retest(bank, index)
+        self.accepted += 1
+        log.info("chamber retest for tool %s: %d failed chamber(s) probed at the next "
+                 "sample", req.client.hex(), len(chambers))
+        return self._yes(req, json.dumps({"probing": chambers}).encode())
+
     def _routine(self, req: gp.Request) -> Reply:
+        if req.head[1:] == b"\x01" + gp.RID_RETEST.to_bytes(2, "big"):
+            return self._retest(req)
         if req.head[1] != 0x01 or len(req.rest) != gp.MAC_LEN + gp.ID_LEN:
             return self._no(req, "incorrect_length",
                             "expected 31 01 RID(2) CLIENT NONCE MAC(32) ID(12)")

@@ -106,6 +106,7 @@ def controller_node(params: Params, ctl: Controller, bus_spec: str, *, source: s
         from ddhcd_rt.control.health import ChamberGuard
 
         guard = ChamberGuard(ctl, params, isolate=opts.health == "isolate")
+        service.service.retest = guard.retest   # ddhcd chambers retest
     return ControllerNode(ctl, lambda: open_bus(bus_spec, receive_ids=receive_ids),
                           hil=params.hil, sample_period_s=ts, duration_s=opts.duration_s,
                           end_after_silence_s=opts.end_after_silence_s,

@@ -21,6 +21,7 @@ request                                positive response (after CLIENT NONCE FLA
                                        passed every check and is staged for C
 31 01 FF 00 C N MAC(32) ID(12)         71 01 FF 00 ... JSON: set ID (C's staged) active
 31 01 FF 01 C N MAC(32) ID(12)         71 01 FF 01 ... JSON: set ID (the previous) active
+31 01 FF 02 C N MAC(32) BANK INDEX     71 01 FF 02 ... JSON: the failed chambers to probe
 =====================================  ==============================================
 
 A gain set goes in blocks of at most ``BLOCK_BYTES`` (UDS RequestDownload, TransferData,
@@ -41,6 +42,9 @@ MAC = HMAC-SHA256(key, "ddhcd-gains-v2" | SEED | head | C | N | body), on the do
 request (body: SIZE, SHA256) and the routines (body: the id of the set they make
 active, so an activation can only activate what its sender staged, or, for a rollback,
 the set it saw as previous). The seed is the one the controller issued to C, used once.
+The retest routine (``ddhcd chambers retest``) asks the chamber health monitor to probe
+its failed chambers at the next sample (BANK 0 piston, 1 rod, INDEX 0-based; 0xFF: all),
+signed as the others (a probe lets a chamber stroke).
 The key comes from a file only root (or the service's credential) can read.
 """
 
@@ -66,7 +70,8 @@ __all__ = ["GAIN_REQ", "GAIN_RESP", "mac", "pack_gains", "unpack_gains", "load_k
 SID_SECURITY, SID_READ, SID_ROUTINE, NEGATIVE = 0x27, 0x22, 0x31, 0x7F
 SID_DOWNLOAD, SID_TRANSFER, SID_EXIT = 0x34, 0x36, 0x37
 DID_INFO, DID_GAINS = 0xD100, 0xD102
-RID_ACTIVATE, RID_ROLLBACK = 0xFF00, 0xFF01
+RID_ACTIVATE, RID_ROLLBACK, RID_RETEST = 0xFF00, 0xFF01, 0xFF02
+ANY = 0xFF   # the retest's BANK or INDEX: all
 SEED_LEN, MAC_LEN, CLIENT_LEN, NONCE_LEN, ID_LEN = 16, 32, 8, 8, 12
 HEAD_LEN = {SID_SECURITY: 2, SID_READ: 3, SID_DOWNLOAD: 1, SID_TRANSFER: 2, SID_EXIT: 1,
             SID_ROUTINE: 4}

@@ -501,3 +501,45 @@ def test_an_unsigned_exit_under_an_operators_id_loses_nothing(svc, soft_doc):
     pos, body = gp.open_response(req, svc.answer(req), None)
     assert pos and body.decode() == soft_doc["id"]        # the same exit: nothing new
     assert svc.clients[op.client].staged.id == soft_doc["id"]
+
+
+# -- the chamber retest routine (ddhcd chambers retest) ------------------------------------
+def test_a_signed_retest_makes_the_monitor_probe_its_failed_chambers(svc, params, gains):
+    """31 01 FF 02: signed, it asks the chamber health monitor for a probe of the failed
+    chambers it names at the next sample; the probe then lets that chamber stroke once."""
+    from ddhcd_rt.control.health import ChamberGuard, Failure
+    from ddhcd_rt.control.law import Sample
+
+    ctl = make_controller(params, gains, None)
+    guard = ChamberGuard(ctl, params, probe_revs=50)
+    svc.retest = guard.retest
+    tool = _session(svc, key=svc.key_bytes)
+    assert tool.retest() == {"probing": []}          # nothing failed: nothing to probe
+    # piston 3 declared failed and isolated, as the monitor does it
+    guard.health.failed[0, 3] = True
+    guard.health.events.append(Failure(0, 3, 100, 0.2, "delivers 0.01", 2))
+    ctl.isolate(0, 3)
+    guard._next_probe[(0, 3)] = 10 ** 9               # its periodic probe far off
+    assert tool.retest(1) == {"probing": []}          # the rod bank has none
+    out = tool.retest(0, 3)
+    assert [(e["bank"], e["index"]) for e in out["probing"]] == [("piston", 3)]
+    assert svc.accepted == 3
+    ctl.reset(Sample(0, 58e5, 45e5, 0.1))
+    guard.after_step(200, 58e5, 45e5, 0.1, (0, 0))
+    assert ctl.probe_until[0][3] == 200 + guard.n + 1   # the probe: its next revolution
+    # unsigned, or with a bank that is not one, nothing happens
+    unsigned = _session(svc, key=None)
+    head = bytes([gp.SID_ROUTINE, 0x01]) + gp.RID_RETEST.to_bytes(2, "big")
+    with pytest.raises(gp.Refused) as ei:
+        unsigned.request(head, bytes([0, 3]))
+    assert ei.value.nrc == "incorrect_length"
+    with pytest.raises(gp.Refused, match="bank 7") as ei:
+        tool.request(head, bytes([7, 3]), signed=True)
+    assert ei.value.nrc == "request_out_of_range" and svc.accepted == 3
+
+
+def test_a_retest_without_a_monitor_says_so(svc):
+    tool = _session(svc, key=svc.key_bytes)
+    with pytest.raises(gp.Refused, match="no chamber health monitor") as ei:
+        tool.retest()
+    assert ei.value.nrc == "conditions_not_correct"
