@@ -11,11 +11,15 @@ A kind's hooks, all optional:
   forward, or None (dropped, or held back with ``gw.later``);
 - ``per_sample(gw)``: once per rig sample in the window (after its SHAFT went through);
 - ``observe(gw, frame_id, now)``: every rig frame the gateway decoded;
-- ``finish(run, gw)``: after the run (the flooders' counts).
+- ``finish(run, gw)``: after the run (the flooders' counts);
+- ``rig_args(ts)``: more arguments for the emulator (a fault in the rig's physics);
+- ``reaction(rs, cs, ts)``: the controller's reaction where it is not a change of state:
+  (s after the start, what, samples after the start), or None.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import random
 import signal
 from dataclasses import dataclass
@@ -24,6 +28,7 @@ from typing import Any, ClassVar
 import can
 
 from ddhcd_rt.core.errors import UsageError
+from ddhcd_rt.core.timing import BANK_NAMES
 from ddhcd_rt.wire import protocol as proto
 
 
@@ -40,6 +45,7 @@ class Fault:
     replay_age: int = 100        # ... recorded N samples before
     flood_hz: float = 8000.0     # flood: id 0x000 frames (a saturated 1 Mbit/s bus)
     gain_flood_hz: float = 24000.0  # gain-flood: random GAIN_REQ frames
+    chamber: str = "piston:3:lpv-stuck-open"   # chamber: BANK:INDEX:KIND, from the start
     seed: int = 1
 
     def __post_init__(self) -> None:
@@ -91,6 +97,13 @@ class FaultKind:
 
     def transform(self, gw: Any, direction: str, msg: can.Message) -> can.Message | None:
         return msg
+
+    def rig_args(self, ts: float) -> tuple[str, ...]:
+        return ()
+
+    def reaction(self, rs: dict[str, Any], cs: Any, ts: float
+                 ) -> tuple[float, str, int] | None:
+        return None
 
 
 # -- processes ----------------------------------------------------------------------------
@@ -289,6 +302,45 @@ class GainFlood(_Flood):
 
     def rate_hz(self) -> float:
         return self.f.gain_flood_hz
+
+
+# -- the rig's physics ---------------------------------------------------------------------
+@register
+class Chamber(FaultKind):
+    """A chamber fault in the emulator's physics from the start sample on (``chamber``,
+    BANK:INDEX:KIND as ``--chamber-fault``; default a piston chamber's LPV stuck open):
+    nothing on the wire changes. The controller's chamber health monitor is to declare it
+    failed and isolate it, staying in RUN; its reaction is the declaration.
+
+    The fault starts no earlier than sample ``EARLIEST_SAMPLE`` (3 s at 2 ms: past the
+    monitor's warm-up, with the sine under way)."""
+
+    name, detected_by, one_bus = "chamber", ("controller",), True
+    EARLIEST_SAMPLE = 1500
+
+    def __init__(self, fault: Fault) -> None:
+        from plant_emulator.model import ChamberFault  # a bad text: UsageError, below
+
+        try:
+            self.spec = ChamberFault.parse(fault.chamber)
+        except ValueError as exc:
+            raise UsageError(f"--fault chamber: {exc}") from None
+        start = max(fault.start_sample, self.EARLIEST_SAMPLE)
+        super().__init__(dataclasses.replace(fault, start_sample=start))
+
+    def rig_args(self, ts: float) -> tuple[str, ...]:
+        return ("--chamber-fault", f"{self.f.chamber}@{self.f.start_sample * ts:.6f}")
+
+    def reaction(self, rs: dict[str, Any], cs: Any, ts: float
+                 ) -> tuple[float, str, int] | None:
+        s = self.spec
+        k0 = self.f.start_sample
+        for e in cs.chambers_failed:
+            if (e["bank"], e["index"]) == (BANK_NAMES[s.bank], s.index) and e["sample"] >= k0:
+                return ((e["sample"] - k0) * ts,
+                        f"RUN ({e['bank']} {e['index']} declared failed, "
+                        f"{cs.health or 'isolate'})", int(e["sample"] - k0))
+        return None
 
 
 KINDS = tuple(REGISTRY)

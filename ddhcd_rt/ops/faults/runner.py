@@ -129,7 +129,8 @@ def run_fault(fault: Fault, bus: str | None = None, duration_s: float = 3.0,
                       config=config, reference=None,
                       ctl_limit_s=3 * duration_s + startup_timeout_s + 60,
                       end_after_silence_s=3 * duration_s + startup_timeout_s,
-                      extra_rig_args=("--strokes",), startup_timeout_s=startup_timeout_s)
+                      extra_rig_args=("--strokes", *kind.rig_args(ts)),
+                      startup_timeout_s=startup_timeout_s)
         run = Run(nodes, ctl_bus, rig_bus)
         gw = run.gateway = Gateway(ctl_bus, rig_bus, kind, sample_period_s=ts,
                                    on_start=lambda: kind.start(run),
@@ -338,6 +339,10 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: ControllerS
                                 for k, kind, t in rs["command_events"]
                                 if k > hit_rig[1] and t <= until and kind != "idled_late"),
                                None)
+    # a reaction that is not a change of state (a chamber declared failed)
+    own = kind.reaction(rs, cs, ts)
+    if own is not None:
+        reaction["controller"] = own
     # from the first sample without a fresh command, how many the plans covered before
     # the rig idled (the horizon, for a controller that is gone)
     t_s, t_e = gw["t_start"] or 0.0, gw["t_end"] or 0.0
@@ -426,6 +431,7 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: ControllerS
         "max_position_error_mm": None if cs.max_position_error_m is None
         else round(cs.max_position_error_m * 1e3, 3),
         "recovered": recovered, "end_state": end_state,
+        "chambers_failed": cs.chambers_failed,
         "run_samples_after_window": after, "resyncs": cs.resyncs,
         "holds": cs.holds, "resumes": cs.resumes,
         # bumpless: the first command of each return to RUN (|u| of the fractions, 0..1)
