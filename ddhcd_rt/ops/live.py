@@ -13,6 +13,8 @@ Topics (JSON, one schema each, built from the DBC so a Plot panel shows a field 
 - ``/ddhcd/applied``: per sample, what the rig applied (POSITION of the next sample): the
   modes of both banks as -1/0/+1 (motor/idle/pump) and the source (fresh/planned/idled).
 - ``/ddhcd/rejected``: frames the listener could not decode, by class (a count each).
+- ``/ddhcd/chambers``: the chambers the controller's health monitor declared failed
+  (CTRL_INFO group 7), by bank and named (``failed: "piston 3"``, or ``"none"``).
 
 Message times are the frames' receive times (the bus's timestamps), in ns.
 """
@@ -61,6 +63,10 @@ APPLIED_SCHEMA = {"type": "object", "title": "ddhcd.applied", "properties": {
     "sample": {"type": "integer"}, "mode_piston": {"type": "integer"},
     "mode_rod": {"type": "integer"}, "source": {"type": "string"},
     "age": {"type": "integer"}}}
+CHAMBERS_SCHEMA = {"type": "object", "title": "ddhcd.chambers", "properties": {
+    "failed": {"type": "string"}, "count": {"type": "integer"},
+    "failed_piston": {"type": "array", "items": {"type": "integer"}},
+    "failed_rod": {"type": "array", "items": {"type": "integer"}}}}
 REJECTED_SCHEMA = {"type": "object", "title": "ddhcd.rejected",
                    "properties": {c: {"type": "integer"} for c in proto.REJECT_SIGNALS}}
 
@@ -101,6 +107,8 @@ class LiveDecoder:
             self._sample_of_shaft = int(d.signals["Sample"])
         elif d.frame_id == proto.POSITION:
             self._on_position(d, t)
+        elif d.frame_id == proto.CTRL_INFO and "FailedPiston" in d.signals:
+            self._on_failed(d, t)
         elif d.frame_id == proto.CTRL_LOG:
             # logged with the decision for sample k + 1, the reference the controller
             # held the measurement of sample k against (its own tracking error)
@@ -120,6 +128,18 @@ class LiveDecoder:
             "mode_piston": proto.WIRE_MODE[int(d.signals["AppliedPiston"])],  # +1/0/-1
             "mode_rod": proto.WIRE_MODE[int(d.signals["AppliedRod"])],
             "source": src, "age": int(d.signals["AppliedAge"])}, t)
+
+    def _on_failed(self, d: proto.Decoded, t: int) -> None:
+        """CTRL_INFO group 7: the chambers the health monitor declared failed, named
+        (``failed``: "piston 3, rod 12" or "none", a state for the transitions panel)."""
+        banks = {}
+        for bank, sig in (("piston", "FailedPiston"), ("rod", "FailedRod")):
+            mask = int(d.signals[sig])
+            banks[bank] = [i for i in range(mask.bit_length()) if mask >> i & 1]
+        names = [f"{b} {i}" for b, idx in banks.items() for i in idx]
+        self.publish("/ddhcd/chambers", {
+            "failed": ", ".join(names) or "none", "count": len(names),
+            "failed_piston": banks["piston"], "failed_rod": banks["rod"]}, t)
 
     def _full_sample(self, low: int) -> int | None:
         """The 16-bit sample of a frame that carries its low 8 bits: the newest SHAFT's
@@ -167,7 +187,7 @@ class LiveServer:
         self.schemas: dict[str, dict[str, Any]] = {
             **{f"/ddhcd/{n}": s for n, s in frame_schemas(codec or proto.Codec()).items()},
             "/ddhcd/tracking": TRACKING_SCHEMA, "/ddhcd/applied": APPLIED_SCHEMA,
-            "/ddhcd/rejected": REJECTED_SCHEMA}
+            "/ddhcd/rejected": REJECTED_SCHEMA, "/ddhcd/chambers": CHAMBERS_SCHEMA}
         self.writer = foxglove.open_mcap(mcap, allow_overwrite=True) if mcap else None
         for topic, schema in self.schemas.items():  # advertised from the start
             self.channels[topic] = foxglove.Channel(topic, schema=schema)
@@ -210,7 +230,8 @@ PLOTS = (
 STATES = (("/ddhcd/CTRL_STATUS.State_name", "controller"),
           ("/ddhcd/CTRL_STATUS.Reason_name", "controller reason"),
           ("/ddhcd/RIG_STATUS.State_name", "rig"),
-          ("/ddhcd/applied.source", "command source"))
+          ("/ddhcd/applied.source", "command source"),
+          ("/ddhcd/chambers.failed", "chambers declared failed"))
 
 
 def layout_json() -> str:

@@ -81,16 +81,34 @@ def test_the_shipped_layout_is_the_generated_one_and_plots_only_served_fields():
     import json
     from pathlib import Path
 
-    from ddhcd_rt.ops.live import APPLIED_SCHEMA, PLOTS, STATES, layout_json
+    from ddhcd_rt.ops.live import APPLIED_SCHEMA, CHAMBERS_SCHEMA, PLOTS, STATES, layout_json
 
     pytest.importorskip("foxglove")
     shipped = Path(__file__).resolve().parents[2] / "deploy" / "foxglove-layout.json"
     assert json.loads(shipped.read_text()) == json.loads(layout_json())
     schemas = {f"/ddhcd/{n}": s for n, s in frame_schemas(P.Codec()).items()}
-    schemas |= {"/ddhcd/tracking": TRACKING_SCHEMA, "/ddhcd/applied": APPLIED_SCHEMA}
+    schemas |= {"/ddhcd/tracking": TRACKING_SCHEMA, "/ddhcd/applied": APPLIED_SCHEMA,
+                "/ddhcd/chambers": CHAMBERS_SCHEMA}
     paths = [p for _, series in PLOTS for p, _ in series] + [p for p, _ in STATES]
     for path in paths:
         topic, field = path.rsplit(".", 1)
         assert field in schemas[topic]["properties"], path
     assert all(p in shipped.read_text() for p in paths)
 
+
+
+def test_the_failed_chambers_are_published_by_name():
+    """CTRL_INFO group 7 (the health monitor's bit masks) becomes /ddhcd/chambers: the
+    failed chambers of each bank and a name for the state panel."""
+    from ddhcd_rt.ops.live import CHAMBERS_SCHEMA
+
+    c = P.Codec()
+    dec, out = _decoder()
+    dec.feed(c.encode(P.CTRL_INFO, {"Mux": 7, "FailedPiston": 0, "FailedRod": 0}))
+    dec.feed(c.encode(P.CTRL_INFO, {"Mux": 7, "FailedPiston": (1 << 3) | (1 << 17),
+                                    "FailedRod": 1 << 12}))
+    got = [m for t, m, _ in out if t == "/ddhcd/chambers"]
+    assert got[0] == {"failed": "none", "count": 0, "failed_piston": [], "failed_rod": []}
+    assert got[1] == {"failed": "piston 3, piston 17, rod 12", "count": 3,
+                      "failed_piston": [3, 17], "failed_rod": [12]}
+    assert set(got[1]) == set(CHAMBERS_SCHEMA["properties"])
