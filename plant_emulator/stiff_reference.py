@@ -6,7 +6,10 @@ Independent of the fixed-step kernel in everything but the elemental laws
 (no table); the valve logic is event driven: angle events (closing starts, decision
 latches) split the integration at their exact times, passive openings and hold releases
 are located by the solver's root finding, and poppet travel ends are kinks that also
-split it. Slow (pure numpy), so it serves tests and the benchmark over short runs.
+split it. Each chamber has its own parameters and faults, the plant's (``Plant.chp``:
+displacement, leakage, valve times and delays, the passive openings' pace, stuck
+valves; a fault starts at the first sample at or after its time). Slow (pure numpy), so
+it serves tests and the benchmark over short runs.
 """
 
 from __future__ import annotations
@@ -73,9 +76,14 @@ class ReferenceSolver:
         self.rhs_calls = 0
 
     # -- valves ---------------------------------------------------------------------------
+    def _raw(self, t: float) -> np.ndarray:
+        """Travel progress [2, N, 2] on the time law, unclipped: beyond the end a poppet
+        leaves from is the delay before it moves (the kernel's ``_start``)."""
+        return self.s0 + self.rate * (t - self.t0) / self.tsv
+
     def _s(self, t: float) -> np.ndarray:
         """Travel progress [2, N, 2] (LPV, HPV) of the valves on their time law."""
-        return np.clip(self.s0 + self.rate * (t - self.t0) / self.P[K.P_TS], 0.0, 1.0)
+        return np.clip(self._raw(t), 0.0, 1.0)
 
     def _openings(self, t: float, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """LPV and HPV openings [2, N]: the time law, or the poppet states."""
@@ -91,8 +99,9 @@ class ReferenceSolver:
         """Force-balance accelerations [2, N] of the LPV and HPV poppets (lift fractions
         per s^2), the kernel's law (``physics.poppet_opening_acceleration``)."""
         P = self.P
-        al = poppet_opening_acceleration(P[K.P_PL] - pc, P[K.P_LACC], P[K.P_LSPR])
-        ah = poppet_opening_acceleration(pc - pm, P[K.P_HACC], 0.0)
+        pace = self.chp[:, :, K.CH_ACC]
+        al = poppet_opening_acceleration(P[K.P_PL] - pc, P[K.P_LACC], P[K.P_LSPR]) * pace
+        ah = poppet_opening_acceleration(pc - pm, P[K.P_HACC], 0.0) * pace
         return al, ah
 
     def _held(self) -> np.ndarray:
@@ -121,7 +130,7 @@ class ReferenceSolver:
         pc = np.maximum(y[self.PC:self.PC + 2 * n].reshape(2, n), P[K.P_PMIN])
         xl, xh = self._openings(t, y)
         theta = P[K.P_THETA0] + P[K.P_OMEGA] * t + 2 * math.pi * np.arange(n) / n
-        vd = np.array([P[K.P_VDP], P[K.P_VDR]])[:, None]
+        vd = self.chp[:, :, K.CH_VD]
         vol = 0.5 * vd * (1.0 - np.cos(theta)) + vd
         vdot = 0.5 * vd * P[K.P_OMEGA] * np.sin(theta)
         pm = np.array([y[K.PP], y[K.PR]])[:, None]
@@ -140,6 +149,9 @@ class ReferenceSolver:
         over = pc - pm - P[K.P_DPHOLD]
         qh = qh - np.where(self._held() & (over > 0.0), P[K.P_GBO] * over, 0.0)  # blow-off
         ql = orifice_flow(xl / P[K.P_KFL], pc - P[K.P_PL], dpl2)
+        # each chamber's leakage to low pressure, and its relief (a shut HPV)
+        ql = (ql + self.chp[:, :, K.CH_GLEAK] * (pc - P[K.P_PL])
+              + P[K.P_GREL] * np.maximum(pc - K.CHAMBER_RELIEF_PA, 0.0))
         beta_c = bulk_modulus(pc + patm, self.params.ddm.bulk_modulus_max_pa, o.air_fraction,
                               o.air_reference_pressure_pa, o.air_polytropic_exponent)
         dpc = beta_c / vol * (qh - ql - vdot)
@@ -192,7 +204,8 @@ class ReferenceSolver:
         gh = orifice_dflow(xh / P[K.P_KF], pm - pc, dpl2)
         over = pc - pm - P[K.P_DPHOLD]
         gh = gh + np.where(self._held() & (over > 0.0), P[K.P_GBO], 0.0)
-        gl = orifice_dflow(xl / P[K.P_KFL], pc - P[K.P_PL], dpl2)
+        gl = (orifice_dflow(xl / P[K.P_KFL], pc - P[K.P_PL], dpl2) + self.chp[:, :, K.CH_GLEAK]
+              + np.where(pc > K.CHAMBER_RELIEF_PA, P[K.P_GREL], 0.0))
         # flow per unit opening, for the poppet states' columns
         fh = np.where(self.ode[..., 1], orifice_flow(1.0 / P[K.P_KF], pm - pc, dpl2), 0.0)
         fl = np.where(self.ode[..., 0], orifice_flow(1.0 / P[K.P_KFL], pc - P[K.P_PL], dpl2),
@@ -276,6 +289,12 @@ class ReferenceSolver:
         (opening at 1/t_s) or 0 (at rest); ``direction`` is its new LDIR/HDIR flag."""
         s = self._progress(t, y)
         self.s0[b, i, w] = s[b, i, w]
+        # an active travel from its end waits for the chamber's delay first (progress
+        # beyond that end, as in the kernel); one reversed mid-way has current already
+        if direction in (K.CLOSING, K.REOPENING) and rate != 0:
+            end = 1.0 if rate < 0 else 0.0
+            if abs(s[b, i, w] - end) < 1e-9:   # at its end (a poppet state's round-off)
+                self.s0[b, i, w] = end - rate * self.chp[b, i, K.CH_DELAY] / self.tsv[b, i, w]
         self.t0[b, i, w] = t
         self.rate[b, i, w] = rate
         self.ode[b, i, w] = False
@@ -298,11 +317,12 @@ class ReferenceSolver:
         a travel it starts begins at the event's exact time."""
         for b in range(2):
             start, _ = K.angle_event(self.chi, b, i, kind, self.P[K.P_POPPET] > 0.0)
-            if start == K.START_LPV_CLOSE:
+            stuck_l, stuck_h = self.chp[b, i, K.CH_LSTUCK], self.chp[b, i, K.CH_HSTUCK]
+            if start == K.START_LPV_CLOSE and stuck_l == 0.0:   # a stuck LPV stays open
                 self._set_valve(t, y, b, i, 0, -1, K.CLOSING)
             elif start == K.START_HPV_CLOSE:
                 self._set_valve(t, y, b, i, 1, -1, K.CLOSING)
-            elif start == K.START_HPV_REOPEN:
+            elif start == K.START_HPV_REOPEN and stuck_h == 0.0:   # a stuck HPV stays shut
                 self._set_valve(t, y, b, i, 1, 1, K.REOPENING)
 
     def _margins(self, t: float, y: np.ndarray) -> np.ndarray:
@@ -314,7 +334,8 @@ class ReferenceSolver:
         hclosed = c[:, :, K.HDIR] < 0
         g_hrel = np.where(hclosed & (c[:, :, K.HHOLD] == 1) & (s[:, :, 1] <= 0.0),
                           pm - pc, -np.inf)
-        g_hopen = np.where(hclosed & (c[:, :, K.HHOLD] == 0), pc - pm - P[K.P_CRACK], -np.inf)
+        g_hopen = np.where(hclosed & (c[:, :, K.HHOLD] == 0) & (self.chp[:, :, K.CH_HSTUCK] == 0),
+                           pc - pm - P[K.P_CRACK], -np.inf)
         g_lopen = np.where((c[:, :, K.LDIR] < 0) & (c[:, :, K.LHOLD] == 0),
                            P[K.P_PL] - P[K.P_LCRACK] - pc, -np.inf)
         g_lfull = np.where(self.ode[..., 0], y[self.YL:self.YL + 2 * n].reshape(2, n) - 1.0,
@@ -350,12 +371,15 @@ class ReferenceSolver:
             self._set_valve(t, y, b, i, w, 0, K.OPENING)
 
     def _next_valve_end(self, t: float) -> float:
-        ts = self.P[K.P_TS]
-        s = self._s(t)
-        remaining = np.where(self.rate > 0, 1.0 - s, np.where(self.rate < 0, s, 0.0)) * ts
+        s = self._raw(t)
+        # a travel's end, or the end of its delay (where the poppet starts to move: a kink)
+        to_end = np.where(self.rate > 0, 1.0 - s, np.where(self.rate < 0, s, 0.0))
+        to_move = np.where(self.rate > 0, -s, np.where(self.rate < 0, s - 1.0, 0.0))
+        waiting = to_move * self.tsv >= 1e-12   # a delay within a picosecond is over
+        remaining = np.where(waiting, to_move, to_end) * self.tsv
         # a travel within a picosecond of its end has ended: snap it, so that no segment
         # of zero length is ever asked for
-        done = (remaining > 0.0) & (remaining < 1e-12)
+        done = ~waiting & (remaining > 0.0) & (remaining < 1e-12)
         if done.any():
             end = np.where(self.rate > 0, 1.0, 0.0)
             self.s0 = np.where(done, end, self.s0)
@@ -377,6 +401,8 @@ class ReferenceSolver:
         pl = self.plant
         pl.reset()
         self.chi = pl.chi  # the plant's own decision bookkeeping acts on this array
+        self.chp = pl.chp  # each chamber's own parameters, the faults started on it
+        self.tsv = np.stack([self.chp[:, :, K.CH_TSL], self.chp[:, :, K.CH_TSH]], axis=-1)
         self.s0 = pl.chf[:, :, K.LS:K.HS + 1].copy()
         self.rate = np.zeros((2, n, 2))   # at rest: LPVs open, HPVs closed
         self.ode = np.zeros((2, n, 2), dtype=bool)
@@ -404,6 +430,12 @@ class ReferenceSolver:
             while ei < len(events) and events[ei][0] <= t + 1e-12:
                 te, order, a, kd = events[ei]
                 if order == -1:
+                    # the chamber faults due by this sample start (the plant's schedule)
+                    while pl._faults and pl._faults[0][0] * pl.dt <= t + 1e-12:
+                        _, fb, fi, kind, value = pl._faults.pop(0)
+                        pl._start_fault(fb, fi, kind, value)
+                        self.tsv = np.stack([self.chp[:, :, K.CH_TSL],
+                                             self.chp[:, :, K.CH_TSH]], axis=-1)
                     up, ur = decide(a + 1)
                     pl.apply_sample_decisions(a + 1, up, ur)
                     if progress is not None and a:

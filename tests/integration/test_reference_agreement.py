@@ -43,3 +43,49 @@ def test_fixed_step_agrees_with_reference_solver(law, valves):
     assert pl.mech[K.X] == pytest.approx(ref["position_m"], abs=1e-4)
     assert pl.mech[K.PP] == pytest.approx(ref["pressure_piston_pa"], abs=0.5e5)
     assert pl.mech[K.PR] == pytest.approx(ref["pressure_rod_pa"], abs=0.5e5)
+
+
+def test_chamber_faults_and_a_specimen_agree_with_the_reference_solver():
+    """Each chamber its own (a specimen's displacements, leakages, valve times and
+    delays) and one fault of each kind from the start, in both integrators: a stuck LPV,
+    a stuck HPV (pumping against its relief), a slow and a leaking chamber. The banks'
+    volumes, the position and the pressures must agree as without faults, and the faults
+    must have cost what they should (less volume than the healthy specimen's)."""
+    from ddhcd_rt.config.params import load_params
+    from plant_emulator.model import ChamberFault
+    from plant_emulator.openloop import alternating_decisions
+    from plant_emulator.specimen import Specimen
+    from plant_emulator.stiff_reference import ReferenceSolver
+
+    params = load_params()
+    spec = Specimen.draw(params, 7)
+    table = spec.chamber_table(params)
+    faults = [ChamberFault.parse(t) for t in ("piston:2:lpv-stuck-open",
+                                              "piston:9:hpv-stuck-closed", "rod:4:slow",
+                                              "rod:13:leaking")]
+
+    def plant():
+        pl = Plant(params)
+        pl.set_chambers(table)
+        return pl
+
+    healthy, pl = plant(), plant()
+    for f in faults:
+        pl.add_fault(f)
+    n = round(0.08 / pl.sample_period_s)   # two revolutions: every chamber strokes
+    for p in (healthy, pl):
+        for k in range(n):
+            p.apply_sample_decisions(k + 1, *alternating_decisions(k + 1))
+            p.advance_samples(1)
+    solver = ReferenceSolver(params)
+    solver.plant.set_chambers(table)
+    for f in faults:
+        solver.plant.add_fault(f)
+    ref = solver.run(n * pl.sample_period_s, alternating_decisions)
+    t, h = pl.totals(), healthy.totals()
+    for key in ("volume_piston_bank_m3", "volume_rod_bank_m3"):
+        assert t[key] == pytest.approx(ref[key], rel=0.005), key
+        assert abs(t[key]) < abs(h[key])              # the faults cost delivery
+    assert pl.mech[K.X] == pytest.approx(ref["position_m"], abs=1e-4)
+    assert pl.mech[K.PP] == pytest.approx(ref["pressure_piston_pa"], abs=0.5e5)
+    assert pl.mech[K.PR] == pytest.approx(ref["pressure_rod_pa"], abs=0.5e5)
