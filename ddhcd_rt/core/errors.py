@@ -13,6 +13,7 @@ TransferRefused     3     the controller refused a gain request (or nobody answe
 ClusterError        1     a dask cluster unreachable, or a worker's result refused
 MissingExtra        4     an optional dependency of this subcommand is not installed
 DesignError         5     the control design has no usable (stable) solution
+CommissionError     7     a commissioning step refused the rig or ended early
 ==================  ====  =====================================================
 
 ``FrameError`` (a received frame is rejected) never reaches a CLI: the nodes count it.
@@ -91,6 +92,14 @@ class DesignError(DdhcdError):
 
     exit_code = 5
     what = "design refused"
+
+
+class CommissionError(DdhcdError):
+    """A commissioning step refused the rig (it is not the config's) or ended before its
+    end (a limit, a hold of the controller, no rig on the bus); what it recorded stays."""
+
+    exit_code = 7
+    what = "commissioning stopped"
 
 
 class FrameError(DdhcdError, ValueError):

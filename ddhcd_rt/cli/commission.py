@@ -1,0 +1,72 @@
+"""``ddhcd commission``: guarded experiments against the rig on a bus, recorded (docs/
+operations.md, "Bringing up a real rig")."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from ddhcd_rt.config.args import bus_spec, positive_float, print_result
+
+
+def run(args: argparse.Namespace) -> int:
+    from ddhcd_rt.config.params import load_params
+    from ddhcd_rt.core.errors import UsageError
+    from ddhcd_rt.ops.commission.law import Limits
+    from ddhcd_rt.ops.commission.run import commission, parse_steps
+
+    params = load_params(args.config)
+    steps = parse_steps(args.steps)
+    limits = Limits.load(args.limits, params) if args.limits else Limits.default(params)
+
+    def confirm(step: str) -> bool:
+        if args.yes:
+            return True
+        if not sys.stdin.isatty():
+            raise UsageError(f"step {step} moves the cylinder: confirm with --yes (no "
+                             "terminal to ask on)")
+        return input(f"ddhcd commission: run step {step} (it moves the cylinder)? "
+                     "[y/N] ").strip().lower() in ("y", "yes")
+
+    report = commission(params, args.bus, Path(args.out), limits, steps, confirm,
+                        step_seconds=args.step_seconds)
+    if args.json:
+        print_result(report, True)
+    else:
+        for name, res in report["steps"].items():
+            if name == "listen":
+                print(f"listen   rig at {res['shaft_rpm']} rpm, sample period "
+                      f"{res['sample_period_ms']} ms, {sum(res['frames'].values())} frames, "
+                      f"none rejected" if not res["rejected"] else f"rejected {res['rejected']}")
+            elif name == "sensors":
+                pn, sa = res["pressure_noise_bar"], res.get("side_minus_accumulator_bar", {})
+                print(f"sensors  pressure noise piston {pn['piston']} bar, rod {pn['rod']} bar; "
+                      f"position noise {res['position_noise_um']} um, steps of "
+                      f"{res['position_resolution_um']} um; side - accumulator "
+                      f"{sa.get('piston')} / {sa.get('rod')} bar")
+        print(f"commission: {'ok' if report['ok'] else report.get('stopped')}; "
+              f"everything in {args.out}/commission.json")
+    return 0 if report["ok"] else 1
+
+
+def add_subparser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("commission", help="guarded experiments against a rig on the bus, "
+                                          "recorded (listen, sensors at rest)")
+    p.add_argument("--bus", required=True, metavar="INTERFACE:CHANNEL", type=bus_spec)
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="an empty directory for the recordings (.blf) and summaries (.json)")
+    p.add_argument("--limits", metavar="FILE", default=None,
+                   help="a TOML file with [limits] (position_min_m, position_max_m, "
+                        "velocity_max_m_s, pressure_max_pa, pressure_min_pa; default: 10 %% "
+                        "of the stroke from each end, 0.1 m/s, the relief less 20 bar)")
+    p.add_argument("--steps", default="all", metavar="LIST",
+                   help="which steps, comma-separated: listen, sensors (default all)")
+    p.add_argument("--step-seconds", type=positive_float, default=2.0, metavar="S",
+                   help="how long listen and sensors record (wall s, default 2)")
+    p.add_argument("--yes", action="store_true",
+                   help="do not ask before a step that moves the cylinder")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--config", metavar="FILE",
+                   help="the config the rig is checked against (default: the built-in one)")
+    p.set_defaults(func=run)

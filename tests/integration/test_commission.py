@@ -1,0 +1,108 @@
+"""``ddhcd commission`` against a plant-emulator process on a udp_multicast bus (the same
+path as a real rig on SocketCAN): listen and sensors measure a specimen's sensors as its
+config says them; a rig at another speed is refused, named; no rig at all, a clear
+error; a limit trips an experiment that pumps, and the rig is idle from then on."""
+
+from __future__ import annotations
+
+import json
+import random
+import subprocess
+import sys
+
+import pytest
+
+from ddhcd_rt.config.params import load_params
+from ddhcd_rt.core.timing import IDLE, PUMP
+from ddhcd_rt.ops.commission.law import Limits
+from ddhcd_rt.ops.commission.steps import read_recording, run_experiment
+from ddhcd_rt.ops.harness import spawn_ready
+
+
+def _bus():
+    return f"udp_multicast:239.255.{random.randint(0, 255)}.{random.randint(1, 253)}"
+
+
+@pytest.fixture
+def rig(tmp_path):
+    """A rig process (specimen 8, the default sensors) on a fresh bus; its bus."""
+    procs = []
+
+    def start(*extra):
+        bus = _bus()
+        with open(tmp_path / f"rig-{len(procs)}.err", "w") as err:
+            p, ok = spawn_ready([sys.executable, "-m", "plant_emulator.cli", "run", "--bus",
+                                 bus, "--duration", "120", "--specimen", "8", "--seed", "4",
+                                 *extra], stdout=err, stderr=err, timeout_s=600)
+        procs.append(p)
+        assert ok, (tmp_path / f"rig-{len(procs) - 1}.err").read_text()
+        return bus
+
+    yield start
+    for p in procs:
+        p.terminate()
+        p.wait(30)
+
+
+def _commission(bus, out, *extra):
+    return subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "commission", "--bus", bus,
+                           "--out", str(out), "--json", *extra],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_listen_and_sensors_measure_the_rig_as_its_config_says(rig, tmp_path):
+    bus = rig()
+    p = _commission(bus, tmp_path / "c")
+    assert p.returncode == 0, p.stderr[-2000:]
+    rep = json.loads(p.stdout)
+    s = load_params().sensors
+    lis, sen = rep["steps"]["listen"], rep["steps"]["sensors"]
+    assert lis["ok"] and lis["shaft_rpm"] == pytest.approx(1500, rel=0.01)
+    assert lis["sample_period_ms"] == pytest.approx(2.0, rel=0.02)
+    for bank in ("piston", "rod"):   # 0.2 bar RMS, the config's figure (~500 samples)
+        assert sen["pressure_noise_bar"][bank] == pytest.approx(
+            s.pressure_noise_pa / 1e5, rel=0.2)
+    assert sen["position_noise_um"] == pytest.approx(s.position_noise_m * 1e6, rel=0.35)
+    assert sen["samples"] >= 900 and sen["trip"] is None
+    # the recording and the summaries stay
+    assert {f.name for f in (tmp_path / "c").iterdir()} == {
+        "commission.json", "listen.json", "sensors.json", "sensors.blf"}
+    again = _commission(bus, tmp_path / "c")       # nothing is overwritten
+    assert again.returncode == 2 and "not empty" in again.stderr
+
+
+def test_a_rig_at_another_speed_is_refused_and_named(rig, tmp_path):
+    p = _commission(rig("--speed-rpm", "1800"), tmp_path / "c")
+    assert p.returncode == 7, p.stderr[-2000:]
+    assert "1800 rpm, the config's 1500 rpm" in p.stderr
+    rep = json.loads((tmp_path / "c" / "commission.json").read_text())
+    assert rep["ok"] is False and "sensors" not in rep["steps"]
+
+
+def test_no_rig_on_the_bus_is_said(tmp_path):
+    p = _commission(_bus(), tmp_path / "c", "--steps", "sensors")
+    assert p.returncode == 7
+    assert "no rig answered on the bus" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_a_limit_trips_a_pumping_experiment_and_the_rig_idles_from_then(rig, tmp_path):
+    """Every piston chamber pumps; the piston side's pressure limit, 3 bar above where the
+    rig stands, ends it: the rig applied pumps before the trip and only idle from the
+    plans' reach after it."""
+    params = load_params()
+    bus = rig()
+    rest = Limits.default(params)
+    probe, _ = run_experiment(params, bus, lambda i, k: (IDLE, IDLE), 100, rest,
+                              tmp_path / "rest.blf")
+    p_rest = float(read_recording(tmp_path / "rest.blf").p_piston.mean())
+    lim = Limits(**{**vars(rest), "pressure_max_pa": p_rest + 3e5})
+    law, _ = run_experiment(params, bus, lambda i, k: (PUMP, IDLE), 5000, lim,
+                            tmp_path / "pump.blf")
+    assert law.trip is not None and "pressure_piston" in law.trip[1], law.trip
+    k_trip = law.trip[0]
+    h = params.hil.plan_horizon
+    before = [m for k, m in law.applied_modes.items() if k < k_trip]
+    after = [m for k, m in law.applied_modes.items() if k > k_trip + h + 1]
+    assert sum(m[0] == PUMP for m in before) >= 3    # full duty: 15 bar of line drop
+    assert after and all(m == (IDLE, IDLE) for m in after)
+    assert probe.trip is None
