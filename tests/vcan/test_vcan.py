@@ -401,3 +401,31 @@ def test_gain_upload_over_socketcan(tmp_path):
     finally:
         ctl.terminate()
         ctl.wait(timeout=60)
+
+
+def test_commission_listens_and_measures_the_sensors_over_socketcan(tmp_path):
+    """``ddhcd commission`` (listen, sensors) against the emulator on vcan0, both on a
+    config with a tenth of the shaft speed (20 ms samples: the guest is some 14 times
+    slower than real time, and these steps run in real time)."""
+    cfg = tmp_path / "slow.toml"
+    cfg.write_text("[ddm]\nspeed_rpm = 150\n")
+    rig, ready = spawn_ready([sys.executable, "-m", "plant_emulator.cli", "run", "--bus", BUS,
+                              "--config", str(cfg), "--duration", "600"], timeout_s=900)
+    try:
+        assert ready
+        p = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "commission", "--bus", BUS,
+                            "--config", str(cfg), "--out", str(tmp_path / "c"),
+                            "--step-seconds", "6", "--json"],
+                           capture_output=True, text=True, timeout=900)
+    finally:
+        rig.terminate()
+        rig.wait(timeout=60)
+    assert p.returncode == 0, p.stderr[-3000:]
+    rep = json.loads(p.stdout)
+    lis, sen = rep["steps"]["listen"], rep["steps"]["sensors"]
+    assert lis["ok"] and lis["shaft_rpm"] == pytest.approx(150, rel=0.02)
+    assert lis["sample_period_ms"] == pytest.approx(20.0, rel=0.1)
+    assert sen["samples"] >= 100 and sen["trip"] is None
+    for bank in ("piston", "rod"):   # the default sensors' 0.2 bar
+        assert 0.1 < sen["pressure_noise_bar"][bank] < 0.3
+    assert (tmp_path / "c" / "sensors.blf").stat().st_size > 0
