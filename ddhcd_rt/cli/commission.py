@@ -39,6 +39,10 @@ def run(args: argparse.Namespace) -> int:
                 print(f"listen   rig at {res['shaft_rpm']} rpm, sample period "
                       f"{res['sample_period_ms']} ms, {sum(res['frames'].values())} frames, "
                       f"none rejected" if not res["rejected"] else f"rejected {res['rejected']}")
+            elif name == "conformance":
+                bad = res["failed"]
+                print(f"conformance  {len(res['checks'])} checks passed" if not bad
+                      else f"conformance  failed: {'; '.join(bad)}")
             elif name == "sensors":
                 pn, sa = res["pressure_noise_bar"], res.get("side_minus_accumulator_bar", {})
                 print(f"sensors  pressure noise piston {pn['piston']} bar, rod {pn['rod']} bar; "
@@ -52,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("commission", help="guarded experiments against a rig on the bus, "
-                                          "recorded (listen, sensors at rest)")
+                                          "recorded (listen, conformance, sensors at rest)")
     p.add_argument("--bus", required=True, metavar="INTERFACE:CHANNEL", type=bus_spec)
     p.add_argument("--out", required=True, metavar="DIR",
                    help="an empty directory for the recordings (.blf) and summaries (.json)")
@@ -61,7 +65,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                         "velocity_max_m_s, pressure_max_pa, pressure_min_pa; default: 10 %% "
                         "of the stroke from each end, 0.1 m/s, the relief less 20 bar)")
     p.add_argument("--steps", default="all", metavar="LIST",
-                   help="which steps, comma-separated: listen, sensors (default all)")
+                   help="which steps, comma-separated: listen, conformance, sensors "
+                        "(default all)")
     p.add_argument("--step-seconds", type=positive_float, default=2.0, metavar="S",
                    help="how long listen and sensors record (wall s, default 2)")
     p.add_argument("--yes", action="store_true",

@@ -1,7 +1,8 @@
 """``ddhcd commission`` against a plant-emulator process on a udp_multicast bus (the same
-path as a real rig on SocketCAN): listen and sensors measure a specimen's sensors as its
-config says them; a rig at another speed is refused, named; no rig at all, a clear
-error; a limit trips an experiment that pumps, and the rig is idle from then on."""
+path as a real rig on SocketCAN): listen, conformance and sensors pass and measure a
+specimen's sensors as its config says them; a rig at another speed is refused, named; no
+rig at all, a clear error; a limit trips an experiment that pumps, and the rig is idle
+from then on."""
 
 from __future__ import annotations
 
@@ -66,7 +67,12 @@ def test_listen_and_sensors_measure_the_rig_as_its_config_says(rig, tmp_path):
     assert sen["samples"] >= 900 and sen["trip"] is None
     # the recording and the summaries stay
     assert {f.name for f in (tmp_path / "c").iterdir()} == {
-        "commission.json", "listen.json", "sensors.json", "sensors.blf"}
+        "commission.json", "listen.json", "listen.blf", "conformance.json",
+        "conformance.blf", "sensors.json", "sensors.blf"}
+    # the emulator's firmware conforms: every check of its stream and the latch rule
+    conf = rep["steps"]["conformance"]
+    assert conf["ok"], conf["failed"]
+    assert any("withheld" in c["check"] for c in conf["checks"])
     again = _commission(bus, tmp_path / "c")       # nothing is overwritten
     assert again.returncode == 2 and "not empty" in again.stderr
 

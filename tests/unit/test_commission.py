@@ -4,6 +4,8 @@ idle, a resume after a hold ends it; the limits file and the steps list are chec
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from ddhcd_rt.config.params import load_params
@@ -112,7 +114,101 @@ def test_the_limits_file_is_checked(params, tmp_path):
 
 
 def test_the_steps_list(params):
-    assert parse_steps("all") == ["listen", "sensors"]
+    assert parse_steps("all") == ["listen", "conformance", "sensors"]
     assert parse_steps("sensors,listen") == ["listen", "sensors"]   # in their order
     with pytest.raises(UsageError, match="expected"):
         parse_steps("listen,dance")
+
+
+# -- conformance: the checks' verdicts on made-up streams and echoes ------------------------
+def _stream(tmp_path, params, n=300, skip_at=None, counter_slip_at=None, acc_every=5):
+    """A rig's stream as a .blf: SHAFT, PRESSURE, POSITION each sample (2 ms), ACCUMULATOR
+    every ``acc_every``, RIG_STATUS and RIG_INFO every 100 ms; optionally a sample
+    skipped or a PRESSURE E2E counter that slips."""
+    import can
+
+    from ddhcd_rt.wire import protocol as P
+
+    c = P.Codec()
+    ts = params.ddm.sample_period_s
+    step = 360.0 * params.ddm.speed_rpm / 60.0 * ts
+    path = tmp_path / "stream.blf"
+    counters = {fid: 0 for fid in (P.SHAFT, P.PRESSURE, P.POSITION, P.ACCUMULATOR,
+                                   P.RIG_STATUS)}
+
+    def nxt(fid):
+        counters[fid] += 1
+        return counters[fid] - 1
+
+    with can.Logger(str(path)) as log:
+        k = 0
+        for i in range(n):
+            if skip_at is not None and i == skip_at:
+                k += 1
+            t = i * ts
+            if counter_slip_at is not None and i == counter_slip_at:
+                counters[P.PRESSURE] += 1
+            for m in (c.shaft(k, math.radians(k * step), 157.0, nxt(P.SHAFT)),
+                      c.pressure(k, 57e5, 45e5, nxt(P.PRESSURE)),
+                      c.position(k, 0.1, nxt(P.POSITION))):
+                m.timestamp = t
+                log.on_message_received(m)
+            if k % acc_every == 0:
+                m = c.accumulator(k, 57e5, 45e5, nxt(P.ACCUMULATOR))
+                m.timestamp = t
+                log.on_message_received(m)
+            if i % 50 == 0:
+                for m in (c.encode(P.RIG_STATUS, {"State": 1, "MissingCommands": 0,
+                                                  "LateCommands": 0, "BadCommands": 0},
+                                   nxt(P.RIG_STATUS)),
+                          c.encode(P.RIG_INFO, {"Mux": 0, "UptimeS": 1,
+                                                "RejectedFrames": 0})):
+                    m.timestamp = t
+                    log.on_message_received(m)
+            k += 1
+    return path
+
+
+def _failed(checks):
+    return [c["check"] for c in checks if not c["pass"]]
+
+
+def test_a_conforming_stream_passes_every_check(params, tmp_path):
+    from ddhcd_rt.ops.commission.steps import stream_checks
+
+    checks = stream_checks(params, _stream(tmp_path, params))
+    assert _failed(checks) == [] and len(checks) >= 10
+
+
+@pytest.mark.parametrize("kw, words", [
+    ({"skip_at": 100}, "sample counter"),
+    ({"counter_slip_at": 80}, "PRESSURE: E2E counter"),
+    ({"acc_every": 10}, "ACCUMULATOR every 10 ms"),
+])
+def test_a_stream_that_breaks_a_rule_fails_that_check(params, tmp_path, kw, words):
+    from ddhcd_rt.ops.commission.steps import stream_checks
+
+    failed = _failed(stream_checks(params, _stream(tmp_path, params, **kw)))
+    assert any(words in f for f in failed), failed
+
+
+def test_the_latch_verdict_needs_the_plans_ages_then_idle(params):
+    from ddhcd_rt.ops.commission.steps import latch_runs, latch_verdict
+
+    h = params.hil.plan_horizon
+    runs = latch_runs(h)
+    length = runs[-1][0] + runs[-1][1] + 60
+    withheld = {i0 + j: j for i0, n in runs for j in range(n)}
+    k0 = 1000
+    good = {k0 + i: (("planned", withheld[i] + 1) if withheld[i] + 1 < h else ("idled", 0))
+            if i in withheld else ("fresh", 0) for i in range(length)}
+    assert _failed(latch_verdict(good, k0, runs, h, length)) == []
+    # a firmware that idles instead of applying a plan, and one that keeps a stale plan
+    # beyond its reach
+    idles = {k: (("idled", 0) if s[0] == "planned" else s) for k, s in good.items()}
+    assert len(_failed(latch_verdict(idles, k0, runs, h, length))) == 4
+    stale = dict(good)
+    i0, n = runs[-1]
+    stale[k0 + i0 + n - 1] = ("planned", h)
+    assert _failed(latch_verdict(stale, k0, runs, h, length)) == [
+        f"{n} command(s) withheld: plans of ages 1..{h - 1}, then idle"]

@@ -17,7 +17,7 @@ from ddhcd_rt.ops.commission.law import Limits
 log = logging.getLogger(__name__)
 
 #: the steps there are, in their order, and whether each moves the cylinder (asks first)
-STEPS: dict[str, bool] = {"listen": False, "sensors": False}
+STEPS: dict[str, bool] = {"listen": False, "conformance": False, "sensors": False}
 
 
 def parse_steps(text: str) -> list[str]:
@@ -56,12 +56,21 @@ def commission(params: Params, bus_spec: str, out: Path, limits: Limits,
                 return report
             log.info("step %s", name)
             if name == "listen":
-                res = S.listen(params, bus_spec, seconds=step_seconds)
+                res = S.listen(params, bus_spec, seconds=step_seconds,
+                               record=out / "listen.blf")
                 report["steps"]["listen"] = res
                 (out / "listen.json").write_text(json.dumps(res, indent=2, sort_keys=True))
                 if not res["ok"]:
                     raise CommissionError("the rig on the bus is not the config's: "
                                           + "; ".join(res["problems"]))
+            elif name == "conformance":
+                res = S.conformance(params, bus_spec, out, limits, seconds=step_seconds)
+                report["steps"]["conformance"] = res
+                (out / "conformance.json").write_text(json.dumps(res, indent=2,
+                                                                 sort_keys=True))
+                if not res["ok"]:
+                    raise CommissionError("conformance: the rig's firmware fails "
+                                          + "; ".join(res["failed"]))
             elif name == "sensors":
                 res = S.sensors(params, bus_spec, out, limits, seconds=step_seconds)
                 report["steps"]["sensors"] = res

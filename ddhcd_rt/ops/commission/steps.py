@@ -2,6 +2,12 @@
 
 - ``listen``: passive; the rig's heartbeat, its frames' E2E, the sample period and the
   shaft speed against the config (a rig at another speed is refused, named);
+- ``conformance``: the rig's side of the protocol, for whoever writes its firmware: from
+  a recording of its stream, every frame at its cycle, the sample counter and the shaft
+  angle advancing as the config says, each E2E counter by one; then, every chamber idle
+  (nothing moves), the latch rule: commands withheld on purpose must be answered by the
+  newest covering plan with its age, and beyond the plans' reach by idle, as the echo
+  says; each check pass or fail with what was seen;
 - ``sensors``: every chamber idle for a while, the load standing: each transducer's
   noise, the position sensor's noise and resolution, and each cylinder side's pressure
   against its accumulator's (they read one pressure at rest: their offset);
@@ -100,8 +106,10 @@ def run_experiment(params: Params, bus_spec: str, schedule: Schedule, length: in
 
 
 # -- listen ------------------------------------------------------------------------------
-def listen(params: Params, bus_spec: str, seconds: float = 2.0) -> dict[str, Any]:
-    """Passive: what the rig sends, against the config. ``ok`` False names what differs."""
+def listen(params: Params, bus_spec: str, seconds: float = 2.0,
+           record: Path | None = None) -> dict[str, Any]:
+    """Passive: what the rig sends, against the config. ``ok`` False names what differs.
+    ``record``: the frames also to this log (the conformance checks read it)."""
     codec = proto.Codec()
     ts, rpm = params.ddm.sample_period_s, params.ddm.speed_rpm
     t_shaft: list[float] = []
@@ -109,11 +117,16 @@ def listen(params: Params, bus_spec: str, seconds: float = 2.0) -> dict[str, Any
     frames: dict[str, int] = {}
     rejected: dict[str, int] = {}
     rig_status = 0
+    logger = can.Logger(str(record)) if record is not None else None
     with open_bus(bus_spec) as bus:
         end = time.monotonic() + seconds
         while (left := end - time.monotonic()) > 0:
             m = bus.recv(timeout=min(left, 0.1))
-            if m is None or m.is_error_frame:
+            if m is None:
+                continue
+            if logger is not None:
+                logger.on_message_received(m)
+            if m.is_error_frame:
                 continue
             try:
                 d = codec.decode(m)
@@ -126,6 +139,8 @@ def listen(params: Params, bus_spec: str, seconds: float = 2.0) -> dict[str, Any
                 speeds.append(float(d.signals["ShaftSpeed"]))
             elif d.frame_id == proto.RIG_STATUS:
                 rig_status += 1
+    if logger is not None:
+        logger.stop()
     problems = []
     period = float(np.median(np.diff(t_shaft))) if len(t_shaft) > 10 else math.nan
     speed_rpm = float(np.median(speeds)) if speeds else math.nan
@@ -237,3 +252,172 @@ def sensors(params: Params, bus_spec: str, out: Path, limits: Limits,
                    "pressure_piston_bar": round(float(rec.p_piston.mean()) / 1e5, 3),
                    "pressure_rod_bar": round(float(rec.p_rod.mean()) / 1e5, 3)}
     return res
+
+
+# -- conformance ----------------------------------------------------------------------------
+def _check(name: str, ok: bool, seen: str) -> dict[str, Any]:
+    return {"check": name, "pass": bool(ok), "seen": seen}
+
+
+def stream_checks(params: Params, path: Path) -> list[dict[str, Any]]:
+    """The rig's stream in a recording against the DBC and the config: each check with
+    what was seen."""
+    codec = proto.Codec()
+    ts = params.ddm.sample_period_s
+    step_deg = 360.0 * params.ddm.speed_rpm / 60.0 * ts
+    by_id: dict[int, list[tuple[float, dict[str, Any]]]] = {}
+    order: list[tuple[int, int]] = []     # (sample low byte, frame id) in arrival order
+    bad = 0
+    with can.LogReader(str(path)) as reader:
+        for m in reader:
+            if m.is_error_frame or m.arbitration_id not in proto.RIG_TO_CTRL + (
+                    proto.RIG_STATUS, proto.RIG_INFO):
+                continue
+            try:
+                d = codec.decode(m)
+            except proto.FrameError:
+                bad += 1
+                continue
+            by_id.setdefault(d.frame_id, []).append((m.timestamp, d.signals))
+            if d.frame_id in (proto.SHAFT, proto.PRESSURE, proto.POSITION):
+                low = int(d.signals["Sample"]) & 0xFF if d.frame_id == proto.SHAFT else int(
+                    d.signals["SampleLow"])
+                order.append((low, d.frame_id))
+    out = [_check("every frame decodes (DBC, E2E CRC)", bad == 0, f"{bad} rejected")]
+    shaft = by_id.get(proto.SHAFT, [])
+    if len(shaft) < 10:
+        return [*out, _check("a stream of samples", False, f"{len(shaft)} SHAFT frames")]
+    ks = np.array([int(s["Sample"]) for _, s in shaft])
+    dk = np.diff(ks) & 0xFFFF
+    out.append(_check("the sample counter advances by one", bool(np.all(dk == 1)),
+                      f"steps {sorted(set(dk.tolist()))[:5]}"))
+    ang = np.array([float(s["ShaftAngle"]) for _, s in shaft])
+    da = (np.diff(ang) + 360.0) % 360.0
+    out.append(_check(f"the shaft angle advances {step_deg:g} deg a sample",
+                      bool(np.all(np.abs(da - step_deg) < 0.05)),
+                      f"{da.min():.3f}..{da.max():.3f} deg"))
+    # each sample's three frames, SHAFT first, then PRESSURE, then POSITION
+    want = [proto.SHAFT, proto.PRESSURE, proto.POSITION]
+    triples = [order[i:i + 3] for i in range(0, len(order) - 2, 3)]
+    good = sum(1 for t in triples if [f for _, f in t] == want and len({lo for lo, _ in t}) == 1)
+    out.append(_check("each sample: SHAFT, PRESSURE, POSITION of that sample, in order",
+                      good == len(triples), f"{good} of {len(triples)}"))
+    for fid in sorted(codec.e2e_ids):
+        rows = by_id.get(fid, [])
+        if len(rows) < 3 or fid not in proto.RIG_TO_CTRL:
+            continue
+        c = np.array([int(s["E2E_Counter"]) for _, s in rows])
+        dc = np.diff(c) % 16
+        out.append(_check(f"{codec.db.get_message_by_frame_id(fid).name}: E2E counter by "
+                          "one", bool(np.all(dc == 1)), f"steps {sorted(set(dc.tolist()))}"))
+    for fid in (proto.ACCUMULATOR, proto.RIG_STATUS, proto.RIG_INFO):
+        rows = by_id.get(fid, [])
+        name = codec.db.get_message_by_frame_id(fid).name
+        want_s = codec.every_samples(fid, ts) * ts if fid == proto.ACCUMULATOR \
+            else codec.cycle_s(fid)
+        if len(rows) < 3:
+            out.append(_check(f"{name} every {want_s * 1e3:g} ms", False,
+                              f"{len(rows)} frames"))
+            continue
+        per = float(np.median(np.diff([t for t, _ in rows])))
+        out.append(_check(f"{name} every {want_s * 1e3:g} ms", abs(per - want_s) <= 0.2 * want_s,
+                          f"{per * 1e3:.2f} ms"))
+    return out
+
+
+class ConformanceNode(ExperimentNode):
+    """The experiment node, withholding on purpose the commands of the samples in
+    ``withhold`` (indices in the experiment): the rig must cover them with its plans."""
+
+    def __init__(self, *a: Any, withhold: set[int], **kw: Any) -> None:
+        super().__init__(*a, **kw)
+        self.withhold = withhold
+        self.withheld: list[int] = []
+
+    def _cmd(self, k: int, modes_p: list[int], modes_r: list[int]) -> None:
+        k0 = self.law.k0
+        if k0 is not None and k - k0 in self.withhold:
+            self.withheld.append(k)
+            return
+        super()._cmd(k, modes_p, modes_r)
+
+
+#: the withheld runs of the latch check: (first index, length); h the plans' reach
+def latch_runs(h: int) -> list[tuple[int, int]]:
+    return [(50, 1), (100, 3), (150, h - 1), (220, h + 1)]
+
+
+def latch_checks(params: Params, bus_spec: str, out: Path, limits: Limits
+                 ) -> list[dict[str, Any]]:
+    """Every chamber idle (nothing moves); commands withheld in runs of 1, 3, h - 1 and
+    h + 1 samples: the echo must say planned with ages 1, 2, ... within the plans' reach
+    and idled beyond it; every command sent in time, fresh."""
+    h = params.hil.plan_horizon
+    runs = latch_runs(h)
+    withhold = {i0 + j for i0, n in runs for j in range(n)}
+    length = runs[-1][0] + runs[-1][1] + 60
+    law = ScriptedLaw(params, lambda i, k: (IDLE, IDLE), length, limits)
+    limit_s = 10.0 + length * params.ddm.sample_period_s * 3 + 5.0
+    node = ConformanceNode(law, params, bus_spec, record=str(out / "conformance.blf"),
+                           limit_s=limit_s, withhold=withhold)
+    th = threading.Thread(target=node.run, name="commission-node", daemon=True)
+    th.start()
+    th.join(limit_s + 30.0)
+    if law.k0 is None:
+        raise StepFailed("no rig answered on the bus: the controller never ran a sample")
+    if law.trip is not None:
+        raise StepFailed(f"conformance: stopped: {law.trip[1]} (sample {law.trip[0]})")
+    echo = {}   # sample -> (source, age), from the rig's POSITION of the sample after
+    codec = proto.Codec()
+    k_full = None
+    with can.LogReader(str(out / "conformance.blf")) as reader:
+        for m in reader:
+            if m.arbitration_id not in (proto.SHAFT, proto.POSITION):
+                continue
+            try:
+                d = codec.decode(m)
+            except proto.FrameError:
+                continue
+            if d.frame_id == proto.SHAFT:
+                k16 = int(d.signals["Sample"])
+                k_full = k16 if k_full is None else k_full + ((k16 - k_full) & 0xFFFF)
+            elif k_full is not None:
+                echo[k_full - 1] = (proto.SOURCE_NAME.get(int(d.signals["AppliedSource"]),
+                                                          "?"), int(d.signals["AppliedAge"]))
+    return latch_verdict(echo, law.k0, runs, h, length)
+
+
+def latch_verdict(echo: dict[int, tuple[str, int]], k0: int, runs: list[tuple[int, int]],
+                  h: int, length: int) -> list[dict[str, Any]]:
+    """The latch checks from the rig's echo (sample -> (source, age)) of an experiment
+    that began at sample ``k0`` and withheld the commands of ``runs``."""
+    withhold = {i0 + j for i0, n in runs for j in range(n)}
+    res = []
+    for i0, n in runs:
+        want = [("planned", j + 1) if j + 1 < h else ("idled", 0) for j in range(n)]
+        seen = [echo.get(k0 + i0 + j) for j in range(n)]
+        # an idled sample's age is not defined: only its source counts
+        ok = all(s is not None and s[0] == w[0] and (w[0] == "idled" or s[1] == w[1])
+                 for s, w in zip(seen, want, strict=True))
+        res.append(_check(f"{n} command(s) withheld: " + (
+            f"plans of ages 1..{min(n, h - 1)}" + (", then idle" if n >= h else "")),
+            ok, ", ".join(f"{s[0]} {s[1]}" if s else "nothing" for s in seen)))
+    sent = [k0 + i for i in range(length) if i not in withhold and k0 + i in echo]
+    fresh = sum(1 for k in sent if echo[k] == ("fresh", 0))
+    # a command this controller itself sent late is the machine's, not the rig's: the
+    # check is that most commands sent were applied fresh (on a quiet machine, all)
+    res.append(_check("a command in time is applied fresh", fresh >= 0.9 * len(sent),
+                      f"{fresh} of {len(sent)} fresh"))
+    return res
+
+
+def conformance(params: Params, bus_spec: str, out: Path, limits: Limits,
+                seconds: float = 2.0) -> dict[str, Any]:
+    """The stream checks on ``listen.blf`` (recorded now if listen did not run), then
+    the latch checks; ``ok`` when every check passes."""
+    rec = out / "listen.blf"
+    if not rec.exists():
+        listen(params, bus_spec, seconds, record=rec)
+    checks = stream_checks(params, rec) + latch_checks(params, bus_spec, out, limits)
+    return {"ok": all(c["pass"] for c in checks), "checks": checks,
+            "failed": [c["check"] for c in checks if not c["pass"]]}
