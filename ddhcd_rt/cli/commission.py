@@ -30,7 +30,8 @@ def run(args: argparse.Namespace) -> int:
                      "[y/N] ").strip().lower() in ("y", "yes")
 
     report = commission(params, args.bus, Path(args.out), limits, steps, confirm,
-                        step_seconds=args.step_seconds)
+                        step_seconds=args.step_seconds, gains=args.gains,
+                        verify_seconds=args.verify_seconds)
     if args.json:
         print_result(report, True)
     else:
@@ -49,6 +50,14 @@ def run(args: argparse.Namespace) -> int:
                       f"position noise {res['position_noise_um']} um, steps of "
                       f"{res['position_resolution_um']} um; side - accumulator "
                       f"{sa.get('piston')} / {sa.get('rod')} bar")
+            elif name == "verify":
+                fr = res.get("chamber_fractions", {}).get("piston", [])
+                print(f"verify   gains {res['gains_id']}: RMS {res.get('rms_position_error_mm')} "
+                      f"mm, max {res.get('max_position_error_mm')} mm, holds "
+                      f"{res.get('holds')}; piston chambers {min(fr, default=0):.2f}.."
+                      f"{max(fr, default=0):.2f} of V_d; declared failed "
+                      f"{[(e['bank'], e['index']) for e in res['chambers_failed']]}; "
+                      f"outliers {[(o['bank'], o['index']) for o in res.get('outliers', [])]}")
         print(f"commission: {'ok' if report['ok'] else report.get('stopped')}; "
               f"everything in {args.out}/commission.json")
     return 0 if report["ok"] else 1
@@ -65,10 +74,14 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                         "velocity_max_m_s, pressure_max_pa, pressure_min_pa; default: 10 %% "
                         "of the stroke from each end, 0.1 m/s, the relief less 20 bar)")
     p.add_argument("--steps", default="all", metavar="LIST",
-                   help="which steps, comma-separated: listen, conformance, sensors "
-                        "(default all)")
+                   help="which steps, comma-separated: listen, conformance, sensors, "
+                        "verify (default all)")
     p.add_argument("--step-seconds", type=positive_float, default=2.0, metavar="S",
                    help="how long listen and sensors record (wall s, default 2)")
+    p.add_argument("--gains", metavar="GAINS.json", default=None,
+                   help="the gains verify runs (default: the shipped set)")
+    p.add_argument("--verify-seconds", type=positive_float, default=12.0, metavar="S",
+                   help="how long verify runs the closed loop (wall s, default 12)")
     p.add_argument("--yes", action="store_true",
                    help="do not ask before a step that moves the cylinder")
     p.add_argument("--json", action="store_true")

@@ -167,6 +167,12 @@ class ChamberHealth:
         self.tested = 4   # candidates the change test takes per solve, at most
         self.unfit = [0, 0]   # tests skipped because the bank's median was that low
         self.warmup = round(warmup_s / self.ts)
+        # the first sample it saw: the warm-up counts from there (a controller started
+        # against a rig whose sample clock has long run sees large sample numbers)
+        self.k_first: int | None = None
+        # per bank: the mean standard error of one stroke's share, as the strokes come
+        # (over 0.25: the bank's strokes are not seen well enough to judge; ``seen``)
+        self.stroke_se = np.full(2, math.nan)
         # no bias term: at full duty a dead chamber's deficit has a mean that a bias would
         # take at once, and what it left would point at the wrong chamber; a common model
         # error moves every chamber's fraction alike and the test is against their median
@@ -294,6 +300,8 @@ class ChamberHealth:
         came with this sample (else they are carried). ``defer``: leave the batch (the
         matrices, some 100-300 us) to a later sample; the per-sample part is tens of us."""
         self._defer = defer
+        if self.k_first is None:
+            self.k_first = k
         events: list[Failure] = []
         last = self._last
         self._last = (x, p_piston, p_rod)
@@ -376,6 +384,9 @@ class ChamberHealth:
         if j - self._changed[b] < self.settle or company < self.company:
             return []
         z, se = self._stroke_share(b, j, c, mode)
+        if math.isfinite(se):
+            m = self.stroke_se[b]
+            self.stroke_se[b] = se if not math.isfinite(m) else m + 0.02 * (se - m)
         if se > self.max_stroke_se:
             return []
         self.last_z[b, c] = z
@@ -432,7 +443,7 @@ class ChamberHealth:
             self.theta[b] = th
             self._snaps[b].append((k, th.copy()))
             self._ref[b] = self._median_healthy(self.theta[b], b, 0.05)
-            if k >= self.warmup:
+            if self.k_first is not None and k - self.k_first >= self.warmup:
                 events += self._test(b, k)
             self._now[b] = self._median_healthy(self.last_z[b], b, 0.2)
             self._th[b] = self.theta[b].tolist()   # a declaration may have set one
@@ -612,6 +623,12 @@ class ChamberHealth:
         return [Failure(b, c, k, k * self.ts, f"recovered: {self.probes_needed} probe "
                         f"strokes in a row delivered, the last {z:.2f} of the bank's median",
                         1, recovered=True)]
+
+    def seen(self) -> dict[str, bool]:
+        """Per bank: whether its strokes are seen well enough to judge (the mean standard
+        error of one stroke's share under ``max_stroke_se``)."""
+        return {BANK_NAMES[b]: bool(self.stroke_se[b] <= self.max_stroke_se)
+                for b in (0, 1)}
 
     def fractions(self) -> dict[str, list[float]]:
         """theta per chamber, per bank (the delivered fraction of the design volume)."""

@@ -383,3 +383,22 @@ class _Scaled(Trajectory):
         r, v, a, j = self.ref.jet(self.s * t)
         s = self.s
         return r, v * s, a * s * s, j * s ** 3
+
+
+def delayed(ref: Trajectory, t0_s: float) -> Trajectory:
+    """``ref`` started at ``t0_s`` (s) instead of 0, standing at its start before then
+    (a controller that starts against a rig whose sample clock has run for a while)."""
+    return _Delayed(ref, t0_s)
+
+
+class _Delayed(Trajectory):
+    def __init__(self, ref: Trajectory, t0_s: float) -> None:
+        self.ref, self.t0 = ref, t0_s
+        self.name, self.lo, self.hi = f"{ref.name}@{t0_s:g}s", ref.lo, ref.hi
+        self.period = ref.period
+        self.span_s = ref.span_s + t0_s
+
+    def jet(self, t: float) -> Jet:
+        if t < self.t0:
+            return self.ref.jet(0.0)[0], 0.0, 0.0, 0.0
+        return self.ref.jet(t - self.t0)

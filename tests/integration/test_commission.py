@@ -112,3 +112,24 @@ def test_a_limit_trips_a_pumping_experiment_and_the_rig_idles_from_then(rig, tmp
     assert sum(m[0] == PUMP for m in before) >= 3    # full duty: 15 bar of line drop
     assert after and all(m == (IDLE, IDLE) for m in after)
     assert probe.trip is None
+
+
+def test_verify_runs_the_gains_and_names_a_dead_chamber(rig, tmp_path):
+    """verify: the shipped gains on the default reference against a specimen with a dead
+    piston chamber, started long after the rig (its reference begins at the loop's first
+    sample, the monitor's warm-up too): it tracks, and the chamber table names that
+    chamber and no other of the piston bank."""
+    bus = rig("--chamber-fault", "piston:6:lpv-stuck-open")
+    # listen for 3 s first: the loop then starts some 1500 samples into the rig's clock
+    p = _commission(bus, tmp_path / "c", "--steps", "listen,verify", "--yes",
+                    "--step-seconds", "3", "--verify-seconds", "10")
+    assert p.returncode == 0, p.stderr[-2000:]
+    v = json.loads(p.stdout)["steps"]["verify"]
+    assert v["trip"] is None and v["holds"] == 0
+    assert v["rms_position_error_mm"] < 0.4          # 0.14 measured on specimen 3
+    assert v["first_sample"] > 1400                   # the rig had run for a while
+    assert [(o["bank"], o["index"]) for o in v["outliers"]] == [("piston", 6)]
+    assert [(e["bank"], e["index"]) for e in v["chambers_failed"]] == [("piston", 6)]
+    warm = round(2.0 / load_params().ddm.sample_period_s)
+    assert v["chambers_failed"][0]["sample"] >= v["first_sample"] + warm
+    assert v["bank_seen"]["piston"] is True

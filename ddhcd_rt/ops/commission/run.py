@@ -17,7 +17,8 @@ from ddhcd_rt.ops.commission.law import Limits
 log = logging.getLogger(__name__)
 
 #: the steps there are, in their order, and whether each moves the cylinder (asks first)
-STEPS: dict[str, bool] = {"listen": False, "conformance": False, "sensors": False}
+STEPS: dict[str, bool] = {"listen": False, "conformance": False, "sensors": False,
+                          "verify": True}
 
 
 def parse_steps(text: str) -> list[str]:
@@ -34,7 +35,8 @@ def parse_steps(text: str) -> list[str]:
 
 def commission(params: Params, bus_spec: str, out: Path, limits: Limits,
                steps: list[str], confirm: Callable[[str], bool],
-               step_seconds: float = 2.0) -> dict[str, Any]:
+               step_seconds: float = 2.0, gains: str | None = None,
+               verify_seconds: float = 12.0) -> dict[str, Any]:
     """Run ``steps`` against the rig on ``bus_spec``; the summary (also written to
     ``out/commission.json``, with what stands if a step fails). ``confirm(step)`` is
     asked before each step that moves the cylinder."""
@@ -77,6 +79,13 @@ def commission(params: Params, bus_spec: str, out: Path, limits: Limits,
                 (out / "sensors.json").write_text(json.dumps(res, indent=2, sort_keys=True))
                 if res["trip"]:
                     raise CommissionError(f"sensors: stopped at a limit: {res['trip']} "
+                                          "(all chambers idle; the recording is kept)")
+            elif name == "verify":
+                res = S.verify(params, bus_spec, out, limits, gains, verify_seconds)
+                report["steps"]["verify"] = res
+                (out / "verify.json").write_text(json.dumps(res, indent=2, sort_keys=True))
+                if res["trip"]:
+                    raise CommissionError(f"verify: stopped at a limit: {res['trip']} "
                                           "(all chambers idle; the recording is kept)")
     except CommissionError as exc:
         report["stopped"] = str(exc)

@@ -32,7 +32,7 @@ import numpy as np
 
 from ddhcd_rt.config.params import Params
 from ddhcd_rt.core.errors import CommissionError
-from ddhcd_rt.core.timing import IDLE
+from ddhcd_rt.core.timing import BANK_NAMES, IDLE
 from ddhcd_rt.ops.commission.law import Limits, Schedule, ScriptedLaw
 from ddhcd_rt.runtime.node import ControllerNode
 from ddhcd_rt.runtime.supervisor import Transition
@@ -421,3 +421,126 @@ def conformance(params: Params, bus_spec: str, out: Path, limits: Limits,
     checks = stream_checks(params, rec) + latch_checks(params, bus_spec, out, limits)
     return {"ok": all(c["pass"] for c in checks), "checks": checks,
             "failed": [c["check"] for c in checks if not c["pass"]]}
+
+
+# -- verify: the gains in closed loop -------------------------------------------------------
+class VerifyNode(ControllerNode):
+    """The controller node with its control law and the chamber health monitor (detect
+    only), guarded by the step's limits: it ends ``run_samples`` samples after RUN began,
+    or at once on a limit (all idle, a hold); the monitor's fractions are sampled every
+    ``every`` samples after its warm-up (the chamber table is their mean)."""
+
+    def __init__(self, ctl: Any, params: Params, bus_spec: str, *, guard: Any,
+                 limits: Limits, run_samples: int, record: str | None, limit_s: float,
+                 reference: Any, every: int = 50) -> None:
+        super().__init__(ctl, lambda: open_bus(bus_spec, receive_ids=proto.CTRL_RECEIVES),
+                         hil=params.hil, sample_period_s=params.ddm.sample_period_s,
+                         duration_s=limit_s, record=record, health=guard)
+        self.limits, self.run_samples, self.every = limits, run_samples, every
+        self.trip: tuple[int, str] | None = None
+        self.k_first: int | None = None
+        self._last_x: tuple[int, float] | None = None
+        self.fraction_samples: list[Any] = []
+        self.reference = reference   # a ``delayed`` reference: started at the first sample
+
+    def on_sample(self, k: int, f: dict, consecutive: bool = True, age_s: float = 0.0,
+                  t_in: float | None = None) -> None:
+        if self.k_first is None and self.trip is None:
+            # the reference starts at the first sample the loop runs on
+            self.reference.t0 = (k + 1) * self.ts
+        super().on_sample(k, f, consecutive, age_s, t_in)
+
+    def _decide(self, s: Any, t_in: float | None = None) -> None:
+        if self.trip is not None:
+            self._idle(s.k + 1)
+            return
+        v = 0.0
+        if self._last_x is not None and s.k > self._last_x[0]:
+            v = (s.position_m - self._last_x[1]) / ((s.k - self._last_x[0]) * self.ts)
+        self._last_x = (s.k, s.position_m)
+        why = self.limits.check(s, v)
+        if why is not None:
+            self.trip = (s.k, why)
+            self._idle(s.k + 1)
+            self.stop()
+            return
+        if self.k_first is None:
+            self.k_first = s.k
+        super()._decide(s, t_in)
+        i = s.k - self.k_first
+        h = self.health.health
+        if i >= h.warmup and i % self.every == 0:
+            self.fraction_samples.append(h.theta.copy())
+        if i >= self.run_samples:
+            self.stop()
+
+
+def verify(params: Params, bus_spec: str, out: Path, limits: Limits,
+           gains_path: str | None = None, seconds: float = 12.0) -> dict[str, Any]:
+    """The gains (the shipped ones unless given) in closed loop on the config's
+    reference for ``seconds``, guarded: the tracking, and from the health monitor each
+    chamber's delivered fraction (its mean after the warm-up) and any it declared."""
+    from ddhcd_rt.control.feedforward import fit_reference
+    from ddhcd_rt.control.gains import default_gains_path, load
+    from ddhcd_rt.control.health import ChamberGuard
+    from ddhcd_rt.control.law import Controller
+    from ddhcd_rt.control.references import delayed, position_reference
+
+    gains = load(gains_path or default_gains_path(), params.fingerprint(),
+                 params.ddm.sample_period_s)
+    # the rig's sample clock has run since it started, and the reference is a function
+    # of the sample's time: it is started at the first sample the loop runs on (the
+    # sine's fade-in, not mid-way: ``VerifyNode`` sets the start when that sample comes)
+    ref = delayed(position_reference(params), 0.0)
+    fit_reference(params, ref)   # what it asks of the banks, checked as for ddhcd run
+    ctl = Controller(gains, params.ddm.chambers_per_bank, ref,
+                     params.control.rod_pressure_reference_pa, params.ddm.sample_period_s)
+    guard = ChamberGuard(ctl, params, isolate=False)
+    n = round(seconds / params.ddm.sample_period_s)
+    limit_s = 10.0 + 3 * seconds + 5.0
+    node = VerifyNode(ctl, params, bus_spec, guard=guard, limits=limits, run_samples=n,
+                      record=str(out / "verify.blf"), limit_s=limit_s, reference=ref)
+    got: dict[str, Any] = {}
+    th = threading.Thread(target=lambda: got.setdefault("summary", node.run()),
+                          name="commission-node", daemon=True)
+    th.start()
+    th.join(limit_s + 30.0)
+    if node.k_first is None:
+        raise StepFailed("no rig answered on the bus: the controller never ran a sample")
+    summary = got.get("summary")
+    res: dict[str, Any] = {"gains_id": gains.id, "seconds": seconds,
+                           "trip": node.trip and node.trip[1], "first_sample": node.k_first}
+    if summary is not None:
+        rms, mx = summary.rms_position_error_m, summary.max_position_error_m
+        res["rms_position_error_mm"] = None if rms is None else round(rms * 1e3, 4)
+        res["max_position_error_mm"] = None if mx is None else round(mx * 1e3, 4)
+        res["holds"] = summary.holds
+    res["chambers_failed"] = guard.failed
+    if node.fraction_samples:
+        fs = np.array(node.fraction_samples)
+        mean, spread = fs.mean(axis=0), fs.std(axis=0)
+        res["chamber_fractions"] = {BANK_NAMES[b]: [round(float(v), 3) for v in mean[b]]
+                                    for b in (0, 1)}
+        res["chamber_fraction_spread"] = {BANK_NAMES[b]: [round(float(v), 3)
+                                                          for v in spread[b]]
+                                          for b in (0, 1)}
+        h = guard.health
+        # a bank whose strokes its sensors do not see (the rod bank's under 0.2 bar
+        # transducers: docs/control.md) has no chamber named from its fractions
+        seen_by = h.seen()
+        seen = [seen_by[BANK_NAMES[b]] for b in (0, 1)]
+        res["bank_seen"] = seen_by
+        res["stroke_share_se"] = {BANK_NAMES[b]: round(float(h.stroke_se[b]), 3)
+                                  for b in (0, 1)}
+        outliers = []
+        for b in (0, 1):
+            if not seen[b]:
+                continue
+            med = float(np.median(mean[b]))
+            for c in range(h.n):
+                share = float(mean[b, c]) / med if med > 0 else math.nan
+                if abs(share - 1.0) > 0.15:
+                    outliers.append({"bank": BANK_NAMES[b], "index": c,
+                                     "share_of_median": round(share, 3)})
+        res["outliers"] = outliers
+    return res
