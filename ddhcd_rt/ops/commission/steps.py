@@ -515,6 +515,12 @@ def verify(params: Params, bus_spec: str, out: Path, limits: Limits,
         res["rms_position_error_mm"] = None if rms is None else round(rms * 1e3, 4)
         res["max_position_error_mm"] = None if mx is None else round(mx * 1e3, 4)
         res["holds"] = summary.holds
+        # by reason (a late sample on a loaded machine is the platform's, not the gains')
+        reasons: dict[str, int] = {}
+        for _, st, why in summary.transitions:
+            if st == "HOLD" and why != "shutdown":
+                reasons[why] = reasons.get(why, 0) + 1
+        res["hold_reasons"] = reasons
     res["chambers_failed"] = guard.failed
     if node.fraction_samples:
         fs = np.array(node.fraction_samples)
