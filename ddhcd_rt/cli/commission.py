@@ -7,16 +7,18 @@ import argparse
 import sys
 from pathlib import Path
 
-from ddhcd_rt.config.args import bus_spec, positive_float, print_result
+from ddhcd_rt.config.args import bus_spec, cpu_index, positive_float, print_result
 
 
 def run(args: argparse.Namespace) -> int:
     from ddhcd_rt.config.params import load_params
     from ddhcd_rt.core.errors import UsageError
+    from ddhcd_rt.ops.commission import steps as S
     from ddhcd_rt.ops.commission.law import Limits
     from ddhcd_rt.ops.commission.run import commission, parse_steps
 
     params = load_params(args.config)
+    S.REALTIME[:] = [args.rt_priority, args.cpu]
     steps = parse_steps(args.steps)
     limits = Limits.load(args.limits, params) if args.limits else Limits.default(params)
 
@@ -82,6 +84,11 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="the gains verify runs (default: the shipped set)")
     p.add_argument("--verify-seconds", type=positive_float, default=12.0, metavar="S",
                    help="how long verify runs the closed loop (wall s, default 12)")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="SCHED_FIFO priority of the experiments' loop (as ddhcd run; "
+                        "default: the default scheduling)")
+    p.add_argument("--cpu", type=cpu_index, default=None,
+                   help="pin the experiments' loop to this CPU")
     p.add_argument("--yes", action="store_true",
                    help="do not ask before a step that moves the cylinder")
     p.add_argument("--json", action="store_true")

@@ -44,6 +44,20 @@ log = logging.getLogger(__name__)
 
 TAIL_SAMPLES = 25   # idle samples after an experiment before the node lets go
 
+#: the experiments' node thread: (SCHED_FIFO priority or None, CPU or None), as
+#: ``ddhcd run --rt-priority N --cpu C`` (``ddhcd commission`` sets it)
+REALTIME: list[int | None] = [None, None]
+
+
+def _run_node(node: Any, out: dict[str, Any]) -> None:
+    """The node's loop in this thread, with the real-time settings asked for."""
+    prio, cpu = REALTIME
+    if prio is not None or cpu is not None:
+        from ddhcd_rt.core.rt import realtime_setup
+
+        log.info("real-time: %s", realtime_setup(prio, cpu, lock_memory=False))
+    out["summary"] = node.run()
+
 
 class StepFailed(CommissionError):
     """A step ended before its end: a limit, a hold, no rig (the reason says which)."""
@@ -90,8 +104,8 @@ def run_experiment(params: Params, bus_spec: str, schedule: Schedule, length: in
     node = ExperimentNode(law, params, bus_spec, record=str(record) if record else None,
                           limit_s=limit_s)
     out: dict[str, Any] = {}
-    th = threading.Thread(target=lambda: out.setdefault("summary", node.run()),
-                          name="commission-node", daemon=True)
+    th = threading.Thread(target=_run_node, args=(node, out), name="commission-node",
+                          daemon=True)
     th.start()
     th.join(limit_s + 30.0)
     if th.is_alive():
@@ -360,7 +374,8 @@ def latch_checks(params: Params, bus_spec: str, out: Path, limits: Limits
     limit_s = 10.0 + length * params.ddm.sample_period_s * 3 + 5.0
     node = ConformanceNode(law, params, bus_spec, record=str(out / "conformance.blf"),
                            limit_s=limit_s, withhold=withhold)
-    th = threading.Thread(target=node.run, name="commission-node", daemon=True)
+    th = threading.Thread(target=_run_node, args=(node, {}), name="commission-node",
+                          daemon=True)
     th.start()
     th.join(limit_s + 30.0)
     if law.k0 is None:
@@ -501,8 +516,8 @@ def verify(params: Params, bus_spec: str, out: Path, limits: Limits,
     node = VerifyNode(ctl, params, bus_spec, guard=guard, limits=limits, run_samples=n,
                       record=str(out / "verify.blf"), limit_s=limit_s, reference=ref)
     got: dict[str, Any] = {}
-    th = threading.Thread(target=lambda: got.setdefault("summary", node.run()),
-                          name="commission-node", daemon=True)
+    th = threading.Thread(target=_run_node, args=(node, got), name="commission-node",
+                          daemon=True)
     th.start()
     th.join(limit_s + 30.0)
     if node.k_first is None:
