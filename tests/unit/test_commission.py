@@ -114,7 +114,7 @@ def test_the_limits_file_is_checked(params, tmp_path):
 
 
 def test_the_steps_list(params):
-    assert parse_steps("all") == ["listen", "conformance", "sensors"]
+    assert parse_steps("all") == ["listen", "conformance", "sensors", "verify"]
     assert parse_steps("sensors,listen") == ["listen", "sensors"]   # in their order
     with pytest.raises(UsageError, match="expected"):
         parse_steps("listen,dance")
