@@ -53,7 +53,7 @@ def _commission(bus, out, *extra):
 
 def test_listen_and_sensors_measure_the_rig_as_its_config_says(rig, tmp_path):
     bus = rig()
-    p = _commission(bus, tmp_path / "c")
+    p = _commission(bus, tmp_path / "c", "--steps", "listen,conformance,sensors")
     assert p.returncode == 0, p.stderr[-2000:]
     rep = json.loads(p.stdout)
     s = load_params().sensors
@@ -73,7 +73,7 @@ def test_listen_and_sensors_measure_the_rig_as_its_config_says(rig, tmp_path):
     conf = rep["steps"]["conformance"]
     assert conf["ok"], conf["failed"]
     assert any("withheld" in c["check"] for c in conf["checks"])
-    again = _commission(bus, tmp_path / "c")       # nothing is overwritten
+    again = _commission(bus, tmp_path / "c", "--steps", "listen")   # nothing overwritten
     assert again.returncode == 2 and "not empty" in again.stderr
 
 

@@ -383,46 +383,85 @@ def latch_checks(params: Params, bus_spec: str, out: Path, limits: Limits
     if law.trip is not None:
         raise StepFailed(f"conformance: stopped: {law.trip[1]} (sample {law.trip[0]})")
     echo = {}   # sample -> (source, age), from the rig's POSITION of the sample after
+    t_of: dict[int, float] = {}    # sample -> its SHAFT's time
+    status: list[tuple[float, int, int]] = []   # RIG_STATUS: (time, late, missing)
     codec = proto.Codec()
     k_full = None
     with can.LogReader(str(out / "conformance.blf")) as reader:
         for m in reader:
-            if m.arbitration_id not in (proto.SHAFT, proto.POSITION):
+            if m.arbitration_id not in (proto.SHAFT, proto.POSITION, proto.RIG_STATUS):
                 continue
             try:
                 d = codec.decode(m)
             except proto.FrameError:
                 continue
-            if d.frame_id == proto.SHAFT:
+            if d.frame_id == proto.RIG_STATUS:
+                status.append((m.timestamp, int(d.signals["LateCommands"]),
+                               int(d.signals["MissingCommands"])))
+            elif d.frame_id == proto.SHAFT:
                 k16 = int(d.signals["Sample"])
                 k_full = k16 if k_full is None else k_full + ((k16 - k_full) & 0xFFFF)
+                t_of[k_full] = m.timestamp
             elif k_full is not None:
                 echo[k_full - 1] = (proto.SOURCE_NAME.get(int(d.signals["AppliedSource"]),
                                                           "?"), int(d.signals["AppliedAge"]))
-    return latch_verdict(echo, law.k0, runs, h, length)
+    return latch_verdict(echo, law.k0, runs, h, length, t_of, status)
+
+
+def _after(prev: tuple[str, int] | None, n: int, h: int) -> list[tuple[str, int]] | None:
+    """What the latch rule applies at ``n`` samples without a command after one the rig
+    applied as ``prev``: the newest plan, one sample older each time, while one covers
+    the sample (ages under ``h``), then idle. A run after a sample that was itself on a
+    plan (a command of this tool that came late: the machine's) starts from that age."""
+    if prev is None:
+        return None
+    src, age = prev
+    if src not in ("fresh", "planned"):
+        return [("idled", 0)] * n
+    base = 0 if src == "fresh" else age
+    return [("planned", base + j + 1) if base + j + 1 < h else ("idled", 0) for j in range(n)]
 
 
 def latch_verdict(echo: dict[int, tuple[str, int]], k0: int, runs: list[tuple[int, int]],
-                  h: int, length: int) -> list[dict[str, Any]]:
+                  h: int, length: int, t_of: dict[int, float] | None = None,
+                  status: list[tuple[float, int, int]] | None = None
+                  ) -> list[dict[str, Any]]:
     """The latch checks from the rig's echo (sample -> (source, age)) of an experiment
-    that began at sample ``k0`` and withheld the commands of ``runs``."""
+    that began at sample ``k0`` and withheld the commands of ``runs``; with the samples'
+    times and the rig's RIG_STATUS counters (time, late, missing), the check that every
+    sent command it did not apply fresh it counted as late or missing."""
     withhold = {i0 + j for i0, n in runs for j in range(n)}
     res = []
     for i0, n in runs:
-        want = [("planned", j + 1) if j + 1 < h else ("idled", 0) for j in range(n)]
+        want = _after(echo.get(k0 + i0 - 1), n, h)
         seen = [echo.get(k0 + i0 + j) for j in range(n)]
         # an idled sample's age is not defined: only its source counts
-        ok = all(s is not None and s[0] == w[0] and (w[0] == "idled" or s[1] == w[1])
-                 for s, w in zip(seen, want, strict=True))
-        res.append(_check(f"{n} command(s) withheld: " + (
-            f"plans of ages 1..{min(n, h - 1)}" + (", then idle" if n >= h else "")),
-            ok, ", ".join(f"{s[0]} {s[1]}" if s else "nothing" for s in seen)))
+        ok = want is not None and all(
+            s is not None and s[0] == w[0] and (w[0] == "idled" or s[1] == w[1])
+            for s, w in zip(seen, want, strict=True))
+        res.append(_check(f"{n} command(s) withheld: the newest plan, aged by one a sample"
+                          + (", then idle" if n >= h else ""),
+                          ok, ", ".join(f"{s[0]} {s[1]}" if s else "nothing" for s in seen)
+                          + ("" if want is None or ok else
+                             f" (want {', '.join(f'{w[0]} {w[1]}' for w in want)})")))
     sent = [k0 + i for i in range(length) if i not in withhold and k0 + i in echo]
-    fresh = sum(1 for k in sent if echo[k] == ("fresh", 0))
-    # a command this controller itself sent late is the machine's, not the rig's: the
-    # check is that most commands sent were applied fresh (on a quiet machine, all)
-    res.append(_check("a command in time is applied fresh", fresh >= 0.9 * len(sent),
-                      f"{fresh} of {len(sent)} fresh"))
+    fresh = [k for k in sent if echo[k] == ("fresh", 0)]
+    if t_of is not None and status is not None and len(status) >= 2:
+        # between the first and the last heartbeat of the experiment: a sent command the
+        # rig did not apply fresh came late (this tool's: the machine's), and the rig
+        # counted it (late or missing), as it counts the withheld ones
+        t0, late0, miss0 = status[0]
+        t1, late1, miss1 = status[-1]
+        inside = [k for k in sent if t0 < t_of.get(k + 1, -1.0) <= t1]
+        stale = sum(1 for k in inside if echo[k] != ("fresh", 0))
+        held = sum(1 for i in withhold if t0 < t_of.get(k0 + i + 1, -1.0) <= t1)
+        counted = (late1 - late0) + (miss1 - miss0)
+        res.append(_check("a command not applied fresh is counted late or missing",
+                          stale + held <= counted,
+                          f"{stale} sent and not fresh + {held} withheld; the rig counted "
+                          f"{counted} ({late1 - late0} late, {miss1 - miss0} missing)"))
+    res.append(_check("commands in time are applied fresh (most: the others came late)",
+                      len(fresh) >= 0.5 * len(sent), f"{len(fresh)} of {len(sent)} fresh"))
     return res
 
 

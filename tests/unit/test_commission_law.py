@@ -210,5 +210,33 @@ def test_the_latch_verdict_needs_the_plans_ages_then_idle(params):
     stale = dict(good)
     i0, n = runs[-1]
     stale[k0 + i0 + n - 1] = ("planned", h)
-    assert _failed(latch_verdict(stale, k0, runs, h, length)) == [
-        f"{n} command(s) withheld: plans of ages 1..{h - 1}, then idle"]
+    failed = _failed(latch_verdict(stale, k0, runs, h, length))
+    assert len(failed) == 1 and failed[0].startswith(f"{n} command(s) withheld")
+    # the tool's own command before a run came late (the machine's): the rig was on a
+    # plan already, and the run's ages go on from it; that is conforming
+    late = dict(good)
+    i0, n = runs[1]
+    late[k0 + i0 - 1] = ("planned", 1)
+    for j in range(n):
+        late[k0 + i0 + j] = ("planned", 2 + j)
+    assert _failed(latch_verdict(late, k0, runs, h, length)) == []
+
+
+def test_a_command_not_applied_fresh_must_be_counted_by_the_rig(params):
+    from ddhcd_rt.ops.commission.steps import latch_runs, latch_verdict
+
+    h = params.hil.plan_horizon
+    runs = latch_runs(h)
+    length = runs[-1][0] + runs[-1][1] + 60
+    withheld = {i0 + j: j for i0, n in runs for j in range(n)}
+    k0 = 1000
+    echo = {k0 + i: (("planned", withheld[i] + 1) if withheld[i] + 1 < h else ("idled", 0))
+            if i in withheld else ("fresh", 0) for i in range(length)}
+    echo[k0 + 30] = ("planned", 1)      # a command the tool sent, not applied fresh
+    t_of = {k0 + i: 0.002 * i for i in range(length + 2)}
+    n_held = len(withheld)
+    counted = [(0.0, 0, 0), (1.0, 1, n_held)]      # the rig counted it late
+    assert _failed(latch_verdict(echo, k0, runs, h, length, t_of, counted)) == []
+    uncounted = [(0.0, 0, 0), (1.0, 0, n_held)]    # ... or it did not
+    assert _failed(latch_verdict(echo, k0, runs, h, length, t_of, uncounted)) == [
+        "a command not applied fresh is counted late or missing"]
