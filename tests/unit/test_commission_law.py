@@ -192,16 +192,25 @@ def test_a_stream_that_breaks_a_rule_fails_that_check(params, tmp_path, kw, word
     assert any(words in f for f in failed), failed
 
 
-def test_the_latch_verdict_needs_the_plans_ages_then_idle(params):
-    from ddhcd_rt.ops.commission.steps import latch_runs, latch_verdict
+def _conforming_echo(params):
+    """A conforming rig's echo of the latch experiment from sample 1000: the plans' ages
+    through each withheld run, idle beyond their reach, fresh elsewhere."""
+    from ddhcd_rt.ops.commission.steps import latch_runs
 
     h = params.hil.plan_horizon
     runs = latch_runs(h)
     length = runs[-1][0] + runs[-1][1] + 60
     withheld = {i0 + j: j for i0, n in runs for j in range(n)}
     k0 = 1000
-    good = {k0 + i: (("planned", withheld[i] + 1) if withheld[i] + 1 < h else ("idled", 0))
+    echo = {k0 + i: (("planned", withheld[i] + 1) if withheld[i] + 1 < h else ("idled", 0))
             if i in withheld else ("fresh", 0) for i in range(length)}
+    return h, runs, length, k0, echo
+
+
+def test_the_latch_verdict_needs_the_plans_ages_then_idle(params):
+    from ddhcd_rt.ops.commission.steps import latch_verdict
+
+    h, runs, length, k0, good = _conforming_echo(params)
     assert _failed(latch_verdict(good, k0, runs, h, length)) == []
     # a firmware that idles instead of applying a plan, and one that keeps a stale plan
     # beyond its reach
@@ -223,15 +232,10 @@ def test_the_latch_verdict_needs_the_plans_ages_then_idle(params):
 
 
 def test_a_command_not_applied_fresh_must_be_counted_by_the_rig(params):
-    from ddhcd_rt.ops.commission.steps import latch_runs, latch_verdict
+    from ddhcd_rt.ops.commission.steps import latch_verdict
 
-    h = params.hil.plan_horizon
-    runs = latch_runs(h)
-    length = runs[-1][0] + runs[-1][1] + 60
-    withheld = {i0 + j: j for i0, n in runs for j in range(n)}
-    k0 = 1000
-    echo = {k0 + i: (("planned", withheld[i] + 1) if withheld[i] + 1 < h else ("idled", 0))
-            if i in withheld else ("fresh", 0) for i in range(length)}
+    h, runs, length, k0, echo = _conforming_echo(params)
+    withheld = {i0 + j for i0, n in runs for j in range(n)}
     echo[k0 + 30] = ("planned", 1)      # a command the tool sent, not applied fresh
     t_of = {k0 + i: 0.002 * i for i in range(length + 2)}
     n_held = len(withheld)

@@ -33,6 +33,18 @@ def parse_steps(text: str) -> list[str]:
     return [s for s in STEPS if s in want]
 
 
+def _stopped(name: str, res: dict[str, Any]) -> str | None:
+    """Why a step's result ends the commissioning, or None."""
+    if name == "listen" and not res["ok"]:
+        return "the rig on the bus is not the config's: " + "; ".join(res["problems"])
+    if name == "conformance" and not res["ok"]:
+        return "conformance: the rig's firmware fails " + "; ".join(res["failed"])
+    if res.get("trip"):
+        return (f"{name}: stopped at a limit: {res['trip']} (all chambers idle; the "
+                "recording is kept)")
+    return None
+
+
 def commission(params: Params, bus_spec: str, out: Path, limits: Limits,
                steps: list[str], confirm: Callable[[str], bool],
                step_seconds: float = 2.0, gains: str | None = None,
@@ -60,33 +72,17 @@ def commission(params: Params, bus_spec: str, out: Path, limits: Limits,
             if name == "listen":
                 res = S.listen(params, bus_spec, seconds=step_seconds,
                                record=out / "listen.blf")
-                report["steps"]["listen"] = res
-                (out / "listen.json").write_text(json.dumps(res, indent=2, sort_keys=True))
-                if not res["ok"]:
-                    raise CommissionError("the rig on the bus is not the config's: "
-                                          + "; ".join(res["problems"]))
             elif name == "conformance":
                 res = S.conformance(params, bus_spec, out, limits, seconds=step_seconds)
-                report["steps"]["conformance"] = res
-                (out / "conformance.json").write_text(json.dumps(res, indent=2,
-                                                                 sort_keys=True))
-                if not res["ok"]:
-                    raise CommissionError("conformance: the rig's firmware fails "
-                                          + "; ".join(res["failed"]))
             elif name == "sensors":
                 res = S.sensors(params, bus_spec, out, limits, seconds=step_seconds)
-                report["steps"]["sensors"] = res
-                (out / "sensors.json").write_text(json.dumps(res, indent=2, sort_keys=True))
-                if res["trip"]:
-                    raise CommissionError(f"sensors: stopped at a limit: {res['trip']} "
-                                          "(all chambers idle; the recording is kept)")
-            elif name == "verify":
+            else:
                 res = S.verify(params, bus_spec, out, limits, gains, verify_seconds)
-                report["steps"]["verify"] = res
-                (out / "verify.json").write_text(json.dumps(res, indent=2, sort_keys=True))
-                if res["trip"]:
-                    raise CommissionError(f"verify: stopped at a limit: {res['trip']} "
-                                          "(all chambers idle; the recording is kept)")
+            report["steps"][name] = res
+            (out / f"{name}.json").write_text(json.dumps(res, indent=2, sort_keys=True))
+            why = _stopped(name, res)
+            if why:
+                raise CommissionError(why)
     except CommissionError as exc:
         report["stopped"] = str(exc)
         save()
