@@ -15,9 +15,16 @@ import pytest
 
 from ddhcd_rt.config.params import load_params
 from ddhcd_rt.core.timing import IDLE, PUMP
+from ddhcd_rt.ops.commission import steps as S
 from ddhcd_rt.ops.commission.law import Limits
 from ddhcd_rt.ops.commission.steps import read_recording, run_experiment
-from ddhcd_rt.ops.harness import spawn_ready
+from ddhcd_rt.ops.harness import CTL_CPU, RIG_CPU, node_cpu, spawn_ready
+
+#: each node at SCHED_FIFO 50 on its own CPU, as the loopback runs them (taken where
+#: permitted): on a loaded machine the tool's commands came late without, the rig idled
+#: them, and the controller held (a CI run ended a pumping experiment so)
+CTL_RT = ["--rt-priority", "50", "--cpu", str(node_cpu(CTL_CPU))]
+RIG_RT = ["--rt-priority", "50", "--cpu", str(node_cpu(RIG_CPU))]
 
 
 def _bus():
@@ -34,7 +41,7 @@ def rig(tmp_path):
         with open(tmp_path / f"rig-{len(procs)}.err", "w") as err:
             p, ok = spawn_ready([sys.executable, "-m", "plant_emulator.cli", "run", "--bus",
                                  bus, "--duration", "120", "--specimen", "8", "--seed", "4",
-                                 *extra], stdout=err, stderr=err, timeout_s=600)
+                                 *RIG_RT, *extra], stdout=err, stderr=err, timeout_s=600)
         procs.append(p)
         assert ok, (tmp_path / f"rig-{len(procs) - 1}.err").read_text()
         return bus
@@ -47,7 +54,7 @@ def rig(tmp_path):
 
 def _commission(bus, out, *extra):
     return subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "commission", "--bus", bus,
-                           "--out", str(out), "--json", *extra],
+                           "--out", str(out), "--json", *CTL_RT, *extra],
                           capture_output=True, text=True, timeout=300)
 
 
@@ -91,12 +98,14 @@ def test_no_rig_on_the_bus_is_said(tmp_path):
     assert "no rig answered on the bus" in p.stderr and "Traceback" not in p.stderr
 
 
-def test_a_limit_trips_a_pumping_experiment_and_the_rig_idles_from_then(rig, tmp_path):
+def test_a_limit_trips_a_pumping_experiment_and_the_rig_idles_from_then(rig, tmp_path,
+                                                                        monkeypatch):
     """Every piston chamber pumps; the piston side's pressure limit, 3 bar above where the
     rig stands, ends it: the rig applied pumps before the trip and only idle from the
     plans' reach after it."""
     params = load_params()
     bus = rig()
+    monkeypatch.setattr(S, "REALTIME", [50, node_cpu(CTL_CPU)])
     rest = Limits.default(params)
     probe, _ = run_experiment(params, bus, lambda i, k: (IDLE, IDLE), 100, rest,
                               tmp_path / "rest.blf")
