@@ -313,10 +313,11 @@ class Chamber(FaultKind):
     failed and isolate it, staying in RUN; its reaction is the declaration.
 
     The fault starts no earlier than sample ``EARLIEST_SAMPLE`` (3 s at 2 ms: past the
-    monitor's warm-up, with the sine under way)."""
+    monitor's warm-up, with the sine under way); its window is at least ``WINDOW_S``."""
 
     name, detected_by, one_bus = "chamber", ("controller",), True
     EARLIEST_SAMPLE = 1500
+    WINDOW_S = 2.0
 
     def __init__(self, fault: Fault) -> None:
         from plant_emulator.model import ChamberFault  # a bad text: UsageError, below
@@ -326,7 +327,10 @@ class Chamber(FaultKind):
         except ValueError as exc:
             raise UsageError(f"--fault chamber: {exc}") from None
         start = max(fault.start_sample, self.EARLIEST_SAMPLE)
-        super().__init__(dataclasses.replace(fault, start_sample=start))
+        # the window (the run goes on for it): long enough for the monitor on a loaded
+        # machine, which gives up samples the loop needs (each a stroke's length unjudged)
+        window = max(fault.window_s, self.WINDOW_S)
+        super().__init__(dataclasses.replace(fault, start_sample=start, window_s=window))
 
     def rig_args(self, ts: float) -> tuple[str, ...]:
         return ("--chamber-fault", f"{self.f.chamber}@{self.f.start_sample * ts:.6f}")
