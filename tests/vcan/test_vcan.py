@@ -405,10 +405,12 @@ def test_gain_upload_over_socketcan(tmp_path):
 
 def test_commission_listens_and_measures_the_sensors_over_socketcan(tmp_path):
     """``ddhcd commission`` (listen, sensors) against the emulator on vcan0, both on a
-    config with a tenth of the shaft speed (20 ms samples: the guest is some 14 times
-    slower than real time, and these steps run in real time)."""
+    config with a tenth of the shaft speed and a ten times coarser kernel step (20 ms
+    samples of 100 steps, a tenth of the default's work a second: the guest is some 14
+    times slower than real time, and these steps run in real time; a slower shaft alone
+    kept the work a second, and the guest's rig took 53 ms a sample)."""
     cfg = tmp_path / "slow.toml"
-    cfg.write_text("[ddm]\nspeed_rpm = 150\n")
+    cfg.write_text("[ddm]\nspeed_rpm = 150\n\n[simulation]\nstep_s = 2.0e-4\n")
     rig, ready = spawn_ready([sys.executable, "-m", "plant_emulator.cli", "run", "--bus", BUS,
                               "--config", str(cfg), "--duration", "600"], timeout_s=900)
     try:
