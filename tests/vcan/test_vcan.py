@@ -417,7 +417,7 @@ def test_commission_listens_and_measures_the_sensors_over_socketcan(tmp_path):
         assert ready
         p = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "commission", "--bus", BUS,
                             "--config", str(cfg), "--out", str(tmp_path / "c"),
-                            "--step-seconds", "6", "--json"],
+                            "--steps", "listen,sensors", "--step-seconds", "6", "--json"],
                            capture_output=True, text=True, timeout=900)
     finally:
         rig.terminate()
