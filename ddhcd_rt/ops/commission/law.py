@@ -88,6 +88,26 @@ class Limits:
         return None
 
 
+class LimitWatch:
+    """``limits`` checked sample by sample, the velocity from consecutive positions
+    (``ts``: the sample period, s); ``reset`` forgets the last position (a new start)."""
+
+    def __init__(self, limits: Limits, ts: float) -> None:
+        self.limits, self.ts = limits, ts
+        self._last: tuple[int, float] | None = None
+
+    def reset(self) -> None:
+        self._last = None
+
+    def check(self, s: Sample) -> str | None:
+        """None within the limits, else which limit and the value."""
+        v = 0.0
+        if self._last is not None and s.k > self._last[0]:
+            v = (s.position_m - self._last[1]) / ((s.k - self._last[0]) * self.ts)
+        self._last = (s.k, s.position_m)
+        return self.limits.check(s, v)
+
+
 class _Stand:
     """What the node reads of a gain set: an id for its heartbeat, unit norms."""
 
@@ -117,7 +137,7 @@ class ScriptedLaw:
         self.k0: int | None = None
         self.k = -1
         self.trip: tuple[int, str] | None = None
-        self._last: tuple[int, float] | None = None
+        self._watch = LimitWatch(limits, self.ts)
         self.applied_modes: dict[int, tuple[int, int]] = {}
         self.faults = 0
 
@@ -133,17 +153,18 @@ class ScriptedLaw:
         second start is the node resuming after a hold (a dead peer, a bad or late
         frame): the experiment does not go on, it ends there, idle."""
         if sample is None:
-            self.k0, self.k, self.trip, self._last = None, -1, None, None
+            self.k0, self.k, self.trip = None, -1, None
+            self._watch.reset()
             self.applied_modes.clear()
             return
         if self.k0 is not None:
             if self.trip is None:
                 self.trip = (sample.k, "the node held (a dead peer, a bad or late frame) "
                                        "and resumed: the experiment ended at the hold")
-            self._last = None
+            self._watch.reset()
             return
         self.k0 = sample.k + 1
-        self._last = None
+        self._watch.reset()
 
     def _modes(self, k: int) -> tuple[int, int]:
         if self.k0 is None or self.trip is not None:
@@ -155,14 +176,9 @@ class ScriptedLaw:
         """Decisions for sample s.k + 1: the schedule's, unless a limit tripped."""
         if self.k0 is None:
             self.reset(s)
-        v = 0.0
-        if self._last is not None and s.k > self._last[0]:
-            v = (s.position_m - self._last[1]) / ((s.k - self._last[0]) * self.ts)
-        self._last = (s.k, s.position_m)
-        if self.trip is None:
-            why = self.limits.check(s, v)
-            if why is not None:
-                self.trip = (s.k, why)
+        why = self._watch.check(s)
+        if self.trip is None and why is not None:
+            self.trip = (s.k, why)
         self.k = s.k
         k1 = s.k + 1
         mp, mr = self._modes(k1)

@@ -33,7 +33,7 @@ import numpy as np
 from ddhcd_rt.config.params import Params
 from ddhcd_rt.core.errors import CommissionError
 from ddhcd_rt.core.timing import BANK_NAMES, IDLE
-from ddhcd_rt.ops.commission.law import Limits, Schedule, ScriptedLaw
+from ddhcd_rt.ops.commission.law import Limits, LimitWatch, Schedule, ScriptedLaw
 from ddhcd_rt.runtime.node import ControllerNode
 from ddhcd_rt.runtime.supervisor import Transition
 from ddhcd_rt.wire import protocol as proto
@@ -43,6 +43,7 @@ from ddhcd_rt.wire.protocol import State
 log = logging.getLogger(__name__)
 
 TAIL_SAMPLES = 25   # idle samples after an experiment before the node lets go
+START_TIMEOUT_S = 10.0   # how long an experiment waits for the rig's first sample
 
 #: the experiments' node thread: (SCHED_FIFO priority or None, CPU or None), as
 #: ``ddhcd run --rt-priority N --cpu C`` (``ddhcd commission`` sets it)
@@ -57,6 +58,26 @@ def _run_node(node: Any, out: dict[str, Any]) -> None:
 
         log.info("real-time: %s", realtime_setup(prio, cpu, lock_memory=False))
     out["summary"] = node.run()
+
+
+def _play(node: ControllerNode, limit_s: float) -> Any:
+    """Run ``node`` in a thread of its own (``_run_node``) until it ends, or stop it
+    ``limit_s`` + 30 s on; its summary (None if it never ended)."""
+    out: dict[str, Any] = {}
+    th = threading.Thread(target=_run_node, args=(node, out), name="commission-node",
+                          daemon=True)
+    th.start()
+    th.join(limit_s + 30.0)
+    if th.is_alive():
+        node.stop()
+        th.join(10.0)
+    return out.get("summary")
+
+
+def _limit_s(seconds: float) -> float:
+    """An experiment's time limit (wall s): the rig's start, three times its own length
+    (a slow machine), and a margin."""
+    return START_TIMEOUT_S + 3.0 * seconds + 5.0
 
 
 class StepFailed(CommissionError):
@@ -95,23 +116,15 @@ class ExperimentNode(ControllerNode):
 
 
 def run_experiment(params: Params, bus_spec: str, schedule: Schedule, length: int,
-                   limits: Limits, record: Path | None, start_timeout_s: float = 10.0
+                   limits: Limits, record: Path | None
                    ) -> tuple[ScriptedLaw, dict[str, Any]]:
     """Play ``schedule`` for ``length`` samples on the bus; the law (its trip, the echo)
     and the node's summary. Raises StepFailed when no rig ran it (a dead peer)."""
     law = ScriptedLaw(params, schedule, length, limits)
-    limit_s = start_timeout_s + length * params.ddm.sample_period_s * 3 + 5.0
+    limit_s = _limit_s(length * params.ddm.sample_period_s)
     node = ExperimentNode(law, params, bus_spec, record=str(record) if record else None,
                           limit_s=limit_s)
-    out: dict[str, Any] = {}
-    th = threading.Thread(target=_run_node, args=(node, out), name="commission-node",
-                          daemon=True)
-    th.start()
-    th.join(limit_s + 30.0)
-    if th.is_alive():
-        node.stop()
-        th.join(10.0)
-    summary = out.get("summary")
+    summary = _play(node, limit_s)
     s = summary.as_dict() if hasattr(summary, "as_dict") else {}
     if law.k0 is None:
         raise StepFailed("no rig answered on the bus: the controller never ran a sample "
@@ -208,7 +221,7 @@ def read_recording(path: Path) -> Recording:
             s = d.signals
             if d.frame_id == proto.SHAFT:
                 k16 = int(s["Sample"])
-                k_full = k16 if k_full is None else k_full + ((k16 - k_full) & 0xFFFF)
+                k_full = k16 if k_full is None else proto.unwrap_sample(k16, k_full + 1)
                 rows.setdefault(k_full, {})
             elif k_full is None:
                 continue
@@ -371,13 +384,10 @@ def latch_checks(params: Params, bus_spec: str, out: Path, limits: Limits
     withhold = {i0 + j for i0, n in runs for j in range(n)}
     length = runs[-1][0] + runs[-1][1] + 60
     law = ScriptedLaw(params, lambda i, k: (IDLE, IDLE), length, limits)
-    limit_s = 10.0 + length * params.ddm.sample_period_s * 3 + 5.0
+    limit_s = _limit_s(length * params.ddm.sample_period_s)
     node = ConformanceNode(law, params, bus_spec, record=str(out / "conformance.blf"),
                            limit_s=limit_s, withhold=withhold)
-    th = threading.Thread(target=_run_node, args=(node, {}), name="commission-node",
-                          daemon=True)
-    th.start()
-    th.join(limit_s + 30.0)
+    _play(node, limit_s)
     if law.k0 is None:
         raise StepFailed("no rig answered on the bus: the controller never ran a sample")
     if law.trip is not None:
@@ -400,7 +410,7 @@ def latch_checks(params: Params, bus_spec: str, out: Path, limits: Limits
                                int(d.signals["MissingCommands"])))
             elif d.frame_id == proto.SHAFT:
                 k16 = int(d.signals["Sample"])
-                k_full = k16 if k_full is None else k_full + ((k16 - k_full) & 0xFFFF)
+                k_full = k16 if k_full is None else proto.unwrap_sample(k16, k_full + 1)
                 t_of[k_full] = m.timestamp
             elif k_full is not None:
                 echo[k_full - 1] = (proto.SOURCE_NAME.get(int(d.signals["AppliedSource"]),
@@ -490,10 +500,10 @@ class VerifyNode(ControllerNode):
         super().__init__(ctl, lambda: open_bus(bus_spec, receive_ids=proto.CTRL_RECEIVES),
                          hil=params.hil, sample_period_s=params.ddm.sample_period_s,
                          duration_s=limit_s, record=record, health=guard)
-        self.limits, self.run_samples, self.every = limits, run_samples, every
+        self.run_samples, self.every = run_samples, every
         self.trip: tuple[int, str] | None = None
         self.k_first: int | None = None
-        self._last_x: tuple[int, float] | None = None
+        self._watch = LimitWatch(limits, params.ddm.sample_period_s)
         self.fraction_samples: list[Any] = []
         self.reference = reference   # a ``delayed`` reference: started at the first sample
 
@@ -508,11 +518,7 @@ class VerifyNode(ControllerNode):
         if self.trip is not None:
             self._idle(s.k + 1)
             return
-        v = 0.0
-        if self._last_x is not None and s.k > self._last_x[0]:
-            v = (s.position_m - self._last_x[1]) / ((s.k - self._last_x[0]) * self.ts)
-        self._last_x = (s.k, s.position_m)
-        why = self.limits.check(s, v)
+        why = self._watch.check(s)
         if why is not None:
             self.trip = (s.k, why)
             self._idle(s.k + 1)
@@ -551,17 +557,12 @@ def verify(params: Params, bus_spec: str, out: Path, limits: Limits,
                      params.control.rod_pressure_reference_pa, params.ddm.sample_period_s)
     guard = ChamberGuard(ctl, params, isolate=False)
     n = round(seconds / params.ddm.sample_period_s)
-    limit_s = 10.0 + 3 * seconds + 5.0
+    limit_s = _limit_s(seconds)
     node = VerifyNode(ctl, params, bus_spec, guard=guard, limits=limits, run_samples=n,
                       record=str(out / "verify.blf"), limit_s=limit_s, reference=ref)
-    got: dict[str, Any] = {}
-    th = threading.Thread(target=_run_node, args=(node, got), name="commission-node",
-                          daemon=True)
-    th.start()
-    th.join(limit_s + 30.0)
+    summary = _play(node, limit_s)
     if node.k_first is None:
         raise StepFailed("no rig answered on the bus: the controller never ran a sample")
-    summary = got.get("summary")
     res: dict[str, Any] = {"gains_id": gains.id, "seconds": seconds,
                            "trip": node.trip and node.trip[1], "first_sample": node.k_first}
     if summary is not None:
