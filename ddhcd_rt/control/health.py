@@ -133,7 +133,6 @@ class ChamberHealth:
         self.L = len(pump)
         # by mode: PUMP (1) and MOTOR (-1) index their own profile (floats: per sample)
         self._prof_list = {PUMP: pump.tolist(), MOTOR: motor.tolist()}
-        self._e2 = {PUMP: float(pump @ pump), MOTOR: float(motor @ motor)}
         self.vd = (d.displacement_piston_bank_m3, d.displacement_rod_bank_m3)
         self.area = (c.area_piston_m2, c.area_rod_m2)
         self.dead = (c.dead_volume_piston_m3, c.dead_volume_rod_m3)

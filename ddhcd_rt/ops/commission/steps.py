@@ -95,7 +95,6 @@ class ExperimentNode(ControllerNode):
                          hil=params.hil, sample_period_s=params.ddm.sample_period_s,
                          duration_s=limit_s, record=record)
         self.law = law
-        self.finished = threading.Event()
         self._tail = 0
 
     def _on_transition(self, t: Transition) -> None:
@@ -111,7 +110,6 @@ class ExperimentNode(ControllerNode):
         if self.law.done:
             self._tail += 1
             if self._tail >= TAIL_SAMPLES:
-                self.finished.set()
                 self.stop()
 
 
