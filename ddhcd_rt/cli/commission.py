@@ -7,7 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from ddhcd_rt.config.args import bus_spec, cpu_index, positive_float, print_result
+from ddhcd_rt.config.args import bus_spec, cpu_index, nonneg_int, positive_float, print_result
 
 
 def run(args: argparse.Namespace) -> int:
@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
 
     report = commission(params, args.bus, Path(args.out), limits, steps, confirm,
                         step_seconds=args.step_seconds, gains=args.gains,
-                        verify_seconds=args.verify_seconds)
+                        verify_seconds=args.verify_seconds, retries=args.retries)
     if args.json:
         print_result(report, True)
     else:
@@ -84,6 +84,10 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="the gains verify runs (default: the shipped set)")
     p.add_argument("--verify-seconds", type=positive_float, default=12.0, metavar="S",
                    help="how long verify runs the closed loop (wall s, default 12)")
+    p.add_argument("--retries", type=nonneg_int, default=2, metavar="N",
+                   help="how often an experiment the controller's own hold voided (a late "
+                        "or bad frame; not a limit) is played again (default 2; each "
+                        "voided recording is kept as NAME.held-N.blf)")
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="SCHED_FIFO priority of the experiments' loop (as ddhcd run; "
                         "default: the default scheduling)")

@@ -72,10 +72,13 @@ def test_listen_and_sensors_measure_the_rig_as_its_config_says(rig, tmp_path):
             s.pressure_noise_pa / 1e5, rel=0.2)
     assert sen["position_noise_um"] == pytest.approx(s.position_noise_m * 1e6, rel=0.35)
     assert sen["samples"] >= 900 and sen["trip"] is None
-    # the recording and the summaries stay
+    # the recordings and the summaries stay, with any attempt a hold of the controller
+    # voided (a late frame on a loaded machine: played again, its recording kept)
+    voided = {v["recording"] for st in ("conformance", "sensors")
+              for v in rep["steps"][st]["voided"]}
     assert {f.name for f in (tmp_path / "c").iterdir()} == {
         "commission.json", "listen.json", "listen.blf", "conformance.json",
-        "conformance.blf", "sensors.json", "sensors.blf"}
+        "conformance.blf", "sensors.json", "sensors.blf"} | voided
     # the emulator's firmware conforms: every check of its stream and the latch rule
     conf = rep["steps"]["conformance"]
     assert conf["ok"], conf["failed"]

@@ -98,6 +98,68 @@ def test_a_resume_after_a_hold_ends_the_experiment(params):
     assert law.step(_at_rest(40)).mode_piston == IDLE
 
 
+def _attempts(params, outcomes, record):
+    """A ``play`` for ``replayed``: each call writes its attempt's number to ``record``
+    and returns a law that ran and ended as the next of ``outcomes`` says ("ok", "held":
+    the node held and resumed, "limit": a pressure over the limit, "no rig")."""
+    lim = Limits.default(params)
+    calls = []
+
+    def play():
+        what = outcomes[len(calls)]
+        calls.append(what)
+        record.write_text(f"attempt {len(calls)}")
+        law = ScriptedLaw(params, lambda i, k: (IDLE, IDLE), 50, lim)
+        if what == "no rig":
+            return law
+        law.reset(_at_rest(100))
+        law.step(_at_rest(100))
+        if what == "held":
+            law.reset(_at_rest(130))                 # the node resumed after a hold
+        elif what == "limit":
+            law.step(Sample(101, lim.pressure_max_pa + 1e5, 45e5, 0.1))
+        return law
+
+    return play, calls
+
+
+def test_an_experiment_a_hold_voided_is_played_again_and_its_recording_kept(params,
+                                                                           tmp_path):
+    from ddhcd_rt.ops.commission.steps import replayed
+
+    rec = tmp_path / "sensors.blf"
+    play, calls = _attempts(params, ["held", "held", "ok"], rec)
+    law, voided = replayed(play, rec, retries=2)
+    assert calls == ["held", "held", "ok"] and law.trip is None
+    assert [v["recording"] for v in voided] == ["sensors.held-1.blf", "sensors.held-2.blf"]
+    assert voided[0]["sample"] == 130 and "held" in voided[0]["why"]
+    assert (tmp_path / "sensors.held-1.blf").read_text() == "attempt 1"   # nothing lost
+    assert (tmp_path / "sensors.held-2.blf").read_text() == "attempt 2"
+    assert rec.read_text() == "attempt 3"
+
+
+@pytest.mark.parametrize("outcomes, plays, tripped", [
+    (["limit"], 1, "pressure_piston"),          # a limit is the rig's: never played again
+    (["held", "held", "held", "ok"], 3, "held"),   # retries spent: the hold stands
+    (["no rig"], 1, None),
+])
+def test_a_limit_or_spent_retries_end_the_replays(params, tmp_path, outcomes, plays,
+                                                  tripped):
+    from ddhcd_rt.ops.commission.run import _stopped
+    from ddhcd_rt.ops.commission.steps import replayed
+
+    rec = tmp_path / "sensors.blf"
+    play, calls = _attempts(params, outcomes, rec)
+    law, voided = replayed(play, rec, retries=2)
+    assert len(calls) == plays and len(voided) == plays - 1
+    if tripped is None:
+        assert law.k0 is None
+    else:
+        assert tripped in law.trip[1]
+        why = _stopped("sensors", {"trip": law.trip[1]})
+        assert why is not None and tripped in why
+
+
 def test_the_limits_file_is_checked(params, tmp_path):
     f = tmp_path / "limits.toml"
     f.write_text("[limits]\npressure_max_pa = 150e5\n")

@@ -121,8 +121,9 @@ class ScriptedLaw:
     plans the node sends are the schedule's own next samples (idle once tripped or past
     the end), so a late command costs the experiment nothing.
 
-    ``trip``: the first limit exceeded, with its sample; ``applied_modes``: what the rig
-    said it applied, by sample (its echo)."""
+    ``trip``: the first limit exceeded (or the node's hold), with its sample; ``held``:
+    the hold's reason when the trip is the node's hold, not a limit; ``applied_modes``:
+    what the rig said it applied, by sample (its echo)."""
 
     def __init__(self, params: Params, schedule: Schedule, length: int, limits: Limits
                  ) -> None:
@@ -137,6 +138,7 @@ class ScriptedLaw:
         self.k0: int | None = None
         self.k = -1
         self.trip: tuple[int, str] | None = None
+        self.held: str | None = None   # the trip is a hold of the node: why (not a limit)
         self._watch = LimitWatch(limits, self.ts)
         self.applied_modes: dict[int, tuple[int, int]] = {}
         self.faults = 0
@@ -153,7 +155,7 @@ class ScriptedLaw:
         second start is the node resuming after a hold (a dead peer, a bad or late
         frame): the experiment does not go on, it ends there, idle."""
         if sample is None:
-            self.k0, self.k, self.trip = None, -1, None
+            self.k0, self.k, self.trip, self.held = None, -1, None, None
             self._watch.reset()
             self.applied_modes.clear()
             return
@@ -161,6 +163,7 @@ class ScriptedLaw:
             if self.trip is None:
                 self.trip = (sample.k, "the node held (a dead peer, a bad or late frame) "
                                        "and resumed: the experiment ended at the hold")
+                self.held = "resumed"
             self._watch.reset()
             return
         self.k0 = sample.k + 1

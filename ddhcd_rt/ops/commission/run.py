@@ -48,10 +48,11 @@ def _stopped(name: str, res: dict[str, Any]) -> str | None:
 def commission(params: Params, bus_spec: str, out: Path, limits: Limits,
                steps: list[str], confirm: Callable[[str], bool],
                step_seconds: float = 2.0, gains: str | None = None,
-               verify_seconds: float = 12.0) -> dict[str, Any]:
+               verify_seconds: float = 12.0, retries: int = S.RETRIES) -> dict[str, Any]:
     """Run ``steps`` against the rig on ``bus_spec``; the summary (also written to
     ``out/commission.json``, with what stands if a step fails). ``confirm(step)`` is
-    asked before each step that moves the cylinder."""
+    asked before each step that moves the cylinder; ``retries``: how often an experiment
+    a hold of the node voided is played again (``steps.replayed``)."""
     out.mkdir(parents=True, exist_ok=True)
     if any(out.iterdir()):
         raise UsageError(f"--out {out}: not empty (a commissioning writes its recordings "
@@ -73,9 +74,11 @@ def commission(params: Params, bus_spec: str, out: Path, limits: Limits,
                 res = S.listen(params, bus_spec, seconds=step_seconds,
                                record=out / "listen.blf")
             elif name == "conformance":
-                res = S.conformance(params, bus_spec, out, limits, seconds=step_seconds)
+                res = S.conformance(params, bus_spec, out, limits, seconds=step_seconds,
+                                    retries=retries)
             elif name == "sensors":
-                res = S.sensors(params, bus_spec, out, limits, seconds=step_seconds)
+                res = S.sensors(params, bus_spec, out, limits, seconds=step_seconds,
+                                retries=retries)
             else:
                 res = S.verify(params, bus_spec, out, limits, gains, verify_seconds)
             report["steps"][name] = res

@@ -15,7 +15,10 @@
 An experiment is played by the controller node itself (``ExperimentNode``: the product's
 node with ``law.ScriptedLaw`` in place of the control law) and recorded (python-can's
 .blf, both directions); it ends at once in the safe state (all idle) on a limit, a hold
-of the node (a dead peer, a bad or late frame), or its time limit, and says which."""
+of the node (a dead peer, a bad or late frame), or its time limit, and says which. An
+experiment the node's own hold voided (not a limit: the rig's state was within them) is
+played again, at most ``retries`` times; each voided attempt's recording is kept beside
+the step's, ``NAME.held-N.blf``, and the step's summary lists them (``voided``)."""
 
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,6 +48,7 @@ log = logging.getLogger(__name__)
 
 TAIL_SAMPLES = 25   # idle samples after an experiment before the node lets go
 START_TIMEOUT_S = 10.0   # how long an experiment waits for the rig's first sample
+RETRIES = 2   # how often an experiment voided by a hold of the node is played again
 
 #: the experiments' node thread: (SCHED_FIFO priority or None, CPU or None), as
 #: ``ddhcd run --rt-priority N --cpu C`` (``ddhcd commission`` sets it)
@@ -103,6 +108,7 @@ class ExperimentNode(ControllerNode):
         if t.state is State.HOLD and law.k0 is not None and law.trip is None:
             law.trip = (t.sample, f"the controller held ({t.reason.name}): a dead peer, a "
                                   "bad or late frame; the experiment ended at the hold")
+            law.held = t.reason.name
 
     def on_sample(self, k: int, f: dict, consecutive: bool = True, age_s: float = 0.0,
                   t_in: float | None = None) -> None:
@@ -113,21 +119,49 @@ class ExperimentNode(ControllerNode):
                 self.stop()
 
 
+def replayed(play: Callable[[], ScriptedLaw], record: Path | None, retries: int
+             ) -> tuple[ScriptedLaw, list[dict[str, Any]]]:
+    """``play()`` (an experiment recording to ``record``), again while its trip is a hold
+    of the node (``law.held``: a late or bad frame, a dead peer that came back; not a
+    limit, which ends the step), at most ``retries`` times: a hold voids the experiment
+    (it ended there, idle), not the rig. Each voided attempt's recording is kept as
+    ``NAME.held-N.SUFFIX``. The last attempt's law and the voided ones (sample, why,
+    recording), in order."""
+    voided: list[dict[str, Any]] = []
+    while True:
+        law = play()
+        if law.k0 is None or law.held is None or law.trip is None or len(voided) >= retries:
+            return law, voided
+        kept = None
+        if record is not None and record.exists():
+            kept = record.with_name(f"{record.stem}.held-{len(voided) + 1}{record.suffix}")
+            record.replace(kept)
+        voided.append({"sample": law.trip[0], "why": law.trip[1],
+                       "recording": kept.name if kept else None})
+        log.warning("the experiment was voided at sample %d (%s): played again (%d of %d)",
+                    law.trip[0], law.held, len(voided), retries)
+
+
 def run_experiment(params: Params, bus_spec: str, schedule: Schedule, length: int,
-                   limits: Limits, record: Path | None
-                   ) -> tuple[ScriptedLaw, dict[str, Any]]:
-    """Play ``schedule`` for ``length`` samples on the bus; the law (its trip, the echo)
-    and the node's summary. Raises StepFailed when no rig ran it (a dead peer)."""
-    law = ScriptedLaw(params, schedule, length, limits)
+                   limits: Limits, record: Path | None, retries: int = 0
+                   ) -> tuple[ScriptedLaw, list[dict[str, Any]]]:
+    """Play ``schedule`` for ``length`` samples on the bus, again after a hold of the
+    node (``replayed``, at most ``retries`` times); the law (its trip, the echo) and the
+    voided attempts. Raises StepFailed when no rig ran it (a dead peer)."""
     limit_s = _limit_s(length * params.ddm.sample_period_s)
-    node = ExperimentNode(law, params, bus_spec, record=str(record) if record else None,
-                          limit_s=limit_s)
-    summary = _play(node, limit_s)
-    s = summary.as_dict() if hasattr(summary, "as_dict") else {}
+
+    def play() -> ScriptedLaw:
+        law = ScriptedLaw(params, schedule, length, limits)
+        node = ExperimentNode(law, params, bus_spec, record=str(record) if record else None,
+                              limit_s=limit_s)
+        _play(node, limit_s)
+        return law
+
+    law, voided = replayed(play, record, retries)
     if law.k0 is None:
         raise StepFailed("no rig answered on the bus: the controller never ran a sample "
                          f"within {limit_s:.0f} s (a dead peer, or the wrong bus)")
-    return law, s
+    return law, voided
 
 
 # -- listen ------------------------------------------------------------------------------
@@ -242,13 +276,13 @@ def read_recording(path: Path) -> Recording:
 
 # -- sensors at rest ------------------------------------------------------------------------
 def sensors(params: Params, bus_spec: str, out: Path, limits: Limits,
-            seconds: float = 2.0) -> dict[str, Any]:
+            seconds: float = 2.0, retries: int = RETRIES) -> dict[str, Any]:
     """Every chamber idle for ``seconds``: the transducers' noise and offsets."""
     n = round(seconds / params.ddm.sample_period_s)
-    law, _ = run_experiment(params, bus_spec, lambda i, k: (IDLE, IDLE), n, limits,
-                            out / "sensors.blf")
+    law, voided = run_experiment(params, bus_spec, lambda i, k: (IDLE, IDLE), n, limits,
+                                 out / "sensors.blf", retries)
     rec = read_recording(out / "sensors.blf")
-    res = {"samples": int(rec.k.size), "trip": law.trip and law.trip[1]}
+    res = {"samples": int(rec.k.size), "trip": law.trip and law.trip[1], "voided": voided}
 
     def noise(v: np.ndarray) -> float:
         # about a straight line (the load may settle slowly): the residual's spread
@@ -372,20 +406,27 @@ def latch_runs(h: int) -> list[tuple[int, int]]:
     return [(50, 1), (100, 3), (150, h - 1), (220, h + 1)]
 
 
-def latch_checks(params: Params, bus_spec: str, out: Path, limits: Limits
-                 ) -> list[dict[str, Any]]:
+def latch_checks(params: Params, bus_spec: str, out: Path, limits: Limits,
+                 retries: int = RETRIES) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """Every chamber idle (nothing moves); commands withheld in runs of 1, 3, h - 1 and
     h + 1 samples: the echo must say planned with ages 1, 2, ... within the plans' reach
-    and idled beyond it; every command sent in time, fresh."""
+    and idled beyond it; every command sent in time, fresh. The checks, and the attempts
+    a hold of the node voided (``replayed``)."""
     h = params.hil.plan_horizon
     runs = latch_runs(h)
     withhold = {i0 + j for i0, n in runs for j in range(n)}
     length = runs[-1][0] + runs[-1][1] + 60
-    law = ScriptedLaw(params, lambda i, k: (IDLE, IDLE), length, limits)
     limit_s = _limit_s(length * params.ddm.sample_period_s)
-    node = ConformanceNode(law, params, bus_spec, record=str(out / "conformance.blf"),
-                           limit_s=limit_s, withhold=withhold)
-    _play(node, limit_s)
+    record = out / "conformance.blf"
+
+    def play() -> ScriptedLaw:
+        law = ScriptedLaw(params, lambda i, k: (IDLE, IDLE), length, limits)
+        node = ConformanceNode(law, params, bus_spec, record=str(record), limit_s=limit_s,
+                               withhold=withhold)
+        _play(node, limit_s)
+        return law
+
+    law, voided = replayed(play, record, retries)
     if law.k0 is None:
         raise StepFailed("no rig answered on the bus: the controller never ran a sample")
     if law.trip is not None:
@@ -413,7 +454,7 @@ def latch_checks(params: Params, bus_spec: str, out: Path, limits: Limits
             elif k_full is not None:
                 echo[k_full - 1] = (proto.SOURCE_NAME.get(int(d.signals["AppliedSource"]),
                                                           "?"), int(d.signals["AppliedAge"]))
-    return latch_verdict(echo, law.k0, runs, h, length, t_of, status)
+    return latch_verdict(echo, law.k0, runs, h, length, t_of, status), voided
 
 
 def _after(prev: tuple[str, int] | None, n: int, h: int) -> list[tuple[str, int]] | None:
@@ -474,15 +515,16 @@ def latch_verdict(echo: dict[int, tuple[str, int]], k0: int, runs: list[tuple[in
 
 
 def conformance(params: Params, bus_spec: str, out: Path, limits: Limits,
-                seconds: float = 2.0) -> dict[str, Any]:
+                seconds: float = 2.0, retries: int = RETRIES) -> dict[str, Any]:
     """The stream checks on ``listen.blf`` (recorded now if listen did not run), then
     the latch checks; ``ok`` when every check passes."""
     rec = out / "listen.blf"
     if not rec.exists():
         listen(params, bus_spec, seconds, record=rec)
-    checks = stream_checks(params, rec) + latch_checks(params, bus_spec, out, limits)
+    latch, voided = latch_checks(params, bus_spec, out, limits, retries)
+    checks = stream_checks(params, rec) + latch
     return {"ok": all(c["pass"] for c in checks), "checks": checks,
-            "failed": [c["check"] for c in checks if not c["pass"]]}
+            "failed": [c["check"] for c in checks if not c["pass"]], "voided": voided}
 
 
 # -- verify: the gains in closed loop -------------------------------------------------------
