@@ -82,12 +82,13 @@ def ddhcd_drive(params: Params, ref_name: str | None, duration_s: float,
         "max_overshoot_bar": res.metrics.get("max_overshoot_bar"),
         "trace": {"t_s": t[sel], "supply_pa": None,
                   "piston_pa": res.col("pressure_piston_pa")[sel],
-                  "rod_pa": res.col("pressure_rod_pa")[sel]},
+                  "rod_pa": res.col("pressure_rod_pa")[sel],
+                  "position_m": res.col("position_m")[sel]},
     }
 
 
 def _valve_summary(run: Any, window: tuple[float, float]) -> dict[str, Any]:
-    from plant_emulator.valve_drive import PA, PB, PS, STORED_TERMS
+    from plant_emulator.valve_drive import PA, PB, PS, STORED_TERMS, X
 
     e = run.energy
     kinds = {"ddm_valves": 0.0, "idle": 0.0, "lines": 0.0,
@@ -105,7 +106,8 @@ def _valve_summary(run: Any, window: tuple[float, float]) -> dict[str, Any]:
         "pump_flow_m3_s": run.pump_flow_m3_s if math.isfinite(run.pump_flow_m3_s) else None,
         "max_supply_pa": float(run.col(PS).max()),
         "trace": {"t_s": run.t[sel], "supply_pa": run.col(PS)[sel],
-                  "piston_pa": run.col(PA)[sel], "rod_pa": run.col(PB)[sel]},
+                  "piston_pa": run.col(PA)[sel], "rod_pa": run.col(PB)[sel],
+                  "position_m": run.col(X)[sel]},
     }
 
 
@@ -258,6 +260,16 @@ def write_report(res: dict[str, Any], out: Path) -> list[Path]:
     return files
 
 
+def _saving_text(saving_: float, against: str) -> str:
+    """``saves 14 % against LS`` or ``uses 19 % more than LS`` (a negative saving)."""
+    return (f"saves {saving_ * 100:.0f} % against {against}" if saving_ >= 0
+            else f"uses {-saving_ * 100:.0f} % more than {against}")
+
+
+#: the kinds stacked as losses; the signed ones (stored, residual) are drawn apart
+LOSS_KINDS = tuple(k for k in KINDS if k not in ("stored", "residual"))
+
+
 def _figures(res: dict[str, Any], out: Path) -> list[Path]:
     import matplotlib
 
@@ -265,41 +277,72 @@ def _figures(res: dict[str, Any], out: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     pts = res["points"]
-    fig, axes = plt.subplots(1, len(pts), figsize=(4.2 * len(pts), 4.2), sharey=True,
+    fig, axes = plt.subplots(1, len(pts), figsize=(4.4 * len(pts), 4.8), sharey=True,
                              squeeze=False)
     colors = plt.get_cmap("tab10")
     for ax, p in zip(axes[0], pts, strict=True):
         xs = np.arange(len(DRIVES))
         bottom = np.zeros(len(DRIVES))
-        for j, kind in enumerate(KINDS):
+        for j, kind in enumerate(LOSS_KINDS):
             vals = np.array([p["drives"][d]["kinds_j"][kind] for d in DRIVES]) / 1e3
-            ax.bar(xs, vals, bottom=bottom, color=colors(j), label=kind)
+            ax.bar(xs - 0.1, vals, width=0.5, bottom=bottom, color=colors(j),
+                   label=kind.replace("_", " "))
             bottom += vals
-        ax.scatter(xs, [p["drives"][d]["input_j"] / 1e3 for d in DRIVES], color="k",
-                   marker="_", s=400, zorder=3, label="input")
-        ax.set_xticks(xs, ["D-DHCD", "valve\nLS", "valve\nconst. p"])
-        ax.set_title(f"{p['name']} ({p['load_force_n'] / 1e3:+g} kN)")
+        # stored (signed: oil given back to the accumulators is negative) and the
+        # balance's residual as thin bars of their own beside each drive's losses
+        for off, kind, hatch in ((0.24, "stored", "//"), (0.38, "residual", "..")):
+            vals = np.array([p["drives"][d]["kinds_j"][kind] for d in DRIVES]) / 1e3
+            ax.bar(xs + off, vals, width=0.13, color="white", edgecolor="0.3",
+                   hatch=hatch, label=f"{kind} (signed, apart)")
+        ax.scatter(xs - 0.1, [p["drives"][d]["input_j"] / 1e3 for d in DRIVES], color="k",
+                   marker="_", s=500, zorder=3, label="input $E_{in}$")
+        ax.axhline(0.0, color="0.3", lw=0.6)
+        ax.set_xticks(xs, ["D-DHCD", "valve\nload sensing", "valve\nconst. pressure"])
+        ax.set_title(f"{p['name']} load ({p['load_force_n'] / 1e3:+g} kN)")
+        ax.text(0.03, 0.97, "D-DHCD " + _saving_text(p["saving_vs_load_sensing"], "LS")
+                + "\nand " + _saving_text(p["saving_vs_constant_pressure"], "const. p"),
+                transform=ax.transAxes, va="top", fontsize=8,
+                bbox={"facecolor": "white", "alpha": 0.85, "edgecolor": "0.7"})
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].set_ylabel("energy over the window (kJ)")
-    axes[0][-1].legend(fontsize=7, loc="upper left")
+    axes[0][-1].legend(fontsize=7, loc="upper right")
+    w0, w1 = pts[0]["window_s"]
+    fig.suptitle(f"Energy by kind over one cycle ({w0:g}-{w1:g} s), reference "
+                 f"{res['reference']!r}: losses stacked, stored and residual apart",
+                 fontsize=10)
     fig.tight_layout()
     f1 = out / "energy_losses.png"
     fig.savefig(f1, dpi=150)
     fig.savefig(f1.with_suffix(".svg"))
     plt.close(fig)
     nominal = next((p for p in pts if p["name"] == "nominal"), pts[0])
-    fig, axes = plt.subplots(len(DRIVES), 1, figsize=(8, 7.5), sharex=True)
+    fig, axes = plt.subplots(len(DRIVES), 1, figsize=(8, 8.5), sharex=True)
     for ax, d in zip(axes, DRIVES, strict=True):
         tr = nominal["drives"][d]["trace"]
         if tr["supply_pa"] is not None:
-            ax.plot(tr["t_s"], np.asarray(tr["supply_pa"]) / 1e5, label="supply $p_s$")
-        ax.plot(tr["t_s"], np.asarray(tr["piston_pa"]) / 1e5, label="piston side $p_A$")
-        ax.plot(tr["t_s"], np.asarray(tr["rod_pa"]) / 1e5, label="rod side $p_B$")
-        ax.set_ylabel("pressure (bar)")
+            ax.plot(tr["t_s"], np.asarray(tr["supply_pa"]) / 1e5, color="C2",
+                    label="supply $p_s$")
+        # one colour per quantity in every panel (the D-DHCD has no supply line)
+        ax.plot(tr["t_s"], np.asarray(tr["piston_pa"]) / 1e5, color="C0",
+                label="piston side $p_p$")
+        ax.plot(tr["t_s"], np.asarray(tr["rod_pa"]) / 1e5, color="C1", label="rod side $p_r$")
+        ax.set_ylabel("$p$ (bar)")
         ax.set_title(LABELS[d], fontsize=10)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="upper right")
-    axes[-1].set_xlabel("time (s)")
+        if tr.get("position_m") is not None:
+            ax2 = ax.twinx()
+            ax2.plot(tr["t_s"], np.asarray(tr["position_m"]) * 1e3, color="0.4", lw=0.8,
+                     ls="--", label="position $x_A$")
+            ax2.set_ylabel("$x_A$ (mm)", color="0.4")
+            lines = ax.get_legend_handles_labels()
+            more = ax2.get_legend_handles_labels()
+            ax.legend(lines[0] + more[0], lines[1] + more[1], fontsize=8, loc="best")
+        else:
+            ax.legend(fontsize=8, loc="best")
+    axes[-1].set_xlabel("time $t$ (s)")
+    fig.suptitle(f"Supply and cylinder pressures over the cycle, {nominal['name']} load "
+                 f"({nominal['load_force_n'] / 1e3:+g} kN), reference {res['reference']!r}",
+                 fontsize=10)
     fig.tight_layout()
     f2 = out / "energy_pressures.png"
     fig.savefig(f2, dpi=150)
