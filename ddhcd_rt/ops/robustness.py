@@ -269,7 +269,8 @@ def sweep(config: str | None = None, q_position: Iterable[float] = (1.0, 5.0, 50
 
 def write_sweep(result: dict[str, Any], out: Path) -> list[Path]:
     """``sweep.json``, ``sweep.csv`` and the trade-off figure (RMS error against shaft
-    energy, one colour per accumulator volume) in ``out``."""
+    energy: a panel per design, a colour per accumulator volume, a marker per pre-charge
+    factor) in ``out``."""
     import csv
 
     out.mkdir(parents=True, exist_ok=True)
@@ -286,19 +287,46 @@ def write_sweep(result: dict[str, Any], out: Path) -> list[Path]:
         return files
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
-    fig, ax = plt.subplots(figsize=(8, 5))
-    rows = [r for r in result["rows"] if r.get("stable")]
-    for vol in sorted({r["accumulator_volume_l"] for r in rows}):
-        sel = [r for r in rows if r["accumulator_volume_l"] == vol]
-        ax.scatter([r["shaft_energy_j"] / 1e3 for r in sel],
-                   [r["rms_position_error_m"] * 1e3 for r in sel], label=f"{vol:g} L")
-    ax.set_xlabel("shaft energy over the run (kJ)")
-    ax.set_ylabel("RMS position error (mm)")
-    ax.set_title("Design sweep: tracking against energy (each point designed for its plant)")
-    ax.grid(True, alpha=0.3)
-    ax.legend(title="accumulator volume")
-    fig.tight_layout()
+    rows = result["rows"]
+    qs = sorted({r["q_integral_position"] for r in rows})
+    rs = sorted({r["r"] for r in rows})
+    vols = sorted({r["accumulator_volume_l"] for r in rows})
+    pres = sorted({r["precharge_factor"] for r in rows})
+    markers = "osD^vP*X"
+    # a panel per design (q, r), a colour per accumulator volume, a marker per
+    # pre-charge factor: every swept parameter tells apart
+    fig, axes = plt.subplots(len(rs), len(qs), figsize=(4.2 * len(qs) + 1.5, 3.8 * len(rs)),
+                             sharex=True, sharey=True, squeeze=False)
+    for i, r_w in enumerate(rs):
+        for j, q in enumerate(qs):
+            ax = axes[i][j]
+            here = [r for r in rows if r["q_integral_position"] == q and r["r"] == r_w]
+            for ci, vol in enumerate(vols):
+                for mi, pre in enumerate(pres):
+                    sel = [r for r in here if r.get("stable")
+                           and r["accumulator_volume_l"] == vol and r["precharge_factor"] == pre]
+                    ax.scatter([r["shaft_energy_j"] / 1e3 for r in sel],
+                               [r["rms_position_error_m"] * 1e3 for r in sel],
+                               color=f"C{ci}", marker=markers[mi % len(markers)], s=36)
+            bad = sum(1 for r in here if not r.get("stable"))
+            ax.set_title(f"design: q_integral_position {q:g}, r {r_w:g}"
+                         + (f" ({bad} not stable: not drawn)" if bad else ""), fontsize=9)
+            ax.grid(True, alpha=0.3)
+            if i == len(rs) - 1:
+                ax.set_xlabel("shaft energy over the run (kJ)")
+            if j == 0:
+                ax.set_ylabel("RMS position error (mm)")
+    handles = ([Line2D([], [], ls="", marker="o", color=f"C{ci}", label=f"{v:g} L")
+                for ci, v in enumerate(vols)]
+               + [Line2D([], [], ls="", marker=markers[mi % len(markers)], color="0.3",
+                         label=f"pre-charge x{p:g}") for mi, p in enumerate(pres)])
+    fig.legend(handles=handles, loc="center right", fontsize=8,
+               title="accumulator volume,\npre-charge factor", title_fontsize=8)
+    fig.suptitle("Design sweep: tracking against energy (each point designed for its "
+                 "plant)", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1 - 1.4 / (4.2 * len(qs) + 1.5), 1))
     fig.savefig(out / "sweep.png", dpi=150)
     fig.savefig(out / "sweep.svg")
     plt.close(fig)
