@@ -40,6 +40,16 @@ def _fraction(text: str) -> float:
     return v
 
 
+def _sequence(text: str) -> tuple[str, ...]:
+    """``pump,idle,motor``: one chamber's strokes, a revolution each."""
+    seq = tuple(t.strip() for t in text.split(",") if t.strip())
+    bad = [t for t in seq if t not in ("pump", "idle", "motor")]
+    if bad or not seq:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a comma-separated list of "
+                                         "pump, idle, motor")
+    return seq
+
+
 def _add_config(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="FILE", help="TOML file overriding any subset of the "
                                                     "default parameters")
@@ -61,7 +71,12 @@ def cmd_openloop(args: argparse.Namespace) -> int:
     if args.plot:
         from plant_emulator.plots import plot_openloop
 
-        plot_openloop(args.plot, stroke_sequence_trace(params), res, params)
+        asked = (f"--piston {args.piston} --rod {args.rod} --fraction {args.fraction:g} "
+                 f"--duration {args.duration:g}" + (f" --hold {args.hold:g}" if args.hold
+                                                    else ""))
+        seq = args.sequence or res.chamber_sequence
+        plot_openloop(args.plot, stroke_sequence_trace(params, seq), res, params, asked,
+                      sequence=seq, of_the_run=args.sequence is None)
         log.info("plot written to %s", args.plot)
     return 0
 
@@ -149,7 +164,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "hold)")
     o.add_argument("--json", action="store_true", help="print one JSON object")
     o.add_argument("--plot", metavar="FILE.png", type=out_file,
-                   help="Figure-4-style plot (needs matplotlib)")
+                   help="Figure-4-style plot: the piston bank's chamber 1 through its "
+                        "strokes, then the cylinder over the run and the hold (needs "
+                        "matplotlib)")
+    o.add_argument("--sequence", type=_sequence, default=None, metavar="LIST",
+                   help="the strokes --plot traces chamber 1 through, a revolution each "
+                        "(e.g. the paper's Fig. 4: pump,idle,motor,motor,pump,pump,motor,"
+                        "idle; default: what this run told chamber 1 in its first 8 "
+                        "revolutions)")
     _add_config(o)
     o.set_defaults(func=cmd_openloop)
     e = sub.add_parser("beta", help="the oil's effective bulk modulus (table, plot)")

@@ -12,6 +12,7 @@ from plant_emulator import kernel as K
 from plant_emulator.model import IDLE, MOTOR, PUMP, Plant
 
 MODES = {"pump": PUMP, "idle": IDLE, "motor": MOTOR}
+SEQUENCE_REVOLUTIONS = 8   # chamber 1's decisions the open-loop plot traces
 
 
 class EvenSpread:
@@ -39,6 +40,10 @@ class OpenLoopResult:
     final: dict[str, float]
     samples: np.ndarray  # per sample: t, x, v, p_p, p_r
     hold: dict[str, float] | None = None   # the all-idle hold after the run (``hold_s``)
+    hold_samples: np.ndarray | None = None   # the hold's samples, as ``samples``
+    #: what the piston bank's chamber 1 was told, one entry a revolution ("pump",
+    #: "motor" or "idle"), for the first ``SEQUENCE_REVOLUTIONS`` of the run
+    chamber_sequence: tuple[str, ...] = ()
 
     def summary(self) -> dict[str, float]:
         d = self.duration_s
@@ -83,9 +88,16 @@ def run_openloop(params: Params, piston: str, rod: str, fraction: float, duratio
     spread = EvenSpread(fraction)
     mp, mr = MODES[piston], MODES[rod]
     rec = np.empty((n, 5))
+    slot = pl.pump_slot if mp == PUMP else pl.motor_slot
+    seq: list[str] = []
     for k in range(n):
         on = spread()
-        pl.apply_sample_decisions(pl.sample + 1, mp if on else IDLE, mr if on else IDLE)
+        kk = pl.sample + 1
+        if mp != IDLE and slot(kk) == 0 and len(seq) < SEQUENCE_REVOLUTIONS:
+            seq.append(piston if on else "idle")   # chamber 1's decision this revolution
+        elif mp == IDLE and kk % pl.n == 0 and len(seq) < SEQUENCE_REVOLUTIONS:
+            seq.append("idle")
+        pl.apply_sample_decisions(kk, mp if on else IDLE, mr if on else IDLE)
         pl.advance_samples(1)
         m = pl.mech
         rec[k] = (pl.time_s, m[K.X], m[K.V], m[K.PP], m[K.PR])
@@ -100,6 +112,7 @@ def run_openloop(params: Params, piston: str, rod: str, fraction: float, duratio
         last = min(nh, max(1, round(1.0 / pl.sample_period_s)))
         x0 = pl.mech[K.X]
         xs = np.empty(nh)
+        hold_rec = np.empty((nh, 5))
         strokes0 = None
         for k in range(nh):
             if k == min(pl.n, nh - 1):  # one revolution on: the strokes latched before
@@ -107,14 +120,17 @@ def run_openloop(params: Params, piston: str, rod: str, fraction: float, duratio
                 strokes0 = t_r["pump_strokes"] + t_r["motor_strokes"]
             pl.apply_sample_decisions(pl.sample + 1, IDLE, IDLE)
             pl.advance_samples(1)
-            xs[k] = pl.mech[K.X]
+            m = pl.mech
+            xs[k] = m[K.X]
+            hold_rec[k] = (pl.time_s, m[K.X], m[K.V], m[K.PP], m[K.PR])
         t_h = pl.totals()
         x_before = xs[nh - last - 1] if nh > last else x0
         hold = {"hold_s": nh * pl.sample_period_s,
                 "creep_m_s": float(abs(xs[-1] - x_before) / (last * pl.sample_period_s)),
                 "hold_travel_m": float(xs[-1] - x0),
                 "hold_strokes": t_h["pump_strokes"] + t_h["motor_strokes"] - strokes0}
-    return OpenLoopResult(n * pl.sample_period_s, totals, final, rec, hold)
+    return OpenLoopResult(n * pl.sample_period_s, totals, final, rec, hold,
+                          hold_rec if hold_s else None, tuple(seq))
 
 
 def stroke_sequence_trace(params: Params, sequence: tuple[str, ...] = (

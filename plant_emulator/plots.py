@@ -20,16 +20,23 @@ def _plt() -> Any:
     return plt
 
 
-def plot_openloop(path: str, trace: np.ndarray, res: Any, params: Any) -> None:
-    """Figure-4-style chamber trace (top three panels) and the cylinder response."""
+def plot_openloop(path: str, trace: np.ndarray, res: Any, params: Any,
+                  asked: str = "", sequence: tuple[str, ...] = (),
+                  of_the_run: bool = True) -> None:
+    """Figure-4-style trace of the piston bank's chamber 1 through ``sequence`` (top three
+    panels: what the run told it, or a sequence asked for, ``of_the_run`` says which) and
+    the cylinder's response, with the all-idle hold shaded when there was one; every
+    time axis in seconds. ``asked``: the run's options, for the title."""
     plt = _plt()
     fig, ax = plt.subplots(5, 1, figsize=(10, 12), sharex=False)
-    t = trace[:, K.TR_T] * 1e3
+    t = trace[:, K.TR_T]
+    seq = (", ".join(sequence) if sequence else "(no decision)") + (
+        " (this run's)" if of_the_run else " (--sequence)")
     ax[0].plot(t, trace[:, K.TR_P] / 1e5, label="chamber")
     ax[0].plot(t, trace[:, K.TR_PMAN] / 1e5, "--", label="high-pressure manifold")
     ax[0].set_ylabel("pressure (bar)")
     ax[0].legend(loc="upper right")
-    ax[0].set_title("Piston bank, chamber 1: pump, idle, motor, motor, pump, pump, motor, idle")
+    ax[0].set_title(f"Piston bank, chamber 1, a revolution each: {seq}", fontsize=10)
     ax[1].plot(t, trace[:, K.TR_XL], label="LPV")
     ax[1].plot(t, trace[:, K.TR_XH], label="HPV")
     ax[1].set_ylabel("poppet (open = 1)")
@@ -37,16 +44,29 @@ def plot_openloop(path: str, trace: np.ndarray, res: Any, params: Any) -> None:
     ax[2].plot(t, -trace[:, K.TR_QH] * 6e4, label="to high side")
     ax[2].plot(t, trace[:, K.TR_QL] * 6e4, label="to low side")
     ax[2].set_ylabel("flow (L/min)")
-    ax[2].set_xlabel("time (ms)")
+    ax[2].set_xlabel("time $t$ (s)")
     ax[2].legend(loc="upper right")
     s = res.samples
-    ax[3].plot(s[:, 0], s[:, 1] * 1e3)
-    ax[3].set_ylabel("position (mm)")
-    ax[4].plot(s[:, 0], s[:, 3] / 1e5, label="piston side")
-    ax[4].plot(s[:, 0], s[:, 4] / 1e5, label="rod side")
-    ax[4].set_ylabel("pressure (bar)")
-    ax[4].set_xlabel("time (s)")
-    ax[4].legend(loc="upper right")
+    h = getattr(res, "hold_samples", None)
+    if h is not None and len(h):
+        s = np.concatenate([s, h])
+    ax[3].plot(s[:, 0], s[:, 1] * 1e3, label="position $x_A$")
+    ax[3].set_ylabel("$x_A$ (mm)")
+    ax[3].set_title(f"The cylinder, the whole run{': ' + asked if asked else ''}",
+                    fontsize=10)
+    ax[4].plot(s[:, 0], s[:, 3] / 1e5, label="piston side $p_p$")
+    ax[4].plot(s[:, 0], s[:, 4] / 1e5, label="rod side $p_r$")
+    ax[4].set_ylabel("$p$ (bar)")
+    ax[4].set_xlabel("time $t$ (s)")
+    if h is not None and len(h):
+        creep = (res.hold or {}).get("creep_m_s")
+        lab = "every chamber idle (--hold)" + (
+            f": creep {creep * 1e6:.2f} um/s" if creep is not None else "")
+        for a in (ax[3], ax[4]):
+            a.axvspan(h[0, 0] - params.ddm.sample_period_s, h[-1, 0], color="0.85",
+                      label=lab)
+    for a in ax[3:]:
+        a.legend(loc="best", fontsize=9)
     for a in ax:
         a.grid(True, alpha=0.3)
     fig.tight_layout()

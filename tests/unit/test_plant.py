@@ -254,6 +254,32 @@ def test_a_pumped_load_stands_with_every_chamber_idle_only_with_stiction(law, cr
         assert s["creep_m_s"] <= 1e-6 and abs(s["final_velocity_m_s"]) < 0.2
 
 
+@pytest.mark.parametrize("piston, fraction, want", [
+    ("pump", 1.0, {"pump"}), ("motor", 1.0, {"motor"}), ("idle", 1.0, {"idle"}),
+    ("pump", 0.0, {"idle"}),
+])
+def test_the_run_says_what_it_told_chamber_1_and_keeps_the_hold(params, piston, fraction,
+                                                                want):
+    """``chamber_sequence``: the piston bank's chamber 1, a revolution each, as the run's
+    mode and fraction decided it (the open-loop plot traces it); ``hold_samples``: the
+    hold's samples after the run's, in time order, the piston standing."""
+    res = run_openloop(params, piston, "idle", fraction, 0.4, hold_s=0.2)
+    assert len(res.chamber_sequence) == 8 and set(res.chamber_sequence) == want
+    h = res.hold_samples
+    assert h.shape == (round(0.2 / params.ddm.sample_period_s), 5)
+    assert h[0, 0] > res.samples[-1, 0] and np.all(np.diff(h[:, 0]) > 0)
+    assert h[-1, 1] == pytest.approx(res.samples[-1, 1] + res.hold["hold_travel_m"],
+                                     abs=1e-12)
+    assert run_openloop(params, piston, "idle", fraction, 0.1).hold_samples is None
+
+
+def test_half_the_decisions_of_a_bank_reach_chamber_1_every_revolution_or_never(params):
+    """An even spread of 0.5 over 20 chambers gives a chamber the same decision every
+    revolution (it comes at the same phase of the spread): all strokes or none."""
+    seq = run_openloop(params, "pump", "idle", 0.5, 0.4).chamber_sequence
+    assert len(set(seq)) == 1 and len(seq) == 8
+
+
 def test_a_load_force_is_carried_by_the_piston_side():
     """cylinder.load_force_n: the rig starts in equilibrium with it (the piston side
     higher by F/A_p), stands with every chamber idle, and the balance books its work."""
