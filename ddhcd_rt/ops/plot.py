@@ -46,6 +46,27 @@ def read_run(path: str | Path) -> dict[str, list[tuple[float, dict[str, Any]]]]:
     return {k: [((t - t0) / 1e9, m) for t, m in v] for k, v in series.items()}
 
 
+def hold_spans(states: list[tuple[float, dict[str, Any]]]) -> list[tuple[float, float, str]]:
+    """The controller's HOLDs from its CTRL_STATUS frames (time s, decoded): (from, to,
+    reason), each from its first HOLD frame to the next frame in another state (the
+    frame is sent at every change: a hold of a few samples has its own), or to the last
+    frame if the recording ends in it. A shutdown's hold is not one."""
+    spans: list[tuple[float, float, str]] = []
+    start: tuple[float, str] | None = None
+    for t, m in states:
+        hold = int(m["State"]) == proto.STATE["HOLD"]
+        if hold and start is None:
+            why = {v: k for k, v in proto.REASON.items()}.get(int(m["Reason"]),
+                                                             str(m["Reason"]))
+            start = (t, why)
+        elif not hold and start is not None:
+            spans.append((start[0], t, start[1]))
+            start = None
+    if start is not None and start[1] != "shutdown":
+        spans.append((start[0], states[-1][0], start[1]))
+    return spans
+
+
 def plot_run(path: str | Path, out: str | Path) -> dict[str, int]:
     """The figure of the run in ``path`` to ``out`` (.png at 150 dpi, or .svg/.pdf); how
     many points each panel drew."""
@@ -81,12 +102,20 @@ def plot_run(path: str | Path, out: str | Path) -> dict[str, int]:
                      [n for n, _ in sorted(proto.STATE.items(), key=lambda kv: kv[1])])
     ax[4].set_ylabel("controller")
     ax[4].set_xlabel("$t$ / s")
+    holds = hold_spans(st)
+    for i, (t0, t1, why) in enumerate(holds):
+        for a in ax:   # each HOLD over every panel, at least a sample wide
+            a.axvspan(t0, max(t1, t0 + 0.002), color="C3", alpha=0.15, lw=0,
+                      label="HOLD" if i == 0 and a is ax[0] else None)
+        ax[4].annotate(why, (t0, proto.STATE["HOLD"]), fontsize=7, color="C3",
+                       xytext=(2, 2), textcoords="offset points")
     for a in ax:
         a.grid(True, alpha=0.3)
         if a.get_legend_handles_labels()[0]:
             a.legend(loc="upper right", fontsize=8)
-    fig.suptitle(f"{Path(path).name}: {len(pos)} samples")
+    fig.suptitle(f"{Path(path).name}: {len(pos)} samples, "
+                 f"{len(holds)} HOLD{'s' if len(holds) != 1 else ''}")
     fig.savefig(out, dpi=150)
     plt.close(fig)
     return {"position": len(pos), "tracking": len(track), "pressure": len(pr),
-            "applied": len(ap), "states": len(st)}
+            "applied": len(ap), "states": len(st), "holds": len(holds)}

@@ -43,6 +43,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+SPONTANEOUS = 8      # transitions a loop turn sends CTRL_STATUS for (more: the newest)
 HISTORY = 1 << 20   # per-sample records kept for the summary (35 min at 2 ms)
 WAKE_S = 0.05       # the loop wakes at least this often (heartbeat, watchdog)
 
@@ -111,6 +112,8 @@ class ControllerNode(Node):
         # an MF4 recording writes its batches in the slack after a command
         self._flush_due = getattr(self.recorder, "flush_due", None)
         self.status_cycle_s = self.codec.cycle_s(proto.CTRL_STATUS)
+        #: transitions whose CTRL_STATUS is still to go (state, reason), oldest first
+        self._spontaneous: deque[tuple[State, Reason]] = deque(maxlen=SPONTANEOUS)
         self.notify = notify
         self.watchdog = _Watchdog(watchdog_interval_s)
         self.books = _Books()
@@ -139,6 +142,10 @@ class ControllerNode(Node):
 
     def _on_transition(self, t: Transition) -> None:
         self.transition_t.append(time.monotonic())
+        # CTRL_STATUS also goes out on every change of state or reason, after the
+        # sample's command (``_periodic``): a recording then has each HOLD at its
+        # sample, not only what the 100 ms heartbeat happened to catch
+        self._spontaneous.append((t.state, t.reason))
         log.info("sample %d: %s -> %s (%s)", t.sample, t.previous.name, t.state.name,
                  t.reason.name)
 
@@ -211,9 +218,13 @@ class ControllerNode(Node):
         return {"GainsId": int(self.ctl.g.id, 16)}
 
     def _periodic(self, now: float) -> None:
-        """Heartbeat and info at their DBC cycle, by the clock: they also go out while no
-        samples come; the watchdog ping while the loop keeps its deadlines."""
+        """CTRL_STATUS for each transition since the last turn; heartbeat and info at
+        their DBC cycle, by the clock: they also go out while no samples come; the
+        watchdog ping while the loop keeps its deadlines."""
         clk = self._clock
+        while self._spontaneous:
+            state, reason = self._spontaneous.popleft()
+            self.heartbeat(dict(self.status_signals(), State=int(state), Reason=int(reason)))
         if now - clk.hb_last >= self.status_cycle_s:
             clk.hb_last = now
             self.heartbeat()

@@ -176,8 +176,9 @@ class Node:
         """INFO group ``mux`` (0..3) of this node."""
         raise NotImplementedError
 
-    def heartbeat(self) -> None:
-        sig = self.status_signals()
+    def heartbeat(self, signals: dict[str, Any] | None = None) -> None:
+        """The status frame now: ``signals`` (default ``status_signals()``)."""
+        sig = self.status_signals() if signals is None else signals
         self.send(self.codec.encode(self.status_id, sig, self.alive.next(self.status_id)))
 
     def info_frame(self) -> can.Message:

@@ -371,6 +371,45 @@ def test_the_timing_floor_leaves_the_law_out_and_commands_idle(params, gains, fa
     assert s.rms_position_error_m is None   # nothing tracked, nothing claimed
 
 
+def test_every_change_of_state_goes_out_at_once_after_its_samples_command(params, gains,
+                                                                          fake_bus,
+                                                                          receive_clock):
+    """CTRL_STATUS is cyclic (100 ms) and spontaneous: each transition has a frame of its
+    own with its state and reason, sent at the loop's next turn (after the command of
+    the sample that changed it), its E2E counter the next; a HOLD of a few samples is in
+    the stream however short, though no heartbeat falls within it."""
+    node, st = _node(params, gains, fake_bus, idled_hold=3), _Stream()
+    now = [1000.0]
+
+    def sample(k, applied=(IDLE, IDLE, "fresh", 0)):
+        for m in st.frames(k, applied=applied):
+            node.on_frame(m)
+        node._periodic(now[0])   # the loop's turn after the frames (the clock stands)
+
+    for k in range(30):
+        sample(k)
+    for k in range(30, 33):   # three idled samples: HOLD (rig_idled), then resumed
+        sample(k, applied=(IDLE, IDLE, "idled", 0))
+    for k in range(33, 45):
+        sample(k)
+    sent = [(m.arbitration_id, node.codec.decode(m)) for m in node.bus.sent]
+    status = [d for fid, d in sent if fid == P.CTRL_STATUS]
+    said = [(P.State(int(d.signals["State"])).name, P.Reason(int(d.signals["Reason"])).name)
+            for d in status]
+    changes = [(t.state.name, t.reason.name) for t in node.sup.transitions]
+    # the first frame is the heartbeat (cyclic, once: the clock stands), the rest one a
+    # transition, in order; the stream had no other heartbeat
+    assert said[1:] == changes and ("HOLD", "rig_idled") in said
+    assert [s for s, _ in said[1:]].count("RUN") == 2
+    counters = [int(d.signals["E2E_Counter"]) for d in status]
+    assert all((b - a) % 16 == 1 for a, b in zip(counters, counters[1:], strict=False))
+    # each goes after the command of the sample that changed it, before the next one
+    order = [fid for fid, _ in sent]
+    i_hold = [i for i, (fid, d) in enumerate(sent) if fid == P.CTRL_STATUS
+              and int(d.signals["State"]) == int(P.State.HOLD)][0]
+    assert order[i_hold - 1] == P.VALVE_CMD
+
+
 def test_idled_samples_are_deadline_misses_and_past_the_threshold_a_hold(params, gains,
                                                                         fake_bus,
                                                                         receive_clock):

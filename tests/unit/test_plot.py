@@ -61,6 +61,48 @@ def test_the_cli_draws_the_figure_and_says_how_many_points(tmp_path, capsys):
     assert (tmp_path / "run.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_a_hold_of_a_few_samples_is_drawn_from_its_own_status_frames(tmp_path):
+    """The controller sends CTRL_STATUS at every change: a HOLD of 3 samples between two
+    heartbeats is one span, from its frame to the next RUN, with its reason; a hold
+    the recording ends in reaches its last frame, unless it is the shutdown's."""
+    from ddhcd_rt.ops.plot import hold_spans
+
+    c, a = P.Codec(), P.AliveCounters()
+    path = tmp_path / "run.blf"
+
+    def status(state, reason):
+        return c.encode(P.CTRL_STATUS, {"State": P.STATE[state], "Reason": P.REASON[reason],
+                                        "Rejected": 0, "DeadlineMisses": 0, "GainsId": 0},
+                        a.next(P.CTRL_STATUS))
+
+    with can.Logger(str(path)) as logger:
+        for k in range(60):
+            frames = [c.shaft(k, 0.1 * k, 157.0, a.next(P.SHAFT))]
+            if k == 0:
+                frames.append(status("RUN", "none"))        # the heartbeat
+            if k == 20:
+                frames.append(status("HOLD", "late_sample"))
+            if k == 23:
+                frames.append(status("RUN", "none"))
+            if k == 50:
+                frames.append(status("RUN", "none"))         # the next heartbeat
+            if k == 59:
+                frames.append(status("HOLD", "shutdown"))
+            for m in frames:
+                m.timestamp = 1000.0 + k * 0.002
+                logger.on_message_received(m)
+    run = read_run(path)
+    spans = hold_spans(run["/ddhcd/CTRL_STATUS"])
+    assert len(spans) == 1
+    t0, t1, why = spans[0]
+    assert (t0, t1, why) == (pytest.approx(0.040), pytest.approx(0.046), "late_sample")
+    assert plot_run(path, tmp_path / "run.png")["holds"] == 1
+    st = run["/ddhcd/CTRL_STATUS"][:-1]   # the recording ends in a hold: up to its end
+    st.append((0.2, {"State": P.STATE["HOLD"], "Reason": P.REASON["sample_timeout"]}))
+    st.append((0.3, {"State": P.STATE["HOLD"], "Reason": P.REASON["sample_timeout"]}))
+    assert hold_spans(st)[-1] == (0.2, 0.3, "sample_timeout")
+
+
 def test_a_file_that_is_no_can_log_is_one_line_exit_2(tmp_path, capsys):
     (tmp_path / "x.txt").write_text("hello")
     assert main(["plot", str(tmp_path / "x.txt")]) == 2
