@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import argparse
 
-from ddhcd_rt.cli.gains import DEFAULT_KEY
 from ddhcd_rt.config.args import bus_spec, nonneg_int, positive_float, print_result
+from ddhcd_rt.core.paths import DEFAULT_KEY
 from ddhcd_rt.core.timing import BANK_NAMES
 
 

@@ -6,8 +6,7 @@ from __future__ import annotations
 import argparse
 
 from ddhcd_rt.config.args import bus_spec, new_file, positive_float, print_result
-
-DEFAULT_KEY = "/etc/ddhcd/gain.key"
+from ddhcd_rt.core.paths import DEFAULT_KEY
 
 
 def run(args: argparse.Namespace) -> int:

@@ -16,6 +16,7 @@ from ddhcd_rt.config.args import (
     write_summary,
 )
 from ddhcd_rt.core.errors import ConfigError
+from ddhcd_rt.core.paths import DEFAULT_KEY
 
 log = logging.getLogger(__name__)
 
@@ -84,8 +85,11 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    "/etc/ddhcd, or $CONFIGURATION_DIRECTORY)")
     p.add_argument("--state-dir", metavar="DIR", help="persist uploaded gain sets here "
                    "(the service: /var/lib/ddhcd, or $STATE_DIRECTORY)")
-    p.add_argument("--key", metavar="FILE", help="gain-upload key (root-only file; default: "
-                   "$CREDENTIALS_DIRECTORY/gain-key); without one, uploads are refused")
+    p.add_argument("--key", metavar="FILE|none",
+                   help="gain-upload key (root-only file; default: "
+                        "$CREDENTIALS_DIRECTORY/gain-key, else key in controller.toml, else "
+                        f"{DEFAULT_KEY} when it exists, the file ddhcd gains upload signs "
+                        "with); none, or no file: uploads are refused")
     p.add_argument("--record", metavar="LOG", type=log_file,
                    help="python-can log of the bus (.asc/.blf/.log)")
     p.add_argument("--duration", type=positive_float, default=None,

@@ -23,6 +23,7 @@ from typing import Any
 from ddhcd_rt.config.args import LOG_NAMES_ENV
 from ddhcd_rt.config.params import default_params, load_params
 from ddhcd_rt.control.gains import default_gains_path, load
+from ddhcd_rt.core.paths import NO_KEY
 from ddhcd_rt.runtime.summary import ControllerSummary
 
 log = logging.getLogger(__name__)
@@ -98,7 +99,11 @@ class Nodes:
                         "--end-after-silence", str(end_after_silence_s),
                         "--duration", str(ctl_limit_s), *common, *ref,
                         *rt_args(lockstep, cpu=CTL_CPU),
-                        *(["--lockstep"] if lockstep else []), *extra_ctl_args]
+                        *(["--lockstep"] if lockstep else []),
+                        # no key unless one is given: a run here does not depend on the
+                        # machine's /etc/ddhcd/gain.key (ddhcd run's default)
+                        *([] if "--key" in extra_ctl_args else ["--key", NO_KEY]),
+                        *extra_ctl_args]
         self.rig_cmd = [sys.executable, "-m", "plant_emulator.cli", "run", "--bus", rig_bus,
                         "--lockstep" if lockstep else "--realtime",
                         "--summary", str(tmp / "rig.json"), *common,

@@ -4,7 +4,8 @@ key (a systemd credential or a root-only file) and the systemd notifier.
 
 Paths follow systemd's conventions and can be overridden for tests: ``--etc DIR`` (or
 ``$CONFIGURATION_DIRECTORY``), ``--state-dir DIR`` (or ``$STATE_DIRECTORY``),
-``--key FILE`` (or ``$CREDENTIALS_DIRECTORY/gain-key``).
+``--key FILE`` (or ``$CREDENTIALS_DIRECTORY/gain-key``, else ``/etc/ddhcd/gain.key`` when
+it exists: the file ``ddhcd gains upload`` signs with by default).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from typing import Any
 
 from ddhcd_rt.config.params import ConfigError
 from ddhcd_rt.control.references import NAMES as REFERENCE_NAMES
+from ddhcd_rt.core.paths import DEFAULT_KEY, NO_KEY
 
 SETTINGS_FILE = "controller.toml"
 # key -> (type, meaning); a key not listed here is refused with its name
@@ -66,13 +68,20 @@ def read_settings(etc: str | Path | None) -> dict[str, Any]:
     return out
 
 
-def key_path(cli: str | None, settings: dict[str, Any]) -> str | None:
+def key_path(cli: str | None, settings: dict[str, Any],
+             default: str = DEFAULT_KEY) -> str | None:
+    """The upload key the controller checks with: ``--key FILE`` (``none``: no key),
+    else systemd's credential ``gain-key``, else the settings' ``key``, else ``default``
+    (the same file ``ddhcd gains upload`` signs with) when it exists. None: no key, the
+    controller refuses every upload (and says so)."""
     cred = os.environ.get("CREDENTIALS_DIRECTORY")
     if cli:
-        return cli
+        return None if cli == NO_KEY else cli
     if cred and (Path(cred) / "gain-key").exists():
         return str(Path(cred) / "gain-key")
-    return settings.get("key")
+    if settings.get("key"):
+        return None if settings["key"] == NO_KEY else settings["key"]
+    return default if Path(default).exists() else None
 
 
 def state_dir(cli: str | None, settings: dict[str, Any]) -> str | None:

@@ -90,3 +90,28 @@ def test_watchdog_pings_only_while_deadlines_are_kept(params, gains):
             t += 0.5
             node._periodic(t)
             assert (len(sent) > n) == pinged, (samples, misses, sent)
+
+
+def test_the_controller_checks_with_the_key_the_upload_signs_with(tmp_path, monkeypatch):
+    """``ddhcd run``'s key: --key (``none``: no key), the systemd credential, the
+    settings' key, then the default file ``ddhcd gains upload`` signs with, when it
+    exists; the two commands default to the same path."""
+    from ddhcd_rt.cli.gains import DEFAULT_KEY as UPLOAD_DEFAULT
+    from ddhcd_rt.core.paths import DEFAULT_KEY
+    from ddhcd_rt.runtime.systemd import key_path
+
+    assert UPLOAD_DEFAULT == DEFAULT_KEY
+    monkeypatch.delenv("CREDENTIALS_DIRECTORY", raising=False)
+    default = tmp_path / "gain.key"
+    assert key_path(None, {}, default=str(default)) is None          # no file: no key
+    default.write_bytes(b"k" * 32)
+    assert key_path(None, {}, default=str(default)) == str(default)
+    assert key_path("none", {}, default=str(default)) is None        # said: no key
+    assert key_path(None, {"key": "/k/set"}, default=str(default)) == "/k/set"
+    assert key_path(None, {"key": "none"}, default=str(default)) is None
+    cred = tmp_path / "cred"
+    cred.mkdir()
+    (cred / "gain-key").write_bytes(b"c" * 32)
+    monkeypatch.setenv("CREDENTIALS_DIRECTORY", str(cred))
+    assert key_path(None, {"key": "/k/set"}, default=str(default)) == str(cred / "gain-key")
+    assert key_path("/k/cli", {}, default=str(default)) == "/k/cli"   # the option wins
