@@ -305,12 +305,14 @@ def _figures(res: dict[str, Any], out: Path) -> list[Path]:
                 bbox={"facecolor": "white", "alpha": 0.85, "edgecolor": "0.7"})
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].set_ylabel("energy over the window (kJ)")
-    axes[0][-1].legend(fontsize=7, loc="upper right")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=7,
+               frameon=False)   # below the panels: never over a bar
     w0, w1 = pts[0]["window_s"]
-    fig.suptitle(f"Energy by kind over one cycle ({w0:g}-{w1:g} s), reference "
+    fig.suptitle(f"Energy by kind over the window ({w0:g}-{w1:g} s), reference "
                  f"{res['reference']!r}: losses stacked, stored and residual apart",
                  fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     f1 = out / "energy_losses.png"
     fig.savefig(f1, dpi=150)
     fig.savefig(f1.with_suffix(".svg"))

@@ -310,9 +310,12 @@ def write_sweep(result: dict[str, Any], out: Path) -> list[Path]:
                     ax.scatter([r["shaft_energy_j"] / 1e3 for r in sel],
                                [r["rms_position_error_m"] * 1e3 for r in sel],
                                color=f"C{ci}", marker=markers[mi % len(markers)], s=36)
-            bad = sum(1 for r in here if not r.get("stable"))
+            refused = sum(1 for r in here if "refused" in r)
+            unstable = sum(1 for r in here if not r.get("stable") and "refused" not in r)
+            gone = ", ".join(f"{n} {what}" for n, what in ((refused, "refused"),
+                                                         (unstable, "not stable")) if n)
             ax.set_title(f"design: q_integral_position {q:g}, r {r_w:g}"
-                         + (f" ({bad} not stable: not drawn)" if bad else ""), fontsize=9)
+                         + (f" ({gone}: not drawn)" if gone else ""), fontsize=9)
             ax.grid(True, alpha=0.3)
             if i == len(rs) - 1:
                 ax.set_xlabel("shaft energy over the run (kJ)")
