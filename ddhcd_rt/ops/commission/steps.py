@@ -89,6 +89,22 @@ class StepFailed(CommissionError):
     """A step ended before its end: a limit, a hold, no rig (the reason says which)."""
 
 
+class _NoRigWait:
+    """The loop's turns of an experiment node that never saw its first sample: it stops
+    ``START_TIMEOUT_S`` after its loop began (no rig answered) instead of waiting out
+    the experiment's whole time limit."""
+
+    def __init__(self) -> None:
+        self.t_begin: float | None = None
+
+    def expired(self, now: float, started: bool) -> bool:
+        if started:
+            return False
+        if self.t_begin is None:
+            self.t_begin = now
+        return now - self.t_begin > START_TIMEOUT_S
+
+
 class ExperimentNode(ControllerNode):
     """The controller node playing a ``ScriptedLaw``: it stops ``TAIL_SAMPLES`` after the
     law is done (played out, or a limit tripped), and ends the experiment on a hold of
@@ -101,6 +117,12 @@ class ExperimentNode(ControllerNode):
                          duration_s=limit_s, record=record)
         self.law = law
         self._tail = 0
+        self._wait = _NoRigWait()
+
+    def _periodic(self, now: float) -> None:
+        super()._periodic(now)
+        if self._wait.expired(now, self.law.k0 is not None):
+            self.stop()
 
     def _on_transition(self, t: Transition) -> None:
         super()._on_transition(t)
@@ -160,7 +182,7 @@ def run_experiment(params: Params, bus_spec: str, schedule: Schedule, length: in
     law, voided = replayed(play, record, retries)
     if law.k0 is None:
         raise StepFailed("no rig answered on the bus: the controller never ran a sample "
-                         f"within {limit_s:.0f} s (a dead peer, or the wrong bus)")
+                         f"within {START_TIMEOUT_S:.0f} s (a dead peer, or the wrong bus)")
     return law, voided
 
 
@@ -428,7 +450,8 @@ def latch_checks(params: Params, bus_spec: str, out: Path, limits: Limits,
 
     law, voided = replayed(play, record, retries)
     if law.k0 is None:
-        raise StepFailed("no rig answered on the bus: the controller never ran a sample")
+        raise StepFailed("no rig answered on the bus: the controller never ran a sample "
+                         f"within {START_TIMEOUT_S:.0f} s (a dead peer, or the wrong bus)")
     if law.trip is not None:
         raise StepFailed(f"conformance: stopped: {law.trip[1]} (sample {law.trip[0]})")
     echo = {}   # sample -> (source, age), from the rig's POSITION of the sample after
@@ -546,6 +569,12 @@ class VerifyNode(ControllerNode):
         self._watch = LimitWatch(limits, params.ddm.sample_period_s)
         self.fraction_samples: list[Any] = []
         self.reference = reference   # a ``delayed`` reference: started at the first sample
+        self._wait = _NoRigWait()
+
+    def _periodic(self, now: float) -> None:
+        super()._periodic(now)
+        if self._wait.expired(now, self.k_first is not None or self.trip is not None):
+            self.stop()
 
     def on_sample(self, k: int, f: dict, consecutive: bool = True, age_s: float = 0.0,
                   t_in: float | None = None) -> None:
@@ -602,7 +631,8 @@ def verify(params: Params, bus_spec: str, out: Path, limits: Limits,
                       record=str(out / "verify.blf"), limit_s=limit_s, reference=ref)
     summary = _play(node, limit_s)
     if node.k_first is None:
-        raise StepFailed("no rig answered on the bus: the controller never ran a sample")
+        raise StepFailed("no rig answered on the bus: the controller never ran a sample "
+                         f"within {START_TIMEOUT_S:.0f} s (a dead peer, or the wrong bus)")
     res: dict[str, Any] = {"gains_id": gains.id, "seconds": seconds,
                            "trip": node.trip and node.trip[1], "first_sample": node.k_first}
     if summary is not None:
