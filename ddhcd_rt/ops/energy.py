@@ -74,8 +74,17 @@ def ddhcd_drive(params: Params, ref_name: str | None, duration_s: float,
     kinds["residual"] = energy - sum(kinds.values())
     t = res.col("t_s")
     sel = (t >= window[0] - 1e-9) & (t <= window[1] + 1e-9)
+    # the shaft's cumulative energy at the end of each sample that starts in the window,
+    # led by the snapshot at its start; the low-pressure supply is booked as it is
+    starts = (t >= window[0] - 1e-9) & (t < window[1] - 1e-9)
+    e_shaft = np.concatenate([[t0.get("shaft_energy_j", 0.0)],
+                              res.col("shaft_energy_j")[starts]])
+    el = electric_input(e_shaft)
+    el = {**el, "regenerating": el["regenerating"] + supply,
+          "not_regenerating": el["not_regenerating"] + supply}
     return {
         "input_j": energy, "shaft_j": shaft, "low_pressure_supply_j": supply,
+        "electric_j": el,
         "kinds_j": kinds, "balance_residual": abs(kinds["residual"]) / abs(energy),
         **_tracking(t, res.col("position_m") - res.col("reference_m"), window),
         "reference_time_scale": res.metrics["reference_time_scale"],
@@ -88,7 +97,7 @@ def ddhcd_drive(params: Params, ref_name: str | None, duration_s: float,
 
 
 def _valve_summary(run: Any, window: tuple[float, float]) -> dict[str, Any]:
-    from plant_emulator.valve_drive import PA, PB, PS, STORED_TERMS, X
+    from plant_emulator.valve_drive import E_PUMP, PA, PB, PS, STORED_TERMS, X
 
     e = run.energy
     kinds = {"ddm_valves": 0.0, "idle": 0.0, "lines": 0.0,
@@ -99,6 +108,7 @@ def _valve_summary(run: Any, window: tuple[float, float]) -> dict[str, Any]:
     sel = (run.t >= window[0] - 1e-9) & (run.t <= window[1] + 1e-9)
     return {
         "input_j": e["pump_j"], "kinds_j": kinds,
+        "electric_j": electric_input(run.col(E_PUMP)[sel]),
         "balance_residual": abs(kinds["residual"]) / abs(e["pump_j"]),
         **_tracking(run.t, run.error, window),
         "kp_per_s": run.kp_per_s,
@@ -168,6 +178,9 @@ def operating_point(config: str | None, name: str, force_n: float, reference: st
         "drives": drives,
         "saving_vs_load_sensing": saving(dd["input_j"], ls["input_j"]),
         "saving_vs_constant_pressure": saving(dd["input_j"], cp["input_j"]),
+        # from the grid, through the same electric drive on every pump shaft
+        "electric_saving_vs_load_sensing": _electric_savings(dd, ls),
+        "electric_saving_vs_constant_pressure": _electric_savings(dd, cp),
     }
 
 
@@ -175,6 +188,31 @@ def runs_per_point(kps: tuple[float, ...]) -> int:
     """The closed-loop runs of one operating point: the D-DHCD's, and each gain of
     ``kps`` for each of the two valve drives."""
     return 1 + 2 * len(kps)
+
+
+#: the electric drive of every pump shaft, alike for all drives: an induction motor and
+#: its inverter, each way (docs/energy.md, "The electric drive")
+MOTOR_EFFICIENCY = 0.90      # electric -> shaft, motoring
+GENERATOR_EFFICIENCY = 0.90  # shaft -> electric, regenerating (the inverter feeds back)
+
+
+def electric_input(energy_j: np.ndarray, motor_efficiency: float = MOTOR_EFFICIENCY,
+                   generator_efficiency: float = GENERATOR_EFFICIENCY) -> dict[str, float]:
+    """The electric energy (J) a shaft whose cumulative energy over the window is
+    ``energy_j`` (one value a sample, J) takes from the grid: the shaft power's positive
+    part through the motor, its negative part (the machine motoring back) through the
+    generator when the drive regenerates, or burnt in a brake resistor when it does not."""
+    de = np.diff(np.asarray(energy_j, dtype=float))
+    into = float(de[de > 0.0].sum())
+    back = float(-de[de < 0.0].sum())
+    return {"regenerating": into / motor_efficiency - back * generator_efficiency,
+            "not_regenerating": into / motor_efficiency,
+            "shaft_in_j": into, "shaft_back_j": back}
+
+
+def _electric_savings(dd: dict[str, Any], valve: dict[str, Any]) -> dict[str, float]:
+    return {k: saving(dd["electric_j"][k], valve["electric_j"][k])
+            for k in ("regenerating", "not_regenerating")}
 
 
 def saving(e_ddhcd: float, e_valve: float) -> float:
@@ -242,6 +280,24 @@ def summary_md(res: dict[str, Any]) -> str:
         lines += ["", f"Saving of the D-DHCD: {p['saving_vs_load_sensing'] * 100:.0f} % against "
                   f"load sensing, {p['saving_vs_constant_pressure'] * 100:.0f} % against "
                   "constant pressure.", ""]
+        if "electric_saving_vs_load_sensing" in p:
+            els, elc = (p["electric_saving_vs_load_sensing"],
+                        p["electric_saving_vs_constant_pressure"])
+            lines += [f"From the grid, each pump shaft driven by a motor of "
+                      f"{MOTOR_EFFICIENCY:.0%} (and {GENERATOR_EFFICIENCY:.0%} back when it "
+                      "regenerates):", "",
+                      "| drive | electric, regenerating (J) | electric, not regenerating (J) "
+                      "| shaft in / back (J) |", "| --- | --- | --- | --- |"]
+            for k in DRIVES:
+                e = p["drives"][k]["electric_j"]
+                lines.append(f"| {LABELS[k]} | {e['regenerating']:.0f} | "
+                             f"{e['not_regenerating']:.0f} | {e['shaft_in_j']:.0f} / "
+                             f"{e['shaft_back_j']:.0f} |")
+            lines += ["", f"Saving of the D-DHCD from the grid: regenerating "
+                      f"{els['regenerating'] * 100:.0f} % against load sensing and "
+                      f"{elc['regenerating'] * 100:.0f} % against constant pressure; not "
+                      f"regenerating {els['not_regenerating'] * 100:.0f} % and "
+                      f"{elc['not_regenerating'] * 100:.0f} %.", ""]
     return "\n".join(lines)
 
 

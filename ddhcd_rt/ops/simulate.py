@@ -29,7 +29,8 @@ __all__ = ["RigSetup", "rig_setup", "simulate", "SimResult"]
 
 COLUMNS = ("t_s", "position_m", "reference_m", "velocity_m_s", "velocity_est_m_s",
            "pressure_piston_pa", "pressure_rod_pa", "u_piston", "u_rod", "ubar_piston",
-           "ubar_rod", "flow_piston_m3s", "flow_rod_m3s", "position_measured_m")
+           "ubar_rod", "flow_piston_m3s", "flow_rod_m3s", "position_measured_m",
+           "shaft_energy_j")
 TRANSIENT_S = 1.0
 
 
@@ -140,7 +141,8 @@ def simulate(params: Params, gains: GainSet, reference: str | None = None,
                   ctl.ref(m.time_s), m.velocity_m_s,
                   ctl.x_hat[2] * gains.norm[2], m_true.pressure_piston_pa,
                   m_true.pressure_rod_pa,
-                  d.u_piston, d.u_rod, d.mode_piston, d.mode_rod, q[0], q[1], s.position_m)
+                  d.u_piston, d.u_rod, d.mode_piston, d.mode_rod, q[0], q[1], s.position_m,
+                  plant.acc[K.A_SHAFT])
         if bar is not None and k % 50 == 0:
             bar.update(50)
     if bar is not None and own_bar:

@@ -48,6 +48,16 @@ def test_ddhcd_energy_cli_writes_the_report(tmp_path):
         assert (out / f).stat().st_size > 0, f
     assert json.loads((out / "energy.json").read_text())["points"][0]["name"] == "heavy"
     assert "Saving of the D-DHCD" in (out / "summary.md").read_text()
+    # from the grid: the D-DHCD's shaft in and back make its net shaft work, and a drive
+    # that cannot regenerate draws at least as much as one that can
+    dd = point["drives"]["ddhcd"]
+    el = dd["electric_j"]
+    assert el["shaft_in_j"] - el["shaft_back_j"] == pytest.approx(dd["shaft_j"], rel=1e-6,
+                                                                  abs=1e-6)
+    assert el["not_regenerating"] >= el["regenerating"]
+    assert set(point["electric_saving_vs_load_sensing"]) == {"regenerating",
+                                                             "not_regenerating"}
+    assert "From the grid" in (out / "summary.md").read_text()
 
 
 def test_dbc_loads_in_cantools_and_dumps_cleanly():

@@ -102,3 +102,20 @@ def test_the_saving_is_what_the_balances_give():
     assert all(math.isfinite(d["rms_error_m"]) for d in drives.values())
 
 
+
+
+def test_the_electric_drive_books_each_direction_of_the_shaft_power():
+    """A shaft that takes 10 J, gives 6 J back and takes 2 J more: through a motor of
+    90 % and a generator of 80 %, regenerating it draws 12/0.9 - 6*0.8 J; not
+    regenerating (a brake resistor) 12/0.9 J; lossless and regenerating, the net 6 J."""
+    from ddhcd_rt.ops.energy import electric_input
+
+    e = np.array([0.0, 4.0, 10.0, 7.0, 4.0, 6.0])   # cumulative J at each sample
+    el = electric_input(e, 0.9, 0.8)
+    assert (el["shaft_in_j"], el["shaft_back_j"]) == pytest.approx((12.0, 6.0))
+    assert el["regenerating"] == pytest.approx(12.0 / 0.9 - 6.0 * 0.8)
+    assert el["not_regenerating"] == pytest.approx(12.0 / 0.9)
+    assert electric_input(e, 1.0, 1.0)["regenerating"] == pytest.approx(6.0)
+    # a pump that only ever takes power: both the same
+    up = electric_input(np.cumsum(np.full(50, 3.0)), 0.9, 0.9)
+    assert up["regenerating"] == up["not_regenerating"] == pytest.approx(49 * 3.0 / 0.9)
