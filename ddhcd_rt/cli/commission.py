@@ -33,7 +33,8 @@ def run(args: argparse.Namespace) -> int:
 
     report = commission(params, args.bus, Path(args.out), limits, steps, confirm,
                         step_seconds=args.step_seconds, gains=args.gains,
-                        verify_seconds=args.verify_seconds, retries=args.retries)
+                        verify_seconds=args.verify_seconds, retries=args.retries,
+                        excite_seconds=args.excite_seconds)
     if args.json:
         print_result(report, True)
     else:
@@ -52,6 +53,12 @@ def run(args: argparse.Namespace) -> int:
                       f"position noise {res['position_noise_um']} um, steps of "
                       f"{res['position_resolution_um']} um; side - accumulator "
                       f"{sa.get('piston')} / {sa.get('rod')} bar")
+            elif name == "excite":
+                pts = ", ".join(f"{p['position_mm']:g} mm: moved {p.get('position_spread_mm')}"
+                                f" mm, piston {p.get('pressure_spread_bar', {}).get('piston')}"
+                                " bar" for p in res["points"])
+                print(f"excite   multisine {res['frequencies_hz']} Hz at {pts} (spread); "
+                      f"RMS {res.get('rms_position_error_mm')} mm, holds {res.get('holds')}")
             elif name == "verify":
                 fr = res.get("chamber_fractions", {}).get("piston", [])
                 print(f"verify   gains {res['gains_id']}: RMS {res.get('rms_position_error_mm')} "
@@ -67,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("commission", help="guarded experiments against a rig on the bus, "
-                                          "recorded (listen, conformance, sensors at rest)")
+                                          "recorded (listen, conformance, sensors, excite, verify)")
     p.add_argument("--bus", required=True, metavar="INTERFACE:CHANNEL", type=bus_spec)
     p.add_argument("--out", required=True, metavar="DIR",
                    help="an empty directory for the recordings (.blf) and summaries (.json)")
@@ -77,11 +84,14 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                         "of the stroke from each end, 0.1 m/s, the relief less 20 bar)")
     p.add_argument("--steps", default="all", metavar="LIST",
                    help="which steps, comma-separated: listen, conformance, sensors, "
-                        "verify (default all)")
+                        "excite, verify (default all)")
     p.add_argument("--step-seconds", type=positive_float, default=2.0, metavar="S",
                    help="how long listen and sensors record (wall s, default 2)")
     p.add_argument("--gains", metavar="GAINS.json", default=None,
                    help="the gains verify runs (default: the shipped set)")
+    p.add_argument("--excite-seconds", type=positive_float, default=6.0, metavar="S",
+                   help="how long excite plays its multisine at each of its three operating "
+                        "points (wall s, default 6; more than 1: its fade in and out)")
     p.add_argument("--verify-seconds", type=positive_float, default=12.0, metavar="S",
                    help="how long verify runs the closed loop (wall s, default 12)")
     p.add_argument("--retries", type=nonneg_int, default=2, metavar="N",

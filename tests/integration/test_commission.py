@@ -147,3 +147,28 @@ def test_verify_runs_the_gains_and_names_a_dead_chamber(rig, tmp_path):
     warm = round(2.0 / load_params().ddm.sample_period_s)
     assert v["chambers_failed"][0]["sample"] >= v["first_sample"] + warm
     assert v["bank_seen"]["piston"] is True
+
+
+def test_excite_leads_the_rig_to_each_point_and_moves_it_there(rig, tmp_path):
+    """excite: the closed loop at the three operating points with the multisine on its
+    reference; at each the cylinder stands at its point on the mean and the multisine
+    moves it and both pressures well beyond the sensors' noise (what the fit needs);
+    the recording is kept."""
+    bus = rig()
+    p = _commission(bus, tmp_path / "c", "--steps", "excite", "--yes",
+                    "--excite-seconds", "2")
+    assert p.returncode == 0, p.stderr[-2000:]
+    e = json.loads(p.stdout)["steps"]["excite"]
+    assert e["trip"] is None and len(e["points"]) == 3
+    s = load_params().sensors
+    for pt in e["points"]:
+        assert pt["samples"] >= 900
+        assert pt["position_mean_mm"] == pytest.approx(pt["position_mm"], abs=1.0)
+        assert 0.3 < pt["position_spread_mm"] < 4.0
+        # the piston side swings over 3x the transducer noise; the rod side the law holds
+        # at its reference, so it moves only by what the law cannot hold (over the noise)
+        assert pt["pressure_spread_bar"]["piston"] > 3 * s.pressure_noise_pa / 1e5, pt
+        assert pt["pressure_spread_bar"]["rod"] > s.pressure_noise_pa / 1e5, pt
+    means = [pt["position_mean_mm"] for pt in e["points"]]
+    assert means[1] < means[0] < means[2]        # below the mean, then above it
+    assert (tmp_path / "c" / "excite.blf").stat().st_size > 0

@@ -176,7 +176,7 @@ def test_the_limits_file_is_checked(params, tmp_path):
 
 
 def test_the_steps_list(params):
-    assert parse_steps("all") == ["listen", "conformance", "sensors", "verify"]
+    assert parse_steps("all") == ["listen", "conformance", "sensors", "excite", "verify"]
     assert parse_steps("sensors,listen") == ["listen", "sensors"]   # in their order
     with pytest.raises(UsageError, match="expected"):
         parse_steps("listen,dance")
@@ -306,3 +306,53 @@ def test_a_command_not_applied_fresh_must_be_counted_by_the_rig(params):
     uncounted = [(0.0, 0, 0), (1.0, 0, n_held)]    # ... or it did not
     assert _failed(latch_verdict(echo, k0, runs, h, length, t_of, uncounted)) == [
         "a command not applied fresh is counted late or missing"]
+
+
+# -- the identification experiments' reference ----------------------------------------------
+def test_the_excitation_is_smooth_visits_each_point_and_stays_asked_for(params):
+    """The excitation's jet is its own derivatives (checked by central differences over
+    the whole of it, across every segment's joints), it stands at each operating point
+    between its multisine's fades, its range and velocity are what it says, and the
+    banks can give what it asks (the check ddhcd run makes)."""
+    import numpy as np
+
+    from ddhcd_rt.control.feedforward import fit_reference
+    from ddhcd_rt.ops.commission.excitation import (
+        MOVE_S,
+        RAMP_S,
+        SETTLE_S,
+        Excitation,
+        excitation,
+        operating_points,
+    )
+
+    ex = excitation(params, seconds=3.0)
+    pts = operating_points(params)
+    assert [s.x for s in ex.segments] == list(pts) and len(pts) == 3
+    assert ex.span_s == pytest.approx(3 * (MOVE_S + SETTLE_S + 3.0))
+    h = 1e-5
+    joints = [j for s in ex.segments for j in (s.t0, s.t0 + MOVE_S, s.t_ms, s.t_ms + RAMP_S,
+                                               s.t_end - RAMP_S, s.t_end)]
+    for t in np.linspace(0.0, ex.span_s, 2001):
+        j0 = ex.jet(t)
+        jm, jp = ex.jet(t - h), ex.jet(t + h)
+        # r' = v and v' = a everywhere; a' = j but where the jerk steps (the quintic's
+        # ends, as at the sine's fade-in)
+        near = min(abs(t - j) for j in joints) < 2 * h
+        for d in range(2 if near else 3):
+            assert (jp[d] - jm[d]) / (2 * h) == pytest.approx(j0[d + 1], rel=1e-3,
+                                                              abs=1e-5 * 10 ** d), (t, d)
+    for s in ex.segments:   # standing at the point before the multisine, and after
+        assert ex.jet(s.t_ms - 0.01) == pytest.approx((s.x, 0.0, 0.0, 0.0), abs=1e-12)
+        assert ex.jet(s.t_end - 1e-9)[0] == pytest.approx(s.x, abs=1e-9)
+        mid = np.array([ex.jet(t)[0] for t in np.linspace(s.t_ms + RAMP_S,
+                                                         s.t_end - RAMP_S, 400)]) - s.x
+        assert mid.std() > 0.5e-3 and np.abs(mid).max() <= 4e-3 + 1e-12
+    ts = np.linspace(0.0, ex.span_s, 20001)
+    xs = np.array([ex.jet(t)[0] for t in ts])
+    vs = np.array([ex.jet(t)[1] for t in ts])
+    assert ex.lo <= xs.min() and xs.max() <= ex.hi
+    assert 0.5 * ex.velocity_peak_m_s < np.abs(vs).max() <= ex.velocity_peak_m_s + 1e-9
+    fit_reference(params, ex)   # raises if a bank cannot deliver it
+    with pytest.raises(ValueError, match="fade in and out"):
+        Excitation(0.1, (0.1,), 2 * RAMP_S)

@@ -18,7 +18,7 @@ log = logging.getLogger(__name__)
 
 #: the steps there are, in their order, and whether each moves the cylinder (asks first)
 STEPS: dict[str, bool] = {"listen": False, "conformance": False, "sensors": False,
-                          "verify": True}
+                          "excite": True, "verify": True}
 
 
 def parse_steps(text: str) -> list[str]:
@@ -48,7 +48,8 @@ def _stopped(name: str, res: dict[str, Any]) -> str | None:
 def commission(params: Params, bus_spec: str, out: Path, limits: Limits,
                steps: list[str], confirm: Callable[[str], bool],
                step_seconds: float = 2.0, gains: str | None = None,
-               verify_seconds: float = 12.0, retries: int = S.RETRIES) -> dict[str, Any]:
+               verify_seconds: float = 12.0, retries: int = S.RETRIES,
+               excite_seconds: float = 6.0) -> dict[str, Any]:
     """Run ``steps`` against the rig on ``bus_spec``; the summary (also written to
     ``out/commission.json``, with what stands if a step fails). ``confirm(step)`` is
     asked before each step that moves the cylinder; ``retries``: how often an experiment
@@ -79,6 +80,8 @@ def commission(params: Params, bus_spec: str, out: Path, limits: Limits,
             elif name == "sensors":
                 res = S.sensors(params, bus_spec, out, limits, seconds=step_seconds,
                                 retries=retries)
+            elif name == "excite":
+                res = S.excite(params, bus_spec, out, limits, gains, excite_seconds)
             else:
                 res = S.verify(params, bus_spec, out, limits, gains, verify_seconds)
             report["steps"][name] = res

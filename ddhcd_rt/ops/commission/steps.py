@@ -11,6 +11,10 @@
 - ``sensors``: every chamber idle for a while, the load standing: each transducer's
   noise, the position sensor's noise and resolution, and each cylinder side's pressure
   against its accumulator's (they read one pressure at rest: their offset);
+- ``excite``: the identification experiments, in closed loop: at three operating points
+  a multisine on the position reference (``excitation``), recorded for the fit;
+- ``verify``: the gains in closed loop on the config's reference, the chamber health
+  monitor beside them (each chamber's delivered fraction);
 
 An experiment is played by the controller node itself (``ExperimentNode``: the product's
 node with ``law.ScriptedLaw`` in place of the control law) and recorded (python-can's
@@ -597,6 +601,10 @@ class VerifyNode(ControllerNode):
             self.k_first = s.k
         super()._decide(s, t_in)
         i = s.k - self.k_first
+        if self.health is None:
+            if i >= self.run_samples:
+                self.stop()
+            return
         h = self.health.health
         if i >= h.warmup and i % self.every == 0:
             self.fraction_samples.append(h.theta.copy())
@@ -604,31 +612,33 @@ class VerifyNode(ControllerNode):
             self.stop()
 
 
-def verify(params: Params, bus_spec: str, out: Path, limits: Limits,
-           gains_path: str | None = None, seconds: float = 12.0) -> dict[str, Any]:
-    """The gains (the shipped ones unless given) in closed loop on the config's
-    reference for ``seconds``, guarded: the tracking, and from the health monitor each
-    chamber's delivered fraction (its mean after the warm-up) and any it declared."""
+def _closed_loop(params: Params, bus_spec: str, record: Path, limits: Limits,
+                 gains_path: str | None, reference: Any, seconds: float, health: bool
+                 ) -> tuple[dict[str, Any], VerifyNode, Any]:
+    """The gains (the shipped ones unless given) in closed loop on ``reference`` for
+    ``seconds``, guarded, recorded to ``record``; with ``health``, the chamber health
+    monitor beside the law (detect only). The summary (tracking, holds by reason), the
+    node and the monitor (None without)."""
     from ddhcd_rt.control.feedforward import fit_reference
     from ddhcd_rt.control.gains import default_gains_path, load
     from ddhcd_rt.control.health import ChamberGuard
     from ddhcd_rt.control.law import Controller
-    from ddhcd_rt.control.references import delayed, position_reference
+    from ddhcd_rt.control.references import delayed
 
     gains = load(gains_path or default_gains_path(), params.fingerprint(),
                  params.ddm.sample_period_s)
     # the rig's sample clock has run since it started, and the reference is a function
     # of the sample's time: it is started at the first sample the loop runs on (the
     # sine's fade-in, not mid-way: ``VerifyNode`` sets the start when that sample comes)
-    ref = delayed(position_reference(params), 0.0)
+    ref = delayed(reference, 0.0)
     fit_reference(params, ref)   # what it asks of the banks, checked as for ddhcd run
     ctl = Controller(gains, params.ddm.chambers_per_bank, ref,
                      params.control.rod_pressure_reference_pa, params.ddm.sample_period_s)
-    guard = ChamberGuard(ctl, params, isolate=False)
+    guard = ChamberGuard(ctl, params, isolate=False) if health else None
     n = round(seconds / params.ddm.sample_period_s)
     limit_s = _limit_s(seconds)
     node = VerifyNode(ctl, params, bus_spec, guard=guard, limits=limits, run_samples=n,
-                      record=str(out / "verify.blf"), limit_s=limit_s, reference=ref)
+                      record=str(record), limit_s=limit_s, reference=ref)
     summary = _play(node, limit_s)
     if node.k_first is None:
         raise StepFailed("no rig answered on the bus: the controller never ran a sample "
@@ -646,6 +656,53 @@ def verify(params: Params, bus_spec: str, out: Path, limits: Limits,
             if st == "HOLD" and why != "shutdown":
                 reasons[why] = reasons.get(why, 0) + 1
         res["hold_reasons"] = reasons
+    return res, node, guard
+
+
+def excite(params: Params, bus_spec: str, out: Path, limits: Limits,
+           gains_path: str | None = None, seconds: float = 6.0) -> dict[str, Any]:
+    """The identification experiments (``excitation``): the closed loop at each
+    operating point with a multisine of ``seconds`` on its position reference, recorded
+    to ``excite.blf``; for each point, where the cylinder stood and how much the
+    multisine moved it and the two pressures (the spread about their means)."""
+    from ddhcd_rt.ops.commission.excitation import FREQUENCIES_HZ, excitation
+
+    ex = excitation(params, seconds)
+    res, node, _ = _closed_loop(params, bus_spec, out / "excite.blf", limits, gains_path,
+                                ex, ex.span_s + 0.5, health=False)
+    res["frequencies_hz"] = list(FREQUENCIES_HZ)
+    res["velocity_peak_mm_s"] = round(ex.velocity_peak_m_s * 1e3, 2)
+    rec = read_recording(out / "excite.blf")
+    ts = params.ddm.sample_period_s
+    k0 = node.k_first + 1   # the sample the reference starts at
+    points = []
+    for sg in ex.segments:
+        sel = (rec.k >= k0 + round(sg.t_ms / ts)) & (rec.k < k0 + round(sg.t_end / ts))
+        if not sel.any():
+            points.append({"position_mm": round(sg.x * 1e3, 3), "samples": 0})
+            continue
+        x, pp, pr = rec.x[sel], rec.p_piston[sel], rec.p_rod[sel]
+        points.append({"position_mm": round(sg.x * 1e3, 3), "samples": int(sel.sum()),
+                       "position_mean_mm": round(float(x.mean()) * 1e3, 3),
+                       "position_spread_mm": round(float(x.std()) * 1e3, 3),
+                       "pressure_mean_bar": {"piston": round(float(pp.mean()) / 1e5, 3),
+                                             "rod": round(float(pr.mean()) / 1e5, 3)},
+                       "pressure_spread_bar": {"piston": round(float(pp.std()) / 1e5, 3),
+                                               "rod": round(float(pr.std()) / 1e5, 3)}})
+    res["points"] = points
+    return res
+
+
+def verify(params: Params, bus_spec: str, out: Path, limits: Limits,
+           gains_path: str | None = None, seconds: float = 12.0) -> dict[str, Any]:
+    """The gains (the shipped ones unless given) in closed loop on the config's
+    reference for ``seconds``, guarded: the tracking, and from the health monitor each
+    chamber's delivered fraction (its mean after the warm-up) and any it declared."""
+    from ddhcd_rt.control.references import position_reference
+
+    res, node, guard = _closed_loop(params, bus_spec, out / "verify.blf", limits,
+                                    gains_path, position_reference(params), seconds,
+                                    health=True)
     res["chambers_failed"] = guard.failed
     if node.fraction_samples:
         fs = np.array(node.fraction_samples)
