@@ -41,6 +41,22 @@ def window_for(ref: Any, duration_s: float) -> tuple[float, float]:
     return 0.0, duration_s
 
 
+#: the velocity ripple every drive's tuning must keep within (m/s RMS): a valve drive's
+#: gain is the best-tracking one under it (docs/energy.md, "The valve drives' position
+#: loop")
+RIPPLE_BOUND_M_S = 3e-3
+
+
+def ripple(t: np.ndarray, v: np.ndarray, r: np.ndarray, window: tuple[float, float]
+           ) -> float:
+    """The velocity ripple over the window (m/s): the RMS of the piston's velocity less
+    the reference's (its derivative from the sampled reference, which is smooth)."""
+    inside = (t >= window[0] - 1e-9) & (t <= window[1] + 1e-9)
+    dv = v - np.gradient(r, t)
+    w = dv[inside] if inside.any() else dv
+    return float(np.sqrt(np.mean(w ** 2)))
+
+
 def _tracking(t: np.ndarray, e: np.ndarray, window: tuple[float, float]) -> dict[str, float]:
     inside = (t >= window[0] - 1e-9) & (t <= window[1] + 1e-9)
     w = e[inside] if inside.any() else e
@@ -87,6 +103,8 @@ def ddhcd_drive(params: Params, ref_name: str | None, duration_s: float,
         "electric_j": el,
         "kinds_j": kinds, "balance_residual": abs(kinds["residual"]) / abs(energy),
         **_tracking(t, res.col("position_m") - res.col("reference_m"), window),
+        "velocity_ripple_m_s": ripple(t, res.col("velocity_m_s"), res.col("reference_m"),
+                                      window),
         "reference_time_scale": res.metrics["reference_time_scale"],
         "max_overshoot_bar": res.metrics.get("max_overshoot_bar"),
         "trace": {"t_s": t[sel], "supply_pa": None,
@@ -97,7 +115,7 @@ def ddhcd_drive(params: Params, ref_name: str | None, duration_s: float,
 
 
 def _valve_summary(run: Any, window: tuple[float, float]) -> dict[str, Any]:
-    from plant_emulator.valve_drive import E_PUMP, PA, PB, PS, STORED_TERMS, X
+    from plant_emulator.valve_drive import E_PUMP, PA, PB, PS, STORED_TERMS, V, X
 
     e = run.energy
     kinds = {"ddm_valves": 0.0, "idle": 0.0, "lines": 0.0,
@@ -111,6 +129,7 @@ def _valve_summary(run: Any, window: tuple[float, float]) -> dict[str, Any]:
         "electric_j": electric_input(run.col(E_PUMP)[sel]),
         "balance_residual": abs(kinds["residual"]) / abs(e["pump_j"]),
         **_tracking(run.t, run.error, window),
+        "velocity_ripple_m_s": ripple(run.t, run.col(V), run.reference, window),
         "kp_per_s": run.kp_per_s,
         "relief_pa": run.relief_pa if math.isfinite(run.relief_pa) else None,
         "pump_flow_m3_s": run.pump_flow_m3_s if math.isfinite(run.pump_flow_m3_s) else None,
@@ -124,19 +143,22 @@ def _valve_summary(run: Any, window: tuple[float, float]) -> dict[str, Any]:
 def _tuned(params: Params, supply: str, jet: Any, duration_s: float,
            window: tuple[float, float], kps: tuple[float, ...],
            tick: Callable[[str], None] = lambda what: None, **kw: Any) -> Any:
-    """The run with the lowest RMS error over the window among the gains ``kps``
-    (``tick(what)`` after each run)."""
-    from plant_emulator.valve_drive import ValveDrive
+    """The run with the lowest RMS error over the window among the gains ``kps`` whose
+    velocity ripple is within ``RIPPLE_BOUND_M_S`` (a gain that tracks by oscillating
+    is not a fair opponent), or the least rippling one when none is (``tick(what)``
+    after each run)."""
+    from plant_emulator.valve_drive import V, ValveDrive
 
-    best = None
+    runs = []
     for kp in kps:
         run = ValveDrive(params, supply, kp, **kw).run(jet, duration_s, window)
         tick(f"{supply} kp {kp:g}")
-        rms = _tracking(run.t, run.error, window)["rms_error_m"]
-        if best is None or rms < best[0]:
-            best = (rms, run)
-    assert best is not None
-    return best[1]
+        runs.append((_tracking(run.t, run.error, window)["rms_error_m"],
+                     ripple(run.t, run.col(V), run.reference, window), run))
+    within = [r for r in runs if r[1] <= RIPPLE_BOUND_M_S]
+    if within:
+        return min(within, key=lambda r: r[0])[2]
+    return min(runs, key=lambda r: r[1])[2]
 
 
 def peak_pump_flow(params: Params, jet: Any, duration_s: float, n: int = 4000) -> float:
@@ -204,7 +226,7 @@ def electric_input(energy_j: np.ndarray, motor_efficiency: float = MOTOR_EFFICIE
     generator when the drive regenerates, or burnt in a brake resistor when it does not."""
     de = np.diff(np.asarray(energy_j, dtype=float))
     into = float(de[de > 0.0].sum())
-    back = float(-de[de < 0.0].sum())
+    back = float(-de[de < 0.0].sum()) + 0.0   # + 0.0: never -0.0 when nothing came back
     return {"regenerating": into / motor_efficiency - back * generator_efficiency,
             "not_regenerating": into / motor_efficiency,
             "shaft_in_j": into, "shaft_back_j": back}
@@ -269,14 +291,16 @@ def summary_md(res: dict[str, Any]) -> str:
                   f"(window {w0:.4g}-{w1:.4g} s of {p['duration_s']:.4g} s; the reference "
                   f"played at {p['drives']['ddhcd']['reference_time_scale']:.2f}x)", "",
                   "| drive | input (J) | " + " | ".join(KINDS) + " | balance residual | "
-                  "RMS error (mm) | max error (mm) |",
-                  "| --- " * (len(KINDS) + 5) + "|"]
+                  "RMS error (mm) | max error (mm) | velocity ripple (mm/s) | k_p (1/s) |",
+                  "| --- " * (len(KINDS) + 7) + "|"]
         for k in DRIVES:
             d = p["drives"][k]
             lines.append(f"| {LABELS[k]} | {d['input_j']:.0f} | "
                          + " | ".join(f"{d['kinds_j'][kind]:.0f}" for kind in KINDS)
                          + f" | {d['balance_residual']:.1e} | {d['rms_error_m'] * 1e3:.3f} | "
-                         f"{d['max_error_m'] * 1e3:.3f} |")
+                         f"{d['max_error_m'] * 1e3:.3f} | "
+                         f"{d['velocity_ripple_m_s'] * 1e3:.2f} | "
+                         + (f"{d['kp_per_s']:g} |" if "kp_per_s" in d else "- |"))
         lines += ["", f"Saving of the D-DHCD: {p['saving_vs_load_sensing'] * 100:.0f} % against "
                   f"load sensing, {p['saving_vs_constant_pressure'] * 100:.0f} % against "
                   "constant pressure.", ""]

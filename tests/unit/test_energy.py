@@ -119,3 +119,30 @@ def test_the_electric_drive_books_each_direction_of_the_shaft_power():
     # a pump that only ever takes power: both the same
     up = electric_input(np.cumsum(np.full(50, 3.0)), 0.9, 0.9)
     assert up["regenerating"] == up["not_regenerating"] == pytest.approx(49 * 3.0 / 0.9)
+
+
+def test_the_ripple_is_the_velocity_about_the_references_and_bounds_the_tuning(params,
+                                                                               sine):
+    """The ripple of a motion that follows its reference with a 10 Hz wobble of 1 mm/s
+    amplitude is 1/sqrt(2) mm/s; of the reference itself, nil. The valve drive's gain is
+    the best-tracking one under the ripple bound: over the sine's first 3 s, 20 1/s
+    tracks better than 10 1/s (0.084 against 0.092 mm) but ripples at 6.5 mm/s, over
+    the bound, so 10 1/s is taken."""
+    from ddhcd_rt.ops.energy import RIPPLE_BOUND_M_S, _tuned, ripple
+    from plant_emulator.valve_drive import V
+
+    t = np.linspace(0.0, 2.0, 4001)
+    r = 0.1 + 0.02 * np.sin(2 * np.pi * 0.5 * t)
+    v = np.gradient(r, t) + 1e-3 * np.sin(2 * np.pi * 10 * t)
+    assert ripple(t, v, r, (0.0, 2.0)) == pytest.approx(1e-3 / np.sqrt(2), rel=0.01)
+    assert ripple(t, np.gradient(r, t), r, (0.0, 2.0)) == pytest.approx(0.0, abs=1e-12)
+    w = (0.0, 3.0)
+    by_rms = {}
+    for kp in (10.0, 20.0):
+        one = _tuned(params, "load_sensing", sine.jet, 3.0, w, (kp,))
+        by_rms[kp] = (float(np.sqrt(np.mean(one.error ** 2))),
+                      ripple(one.t, one.col(V), one.reference, w))
+    assert by_rms[20.0][0] < by_rms[10.0][0] and by_rms[20.0][1] > RIPPLE_BOUND_M_S
+    run = _tuned(params, "load_sensing", sine.jet, 3.0, w, (10.0, 20.0))
+    assert run.kp_per_s == 10.0
+    assert ripple(run.t, run.col(V), run.reference, w) <= RIPPLE_BOUND_M_S
