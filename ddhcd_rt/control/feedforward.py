@@ -31,6 +31,7 @@ step and to the plan that looked ahead.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 from ddhcd_rt.control.gains import FF_KEYS
@@ -46,13 +47,16 @@ class FeedForward:
     ``ff``: the gain file's ``feedforward`` section (SI, ``FF_KEYS``); ``ref`` a
     :class:`~ddhcd_rt.control.references.Trajectory`; ``norm`` the design model's
     normalisation of the plant states (n_p = 4 or 6); ``p_rod_ref_pa`` the rod pressure's
-    reference; ``ts`` the sample period (s).
+    reference (Pa), held, or with ``rod_ref`` (t -> (p_r*, dp_r*/dt), Pa and Pa/s) one
+    that moves (the identification experiments'); ``ts`` the sample period (s).
     """
 
     def __init__(self, ff: dict[str, Any], ref: Any, norm: tuple[float, ...],
-                 p_rod_ref_pa: float, ts: float) -> None:
+                 p_rod_ref_pa: float, ts: float,
+                 rod_ref: Callable[[float], tuple[float, float]] | None = None) -> None:
         self.ff = {k: float(ff[k]) for k in FF_KEYS}
         self.ref, self.ts, self.pr = ref, ts, p_rod_ref_pa
+        self.rod_ref = rod_ref
         self.nm = tuple(float(v) for v in norm)
         self.n_p = len(self.nm)
         f = self.ff
@@ -69,39 +73,50 @@ class FeedForward:
         self._acc = (0.0, 0.0)                    # p_A*(t_hi), Pa
 
     # -- the physics of one instant ---------------------------------------------------------
+    def _rod(self, t: float) -> tuple[float, float]:
+        """(p_r*, dp_r*/dt) at t (Pa, Pa/s): held, or the moving reference's."""
+        return (self.pr, 0.0) if self.rod_ref is None else self.rod_ref(t)
+
     def _point(self, t: float) -> tuple[float, float, float, float]:
         """(x, v, p_p*, dp_p*/dt) at t: the reference and Newton's law solved for p_p."""
         f = self.ff
         x, v, a, j = self.ref.jet(t)
+        pr, dpr = self._rod(t)
         fc, gam = f["coulomb_n"], f["friction_slope_s_per_m"]
         th = math.tanh(gam * v) if fc else 0.0
         force = (f["mass_kg"] * a + f["viscous_ns_per_m"] * v + f["spring_n_per_m"] * x
-                 + fc * th + f["load_force_n"] + f["area_rod_m2"] * self.pr)
+                 + fc * th + f["load_force_n"] + f["area_rod_m2"] * pr)
         dforce = (f["mass_kg"] * j + f["viscous_ns_per_m"] * a + f["spring_n_per_m"] * v
-                  + (fc * gam * (1.0 - th * th) * a if fc else 0.0))
+                  + (fc * gam * (1.0 - th * th) * a if fc else 0.0)
+                  + f["area_rod_m2"] * dpr)
         ap = f["area_piston_m2"]
         return x, v, force / ap, dforce / ap
 
     def _flows(self, t: float, acc: tuple[float, float]) -> tuple[float, float]:
-        """(q_p*, q_r*) at t with the accumulators at ``acc`` (Pa); the rod pressure is
-        held (dp_r*/dt = 0), so its side has no oil term."""
+        """(q_p*, q_r*) at t with the accumulators at ``acc`` (Pa): each side's piston
+        flow, the oil its pressure's change compresses, and its line."""
         f = self.ff
         x, v, pp, dpp = self._point(t)
+        pr, dpr = self._rod(t)
         beta, g = f["bulk_modulus_pa"], f["line_conductance_m3_per_s_pa"]
         vp = f["dead_volume_piston_m3"] + f["area_piston_m2"] * x
         qp = f["area_piston_m2"] * v + vp / beta * dpp + g * (pp - acc[0])
-        qr = -f["area_rod_m2"] * v + g * (self.pr - acc[1])
+        qr = -f["area_rod_m2"] * v + g * (pr - acc[1])
+        if dpr:   # a held rod pressure compresses no oil
+            vr = f["dead_volume_rod_m3"] - f["area_rod_m2"] * x
+            qr += vr / beta * dpr
         return qp, qr
 
     def _gen(self, m: int) -> None:
         """Generate sample m (the one after the last, or a fresh start at m)."""
         t = m * self.ts
         x, v, pp, _ = self._point(t)
+        pr = self._rod(t)[0]
         if m != self._hi + 1:   # a start (or a jump): the lines settled, as at rest
-            self._acc = (pp, self.pr)
+            self._acc = (pp, pr)
         acc = self._acc
         nm = self.nm
-        state = (pp / nm[0], self.pr / nm[1], v / nm[2], x / nm[3])
+        state = (pp / nm[0], pr / nm[1], v / nm[2], x / nm[3])
         if self.n_p == 6:
             state += (acc[0] / nm[4], acc[1] / nm[5])
         qp, qr = self._flows(t + self.frac, acc)
@@ -110,7 +125,7 @@ class FeedForward:
         self._q[i] = (qp, qr)
         # the lines to the next sample: exact for p* held over the sample
         a0, a1 = self._a
-        self._acc = (pp + (acc[0] - pp) * a0, self.pr + (acc[1] - self.pr) * a1)
+        self._acc = (pp + (acc[0] - pp) * a0, pr + (acc[1] - pr) * a1)
         self._hi = m
 
     def _at(self, m: int) -> int:

@@ -16,6 +16,7 @@ x_d.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -98,10 +99,15 @@ class Controller:
     """
 
     def __init__(self, gains: GainSet, n_chambers: int, reference, p_rod_ref_pa: float,
-                 sample_period_s: float) -> None:
+                 sample_period_s: float,
+                 rod_reference: Callable[[float], tuple[float, float]] | None = None
+                 ) -> None:
         self.n = n_chambers
         self.ref = as_trajectory(reference)
         self.p_rod_ref = p_rod_ref_pa
+        # a rod-pressure reference that moves (t -> (p_r*, dp_r*/dt), Pa and Pa/s: the
+        # identification experiments'); None: p_rod_ref_pa, held
+        self.rod_reference = rod_reference
         self.ts = sample_period_s
         self.saturated = 0   # samples whose fractions were clipped to [-1, 1]
         self.faults = 0      # samples refused (a non-finite value), decided idle
@@ -170,7 +176,7 @@ class Controller:
             from ddhcd_rt.control.feedforward import FeedForward
 
             self.ff = FeedForward(gains.feedforward, self.ref, self._nm, self.p_rod_ref,
-                                  self.ts)
+                                  self.ts, self.rod_reference)
             self._ccache: dict[int, np.ndarray] = {}
             self._Kt = self._K[:, :n_t].copy()
         self._io = n_p + 2                                     # w(k+1) in M's output
@@ -324,6 +330,12 @@ class Controller:
         f = math.exp(-(k - k0) / BUMP_SAMPLES) if k - k0 < 40 * BUMP_SAMPLES else 0.0
         return b0 * f, b1 * f
 
+    def rod_reference_pa(self, k: int) -> float:
+        """The rod pressure's reference at sample k (Pa)."""
+        if self.rod_reference is None:
+            return self.p_rod_ref
+        return self.rod_reference(k * self.ts)[0]
+
     def offset(self, k: int) -> np.ndarray:
         """c(k) = u*(k) + K_t x_t*(k), what the servo form adds to -K x_s at the step of
         sample k (zeros for the paper's law)."""
@@ -401,7 +413,7 @@ class Controller:
             self.saturated += 1
         else:
             wn[ixi] += r / nm[3] - float(out[3])
-            wn[ixi + 1] += self.p_rod_ref / nm[1] - float(out[1])
+            wn[ixi + 1] += self.rod_reference_pa(k) / nm[1] - float(out[1])
         # the modulators (DeltaSigma): v(k+1) = v(k) + u(k) - ubar(k), ubar(k+1) = Q(v)
         v0 = float(wn[iv]) + u0
         v1 = float(wn[iv + 1]) + u1

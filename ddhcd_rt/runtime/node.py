@@ -339,7 +339,7 @@ class ControllerNode(Node):
         if d.k % self.log_every == 0:
             self.send(self.codec.ctrl_log(d.k, d.u_piston, d.u_rod, r,
                                           float(self.ctl.x_hat[2]) * self.ctl.g.norm[2]))
-        b.book_run(s, r, self.ctl.p_rod_ref)
+        b.book_run(s, r, self.ctl.rod_reference_pa(s.k))
         b.decisions.append((d.k, d.mode_piston, d.mode_rod))
         if self.health is not None:
             self._health_step(s)
@@ -393,7 +393,7 @@ class ControllerNode(Node):
         if d.fault:
             self._hold(d.fault)
             return
-        self.books.book_run(s, self.ctl.r, self.ctl.p_rod_ref)
+        self.books.book_run(s, self.ctl.r, self.ctl.rod_reference_pa(s.k))
 
     def on_sample(self, k: int, f: dict[int, proto.Decoded], consecutive: bool = True,
                   age_s: float = 0.0, t_in: float | None = None) -> None:

@@ -165,10 +165,11 @@ def test_excite_leads_the_rig_to_each_point_and_moves_it_there(rig, tmp_path):
         assert pt["samples"] >= 900
         assert pt["position_mean_mm"] == pytest.approx(pt["position_mm"], abs=1.0)
         assert 0.3 < pt["position_spread_mm"] < 4.0
-        # the piston side swings over 3x the transducer noise; the rod side the law holds
-        # at its reference, so it moves only by what the law cannot hold (over the noise)
-        assert pt["pressure_spread_bar"]["piston"] > 3 * s.pressure_noise_pa / 1e5, pt
-        assert pt["pressure_spread_bar"]["rod"] > s.pressure_noise_pa / 1e5, pt
+        # both sides swing over 3x the transducer noise: the piston side with the
+        # position, the rod side with its own reference's multisine (the law holds the
+        # rod side at its reference: without it, 0.24-0.29 bar against 0.2 of noise)
+        for side in ("piston", "rod"):
+            assert pt["pressure_spread_bar"][side] > 3 * s.pressure_noise_pa / 1e5, pt
     means = [pt["position_mean_mm"] for pt in e["points"]]
     assert means[1] < means[0] < means[2]        # below the mean, then above it
     assert (tmp_path / "c" / "excite.blf").stat().st_size > 0

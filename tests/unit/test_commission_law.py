@@ -354,5 +354,16 @@ def test_the_excitation_is_smooth_visits_each_point_and_stays_asked_for(params):
     assert ex.lo <= xs.min() and xs.max() <= ex.hi
     assert 0.5 * ex.velocity_peak_m_s < np.abs(vs).max() <= ex.velocity_peak_m_s + 1e-9
     fit_reference(params, ex)   # raises if a bank cannot deliver it
+    # the rod pressure's reference: its rate is its derivative, held at the config's
+    # value but for each point's multisine, within 6 bar of it
+    p0 = params.control.rod_pressure_reference_pa
+    for t in np.linspace(0.0, ex.span_s, 1001):
+        pm, pp = ex.rod(t - h), ex.rod(t + h)
+        assert (pp[0] - pm[0]) / (2 * h) == pytest.approx(ex.rod(t)[1], rel=1e-3, abs=1.0)
+    for s in ex.segments:
+        assert ex.rod(s.t_ms - 0.01) == (p0, 0.0) and ex.rod(s.t_end + 0.01) == (p0, 0.0)
+        mid = np.array([ex.rod(t)[0] for t in np.linspace(s.t_ms + RAMP_S,
+                                                         s.t_end - RAMP_S, 400)]) - p0
+        assert mid.std() > 1e5 and np.abs(mid).max() <= 6e5 + 1e-6
     with pytest.raises(ValueError, match="fade in and out"):
         Excitation(0.1, (0.1,), 2 * RAMP_S)

@@ -75,16 +75,26 @@ def test_a_csv_reference_is_a_smoothing_spline_with_derivatives_held_after_its_e
     assert ref.jet(5.0)[1:] == (0.0, 0.0, 0.0) and ref(5.0) == pytest.approx(0.1, abs=2e-4)
 
 
-def test_the_feedforward_drives_the_linear_model_along_the_reference(params):
+@pytest.mark.parametrize("rod_moves", [False, True])
+def test_the_feedforward_drives_the_linear_model_along_the_reference(params, rod_moves):
     """The derivation, checked: the flows q*(t) (no lead) fed to the design model's own
     continuous equations (Eq. 21 with the accumulators) from the reference's state at rest
-    keep the piston on the reference and the rod pressure at its reference."""
+    keep the piston on the reference and the rod pressure at its reference, held or
+    moving (2 bar at 0.7 Hz: the rod side's oil term and its force on the piston)."""
     model = build_model(params)
     ff_sec = feedforward_section(params, model, coulomb=False)
     ff_sec["lead_s"] = 0.0
     ref = position_reference(params, "sine")
-    pr = params.control.rod_pressure_reference_pa
-    ff = FeedForward(ff_sec, ref, (1.0,) * 6, pr, model.ts)
+    p0 = params.control.rod_pressure_reference_pa
+    w = 2 * math.pi * 0.7
+
+    def rod(t):
+        return p0 + 2e5 * math.sin(w * t), 2e5 * w * math.cos(w * t)
+
+    ff = FeedForward(ff_sec, ref, (1.0,) * 6, p0, model.ts, rod if rod_moves else None)
+
+    def pr(t):
+        return rod(t)[0] if rod_moves else p0
     A, B = cylinder_continuous(params, model.x_lin, True)
     # (the generator's oil volumes follow x, the linear model's stay at x_lin: the oil
     # term is ~1 % of the flow, the accumulators' and the piston's are the rest)
@@ -102,7 +112,10 @@ def test_the_feedforward_drives_the_linear_model_along_the_reference(params):
     sol = solve_ivp(rhs, (0.0, 2.5), x0, max_step=model.ts, rtol=1e-8, atol=1e-6)
     r = np.array([ref(t) for t in sol.t])
     assert np.abs(sol.y[3] - r).max() < 3e-4            # m: on the reference
-    assert np.abs(sol.y[1] - pr).max() < 0.3e5          # Pa: the rod pressure held
+    p_ref = np.array([pr(t) for t in sol.t])
+    # Pa: the rod pressure on its own, to 0.011 bar (held: 0.006; moving: 0.009, and
+    # 0.014 without the rate's oil term, 2 bar without the moving reference at all)
+    assert np.abs(sol.y[1] - p_ref).max() < 1.1e3
 
 
 def test_a_reference_that_asks_too_much_flow_is_refused_or_shaped(params):

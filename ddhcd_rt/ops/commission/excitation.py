@@ -20,6 +20,11 @@ from ddhcd_rt.control.references import Jet, Trajectory
 #: the multisine's frequencies (Hz): below, around and above the loop's bandwidth
 FREQUENCIES_HZ = (0.25, 0.5, 1.0, 2.0, 3.0)
 COMPONENT_M = 0.8e-3     # each component's amplitude (m): the sum stays within 4 mm
+#: the rod-pressure reference's multisine, at the same time (frequencies between the
+#: position's: the two responses tell apart): the law holds the rod side at its
+#: reference, so without it the rod side's parameters are barely excited
+ROD_FREQUENCIES_HZ = (0.35, 0.7, 1.4, 2.5)
+ROD_COMPONENT_PA = 1.5e5  # each component's amplitude (Pa): the sum within 6 bar
 MOVE_S = 1.5             # a move between operating points (s)
 SETTLE_S = 0.5           # standing before the multisine fades in (s)
 RAMP_S = 0.5             # the multisine's fade in and out (s)
@@ -67,7 +72,8 @@ class Excitation(Trajectory):
 
     name = "excitation"
 
-    def __init__(self, x_start: float, points: tuple[float, ...], seconds: float) -> None:
+    def __init__(self, x_start: float, points: tuple[float, ...], seconds: float,
+                 p_rod_pa: float | None = None) -> None:
         if seconds <= 2 * RAMP_S:
             raise ValueError(f"an operating point's multisine of {seconds:g} s: want more "
                              f"than {2 * RAMP_S:g} s (its fade in and out)")
@@ -80,6 +86,11 @@ class Excitation(Trajectory):
         k = len(FREQUENCIES_HZ)
         self.components = tuple((COMPONENT_M, 2 * math.pi * f, -math.pi * i * (i - 1) / k)
                                 for i, f in enumerate(FREQUENCIES_HZ, start=1))
+        kr = len(ROD_FREQUENCIES_HZ)
+        self.p_rod = p_rod_pa
+        self.rod_components = () if p_rod_pa is None else tuple(
+            (ROD_COMPONENT_PA, 2 * math.pi * f, -math.pi * i * (i - 1) / kr)
+            for i, f in enumerate(ROD_FREQUENCIES_HZ, start=1))
         reach = COMPONENT_M * k
         self.lo = min(x_start, *points) - reach
         self.hi = max(x_start, *points) + reach
@@ -96,9 +107,10 @@ class Excitation(Trajectory):
         ms = sum(a * w for a, w, _ in self.components) + 1.875 / RAMP_S * amp
         return max(moves, ms)
 
-    def _multisine(self, t: float) -> Jet:
+    def _multisine(self, t: float, components: tuple[tuple[float, float, float], ...] = ()
+                   ) -> Jet:
         r = v = acc = j = 0.0
-        for a, w, ph in self.components:
+        for a, w, ph in components or self.components:
             s, c = math.sin(w * t + ph), math.cos(w * t + ph)
             r += a * s
             v += a * w * c
@@ -125,6 +137,27 @@ class Excitation(Trajectory):
         return seg.x + m[0], m[1], m[2], m[3]
 
 
+    def _window(self, t: float) -> tuple[Segment | None, Jet]:
+        """The segment whose multisine plays at t, and its fade's jet (or None)."""
+        for seg in self.segments:
+            if seg.t_ms <= t < seg.t_end:
+                up = smoothstep(t - seg.t_ms, RAMP_S)
+                down = smoothstep(seg.t_end - t, RAMP_S)
+                return seg, _mul(up, (down[0], -down[1], down[2], -down[3]))
+        return None, (0.0, 0.0, 0.0, 0.0)
+
+    def rod(self, t: float) -> tuple[float, float]:
+        """The rod pressure's reference at t (Pa) and its rate (Pa/s): held at
+        ``p_rod_pa`` but for its multisine, faded with the position's, at each point."""
+        if self.p_rod is None:
+            raise ValueError("this excitation has no rod-pressure reference")
+        seg, w = self._window(t)
+        if seg is None:
+            return self.p_rod, 0.0
+        m = _mul(w, self._multisine(t - seg.t_ms, self.rod_components))
+        return self.p_rod + m[0], m[1]
+
+
 def operating_points(params: Params) -> tuple[float, ...]:
     """The reference's mean, then half its amplitude below and above (m): inside the
     range the default reference already takes the cylinder through."""
@@ -135,5 +168,7 @@ def operating_points(params: Params) -> tuple[float, ...]:
 
 def excitation(params: Params, seconds: float) -> Excitation:
     """The default experiments: from the reference's mean, at each of
-    ``operating_points``, a multisine of ``seconds``."""
-    return Excitation(params.reference.mean_position_m, operating_points(params), seconds)
+    ``operating_points``, a multisine of ``seconds`` on the position and on the rod
+    pressure's reference (about the config's)."""
+    return Excitation(params.reference.mean_position_m, operating_points(params), seconds,
+                      params.control.rod_pressure_reference_pa)

@@ -143,6 +143,10 @@ class ScriptedLaw:
         self.applied_modes: dict[int, tuple[int, int]] = {}
         self.faults = 0
 
+    def rod_reference_pa(self, k: int) -> float:
+        """No rod-pressure reference: the schedule commands the banks directly."""
+        return math.nan
+
     @property
     def done(self) -> bool:
         """The schedule is over (played to its end, or a limit tripped)."""

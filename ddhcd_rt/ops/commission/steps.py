@@ -12,7 +12,8 @@
   noise, the position sensor's noise and resolution, and each cylinder side's pressure
   against its accumulator's (they read one pressure at rest: their offset);
 - ``excite``: the identification experiments, in closed loop: at three operating points
-  a multisine on the position reference (``excitation``), recorded for the fit;
+  a multisine on the position reference and one on the rod pressure's (``excitation``),
+  recorded for the fit;
 - ``verify``: the gains in closed loop on the config's reference, the chamber health
   monitor beside them (each chamber's delivered fraction);
 
@@ -632,8 +633,17 @@ def _closed_loop(params: Params, bus_spec: str, record: Path, limits: Limits,
     # sine's fade-in, not mid-way: ``VerifyNode`` sets the start when that sample comes)
     ref = delayed(reference, 0.0)
     fit_reference(params, ref)   # what it asks of the banks, checked as for ddhcd run
+    rod = None
+    if getattr(reference, "p_rod", None) is not None:
+        # the rod pressure's reference moves with the position's, from the same start
+        p0 = reference.p_rod
+
+        def rod(t: float) -> tuple[float, float]:
+            return reference.rod(t - ref.t0) if t >= ref.t0 else (p0, 0.0)
+
     ctl = Controller(gains, params.ddm.chambers_per_bank, ref,
-                     params.control.rod_pressure_reference_pa, params.ddm.sample_period_s)
+                     params.control.rod_pressure_reference_pa, params.ddm.sample_period_s,
+                     rod_reference=rod)
     guard = ChamberGuard(ctl, params, isolate=False) if health else None
     n = round(seconds / params.ddm.sample_period_s)
     limit_s = _limit_s(seconds)
@@ -662,15 +672,21 @@ def _closed_loop(params: Params, bus_spec: str, record: Path, limits: Limits,
 def excite(params: Params, bus_spec: str, out: Path, limits: Limits,
            gains_path: str | None = None, seconds: float = 6.0) -> dict[str, Any]:
     """The identification experiments (``excitation``): the closed loop at each
-    operating point with a multisine of ``seconds`` on its position reference, recorded
+    operating point with a multisine of ``seconds`` on its position reference and one on
+    its rod-pressure reference, recorded
     to ``excite.blf``; for each point, where the cylinder stood and how much the
     multisine moved it and the two pressures (the spread about their means)."""
-    from ddhcd_rt.ops.commission.excitation import FREQUENCIES_HZ, excitation
+    from ddhcd_rt.ops.commission.excitation import (
+        FREQUENCIES_HZ,
+        ROD_FREQUENCIES_HZ,
+        excitation,
+    )
 
     ex = excitation(params, seconds)
     res, node, _ = _closed_loop(params, bus_spec, out / "excite.blf", limits, gains_path,
                                 ex, ex.span_s + 0.5, health=False)
     res["frequencies_hz"] = list(FREQUENCIES_HZ)
+    res["rod_pressure_frequencies_hz"] = list(ROD_FREQUENCIES_HZ)
     res["velocity_peak_mm_s"] = round(ex.velocity_peak_m_s * 1e3, 2)
     rec = read_recording(out / "excite.blf")
     ts = params.ddm.sample_period_s
