@@ -1,6 +1,6 @@
 """The fixed-step kernel against the stiff reference solver (scipy's Radau through the
 angle events): the same 0.2 s of all 40 chambers pumping and motoring, integrated both
-ways. About 20 s, so in the integration tier; the valve law at the events has one source
+ways. Tens of seconds, so in the integration tier; the valve law at the events has one source
 (``kernel.angle_event``), so this checks the integration (docs/model.md).
 """
 
@@ -13,10 +13,16 @@ from plant_emulator.model import Plant
 
 pytestmark = pytest.mark.offline  # runs no node in real time
 
+#: the reference's relative tolerance here: its totals, position and pressures lie
+#: within 2e-7 of those at its default 1e-7 (0.06 s of all 40 chambers), 25 000 times
+#: inside what these tests assert (5e-3), in half the time (the default stays for
+#: ``plant-emulator bench``, whose figure it is)
+REF_RTOL = 1e-4
+
 
 @pytest.mark.parametrize(("law", "valves"), [("karnopp", "physical"), ("tanh", "paper")])
 def test_fixed_step_agrees_with_reference_solver(law, valves):
-    """0.2 s with all 40 chambers active through both integrators (about 40 s), with the
+    """0.2 s with all 40 chambers active through both integrators, with the
     default rig (Karnopp friction, the physical valves) and the paper's (tanh, one valve
     time): the kernel decides Karnopp's stick per step and steps each poppet pushed open
     by its force balance semi-implicitly, the reference has the stick band and the
@@ -32,7 +38,8 @@ def test_fixed_step_agrees_with_reference_solver(law, valves):
     for k in range(n):
         pl.apply_sample_decisions(k + 1, *alternating_decisions(k + 1))
         pl.advance_samples(1)
-    ref = ReferenceSolver(params).run(n * pl.sample_period_s, alternating_decisions)
+    ref = ReferenceSolver(params, rtol=REF_RTOL).run(n * pl.sample_period_s,
+                                                     alternating_decisions)
     t = pl.totals()
     assert t["pump_strokes"] > 90 and t["motor_strokes"] > 90  # one of each per sample
     for key in ("volume_piston_bank_m3", "volume_rod_bank_m3"):
@@ -77,7 +84,7 @@ def test_chamber_faults_and_a_specimen_agree_with_the_reference_solver():
         for k in range(n):
             p.apply_sample_decisions(k + 1, *alternating_decisions(k + 1))
             p.advance_samples(1)
-    solver = ReferenceSolver(params)
+    solver = ReferenceSolver(params, rtol=REF_RTOL)
     solver.plant.set_chambers(table)
     for f in faults:
         solver.plant.add_fault(f)
