@@ -137,9 +137,11 @@ def test_verify_runs_the_gains_and_names_a_dead_chamber(rig, tmp_path):
                     "--step-seconds", "3", "--verify-seconds", "10")
     assert p.returncode == 0, p.stderr[-2000:]
     v = json.loads(p.stdout)["steps"]["verify"]
-    # a hold here is the machine's (the rig idled samples whose command came late), never
-    # the gains' or the monitor's
-    assert v["trip"] is None and set(v["hold_reasons"]) <= {"rig_idled", "late_sample"}
+    # a hold here is the machine's (the rig idled samples whose command came late, the
+    # loop stalled past the plans or past the sample timeout), never the gains' or the
+    # monitor's (non_finite, a bad frame)
+    assert v["trip"] is None
+    assert set(v["hold_reasons"]) <= {"rig_idled", "late_sample", "sample_timeout"}
     assert v["rms_position_error_mm"] < 0.4          # 0.14 measured on specimen 3
     assert v["first_sample"] > 1400                   # the rig had run for a while
     assert [(o["bank"], o["index"]) for o in v["outliers"]] == [("piston", 6)]
