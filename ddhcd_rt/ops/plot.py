@@ -56,9 +56,8 @@ def hold_spans(states: list[tuple[float, dict[str, Any]]]) -> list[tuple[float, 
     for t, m in states:
         hold = int(m["State"]) == proto.STATE["HOLD"]
         if hold and start is None:
-            why = {v: k for k, v in proto.REASON.items()}.get(int(m["Reason"]),
-                                                             str(m["Reason"]))
-            start = (t, why)
+            # the live view's decoder names each value-table signal (``Reason_name``)
+            start = (t, str(m.get("Reason_name", m["Reason"])))
         elif not hold and start is not None:
             spans.append((start[0], t, start[1]))
             start = None

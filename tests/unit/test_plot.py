@@ -98,8 +98,9 @@ def test_a_hold_of_a_few_samples_is_drawn_from_its_own_status_frames(tmp_path):
     assert (t0, t1, why) == (pytest.approx(0.040), pytest.approx(0.046), "late_sample")
     assert plot_run(path, tmp_path / "run.png")["holds"] == 1
     st = run["/ddhcd/CTRL_STATUS"][:-1]   # the recording ends in a hold: up to its end
-    st.append((0.2, {"State": P.STATE["HOLD"], "Reason": P.REASON["sample_timeout"]}))
-    st.append((0.3, {"State": P.STATE["HOLD"], "Reason": P.REASON["sample_timeout"]}))
+    timeout = {"State": P.STATE["HOLD"], "Reason": P.REASON["sample_timeout"],
+               "Reason_name": "sample_timeout"}   # as the decoder gives them
+    st += [(0.2, timeout), (0.3, timeout)]
     assert hold_spans(st)[-1] == (0.2, 0.3, "sample_timeout")
 
 

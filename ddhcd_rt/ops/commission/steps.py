@@ -94,6 +94,12 @@ class StepFailed(CommissionError):
     """A step ended before its end: a limit, a hold, no rig (the reason says which)."""
 
 
+def _no_rig() -> StepFailed:
+    """What a step says when its node never ran a sample (``_NoRigWait`` gave up)."""
+    return StepFailed("no rig answered on the bus: the controller never ran a sample "
+                      f"within {START_TIMEOUT_S:.0f} s (a dead peer, or the wrong bus)")
+
+
 class _NoRigWait:
     """The loop's turns of an experiment node that never saw its first sample: it stops
     ``START_TIMEOUT_S`` after its loop began (no rig answered) instead of waiting out
@@ -186,8 +192,7 @@ def run_experiment(params: Params, bus_spec: str, schedule: Schedule, length: in
 
     law, voided = replayed(play, record, retries)
     if law.k0 is None:
-        raise StepFailed("no rig answered on the bus: the controller never ran a sample "
-                         f"within {START_TIMEOUT_S:.0f} s (a dead peer, or the wrong bus)")
+        raise _no_rig()
     return law, voided
 
 
@@ -455,8 +460,7 @@ def latch_checks(params: Params, bus_spec: str, out: Path, limits: Limits,
 
     law, voided = replayed(play, record, retries)
     if law.k0 is None:
-        raise StepFailed("no rig answered on the bus: the controller never ran a sample "
-                         f"within {START_TIMEOUT_S:.0f} s (a dead peer, or the wrong bus)")
+        raise _no_rig()
     if law.trip is not None:
         raise StepFailed(f"conformance: stopped: {law.trip[1]} (sample {law.trip[0]})")
     echo = {}   # sample -> (source, age), from the rig's POSITION of the sample after
@@ -557,10 +561,11 @@ def conformance(params: Params, bus_spec: str, out: Path, limits: Limits,
 
 # -- verify: the gains in closed loop -------------------------------------------------------
 class VerifyNode(ControllerNode):
-    """The controller node with its control law and the chamber health monitor (detect
-    only), guarded by the step's limits: it ends ``run_samples`` samples after RUN began,
-    or at once on a limit (all idle, a hold); the monitor's fractions are sampled every
-    ``every`` samples after its warm-up (the chamber table is their mean)."""
+    """The controller node with its control law and, given a ``guard``, the chamber
+    health monitor (detect only), guarded by the step's limits: it ends ``run_samples``
+    samples after RUN began, or at once on a limit (all idle, a hold); the monitor's
+    fractions are sampled every ``every`` samples after its warm-up (the chamber table
+    is their mean)."""
 
     def __init__(self, ctl: Any, params: Params, bus_spec: str, *, guard: Any,
                  limits: Limits, run_samples: int, record: str | None, limit_s: float,
@@ -602,12 +607,8 @@ class VerifyNode(ControllerNode):
             self.k_first = s.k
         super()._decide(s, t_in)
         i = s.k - self.k_first
-        if self.health is None:
-            if i >= self.run_samples:
-                self.stop()
-            return
-        h = self.health.health
-        if i >= h.warmup and i % self.every == 0:
+        h = self.health.health if self.health is not None else None
+        if h is not None and i >= h.warmup and i % self.every == 0:
             self.fraction_samples.append(h.theta.copy())
         if i >= self.run_samples:
             self.stop()
@@ -651,8 +652,7 @@ def _closed_loop(params: Params, bus_spec: str, record: Path, limits: Limits,
                       record=str(record), limit_s=limit_s, reference=ref)
     summary = _play(node, limit_s)
     if node.k_first is None:
-        raise StepFailed("no rig answered on the bus: the controller never ran a sample "
-                         f"within {START_TIMEOUT_S:.0f} s (a dead peer, or the wrong bus)")
+        raise _no_rig()
     res: dict[str, Any] = {"gains_id": gains.id, "seconds": seconds,
                            "trip": node.trip and node.trip[1], "first_sample": node.k_first}
     if summary is not None:
