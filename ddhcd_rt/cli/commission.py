@@ -13,12 +13,12 @@ from ddhcd_rt.config.args import bus_spec, cpu_index, nonneg_int, positive_float
 def run(args: argparse.Namespace) -> int:
     from ddhcd_rt.config.params import load_params
     from ddhcd_rt.core.errors import UsageError
-    from ddhcd_rt.ops.commission import steps as S
+    from ddhcd_rt.ops.commission import experiment
     from ddhcd_rt.ops.commission.law import Limits
     from ddhcd_rt.ops.commission.run import commission, parse_steps
 
     params = load_params(args.config)
-    S.REALTIME[:] = [args.rt_priority, args.cpu]
+    experiment.REALTIME[:] = [args.rt_priority, args.cpu]
     steps = parse_steps(args.steps)
     limits = Limits.load(args.limits, params) if args.limits else Limits.default(params)
 

@@ -15,9 +15,9 @@ import pytest
 
 from ddhcd_rt.config.params import load_params
 from ddhcd_rt.core.timing import IDLE, PUMP
-from ddhcd_rt.ops.commission import steps as S
+from ddhcd_rt.ops.commission import experiment
+from ddhcd_rt.ops.commission.experiment import read_recording, run_experiment
 from ddhcd_rt.ops.commission.law import Limits
-from ddhcd_rt.ops.commission.steps import read_recording, run_experiment
 from ddhcd_rt.ops.harness import CTL_CPU, RIG_CPU, node_cpu, spawn_ready
 
 #: each node at SCHED_FIFO 50 on its own CPU, as the loopback runs them (taken where
@@ -95,6 +95,7 @@ def test_a_rig_at_another_speed_is_refused_and_named(rig, tmp_path):
     assert rep["ok"] is False and "sensors" not in rep["steps"]
 
 
+@pytest.mark.offline   # no rig: a controller waits, nothing runs in real time
 def test_no_rig_on_the_bus_is_said(tmp_path):
     p = _commission(_bus(), tmp_path / "c", "--steps", "sensors")
     assert p.returncode == 7
@@ -108,7 +109,7 @@ def test_a_limit_trips_a_pumping_experiment_and_the_rig_idles_from_then(rig, tmp
     plans' reach after it."""
     params = load_params()
     bus = rig()
-    monkeypatch.setattr(S, "REALTIME", [50, node_cpu(CTL_CPU)])
+    monkeypatch.setattr(experiment, "REALTIME", [50, node_cpu(CTL_CPU)])
     rest = Limits.default(params)
     probe, _ = run_experiment(params, bus, lambda i, k: (IDLE, IDLE), 100, rest,
                               tmp_path / "rest.blf")

@@ -125,7 +125,7 @@ def _attempts(params, outcomes, record):
 
 def test_an_experiment_a_hold_voided_is_played_again_and_its_recording_kept(params,
                                                                            tmp_path):
-    from ddhcd_rt.ops.commission.steps import replayed
+    from ddhcd_rt.ops.commission.experiment import replayed
 
     rec = tmp_path / "sensors.blf"
     play, calls = _attempts(params, ["held", "held", "ok"], rec)
@@ -145,8 +145,8 @@ def test_an_experiment_a_hold_voided_is_played_again_and_its_recording_kept(para
 ])
 def test_a_limit_or_spent_retries_end_the_replays(params, tmp_path, outcomes, plays,
                                                   tripped):
+    from ddhcd_rt.ops.commission.experiment import replayed
     from ddhcd_rt.ops.commission.run import _stopped
-    from ddhcd_rt.ops.commission.steps import replayed
 
     rec = tmp_path / "sensors.blf"
     play, calls = _attempts(params, outcomes, rec)
@@ -236,7 +236,7 @@ def _failed(checks):
 
 
 def test_a_conforming_stream_passes_every_check(params, tmp_path):
-    from ddhcd_rt.ops.commission.steps import stream_checks
+    from ddhcd_rt.ops.commission.conformance import stream_checks
 
     checks = stream_checks(params, _stream(tmp_path, params))
     assert _failed(checks) == [] and len(checks) >= 10
@@ -248,7 +248,7 @@ def test_a_conforming_stream_passes_every_check(params, tmp_path):
     ({"acc_every": 10}, "ACCUMULATOR every 10 ms"),
 ])
 def test_a_stream_that_breaks_a_rule_fails_that_check(params, tmp_path, kw, words):
-    from ddhcd_rt.ops.commission.steps import stream_checks
+    from ddhcd_rt.ops.commission.conformance import stream_checks
 
     failed = _failed(stream_checks(params, _stream(tmp_path, params, **kw)))
     assert any(words in f for f in failed), failed
@@ -257,7 +257,7 @@ def test_a_stream_that_breaks_a_rule_fails_that_check(params, tmp_path, kw, word
 def _conforming_echo(params):
     """A conforming rig's echo of the latch experiment from sample 1000: the plans' ages
     through each withheld run, idle beyond their reach, fresh elsewhere."""
-    from ddhcd_rt.ops.commission.steps import latch_runs
+    from ddhcd_rt.ops.commission.conformance import latch_runs
 
     h = params.hil.plan_horizon
     runs = latch_runs(h)
@@ -270,7 +270,7 @@ def _conforming_echo(params):
 
 
 def test_the_latch_verdict_needs_the_plans_ages_then_idle(params):
-    from ddhcd_rt.ops.commission.steps import latch_verdict
+    from ddhcd_rt.ops.commission.conformance import latch_verdict
 
     h, runs, length, k0, good = _conforming_echo(params)
     assert _failed(latch_verdict(good, k0, runs, h, length)) == []
@@ -294,7 +294,7 @@ def test_the_latch_verdict_needs_the_plans_ages_then_idle(params):
 
 
 def test_a_command_not_applied_fresh_must_be_counted_by_the_rig(params):
-    from ddhcd_rt.ops.commission.steps import latch_verdict
+    from ddhcd_rt.ops.commission.conformance import latch_verdict
 
     h, runs, length, k0, echo = _conforming_echo(params)
     withheld = {i0 + j for i0, n in runs for j in range(n)}

@@ -11,6 +11,7 @@ from typing import Any
 
 from ddhcd_rt.config.params import Params
 from ddhcd_rt.core.errors import CommissionError, UsageError
+from ddhcd_rt.ops.commission import closed_loop, conformance, experiment
 from ddhcd_rt.ops.commission import steps as S
 from ddhcd_rt.ops.commission.law import Limits
 
@@ -48,12 +49,12 @@ def _stopped(name: str, res: dict[str, Any]) -> str | None:
 def commission(params: Params, bus_spec: str, out: Path, limits: Limits,
                steps: list[str], confirm: Callable[[str], bool],
                step_seconds: float = 2.0, gains: str | None = None,
-               verify_seconds: float = 12.0, retries: int = S.RETRIES,
+               verify_seconds: float = 12.0, retries: int = experiment.RETRIES,
                excite_seconds: float = 6.0) -> dict[str, Any]:
     """Run ``steps`` against the rig on ``bus_spec``; the summary (also written to
     ``out/commission.json``, with what stands if a step fails). ``confirm(step)`` is
     asked before each step that moves the cylinder; ``retries``: how often an experiment
-    a hold of the node voided is played again (``steps.replayed``)."""
+    a hold of the node voided is played again (``experiment.replayed``)."""
     out.mkdir(parents=True, exist_ok=True)
     if any(out.iterdir()):
         raise UsageError(f"--out {out}: not empty (a commissioning writes its recordings "
@@ -75,15 +76,15 @@ def commission(params: Params, bus_spec: str, out: Path, limits: Limits,
                 res = S.listen(params, bus_spec, seconds=step_seconds,
                                record=out / "listen.blf")
             elif name == "conformance":
-                res = S.conformance(params, bus_spec, out, limits, seconds=step_seconds,
+                res = conformance.conformance(params, bus_spec, out, limits, seconds=step_seconds,
                                     retries=retries)
             elif name == "sensors":
                 res = S.sensors(params, bus_spec, out, limits, seconds=step_seconds,
                                 retries=retries)
             elif name == "excite":
-                res = S.excite(params, bus_spec, out, limits, gains, excite_seconds)
+                res = closed_loop.excite(params, bus_spec, out, limits, gains, excite_seconds)
             else:
-                res = S.verify(params, bus_spec, out, limits, gains, verify_seconds)
+                res = closed_loop.verify(params, bus_spec, out, limits, gains, verify_seconds)
             report["steps"][name] = res
             (out / f"{name}.json").write_text(json.dumps(res, indent=2, sort_keys=True))
             why = _stopped(name, res)
