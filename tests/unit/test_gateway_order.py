@@ -36,17 +36,23 @@ def test_a_frame_after_a_delay_ends_waits_behind_the_held_ones():
     gw.bus = {"to_rig": rig, "to_ctl": ctl}
     now = time.monotonic()
     gw.t_start, gw.t_end = now, now + 3600.0          # the window is open
-    cmds = [codec.valve_cmd(k, [IDLE] * 5, [IDLE] * 5, 0) for k in (10, 11, 12)]
+    cmds = [codec.valve_cmd(k, [IDLE] * 5, [IDLE] * 5, 0) for k in (10, 11, 12, 13, 14)]
     gw._on(cmds[0], "to_rig")
     gw._on(cmds[1], "to_rig")
     assert rig.sent == []                            # held 3 ms
     gw.ended = True                                  # the window closes ...
     gw._on(cmds[2], "to_rig")                        # ... and the next one comes in now
     assert rig.sent == []                            # not past the two still held
+    # their time has come, but the gateway's loop has not sent them yet (a loaded
+    # machine's loop is late to tick): the next frame still waits behind them
+    gw._delayed = [(now - 1.0, seq, d, m) for _, seq, d, m in gw._delayed]
+    gw._held_until["to_rig"] = now - 1.0
+    gw._on(cmds[3], "to_rig")
+    assert rig.sent == []
     gw._tick(time.monotonic() + 1.0)
-    assert _samples(rig, codec) == [10, 11, 12]
-    gw._on(codec.valve_cmd(13, [IDLE] * 5, [IDLE] * 5, 0), "to_rig")
-    assert _samples(rig, codec) == [10, 11, 12, 13]  # nothing held: straight on
+    assert _samples(rig, codec) == [10, 11, 12, 13]
+    gw._on(cmds[4], "to_rig")
+    assert _samples(rig, codec) == [10, 11, 12, 13, 14]  # nothing held: straight on
 
 
 def test_without_a_delay_frames_go_straight_on():

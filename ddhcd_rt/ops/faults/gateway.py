@@ -119,10 +119,12 @@ class Gateway(threading.Thread):
 
     def _forward(self, direction: str, m: can.Message) -> None:
         """Forward ``m`` now, or, while frames of that way are still held (a delay that
-        just ended), behind them: the link keeps the order its frames came in."""
-        due = self._held_until.get(direction, -math.inf)
-        if due > time.monotonic() and any(d == direction for _, _, d, _ in self._delayed):
-            self._hold(direction, m, due)
+        just ended), behind them: the link keeps the order its frames came in. A held
+        frame whose time has come but which the loop has not sent yet (it ticks after
+        this frame's turn; a loaded machine's loop is late) still goes first."""
+        if any(d == direction for _, _, d, _ in self._delayed):
+            self._hold(direction, m, max(self._held_until.get(direction, -math.inf),
+                                         time.monotonic()))
         else:
             self._send(direction, m)
 
