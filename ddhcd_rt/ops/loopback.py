@@ -76,7 +76,11 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
                 finish(ctl, 10, terminate=True)
                 raise
             rig_rc = finish(rig, duration_s * (40 if lockstep else 3) + 60)
-            ctl_rc = finish(ctl, 30)
+            # a lock-step rig ends after the command for the sample after its last came
+            # (or its wait for it ran out): the controller has decided every sample it
+            # will, and is told to end (SIGTERM: at its loop's next turn) rather than
+            # waiting out its silence; in real time it ends on its own silence, 1 s on
+            ctl_rc = finish(ctl, 30, terminate=lockstep)
         wall, steal = time.monotonic() - t0, steal_share(ticks0, cpu_ticks())
         rs, cs = nodes.summaries()
         errs = {"rig": nodes.stderr("rig"), "controller": nodes.stderr("controller")}

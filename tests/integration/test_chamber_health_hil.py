@@ -8,6 +8,8 @@ from __future__ import annotations
 import threading
 import uuid
 
+import pytest
+
 from ddhcd_rt.control.health import ChamberGuard
 from ddhcd_rt.ops.loopback import chamber_report
 from ddhcd_rt.runtime.node import ControllerNode
@@ -17,13 +19,17 @@ from plant_emulator.model import ChamberFault
 from plant_emulator.rig import RigNode
 from plant_emulator.specimen import RigSetup
 
+#: lock-step runs: no node in real time (they may run beside another test)
+pytestmark = pytest.mark.offline
+
 
 def _pair(params, gains, seconds: float, faults=(), seed: int = 2):
     ch = f"ddhcd-{uuid.uuid4().hex[:8]}-health"
-    rig = RigNode(params, open_bus(f"virtual:{ch}"), realtime=False, duration_s=seconds,
+    rig_bus, ctl_bus = open_bus(f"virtual:{ch}"), open_bus(f"virtual:{ch}")
+    rig = RigNode(params, rig_bus, realtime=False, duration_s=seconds,
                   lockstep_timeout_s=2.0, rig=RigSetup(None, True, seed, tuple(faults)))
     ctl = make_controller(params, gains, None)
-    node = ControllerNode(ctl, open_bus(f"virtual:{ch}"), hil=params.hil,
+    node = ControllerNode(ctl, ctl_bus, hil=params.hil,
                           sample_period_s=params.ddm.sample_period_s,
                           end_after_silence_s=5.0, timeout_samples=1000, realtime=False,
                           health=ChamberGuard(ctl, params))
@@ -31,8 +37,13 @@ def _pair(params, gains, seconds: float, faults=(), seed: int = 2):
     t = threading.Thread(target=lambda: out.setdefault("ctl", node.run()))
     t.start()
     rs = rig.run()
+    # lock-step: the rig ended after the command for the sample after its last came, so
+    # the controller has decided every sample; it ends at its next turn
+    node.stop()
     t.join(timeout=600)   # a bound on a stuck node, not a wait: the rig's run has ended
     assert not t.is_alive()
+    rig_bus.shutdown()
+    ctl_bus.shutdown()
     return out["ctl"], rs, ctl
 
 

@@ -37,12 +37,17 @@ def run_pair(params, gains, seconds=1.0, edit=None, record=None, fake_bus=None):
     t = threading.Thread(target=lambda: out.setdefault("ctl", node.run()))
     t.start()
     rig_summary = rig.run()
+    # lock-step: the rig ended after the command for the sample after its last came (or
+    # its wait for it ran out), so the controller has decided every sample it will; it
+    # ends at its next turn (its 5 s of silence only back that up)
+    node.stop()
     t.join(timeout=30)
     rig_bus.shutdown()
     ctl_bus.shutdown()
     return rig_summary, out["ctl"], node
 
 
+@pytest.mark.offline   # lock-step: no node in real time
 def test_virtual_loop_tracks_and_is_deterministic(params, gains):
     r1, c1, n1 = run_pair(params, gains, 1.5)
     r2, c2, n2 = run_pair(params, gains, 1.5)
@@ -57,6 +62,7 @@ def test_virtual_loop_tracks_and_is_deterministic(params, gains):
     assert np.array_equal(hil[: 748 - k0], off.decisions[k0: 748].astype(int))
 
 
+@pytest.mark.offline   # lock-step: no node in real time
 def test_offline_quantisation_bound(params, gains):
     """Wire quantisation (0.01 bar, 5 um) changes the tracking error by under 5 %."""
     a = simulate(params, gains, None, 4.0, start_sample=2, wire=True)
@@ -76,6 +82,7 @@ def _flip_pressure_of_sample(target):
     return edit
 
 
+@pytest.mark.offline   # lock-step: no node in real time
 def test_bad_crc_is_counted_never_used_and_the_loop_recovers(params, gains, fake_bus):
     r, c, node = run_pair(params, gains, 1.0, edit=_flip_pressure_of_sample(300),
                           fake_bus=fake_bus)
@@ -93,6 +100,7 @@ def test_bad_crc_is_counted_never_used_and_the_loop_recovers(params, gains, fake
     assert r["missing_commands"] == 0  # the rig got a command for every sample
 
 
+@pytest.mark.offline   # lock-step: no node in real time
 def test_foreign_frames_and_wrong_sample_are_rejected(params, gains, fake_bus):
     codec = P.Codec()
 
@@ -114,6 +122,7 @@ def test_foreign_frames_and_wrong_sample_are_rejected(params, gains, fake_bus):
     assert c.samples_run > 400
 
 
+@pytest.mark.offline   # lock-step: no node in real time
 def test_two_processes_over_udp_multicast_lockstep(params):
     out = loopback(duration_s=2.0, lockstep=True)
     assert out["ok"], out.get("stderr")
@@ -138,6 +147,7 @@ def test_two_processes_real_time(params):
     assert out["rms_position_error_m"] < 0.01
 
 
+@pytest.mark.offline   # lock-step: no node in real time
 @pytest.mark.parametrize("ext", [".asc", ".blf", ".log", ".mf4"])
 def test_record_writes_a_python_can_log_of_both_directions(params, gains, tmp_path, ext):
     path = tmp_path / f"run{ext}"

@@ -22,6 +22,9 @@ from ddhcd_rt.ops.harness import finish, spawn_ready
 from ddhcd_rt.wire.bus import open_bus
 from ddhcd_rt.wire.protocol import CTRL_LOG, POSITION, dbc_path
 
+#: lock-step runs: no node in real time (they may run beside another test)
+pytestmark = pytest.mark.offline
+
 pytest.importorskip("foxglove")
 ws_client = pytest.importorskip("websockets.sync.client")
 

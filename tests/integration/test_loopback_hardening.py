@@ -68,6 +68,7 @@ def test_a_fault_run_whose_rig_does_not_start_leaves_nothing_running(monkeypatch
         faults.run_fault(faults.Fault("drop"), duration_s=1.0)
     assert started and all(p.poll() is not None for p in started)
 
+@pytest.mark.offline   # lock-step: no node in real time
 def test_a_loopback_at_1200_rpm_keeps_the_dbc_cycles(tmp_path):
     """Speed-bound constants are gone: at 1200 rpm (T_s = 2.5 ms) the loop runs, the rig
     sends its status frames every 100 ms (40 samples) and the accumulator every 10 ms."""
@@ -140,6 +141,7 @@ def test_a_loopback_on_the_wire_time_of_a_500k_bus():
     assert covered >= 0.8 * r["samples"], a
 
 
+@pytest.mark.offline   # lock-step: no node in real time
 def test_a_40_chamber_drive_runs_now_that_commands_carry_modes(tmp_path):
     """A drive with `chambers_per_bank = 40` (its chamber numbers do not fit a VALVE_CMD
     field, which once killed the controller on its first encode): the commands carry

@@ -59,6 +59,7 @@ def _k_s_as_strings():
     return json.dumps(d)
 
 
+@pytest.mark.offline   # lock-step: no node in real time
 def test_the_law_decides_idle_on_a_non_finite_value_and_the_node_holds(params, gains):
     """Defence in depth: a reference that turns NaN half way (no file reader in the way).
     Every command from then on is idle, the controller holds with the reason, and it never

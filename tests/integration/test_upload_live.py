@@ -10,8 +10,13 @@ import sys
 import threading
 import uuid
 
+import pytest
+
 from ddhcd_rt.control.gains import default_gains_path
 from ddhcd_rt.wire import gain_transfer as gp
+
+#: lock-step runs: no node in real time (they may run beside another test)
+pytestmark = pytest.mark.offline
 
 DEFAULT = json.loads(default_gains_path().read_text())
 
