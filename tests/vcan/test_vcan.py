@@ -79,8 +79,38 @@ def test_a_filtered_bus_never_hands_out_a_frame_from_before_its_filter():
     assert leaked == []
 
 
-def test_controller_and_plant_over_vcan_lockstep():
-    out = loopback(bus=BUS, duration_s=1.0, lockstep=True)
+def _wait_in_file(path, needle, proc, timeout=60.0):
+    """Wait until ``needle`` shows up in the file a tool writes (its own word that it is
+    recording), re-sending the probe that should produce it."""
+    t_end = time.monotonic() + timeout
+    with open_bus(BUS) as probe:
+        while time.monotonic() < t_end:
+            probe.send(can.Message(arbitration_id=0x7FF, data=b"\xaa", is_extended_id=False))
+            if path.exists() and needle in path.read_text():
+                return
+            assert proc.poll() is None, "the tool died"
+            time.sleep(0.05)
+    raise AssertionError(f"{needle!r} never appeared in {path}")
+
+
+@pytest.fixture(scope="module")
+def lockstep_run(tmp_path_factory):
+    """One lock-step loopback of 1 s on vcan0 with candump recording the bus beside it:
+    the two tests below read the same run (two runs cost the guest 100 s each)."""
+    log = tmp_path_factory.mktemp("candump") / "run.log"
+    with open(log, "w") as fh:
+        dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=fh)
+    try:
+        _wait_in_file(log, "7FF#AA", dump)
+        out = loopback(bus=BUS, duration_s=1.0, lockstep=True)
+    finally:
+        dump.terminate()
+        dump.wait(timeout=10)
+    return out, log
+
+
+def test_controller_and_plant_over_vcan_lockstep(lockstep_run):
+    out, _ = lockstep_run
     assert out["ok"], out.get("stderr")
     assert out["samples"] == 500 and out["missing_commands"] == 0
     assert out["rejected_frames"] == {"controller": {}, "rig": {}}
@@ -153,31 +183,11 @@ def test_a_loop_over_socketcan_falls_back_to_the_plans(params, gains, fake_bus):
     assert cs.rms_position_error_m < 0.006
 
 
-def _wait_in_file(path, needle, proc, timeout=60.0):
-    """Wait until ``needle`` shows up in the file a tool writes (its own word that it is
-    recording), re-sending the probe that should produce it."""
-    t_end = time.monotonic() + timeout
-    with open_bus(BUS) as probe:
-        while time.monotonic() < t_end:
-            probe.send(can.Message(arbitration_id=0x7FF, data=b"\xaa", is_extended_id=False))
-            if path.exists() and needle in path.read_text():
-                return
-            assert proc.poll() is None, "the tool died"
-            time.sleep(0.05)
-    raise AssertionError(f"{needle!r} never appeared in {path}")
-
-
-def test_candump_recording_decodes_with_the_dbc(tmp_path):
-    log = tmp_path / "run.log"
-    with open(log, "w") as fh:
-        dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=fh)
-    try:
-        _wait_in_file(log, "7FF#AA", dump)
-        out = loopback(bus=BUS, duration_s=0.4, lockstep=True, offline=False)
-        assert out["ok"], out.get("stderr")
-    finally:
-        dump.terminate()
-        dump.wait(timeout=10)
+def test_candump_recording_decodes_with_the_dbc(lockstep_run):
+    """candump's log of the lock-step run: every frame decodes with the DBC, one
+    SHAFT, PRESSURE and POSITION per sample, a command for every sample but the last."""
+    out, log = lockstep_run
+    assert out["ok"], out.get("stderr")
     codec = P.Codec()
     names = {}
     for m in can.CanutilsLogReader(str(log)):
@@ -185,8 +195,8 @@ def test_candump_recording_decodes_with_the_dbc(tmp_path):
             continue
         d = codec.decode(m)  # raises on any frame that does not decode with the DBC
         names[d.name] = names.get(d.name, 0) + 1
-    assert names["SHAFT"] == names["PRESSURE"] == names["POSITION"] == out["samples"] == 200
-    assert names["VALVE_CMD"] >= 199
+    assert names["SHAFT"] == names["PRESSURE"] == names["POSITION"] == out["samples"] == 500
+    assert names["VALVE_CMD"] >= 499
     # cantools' own decoder reads candump's log of the run with the project's DBC: every
     # frame but the probe's is a message of it. (cantools' plot of such a log is the host
     # tier's, tests/integration/test_live_loopback.py: matplotlib under TCG took 4 of the
@@ -200,7 +210,7 @@ def test_candump_recording_decodes_with_the_dbc(tmp_path):
     assert dec.returncode == 0, dec.stderr
     lines = [ln for ln in dec.stdout.splitlines() if "7FF#AA" not in ln]
     assert lines and not [ln for ln in lines if "Unknown frame id" in ln]
-    assert sum(" :: SHAFT(" in ln for ln in lines) == 200
+    assert sum(" :: SHAFT(" in ln for ln in lines) == 500
 
 
 def _cansend(frame):
