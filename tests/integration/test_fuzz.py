@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import os
+import random
 from collections import Counter
 
 import can
@@ -19,6 +20,7 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from ddhcd_rt.control.law import Controller
 from ddhcd_rt.runtime.gain_server import GainServer, make_check
 from ddhcd_rt.runtime.node import ControllerNode
 from ddhcd_rt.runtime.service import make_controller
@@ -51,23 +53,38 @@ def _fix_crc(fid: int, data: bytes) -> bytes:
     return bytes(b)
 
 
-@st.composite
-def frame(draw):
+def random_frame(rnd: random.Random) -> can.Message:
     """A random frame: mostly ids of the DBC (else any 11/29-bit id), any DLC 0-8, any
-    payload, half of them with a valid E2E CRC; now and then an error or remote frame."""
-    ext = draw(st.booleans()) if draw(st.integers(0, 9)) == 0 else False
-    fid = draw(st.integers(0, 0x1FFFFFFF if ext else 0x7FF)) if draw(
-        st.integers(0, 4)) == 0 else draw(st.sampled_from(IDS))
-    data = draw(st.binary(min_size=0, max_size=8))
-    if draw(st.booleans()):
+    payload (one in eight all zeros or all ones: the signals' edges), half of them with a
+    valid E2E CRC; now and then an error or remote frame."""
+    ext = rnd.random() < 0.5 if rnd.randint(0, 9) == 0 else False
+    fid = rnd.randint(0, 0x1FFFFFFF if ext else 0x7FF) if rnd.randint(0, 4) == 0 \
+        else rnd.choice(IDS)
+    n = rnd.randint(0, 8)
+    edge = rnd.randint(0, 15)
+    data = bytes([0x00] * n) if edge == 0 else bytes([0xFF] * n) if edge == 1 \
+        else rnd.randbytes(n)
+    if rnd.random() < 0.5:
         data = _fix_crc(fid, data)
-    kind = draw(st.integers(0, 30))
+    kind = rnd.randint(0, 30)
     return can.Message(arbitration_id=fid, data=data, dlc=len(data), is_extended_id=ext,
                        is_error_frame=kind == 0, is_remote_frame=kind == 1,
                        timestamp=0.0)
 
 
-batches = st.lists(frame(), min_size=50, max_size=150)
+def _batch(seed: int, none_share: float = 0.0) -> list[can.Message | None]:
+    """50-150 random frames from ``seed``; with ``none_share``, that share of them
+    ``None`` (where a genuine sample goes)."""
+    rnd = random.Random(seed)
+    return [None if rnd.random() < none_share else random_frame(rnd)
+            for _ in range(rnd.randint(50, 150))]
+
+
+#: a batch of frames drawn from one seed that hypothesis draws (and reports on a
+#: failure): one draw per example, where a draw per field of every frame spent most of
+#: the fuzzers' time in hypothesis itself; the same distribution of frames
+SEEDS = st.integers(0, 2**63 - 1)
+batches = SEEDS.map(_batch)
 
 
 def _in_range(fid: int, signals: dict) -> bool:
@@ -143,17 +160,22 @@ def test_controller_node_takes_any_frames_and_only_decides_on_genuine_samples(
     """Random frames between the genuine samples (``None`` marks where a genuine sample
     goes): no exception; each frame is accepted, rejected and counted, ignored, or an
     error frame; every command sent is idle or a decision on a complete sample."""
-    _run(_controller, params, gains, fake_bus)
+    # the law's reference is fitted once (make_controller checks it asks no more than the
+    # banks deliver: most of a node's construction); each example gets a fresh law on it
+    law = make_controller(params, gains, None)
+    _run(_controller, params, gains, fake_bus, law.ref)
 
 
-@given(items=st.lists(st.one_of(frame(), st.just(None)), min_size=50, max_size=150))
-def _controller(seen, params, gains, fake_bus, items):
+@given(items=SEEDS.map(lambda seed: _batch(seed, none_share=0.5)))
+def _controller(seen, params, gains, fake_bus, ref, items):
     """Random frames between the genuine samples (``None`` marks where a genuine sample
     goes): no exception; each frame is accepted, rejected and counted, ignored, or an
     error frame; every command sent is idle or a decision on a complete sample."""
-    node = ControllerNode(make_controller(params, gains, None), fake_bus(),
-                          hil=params.hil, sample_period_s=params.ddm.sample_period_s,
-                          timeout_samples=1e9)
+    law = Controller(gains, params.ddm.chambers_per_bank, ref,
+                     params.control.rod_pressure_reference_pa, params.ddm.sample_period_s)
+    node = ControllerNode(law, fake_bus(), hil=params.hil,
+                          sample_period_s=params.ddm.sample_period_s, timeout_samples=1e9,
+                          codec=CODEC)
     c = P.AliveCounters()
     k, n, errors, gain_frames = 0, 0, 0, 0
     for it in items:
@@ -196,7 +218,9 @@ def _rig(seen, params, fake_bus, frames):
             rig._latch(i // 10)
     rig.bus.shutdown()
     rx = rig.rx
-    assert rx.accepted + rx.total_rejected + rx.ignored == len(frames)
+    # each frame once: accepted, rejected, or ignored; a command accepted and then found
+    # stale (for a sample already latched) is rejected later too, and counted so
+    assert rx.accepted + rx.total_rejected - rx.rejected_later + rx.ignored == len(frames)
     s = rig.stats
     assert s.commands_ok + s.bad <= rx.accepted  # applied or refused: only accepted frames
 
