@@ -183,10 +183,13 @@ def test_the_steps_list(params):
 
 
 # -- conformance: the checks' verdicts on made-up streams and echoes ------------------------
-def _stream(tmp_path, params, n=300, skip_at=None, counter_slip_at=None, acc_every=5):
+def _stream(tmp_path, params, n=300, skip_at=None, counter_slip_at=None, acc_every=5,
+            swap_at=None, mid_sample=False):
     """A rig's stream as a .blf: SHAFT, PRESSURE, POSITION each sample (2 ms), ACCUMULATOR
     every ``acc_every``, RIG_STATUS and RIG_INFO every 100 ms; optionally a sample
-    skipped or a PRESSURE E2E counter that slips."""
+    skipped, a PRESSURE E2E counter that slips, a sample whose POSITION comes before its
+    PRESSURE (``swap_at``), or a recording that begins after the first sample's SHAFT and
+    PRESSURE (``mid_sample``: a listener that starts while a sample is on the bus)."""
     import can
 
     from ddhcd_rt.wire import protocol as P
@@ -210,9 +213,14 @@ def _stream(tmp_path, params, n=300, skip_at=None, counter_slip_at=None, acc_eve
             t = i * ts
             if counter_slip_at is not None and i == counter_slip_at:
                 counters[P.PRESSURE] += 1
-            for m in (c.shaft(k, math.radians(k * step), 157.0, nxt(P.SHAFT)),
+            frames = [c.shaft(k, math.radians(k * step), 157.0, nxt(P.SHAFT)),
                       c.pressure(k, 57e5, 45e5, nxt(P.PRESSURE)),
-                      c.position(k, 0.1, nxt(P.POSITION))):
+                      c.position(k, 0.1, nxt(P.POSITION))]
+            if swap_at is not None and i == swap_at:
+                frames[1], frames[2] = frames[2], frames[1]
+            if mid_sample and i == 0:
+                frames = frames[2:]
+            for m in frames:
                 m.timestamp = t
                 log.on_message_received(m)
             if k % acc_every == 0:
@@ -242,10 +250,19 @@ def test_a_conforming_stream_passes_every_check(params, tmp_path):
     assert _failed(checks) == [] and len(checks) >= 10
 
 
+def test_a_recording_that_begins_mid_sample_is_judged_from_its_first_shaft(params, tmp_path):
+    """The listener may start while a sample's frames are on the bus: its first frames
+    are then the rest of that sample, which says nothing of the rig's order."""
+    from ddhcd_rt.ops.commission.conformance import stream_checks
+
+    assert _failed(stream_checks(params, _stream(tmp_path, params, mid_sample=True))) == []
+
+
 @pytest.mark.parametrize("kw, words", [
     ({"skip_at": 100}, "sample counter"),
     ({"counter_slip_at": 80}, "PRESSURE: E2E counter"),
     ({"acc_every": 10}, "ACCUMULATOR every 10 ms"),
+    ({"swap_at": 120}, "SHAFT, PRESSURE, POSITION of that sample, in order"),
 ])
 def test_a_stream_that_breaks_a_rule_fails_that_check(params, tmp_path, kw, words):
     from ddhcd_rt.ops.commission.conformance import stream_checks

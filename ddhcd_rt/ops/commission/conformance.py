@@ -71,9 +71,12 @@ def stream_checks(params: Params, path: Path) -> list[dict[str, Any]]:
     out.append(_check(f"the shaft angle advances {step_deg:g} deg a sample",
                       bool(np.all(np.abs(da - step_deg) < 0.05)),
                       f"{da.min():.3f}..{da.max():.3f} deg"))
-    # each sample's three frames, SHAFT first, then PRESSURE, then POSITION
+    # each sample's three frames, SHAFT first, then PRESSURE, then POSITION; from the
+    # recording's first SHAFT (the listener may have begun while a sample was on the bus)
     want = [proto.SHAFT, proto.PRESSURE, proto.POSITION]
-    triples = [order[i:i + 3] for i in range(0, len(order) - 2, 3)]
+    first = next((i for i, (_, f) in enumerate(order) if f == proto.SHAFT), len(order))
+    seq = order[first:]
+    triples = [seq[i:i + 3] for i in range(0, len(seq) - 2, 3)]
     good = sum(1 for t in triples if [f for _, f in t] == want and len({lo for lo, _ in t}) == 1)
     out.append(_check("each sample: SHAFT, PRESSURE, POSITION of that sample, in order",
                       good == len(triples), f"{good} of {len(triples)}"))
