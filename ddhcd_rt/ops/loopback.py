@@ -17,7 +17,7 @@ from typing import Any
 
 from ddhcd_rt.config.params import load_params
 from ddhcd_rt.control.gains import load
-from ddhcd_rt.control.health import false_detections
+from ddhcd_rt.control.guard import false_detections
 from ddhcd_rt.core.rt import cpu_ticks, steal_share
 from ddhcd_rt.ops.harness import Nodes, controller_cpu_polls, finish, resolve_gains
 from ddhcd_rt.runtime.summary import ControllerSummary, during_stream

@@ -16,7 +16,7 @@ import numpy as np
 
 from ddhcd_rt.config.params import Params
 from ddhcd_rt.control.gains import GainSet
-from ddhcd_rt.control.health import ChamberGuard, false_detections
+from ddhcd_rt.control.guard import ChamberGuard, false_detections
 from ddhcd_rt.control.law import Decisions, Sample
 from ddhcd_rt.core.timing import BANK_NAMES
 from ddhcd_rt.runtime.service import make_controller

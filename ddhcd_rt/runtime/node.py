@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections import Counter, deque
+from collections import deque
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
@@ -30,6 +30,7 @@ from ddhcd_rt.control.law import Controller, Sample
 from ddhcd_rt.core.stats import percentiles
 from ddhcd_rt.core.timing import BANK_NAMES, IDLE
 from ddhcd_rt.runtime import assembly as A
+from ddhcd_rt.runtime.books import Books, LoopClock, Watchdog, recorder
 from ddhcd_rt.runtime.summary import ControllerSummary
 from ddhcd_rt.runtime.supervisor import TRANSITIONS, Action, Supervisor, Transition
 from ddhcd_rt.runtime.swap import GainSwaps
@@ -44,18 +45,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 SPONTANEOUS = 8      # transitions a loop turn sends CTRL_STATUS for (more: the newest)
-HISTORY = 1 << 20   # per-sample records kept for the summary (35 min at 2 ms)
 WAKE_S = 0.05       # the loop wakes at least this often (heartbeat, watchdog)
-
-
-def _recorder(path: str) -> can.Listener:
-    """The recorder for ``--record PATH``: python-can's logger for its suffix; for ``.mf4``
-    the batched MF4 writer (asammdf loads only then: the loop stays lean otherwise)."""
-    if path.lower().endswith(".mf4"):
-        from ddhcd_rt.wire.mf4 import BatchedMF4Writer
-
-        return BatchedMF4Writer(path)
-    return can.Logger(path)
 
 
 #: the parts of the controller's time of a decided sample (``compute_phases_us``)
@@ -108,18 +98,18 @@ class ControllerNode(Node):
         self.realtime = realtime
         self.asm = A.SampleAssembler(max(self.timeout_s, hil.plan_horizon * sample_period_s)
                                      if realtime else math.inf)
-        self.recorder = _recorder(record) if record else None
+        self.recorder = recorder(record) if record else None
         # an MF4 recording writes its batches in the slack after a command
         self._flush_due = getattr(self.recorder, "flush_due", None)
         self.status_cycle_s = self.codec.cycle_s(proto.CTRL_STATUS)
         #: transitions whose CTRL_STATUS is still to go (state, reason), oldest first
         self._spontaneous: deque[tuple[State, Reason]] = deque(maxlen=SPONTANEOUS)
         self.notify = notify
-        self.watchdog = _Watchdog(watchdog_interval_s)
-        self.books = _Books()
+        self.watchdog = Watchdog(watchdog_interval_s)
+        self.books = Books()
         self.transition_t: deque[float] = deque(maxlen=TRANSITIONS)  # monotonic s of each
-        self._clock = _Clock()
-        # the chamber health monitor (control.health.ChamberGuard; None: none), a sample
+        self._clock = LoopClock()
+        # the chamber health monitor (control.guard.ChamberGuard; None: none), a sample
         # behind: what the rig applied at k comes with sample k + 1
         self.health = health
         self._hprev: Sample | None = None
@@ -538,67 +528,3 @@ class ControllerNode(Node):
             chamber_fractions=(self.health.health.fractions() if self.health is not None
                                else {}),
             health_us=percentiles(b.health_us), health_skipped=b.health_skipped)
-
-
-class _Books:
-    """What the loop books per sample and counts (the summary's figures)."""
-
-    def __init__(self) -> None:
-        self.samples_run = 0      # samples the law stepped on in RUN
-        self.caught_up = 0
-        self.compute_overruns = 0
-        self.spins = 0            # polls that found nothing (the cost of poll mode)
-        self.applied_sources: Counter[str] = Counter()   # the rig's reports, by source
-        self.compute_us: deque[float] = deque(maxlen=HISTORY)
-        # of each decided sample's time (us): the frames' taking in up to the law, the
-        # law's step, its plan, the command's encode, its send (the syscall's share)
-        self.phase_us: deque[tuple[float, ...]] = deque(maxlen=HISTORY)
-        self.health_us: deque[float] = deque(maxlen=HISTORY)   # the health monitor, us
-        self.health_skipped = 0   # samples the monitor gave up: the loop was behind
-        self.errors: deque[float] = deque(maxlen=HISTORY)   # position error per RUN sample (m)
-        self.pressure_errors: deque[float] = deque(maxlen=HISTORY)   # Pa
-        self.decisions: deque[tuple[int, int, int]] = deque(maxlen=HISTORY)
-        self.resume_u: list[float] = []   # max |u| of the first decision of each RUN
-
-    def book_run(self, s: Sample, r: float, p_rod_ref: float) -> None:
-        """Sample s stepped on in RUN, against the position reference r (m) and the rod
-        pressure reference (Pa)."""
-        self.samples_run += 1
-        self.errors.append(s.position_m - r)
-        self.pressure_errors.append(s.pressure_rod_pa - p_rod_ref)
-
-
-class _Clock:
-    """The loop's times: monotonic s (heartbeat, last frame, the last sample's measurement)
-    and perf_counter s (the frame being taken in, the parts of a decided sample)."""
-
-    def __init__(self) -> None:
-        self.hb_last = 0.0
-        self.last_rx = time.monotonic()
-        self.last_sample_t: float | None = None
-        self.t_frame = 0.0
-        self.t_out = 0.0          # the last command out
-        self.phase = [0.0, 0.0, 0.0, 0.0]   # law in, law out, plan out, command encoded
-
-
-class _Watchdog:
-    """systemd's watchdog: a ping each ``interval_s`` while the loop keeps its deadlines
-    (at most 1 in 10 samples of the interval missed: a rare miss is counted and reported,
-    not a reason to restart the controller)."""
-
-    def __init__(self, interval_s: float) -> None:
-        self.interval_s = interval_s
-        self.pings = 0
-        self._last = 0.0
-        self._mark = (0, 0)   # (samples, misses) at the last ping
-
-    def due(self, now: float, samples: int, misses: int) -> bool:
-        """Whether a ping goes out at ``now`` (monotonic s); counts it."""
-        if now - self._last < self.interval_s:
-            return False
-        s0, m0 = self._mark
-        self._mark, self._last = (samples, misses), now
-        if (misses - m0) * 10 <= max(samples - s0, 1):
-            self.pings += 1
-            return True
-        return False

@@ -103,7 +103,7 @@ def controller_node(params: Params, ctl: Controller, bus_spec: str, *, source: s
                else LOCKSTEP_TIMEOUT_S if opts.lockstep else None)
     guard = None
     if opts.health != "off" and not opts.timing_floor:
-        from ddhcd_rt.control.health import ChamberGuard
+        from ddhcd_rt.control.guard import ChamberGuard
 
         guard = ChamberGuard(ctl, params, isolate=opts.health == "isolate")
         service.service.retest = guard.retest   # ddhcd chambers retest

@@ -10,7 +10,7 @@ import uuid
 
 import pytest
 
-from ddhcd_rt.control.health import ChamberGuard
+from ddhcd_rt.control.guard import ChamberGuard
 from ddhcd_rt.ops.loopback import chamber_report
 from ddhcd_rt.runtime.node import ControllerNode
 from ddhcd_rt.runtime.service import make_controller

@@ -507,7 +507,8 @@ def test_an_unsigned_exit_under_an_operators_id_loses_nothing(svc, soft_doc):
 def test_a_signed_retest_makes_the_monitor_probe_its_failed_chambers(svc, params, gains):
     """31 01 FF 02: signed, it asks the chamber health monitor for a probe of the failed
     chambers it names at the next sample; the probe then lets that chamber stroke once."""
-    from ddhcd_rt.control.health import ChamberGuard, Failure
+    from ddhcd_rt.control.guard import ChamberGuard
+    from ddhcd_rt.control.health import Failure
     from ddhcd_rt.control.law import Sample
 
     ctl = make_controller(params, gains, None)

@@ -91,7 +91,7 @@ def _closed_loop(params: Params, bus_spec: str, record: Path, limits: Limits,
     node and the monitor (None without)."""
     from ddhcd_rt.control.feedforward import fit_reference
     from ddhcd_rt.control.gains import default_gains_path, load
-    from ddhcd_rt.control.health import ChamberGuard
+    from ddhcd_rt.control.guard import ChamberGuard
     from ddhcd_rt.control.law import Controller
     from ddhcd_rt.control.references import delayed
 
