@@ -20,12 +20,9 @@ from ddhcd_rt.ops.commission.experiment import (
     RETRIES,
     ExperimentNode,
     StepFailed,
-    experiment_limit_s,
-    no_rig,
-    play_node,
-    replayed,
+    run_experiment,
 )
-from ddhcd_rt.ops.commission.law import Limits, ScriptedLaw
+from ddhcd_rt.ops.commission.law import Limits
 from ddhcd_rt.ops.commission.steps import listen
 from ddhcd_rt.wire import protocol as proto
 
@@ -135,19 +132,9 @@ def latch_checks(params: Params, bus_spec: str, out: Path, limits: Limits,
     runs = latch_runs(h)
     withhold = {i0 + j for i0, n in runs for j in range(n)}
     length = runs[-1][0] + runs[-1][1] + 60
-    limit_s = experiment_limit_s(length * params.ddm.sample_period_s)
-    record = out / "conformance.blf"
-
-    def play() -> ScriptedLaw:
-        law = ScriptedLaw(params, lambda i, k: (IDLE, IDLE), length, limits)
-        node = ConformanceNode(law, params, bus_spec, record=str(record), limit_s=limit_s,
-                               withhold=withhold)
-        play_node(node, limit_s)
-        return law
-
-    law, voided = replayed(play, record, retries)
-    if law.k0 is None:
-        raise no_rig()
+    law, voided = run_experiment(params, bus_spec, lambda i, k: (IDLE, IDLE), length,
+                                 limits, out / "conformance.blf", retries,
+                                 node=ConformanceNode, withhold=withhold)
     if law.trip is not None:
         raise StepFailed(f"conformance: stopped: {law.trip[1]} (sample {law.trip[0]})")
     echo = {}   # sample -> (source, age), from the rig's POSITION of the sample after

@@ -155,18 +155,21 @@ def replayed(play: Callable[[], ScriptedLaw], record: Path | None, retries: int
 
 
 def run_experiment(params: Params, bus_spec: str, schedule: Schedule, length: int,
-                   limits: Limits, record: Path | None, retries: int = 0
+                   limits: Limits, record: Path | None, retries: int = 0,
+                   node: type[ExperimentNode] | None = None, **node_kw: Any
                    ) -> tuple[ScriptedLaw, list[dict[str, Any]]]:
     """Play ``schedule`` for ``length`` samples on the bus, again after a hold of the
     node (``replayed``, at most ``retries`` times); the law (its trip, the echo) and the
-    voided attempts. Raises StepFailed when no rig ran it (a dead peer)."""
+    voided attempts. ``node``: the experiment node's class (``ExperimentNode``, or one
+    that does more, given ``node_kw``). Raises StepFailed when no rig ran it (a dead
+    peer)."""
     limit_s = experiment_limit_s(length * params.ddm.sample_period_s)
+    cls = node or ExperimentNode
 
     def play() -> ScriptedLaw:
         law = ScriptedLaw(params, schedule, length, limits)
-        node = ExperimentNode(law, params, bus_spec, record=str(record) if record else None,
-                              limit_s=limit_s)
-        play_node(node, limit_s)
+        play_node(cls(law, params, bus_spec, record=str(record) if record else None,
+                      limit_s=limit_s, **node_kw), limit_s)
         return law
 
     law, voided = replayed(play, record, retries)
