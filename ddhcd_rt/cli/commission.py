@@ -19,6 +19,7 @@ def run(args: argparse.Namespace) -> int:
 
     params = load_params(args.config)
     experiment.REALTIME[:] = [args.rt_priority, args.cpu]
+    experiment.START_TIMEOUT_S = args.start_timeout
     steps = parse_steps(args.steps)
     limits = Limits.load(args.limits, params) if args.limits else Limits.default(params)
 
@@ -98,6 +99,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="how often an experiment the controller's own hold voided (a late "
                         "or bad frame; not a limit) is played again (default 2; each "
                         "voided recording is kept as NAME.held-N.blf)")
+    p.add_argument("--start-timeout", type=positive_float, default=10.0, metavar="S",
+                   help="how long an experiment waits for the rig's first sample before it "
+                        "says no rig answered (wall s, default 10)")
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="SCHED_FIFO priority of the experiments' loop (as ddhcd run; "
                         "default: the default scheduling)")

@@ -97,9 +97,10 @@ def test_a_rig_at_another_speed_is_refused_and_named(rig, tmp_path):
 
 @pytest.mark.offline   # no rig: a controller waits, nothing runs in real time
 def test_no_rig_on_the_bus_is_said(tmp_path):
-    p = _commission(_bus(), tmp_path / "c", "--steps", "sensors")
+    p = _commission(_bus(), tmp_path / "c", "--steps", "sensors", "--start-timeout", "2")
     assert p.returncode == 7
     assert "no rig answered on the bus" in p.stderr and "Traceback" not in p.stderr
+    assert "within 2 s" in p.stderr                  # it waited what it was told
 
 
 def test_a_limit_trips_a_pumping_experiment_and_the_rig_idles_from_then(rig, tmp_path,

@@ -31,7 +31,8 @@ from ddhcd_rt.wire.protocol import State
 log = logging.getLogger(__name__)
 
 TAIL_SAMPLES = 25   # idle samples after an experiment before the node lets go
-START_TIMEOUT_S = 10.0   # how long an experiment waits for the rig's first sample
+#: how long an experiment waits for the rig's first sample (s; ``--start-timeout``)
+START_TIMEOUT_S = 10.0
 RETRIES = 2   # how often an experiment voided by a hold of the node is played again
 
 #: the experiments' node thread: (SCHED_FIFO priority or None, CPU or None), as
