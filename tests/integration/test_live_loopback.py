@@ -137,18 +137,31 @@ def test_live_serves_what_the_nodes_sent_and_records_mcap(tmp_path):
     assert b"/ddhcd/POSITION" in data and b"/ddhcd/tracking" in data
 
 
-def test_a_loopback_recorded_and_plotted(tmp_path, cantools_plot):
+def _recorded(path):
+    """``ddhcd loopback --lockstep --duration 0.4 --record PATH``: its JSON summary."""
+    lb = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "loopback", "--lockstep",
+                         "--duration", "0.4", "--record", str(path), "--json",
+                         "--no-offline"], capture_output=True, text=True, timeout=600)
+    assert lb.returncode == 0, lb.stderr[-2000:]
+    return json.loads(lb.stdout)
+
+
+@pytest.fixture(scope="module")
+def log_run(tmp_path_factory):
+    """One lock-step loopback recorded to a .log, read by the two tests below (one worker
+    runs both: their xdist group)."""
+    log = tmp_path_factory.mktemp("log") / "run.log"
+    return log, _recorded(log)
+
+
+@pytest.mark.xdist_group("loopback_log")
+def test_a_loopback_recorded_and_plotted(tmp_path, cantools_plot, log_run):
     """``ddhcd loopback --record LOG`` keeps the run's frames (the controller's log of both
     directions), and ``ddhcd plot`` reads every sample of it back."""
     pytest.importorskip("matplotlib")
     from ddhcd_rt.ops.plot import plot_run
 
-    log = tmp_path / "run.log"
-    lb = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "loopback", "--lockstep",
-                         "--duration", "0.4", "--record", str(log), "--json", "--no-offline"],
-                        capture_output=True, text=True, timeout=600)
-    assert lb.returncode == 0, lb.stderr[-2000:]
-    out = json.loads(lb.stdout)
+    log, out = log_run
     assert out["record"] == str(log)
     counts = plot_run(log, tmp_path / "run.png")
     assert counts["position"] >= out["samples"] == 200
@@ -169,7 +182,9 @@ def test_a_loopback_recorded_and_plotted(tmp_path, cantools_plot):
     cantools_plot(log, timeout=120)
 
 
-def test_a_loopback_recorded_to_mf4_or_a_directory_through_the_cli_and_plotted(tmp_path):
+@pytest.mark.xdist_group("loopback_log")
+def test_a_loopback_recorded_to_mf4_or_a_directory_through_the_cli_and_plotted(tmp_path,
+                                                                               log_run):
     """``ddhcd run --record FILE.mf4`` (the loopback's controller): ASAM MDF 4 through
     python-can and asammdf, written in batches after the commands; ``--record DIR`` keeps
     the run's log in the directory. The same lock-step run recorded to .log, to .mf4 and
@@ -178,19 +193,16 @@ def test_a_loopback_recorded_to_mf4_or_a_directory_through_the_cli_and_plotted(t
     pytest.importorskip("matplotlib")
     from ddhcd_rt.ops.plot import read_run
 
-    runs = {}
-    for suffix in (".log", ".mf4", "DIR"):
+    runs = {".log": read_run(log_run[0])}
+    for suffix in (".mf4", "DIR"):
         log = tmp_path / f"run{suffix}"
         if suffix == "DIR":       # --record DIR: the run's log kept in it, as .blf
             log = tmp_path / "runs"
             log.mkdir()
-        lb = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "loopback", "--lockstep",
-                             "--duration", "0.4", "--record", str(log), "--json",
-                             "--no-offline"], capture_output=True, text=True, timeout=600)
-        assert lb.returncode == 0, lb.stderr[-2000:]
+        out = _recorded(log)
         if suffix == "DIR":
             (kept,) = log.iterdir()
-            assert kept.suffix == ".blf" and json.loads(lb.stdout)["record"] == str(kept)
+            assert kept.suffix == ".blf" and out["record"] == str(kept)
             log = kept
         runs[suffix] = read_run(log)
     assert (tmp_path / "run.mf4").read_bytes()[:3] == b"MDF"
