@@ -193,6 +193,7 @@ def bench(params: Params, model_seconds: float = 3.0, reference_seconds: float =
         fixed.apply_sample_decisions(k + 1, *alternating_decisions(k + 1))
         fixed.advance_samples(1)
     fixed_wall = time.perf_counter() - t1
+    ReferenceSolver(params).run(pl.sample_period_s, alternating_decisions)  # compiled, too
     ref = ReferenceSolver(params)
     from ddhcd_rt.config.args import progress
 

@@ -8,8 +8,9 @@ latches) split the integration at their exact times, passive openings and hold r
 are located by the solver's root finding, and poppet travel ends are kinks that also
 split it. Each chamber has its own parameters and faults, the plant's (``Plant.chp``:
 displacement, leakage, valve times and delays, the passive openings' pace, stuck
-valves; a fault starts at the first sample at or after its time). Slow (pure numpy), so
-it serves tests and the benchmark over short runs.
+valves; a fault starts at the first sample at or after its time). The right-hand side is
+compiled (numba, :func:`_rhs_core`), the events and the Jacobian are numpy; slow still
+(Radau splits at every valve event), so it serves tests and the benchmark over short runs.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import math
 from collections.abc import Callable
 from typing import Any
 
+import numba as nb
 import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.sparse import csc_matrix
@@ -46,6 +48,112 @@ Decide = Callable[[int], tuple[int, int]]
 # the pressure rules (rows of ``_margins``): HPV hold release, HPV and LPV passive
 # openings, and (physical valves) an LPV or HPV poppet reaching its full lift
 R_HREL, R_HOPEN, R_LOPEN, R_LFULL, R_HFULL = range(5)
+
+
+# -- the compiled right-hand side -----------------------------------------------------------
+# the elemental laws compiled for the reference: IEEE arithmetic (no fastmath: the reference
+# is the accurate one), cached like the kernel's
+_jit = nb.njit(cache=True, nogil=True)
+_flow = _jit(orifice_flow)
+_beta = _jit(bulk_modulus)
+_stop = _jit(end_stop_force)
+_acc_p = _jit(accumulator_pressure)
+_position = _jit(poppet_position)
+_push = _jit(poppet_opening_acceleration)
+
+
+@_jit
+def _rhs_core(t, y, out, P, chp, chi, s0, rate, t0, tsv, ode, n, beta_ch, beta_cyl,
+              air_eps, air_p0, air_kappa):
+    """dy/dt of everything but the piston's acceleration into ``out`` (zeroed here);
+    returns the force (N) on the piston but friction, for :meth:`ReferenceSolver._accel`.
+    The state layout is the solver's: [6 mechanical | 2n chamber pressures | 2n LPV and 2n
+    HPV openings and speeds (the poppets on their force balance) | 3 quadratures]."""
+    pc0 = 6
+    yl, ul, yh, uh, q = pc0 + 2 * n, pc0 + 4 * n, pc0 + 6 * n, pc0 + 8 * n, pc0 + 10 * n
+    out[:] = 0.0
+    patm, dpl2, pmin = P[K.P_PATM], P[K.P_DPL2], P[K.P_PMIN]
+    omega = P[K.P_OMEGA]
+    x, v = y[K.X], y[K.V]
+    shaft = 0.0
+    qbank = np.zeros(2)
+    for b in range(2):
+        pm = y[K.PP + b]
+        for i in range(n):
+            r = b * n + i
+            theta = P[K.P_THETA0] + omega * t + 2.0 * math.pi * i / n
+            vd = chp[b, i, K.CH_VD]
+            vol = 0.5 * vd * (1.0 - math.cos(theta)) + vd
+            vdot = 0.5 * vd * omega * math.sin(theta)
+            raw = y[pc0 + r]
+            pc = max(raw, pmin)
+            # the openings: a poppet on its force balance, else its time law
+            if ode[b, i, 0]:
+                xl = min(max(y[yl + r], 0.0), 1.0)
+            else:
+                s = s0[b, i, 0] + rate[b, i, 0] * (t - t0[b, i, 0]) / tsv[b, i, 0]
+                xl = _position(min(max(s, 0.0), 1.0))
+            if ode[b, i, 1]:
+                xh = min(max(y[yh + r], 0.0), 1.0)
+            else:
+                s = s0[b, i, 1] + rate[b, i, 1] * (t - t0[b, i, 1]) / tsv[b, i, 1]
+                xh = _position(min(max(s, 0.0), 1.0))
+            qh = _flow(xh / P[K.P_KF], pm - pc, dpl2)
+            over = pc - pm - P[K.P_DPHOLD]
+            if chi[b, i, K.HDIR] < 0 and chi[b, i, K.HHOLD] != 0 and over > 0.0:
+                qh -= P[K.P_GBO] * over                  # a held HPV's blow-off
+            # the LPV, each chamber's leakage to low pressure, and its relief (a shut HPV)
+            ql = (_flow(xl / P[K.P_KFL], pc - P[K.P_PL], dpl2)
+                  + chp[b, i, K.CH_GLEAK] * (pc - P[K.P_PL])
+                  + P[K.P_GREL] * max(pc - K.CHAMBER_RELIEF_PA, 0.0))
+            beta_c = _beta(pc + patm, beta_ch, air_eps, air_p0, air_kappa)
+            dpc = beta_c / vol * (qh - ql - vdot)
+            # a cavitating chamber holds the vapour pressure: it cannot fall below it (the
+            # kernel clamps its state the same way)
+            if raw <= pmin and dpc < 0.0:
+                dpc = 0.0
+            out[pc0 + r] = dpc
+            qbank[b] -= qh
+            shaft -= pc * vdot
+            # the poppets pushed open: semi-free masses, never pushed back (the flow holds
+            # them)
+            pace = chp[b, i, K.CH_ACC]
+            al = _push(P[K.P_PL] - pc, P[K.P_LACC], P[K.P_LSPR]) * pace
+            ah = _push(pc - pm, P[K.P_HACC], 0.0) * pace
+            if ode[b, i, 0]:
+                u = y[ul + r]
+                out[yl + r] = u
+                if u > 0.0 or al > 0.0:
+                    out[ul + r] = al
+            if ode[b, i, 1]:
+                u = y[uh + r]
+                out[yh + r] = u
+                if u > 0.0 or ah > 0.0:
+                    out[uh + r] = ah
+    f_app = (y[K.PP] * P[K.P_AP] - y[K.PR] * P[K.P_AR] - P[K.P_K] * x - P[K.P_FLOAD]
+             + _stop(x, v, P[K.P_STROKE], P[K.P_KSTOP], P[K.P_CSTOP]))
+    out[K.X] = v
+    for b in range(2):
+        man = K.PP + b
+        if b == 0:
+            vacc, ppre = P[K.P_VAP], P[K.P_PAP0]
+            vman, qpist = P[K.P_VP0] + P[K.P_AP] * x, -P[K.P_AP] * v
+        else:
+            vacc, ppre = P[K.P_VAR], P[K.P_PAR0]
+            vman, qpist = P[K.P_VR0] - P[K.P_AR] * x, P[K.P_AR] * v
+        vo = y[K.VOP + b]
+        pacc = _acc_p(vo, vacc, ppre, P[K.P_KAP], patm)
+        pmb = max(y[man], pmin)
+        qa = _flow(P[K.P_KV], pmb - pacc, dpl2) if (vo > 0.0 or pmb > pacc) else 0.0
+        beta_m = _beta(pmb + patm, beta_cyl, air_eps, air_p0, air_kappa)
+        qrel = max(pmb - P[K.P_PREL], 0.0) * P[K.P_GREL]
+        out[man] = beta_m / vman * (qbank[b] - qa - qrel + qpist)
+        out[K.VOP + b] = qa
+    out[q + Q_VOL_P] = qbank[0]
+    out[q + Q_VOL_R] = qbank[1]
+    out[q + Q_SHAFT] = shaft
+    return f_app
+
 
 
 class ReferenceSolver:
@@ -137,59 +245,16 @@ class ReferenceSolver:
         return pc, xl, xh, vol, vdot, pm
 
     def _rhs(self, t: float, y: np.ndarray) -> np.ndarray:
+        """dy/dt at (t, y): the compiled :func:`_rhs_core`, the piston's friction law here
+        (:meth:`_accel`)."""
         self.rhs_calls += 1
-        P, n = self.P, self.n
         o = self.params.oil
-        patm = P[K.P_PATM]
-        x, v, pp, pr, vop, vor = y[:6]
-        # trial points of the solver may dip below the cavitation floor; the laws see it
-        pc, xl, xh, vol, vdot, pm = self._common(t, y)
-        dpl2 = P[K.P_DPL2]
-        qh = orifice_flow(xh / P[K.P_KF], pm - pc, dpl2)
-        over = pc - pm - P[K.P_DPHOLD]
-        qh = qh - np.where(self._held() & (over > 0.0), P[K.P_GBO] * over, 0.0)  # blow-off
-        ql = orifice_flow(xl / P[K.P_KFL], pc - P[K.P_PL], dpl2)
-        # each chamber's leakage to low pressure, and its relief (a shut HPV)
-        ql = (ql + self.chp[:, :, K.CH_GLEAK] * (pc - P[K.P_PL])
-              + P[K.P_GREL] * np.maximum(pc - K.CHAMBER_RELIEF_PA, 0.0))
-        beta_c = bulk_modulus(pc + patm, self.params.ddm.bulk_modulus_max_pa, o.air_fraction,
-                              o.air_reference_pressure_pa, o.air_polytropic_exponent)
-        dpc = beta_c / vol * (qh - ql - vdot)
-        # a cavitating chamber holds the vapour pressure: it cannot fall below it (the
-        # kernel clamps its state the same way)
-        raw = y[self.PC:self.PC + 2 * n].reshape(2, n)
-        dpc = np.where((raw <= P[K.P_PMIN]) & (dpc < 0.0), 0.0, dpc)
-        f_p = pp * P[K.P_AP] - pr * P[K.P_AR]
-        f_app = (f_p - P[K.P_K] * x - P[K.P_FLOAD]
-                 + end_stop_force(x, v, P[K.P_STROKE], P[K.P_KSTOP], P[K.P_CSTOP]))
-        out = np.zeros_like(y)
-        out[K.X] = v
-        out[K.V] = self._accel(v, f_app)
-        qbank = -qh.sum(axis=1)
-        bc = self.params.cylinder.bulk_modulus_max_pa
-        for b, (man, vo, vacc, ppre, vman, qpist) in enumerate((
-                (K.PP, vop, P[K.P_VAP], P[K.P_PAP0], P[K.P_VP0] + P[K.P_AP] * x, -P[K.P_AP] * v),
-                (K.PR, vor, P[K.P_VAR], P[K.P_PAR0], P[K.P_VR0] - P[K.P_AR] * x, P[K.P_AR] * v))):
-            pacc = accumulator_pressure(vo, vacc, ppre, P[K.P_KAP], patm)
-            pmb = max(y[man], P[K.P_PMIN])
-            qa = orifice_flow(P[K.P_KV], pmb - pacc, dpl2) if (vo > 0.0 or pmb > pacc) else 0.0
-            beta_m = bulk_modulus(pmb + patm, bc, o.air_fraction, o.air_reference_pressure_pa,
-                                  o.air_polytropic_exponent)
-            qrel = max(pmb - P[K.P_PREL], 0.0) * P[K.P_GREL]
-            out[man] = beta_m / vman * (qbank[b] - qa - qrel + qpist)
-            out[K.VOP + b] = qa
-        out[self.PC:self.PC + 2 * n] = dpc.ravel()
-        # the poppets pushed open: semi-free masses, never pushed back (the flow holds them)
-        al, ah = self._poppet_accel(pc, pm)
-        for w, (yi, ui, a) in enumerate(((self.YL, self.UL, al), (self.YH, self.UH, ah))):
-            u = y[ui:ui + 2 * n].reshape(2, n)
-            live = self.ode[..., w]
-            out[yi:yi + 2 * n] = np.where(live, u, 0.0).ravel()
-            out[ui:ui + 2 * n] = np.where(live & ((u > 0.0) | (a > 0.0)), a, 0.0).ravel()
-        q = self.Q
-        out[q + Q_VOL_P] = qbank[0]
-        out[q + Q_VOL_R] = qbank[1]
-        out[q + Q_SHAFT] = -(pc * vdot).sum()
+        out = np.empty_like(y)
+        f_app = _rhs_core(t, y, out, self.P, self.chp, self.chi, self.s0, self.rate, self.t0,
+                          self.tsv, self.ode, self.n, self.params.ddm.bulk_modulus_max_pa,
+                          self.params.cylinder.bulk_modulus_max_pa, o.air_fraction,
+                          o.air_reference_pressure_pa, o.air_polytropic_exponent)
+        out[K.V] = self._accel(y[K.V], f_app)
         return out
 
     def _jac(self, t: float, y: np.ndarray) -> np.ndarray:
@@ -425,6 +490,7 @@ class ReferenceSolver:
         t = 0.0
         ei = 0
         self.segments = 0
+        h_last = 0.0
         while t < duration_s:
             # apply everything due now
             while ei < len(events) and events[ei][0] <= t + 1e-12:
@@ -455,8 +521,16 @@ class ReferenceSolver:
             ev.terminal = True  # type: ignore[attr-defined]
             ev.direction = 1.0  # type: ignore[attr-defined]
             g0 = ev(t, y)
+            # a segment starts with the step the last one had reached (the step before
+            # its last, which the segment's end cut short): Radau's own first step, chosen
+            # from nothing, is far shorter and costs two evaluations more
+            first = min(h_last, t_next - t) if h_last else None
             sol = solve_ivp(self._rhs, (t, t_next), y, method="Radau", rtol=self.rtol,
-                            atol=self.atol, jac=self._jac, events=ev if g0 > -np.inf else None)
+                            atol=self.atol, jac=self._jac, events=ev if g0 > -np.inf else None,
+                            first_step=first)
+            if sol.t.size >= 3:
+                h_last = float(sol.t[-2] - sol.t[-3]) if sol.t.size > 3 else float(
+                    sol.t[-1] - sol.t[-2])
             self.segments += 1
             if sol.status == -1:
                 raise RuntimeError(f"reference solver failed at t={t}: {sol.message}")
