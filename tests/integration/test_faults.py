@@ -23,6 +23,10 @@ from ddhcd_rt.wire import protocol as P
 
 WITHIN = 2  # samples of the stream (the reaction's sample less the one first hit)
 HIL = default_params().hil
+#: s of samples a run has at least: the window (from 1 s) and its recovery fit in 2 s, and
+#: a run goes on past it until the controller has been back in RUN for
+#: ``runner.RECOVERY_S``
+DURATION_S = 2.0
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +35,7 @@ def rows():
 
 
 def _run(kind: str) -> dict:
-    r = run_fault(Fault(kind), duration_s=3.0)
+    r = run_fault(Fault(kind), duration_s=DURATION_S)
     print(json.dumps({k: v for k, v in r.items() if k not in ("stderr",)}))
     assert r["crashed"] == [] and r["gateway_error"] is None, r.get("stderr")
     assert r["exits"] == {"rig": 0, "controller": 0}, r.get("stderr")
@@ -94,7 +98,7 @@ def test_a_stall_shorter_than_the_plans_reach_costs_nothing():
     beyond the stop (never with a covering plan at the rig, never with every link on
     time), and a hold only on such a stall (the machine's, a late or timed-out sample)."""
     window = 3 * default_params().ddm.sample_period_s
-    r = run_fault(Fault("stall-controller", window_s=window), duration_s=3.0)
+    r = run_fault(Fault("stall-controller", window_s=window), duration_s=DURATION_S)
     print(json.dumps({k: v for k, v in r.items() if k not in ("stderr",)}))
     assert r["crashed"] == [] and r["exits"] == {"rig": 0, "controller": 0}, r.get("stderr")
     why = r["idle_causes"]["causes"]
@@ -225,7 +229,8 @@ def test_fault_command_prints_a_row_per_fault(tmp_path):
     """The CLI: ``ddhcd loopback --fault KIND --json`` prints the row, exit 0 when it
     recovered; an unknown kind is refused by the argument parser."""
     out = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "loopback", "--fault",
-                          "kill-controller", "--json"], capture_output=True, text=True,
+                          "kill-controller", "--duration", str(DURATION_S), "--json"],
+                         capture_output=True, text=True,
                          timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     row = json.loads(out.stdout)
