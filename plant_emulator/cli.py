@@ -141,6 +141,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                    realtime=not args.lockstep, duration_s=args.duration,
                    lockstep_timeout_s=args.lockstep_timeout,
                    record_strokes=args.strokes, ready_fd=args.ready_fd,
+                   start_fd=args.start_fd,
                    bitrate=args.bitrate, rig=rig)
     summary = node.run()
     summary["bus"] = args.bus
@@ -215,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
                      "frames and the controller's through one wire, each for its "
                      "worst-case bit time, arbitration by id (docs/protocol.md, \"Wire "
                      "time\"); not the adapter's bit rate (--bus-option bitrate=N)")
-    add_ready_fd(r)
+    add_ready_fd(r, start=True)
     _add_config(r)
     add_rig_options(r)
     r.set_defaults(func=cmd_run)

@@ -95,9 +95,10 @@ class RigNode(Node):
                  realtime: bool = True,
                  duration_s: float = 10.0, lockstep_timeout_s: float = 1.0,
                  codec: Codec | None = None, record_strokes: bool = False,
-                 ready_fd: int | None = None, bitrate: float | None = None,
-                 rig: RigSetup | None = None) -> None:
-        super().__init__(bus, accept_ids=proto.CTRL_TO_RIG, codec=codec, ready_fd=ready_fd)
+                 ready_fd: int | None = None, start_fd: int | None = None,
+                 bitrate: float | None = None, rig: RigSetup | None = None) -> None:
+        super().__init__(bus, accept_ids=proto.CTRL_TO_RIG, codec=codec, ready_fd=ready_fd,
+                         start_fd=start_fd)
         self.params = params
         self.realtime = realtime
         # the rig that is not its model: its specimen, its sensors, its chamber faults

@@ -152,11 +152,17 @@ def out_dir(path: str | Path) -> Path:
     return p
 
 
-def add_ready_fd(p: argparse.ArgumentParser) -> None:
-    """``--ready-fd N``: the process writes ``READY`` to descriptor N when it is ready."""
+def add_ready_fd(p: argparse.ArgumentParser, *, start: bool = False) -> None:
+    """``--ready-fd N``: the process writes ``READY`` to descriptor N when it is ready;
+    with ``start``, ``--start-fd N`` too: then its loop waits for a byte on N."""
     p.add_argument("--ready-fd", type=int, default=None, metavar="N",
                    help="write READY to this file descriptor once ready (for a supervisor "
                         "that starts the process; systemd gets READY=1 instead)")
+    if start:
+        p.add_argument("--start-fd", type=int, default=None, metavar="N",
+                       help="after READY, start the loop only on one byte from this file "
+                            "descriptor (a supervisor that starts several processes at "
+                            "once); it closed without one: end without running")
 
 
 # -- progress --------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ import ctypes
 import ctypes.util
 import os
 import struct
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
 CPU_LATENCY_DEV = "/dev/cpu_dma_latency"
@@ -150,6 +150,25 @@ def announce_ready(fd: int | None) -> None:
         return
     try:
         os.write(fd, b"READY\n")
+    finally:
+        os.close(fd)
+
+
+def await_start(fd: int, stopped: Callable[[], bool], poll_s: float = 0.1) -> bool:
+    """Wait for the go of whoever started this process (``--start-fd``): one byte on
+    descriptor ``fd``, which is then closed. A supervisor that starts several processes at
+    once (their start-ups overlap) waits for each one's READY, then starts their loops
+    together. False, without a go, when the descriptor closes empty (the supervisor went
+    away: nothing to run for) or ``stopped()`` turns true (a SIGTERM meanwhile; looked at
+    every ``poll_s`` s)."""
+    import select
+
+    try:
+        while not stopped():
+            ready, _, _ = select.select([fd], [], [], poll_s)
+            if ready:
+                return os.read(fd, 1) != b""
+        return False
     finally:
         os.close(fd)
 

@@ -128,6 +128,40 @@ class Nodes:
         limit start."""
         return self._start("rig", [*self.rig_cmd, "--duration", str(duration_s)])
 
+    def start_pair(self, rig_duration_s: float) -> tuple[subprocess.Popen, subprocess.Popen]:
+        """Start the controller and the emulator at once, their start-ups overlapping
+        (each takes a second here, minutes where the kernel compiles), wait for both
+        READYs, then give the rig its go (``--start-fd``): its first sample goes out once
+        the controller listens, as when the rig is started after it. (controller, rig);
+        neither is left running if one does not start."""
+        go_r, go_w = os.pipe()
+        procs: dict[str, subprocess.Popen] = {}
+        try:
+            reads = {}
+            with self._err("controller") as err:
+                procs["controller"], reads["controller"] = spawn(
+                    self.ctl_cmd, stdout=err, stderr=err, env=self.env)
+            with self._err("rig") as err:
+                procs["rig"], reads["rig"] = spawn(
+                    [*self.rig_cmd, "--duration", str(rig_duration_s), "--start-fd",
+                     str(go_r)], pass_fds=(go_r,), stdout=err, stderr=err, env=self.env)
+            t_end = time.monotonic() + self.startup_timeout_s
+            for who in ("controller", "rig"):
+                if not read_ready(reads.pop(who), max(0.0, t_end - time.monotonic())):
+                    raise RuntimeError(f"{who} did not start: {self.stderr(who)[-2000:]}")
+            os.write(go_w, b"\n")
+            return procs["controller"], procs["rig"]
+        except BaseException:
+            for proc in procs.values():
+                proc.kill()
+                proc.wait()
+            for r in reads.values():
+                os.close(r)
+            raise
+        finally:
+            os.close(go_r)
+            os.close(go_w)
+
     def _start(self, who: str, cmd: list[str]) -> subprocess.Popen:
         with self._err(who) as err:
             proc, ok = spawn_ready(cmd, stdout=err, stderr=err, env=self.env,
@@ -155,11 +189,28 @@ def spawn_ready(cmd: list[str], *, timeout_s: float, **popen: Any
     """Start a node with ``--ready-fd`` on a pipe of its own and wait, at most
     ``timeout_s``, for its READY; (process, whether it said READY in time). Its stdout
     and stderr are the caller's to choose (``popen``)."""
+    proc, r = spawn(cmd, **popen)
+    return proc, read_ready(r, timeout_s)
+
+
+def spawn(cmd: list[str], *, pass_fds: tuple[int, ...] = (), **popen: Any
+          ) -> tuple[subprocess.Popen, int]:
+    """Start a node with ``--ready-fd`` on a pipe of its own (and ``pass_fds`` too);
+    (process, the pipe's read end for :func:`read_ready`)."""
     r, w = os.pipe()
     try:
-        proc = subprocess.Popen([*cmd, "--ready-fd", str(w)], pass_fds=(w,), **popen)
+        proc = subprocess.Popen([*cmd, "--ready-fd", str(w)], pass_fds=(w, *pass_fds),
+                                **popen)
+    except BaseException:
+        os.close(r)
+        raise
     finally:
         os.close(w)
+    return proc, r
+
+
+def read_ready(r: int, timeout_s: float) -> bool:
+    """Whether the node said READY on ``r`` within ``timeout_s`` s; ``r`` is closed."""
     got = b""
     t_end = time.monotonic() + timeout_s
     try:
@@ -173,7 +224,7 @@ def spawn_ready(cmd: list[str], *, timeout_s: float, **popen: Any
             got += chunk
     finally:
         os.close(r)
-    return proc, got.strip() == b"READY"
+    return got.strip() == b"READY"
 
 
 def finish(proc: subprocess.Popen, timeout_s: float, *, terminate: bool = False) -> int:

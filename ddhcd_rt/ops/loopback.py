@@ -69,12 +69,7 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
         t0, ticks0 = time.monotonic(), cpu_ticks()
         with controller_cpu_polls(lockstep) as cpu_latency, \
                 (watch(bus) if watch is not None else contextlib.nullcontext()):
-            ctl = nodes.start_controller()
-            try:
-                rig = nodes.start_rig(duration_s)
-            except RuntimeError:
-                finish(ctl, 10, terminate=True)
-                raise
+            ctl, rig = nodes.start_pair(duration_s)
             rig_rc = finish(rig, duration_s * (40 if lockstep else 3) + 60)
             # a lock-step rig ends after the command for the sample after its last came
             # (or its wait for it ran out): the controller has decided every sample it

@@ -26,7 +26,7 @@ from typing import Any
 
 import can
 
-from ddhcd_rt.core.rt import announce_ready
+from ddhcd_rt.core.rt import announce_ready, await_start
 from ddhcd_rt.wire import protocol as proto
 from ddhcd_rt.wire.bus import MalformedFrame, TxQueueFull, send_before
 from ddhcd_rt.wire.protocol import AliveCounters, Codec, E2EReceiver
@@ -42,7 +42,7 @@ class Node:
 
     def __init__(self, bus: can.BusABC | Callable[[], can.BusABC], *,
                  accept_ids: tuple[int, ...], codec: Codec | None = None,
-                 ready_fd: int | None = None) -> None:
+                 ready_fd: int | None = None, start_fd: int | None = None) -> None:
         # a bus, or how to open one: then ``run`` opens it after the warm-up (nothing
         # queues up while the node is not listening yet) and shuts it down at the end
         if isinstance(bus, can.BusABC):
@@ -53,6 +53,7 @@ class Node:
         self.rx = E2EReceiver(self.codec, accept_ids)
         self.alive = AliveCounters()
         self.ready_fd = ready_fd
+        self.start_fd = start_fd   # the loop waits for a go on it after READY (or none)
         self.send_errors: Counter[str] = Counter()   # frames given up, by cause
         self.tx_retries = 0                           # ENOBUFS retries that then got through
         self.error_frames = 0
@@ -66,8 +67,9 @@ class Node:
         self._stop = True
 
     def run(self) -> dict[str, Any]:
-        """Warm up, open the bus (if given as a callable), say READY, run the loop with the
-        collector off; the summary."""
+        """Warm up, open the bus (if given as a callable), say READY, wait for the go (with
+        a ``start_fd``: none, and the loop does not run), run the loop with the collector
+        off; the summary."""
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, self.stop)
         self.warm_up()
@@ -77,9 +79,11 @@ class Node:
         try:
             self.on_ready()
             announce_ready(self.ready_fd)  # the supervisor waits for this, not for a sleep
+            go = self.start_fd is None or await_start(self.start_fd, lambda: self._stop)
             gc.disable()  # no collector pauses in the loop; the loop makes no reference cycles
             try:
-                self.loop()
+                if go:
+                    self.loop()
             finally:
                 gc.enable()
                 self.on_stop()

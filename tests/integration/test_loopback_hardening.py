@@ -49,24 +49,49 @@ def test_a_malformed_datagram_is_one_rejected_frame_not_a_bus_outage(params, gai
     assert not [tr for tr in c.transitions if tr[2] == "bus_error"]
 
 def test_a_fault_run_whose_rig_does_not_start_leaves_nothing_running(monkeypatch):
+    """The rig's process ends without READY (its command fails) while the controller,
+    started with it, comes up: the run says which did not start, and the controller is
+    not left running."""
     from ddhcd_rt.ops import faults, harness
 
     started = []
-    real = harness.Nodes.start_controller
+    real_spawn, real_init = harness.spawn, harness.Nodes.__init__
 
-    def start_controller(self):
-        p = real(self)
+    def spawn(cmd, **kw):
+        p, r = real_spawn(cmd, **kw)
         started.append(p)
-        return p
+        return p, r
 
-    def start_rig(self, duration_s):
-        raise RuntimeError("rig did not start (on purpose)")
+    def init(self, *a, **kw):
+        real_init(self, *a, **kw)
+        self.rig_cmd = [sys.executable, "-c", "raise SystemExit('no rig (on purpose)')"]
 
-    monkeypatch.setattr(harness.Nodes, "start_controller", start_controller)
-    monkeypatch.setattr(harness.Nodes, "start_rig", start_rig)
-    with pytest.raises(RuntimeError, match="on purpose"):
+    monkeypatch.setattr(harness, "spawn", spawn)
+    monkeypatch.setattr(harness.Nodes, "__init__", init)
+    with pytest.raises(RuntimeError, match=r"rig did not start: .*on purpose"):
         faults.run_fault(faults.Fault("drop"), duration_s=1.0)
-    assert started and all(p.poll() is not None for p in started)
+    assert len(started) == 2 and all(p.poll() is not None for p in started)
+
+
+def test_a_rig_without_its_go_ends_without_a_sample(tmp_path):
+    """``plant-emulator run --start-fd N``: READY, then the loop waits for the go; the
+    supervisor gone without one (the descriptor closed empty), the rig ends at once,
+    cleanly, having sent no sample."""
+    import os
+
+    from ddhcd_rt.ops import harness
+
+    go_r, go_w = os.pipe()
+    summary = tmp_path / "rig.json"
+    proc, r = harness.spawn([sys.executable, "-m", "plant_emulator.cli", "run", "--bus",
+                             "udp_multicast:239.74.3.77", "--duration", "60", "--summary",
+                             str(summary), "--start-fd", str(go_r)], pass_fds=(go_r,))
+    os.close(go_r)
+    assert harness.read_ready(r, 300)
+    os.close(go_w)
+    assert proc.wait(timeout=60) == 0
+    assert json.loads(summary.read_text())["samples"] == 0
+
 
 @pytest.mark.offline   # lock-step: no node in real time
 def test_a_loopback_at_1200_rpm_keeps_the_dbc_cycles(tmp_path):

@@ -67,3 +67,30 @@ def test_a_parent_holds_it_for_a_block_and_puts_it_back_however_the_block_ends(t
         assert (tmp_path / "cpu1_resume_latency_us").read_text() == "n/a"
         raise RuntimeError("the run failed")
     assert (tmp_path / "cpu1_resume_latency_us").read_text() == "0"
+
+
+@pytest.mark.parametrize(("given", "go"), [(b"\n", True), (None, False)])
+def test_the_loop_starts_on_its_go_and_not_when_the_supervisor_closes(given, go):
+    """``await_start``: a byte on the descriptor is the go; the descriptor closed without
+    one (the supervisor went away) is none. Either way the descriptor is closed."""
+    r, w = os.pipe()
+    if given is not None:
+        os.write(w, given)
+    os.close(w)
+    assert rt.await_start(r, lambda: False) is go
+    with pytest.raises(OSError):
+        os.fstat(r)
+
+
+def test_a_stop_while_waiting_for_the_go_ends_the_wait():
+    """No go yet and the node told to stop (a SIGTERM sets its flag): no start."""
+    r, w = os.pipe()
+    asked = []
+
+    def stopped():
+        asked.append(1)
+        return len(asked) > 2
+
+    assert rt.await_start(r, stopped, poll_s=0.001) is False
+    assert len(asked) == 3
+    os.close(w)

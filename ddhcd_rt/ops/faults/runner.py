@@ -149,8 +149,7 @@ def run_fault(fault: Fault, bus: str | None = None, duration_s: float = 3.0,
                 # takes seconds to start on a slow machine: a fixed duration ran out
                 # before it was up); its own limit only backs that up
                 rig_limit = 3 * duration_s + startup_timeout_s
-                run.procs["ctl"] = nodes.start_controller()
-                run.procs["rig"] = nodes.start_rig(rig_limit)
+                run.procs["ctl"], run.procs["rig"] = nodes.start_pair(rig_limit)
                 run.watch(run.procs["rig"])
                 rig_rc = None
                 ended_rig = False
