@@ -8,6 +8,7 @@ import contextlib
 import logging
 import math
 import tempfile
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -34,7 +35,8 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
              startup_timeout_s: float = 900.0, shape: bool = False,
              timing_floor: bool = False,
              watch: Callable[[str], AbstractContextManager[Any]] | None = None,
-             rig: dict[str, Any] | None = None) -> dict[str, Any]:
+             rig: dict[str, Any] | None = None,
+             stop: threading.Event | None = None) -> dict[str, Any]:
     """One loopback run and its summary (``report``, ``judge``). ``timing_floor``: the
     controller leaves its law out and commands every sample idle (``ddhcd run
     --timing-floor``): the timing figures are then the floor this machine and bus give any
@@ -42,7 +44,9 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
     ``watch(bus)``: a context entered while the nodes run (``ddhcd loopback``'s progress
     line, a passive listener on the bus). ``rig``: the emulated rig's ``sensors``,
     ``seed``, ``specimen`` and ``chamber_fault`` (as ``config.args.add_rig_options``
-    parses them); the offline run plays the same rig."""
+    parses them); the offline run plays the same rig. ``stop``: once set, the run ends
+    before its duration, the rig told to end (SIGTERM) as at its own end (a caller that
+    has what it ran the loop for)."""
     why = "given"
     rig_opts = {**RIG_DEFAULTS, **(rig or {})}
     extra_rig_args = (*extra_rig_args, *rig_arguments(rig_opts))
@@ -70,7 +74,12 @@ def loopback(bus: str | None = None, duration_s: float = 10.0, reference: str | 
         with controller_cpu_polls(lockstep) as cpu_latency, \
                 (watch(bus) if watch is not None else contextlib.nullcontext()):
             ctl, rig = nodes.start_pair(duration_s)
-            rig_rc = finish(rig, duration_s * (40 if lockstep else 3) + 60)
+            if stop is not None:
+                # the rig ends at its duration or when told (then as at its own end)
+                while rig.poll() is None and not stop.wait(0.05):
+                    pass
+            rig_rc = finish(rig, duration_s * (40 if lockstep else 3) + 60,
+                            terminate=stop is not None and stop.is_set())
             # a lock-step rig ends after the command for the sample after its last came
             # (or its wait for it ran out): the controller has decided every sample it
             # will, and is told to end (SIGTERM: at its loop's next turn) rather than

@@ -34,11 +34,11 @@ def test_upload_during_a_running_loopback(tmp_path, soft_doc, wait_for_command):
     key, state = tmp_path / "key", tmp_path / "state"
     gp.write_key(key)
     (tmp_path / "soft.json").write_text(json.dumps(soft_doc))
-    res = {}
+    res, done = {}, threading.Event()
     t = threading.Thread(target=lambda: res.setdefault("out", loopback(
-        # lock-step runs about 2000 samples/s here: 10 000 samples leave the loop running
-        # through the upload (~1.7 s) and the status read (<= 1.5 s) after it
-        bus=bus, duration_s=20.0, lockstep=True, offline=False,
+        # the loop runs until the status is read (then ``done``); 10 000 samples only
+        # bound it (lock-step runs about 2000 samples/s here)
+        bus=bus, duration_s=20.0, lockstep=True, offline=False, stop=done,
         # SCHED_FIFO for the controller (root: CI; elsewhere it says it was not granted):
         # the two CLI processes started below would otherwise preempt it on a 2-core
         # machine, and an OS preemption is not what this test is about
@@ -52,6 +52,7 @@ def test_upload_during_a_running_loopback(tmp_path, soft_doc, wait_for_command):
     got = json.loads(up.stdout)
     st = subprocess.run([*cli, "status", "--bus", bus, "--json"], capture_output=True,
                         text=True)
+    done.set()
     t.join(timeout=300)
     out = res["out"]
     assert out["ok"], out.get("stderr")
