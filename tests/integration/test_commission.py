@@ -134,11 +134,15 @@ def test_verify_runs_the_gains_and_names_a_dead_chamber(rig, tmp_path):
     sample, the monitor's warm-up too): it tracks, and the chamber table names that
     chamber and no other of the piston bank."""
     bus = rig("--chamber-fault", "piston:6:lpv-stuck-open")
-    # listen for 3 s first: the loop then starts some 1500 samples into the rig's clock
+    # listen for 3 s first: the loop then starts some 1500 samples into the rig's clock;
+    # 6 s of the loop: the declaration comes at the end of the monitor's 2 s warm-up (a
+    # slow day's runs: 1003 and 1003 samples after the loop's first)
     p = _commission(bus, tmp_path / "c", "--steps", "listen,verify", "--yes",
-                    "--step-seconds", "3", "--verify-seconds", "10")
+                    "--step-seconds", "3", "--verify-seconds", "6")
     assert p.returncode == 0, p.stderr[-2000:]
     v = json.loads(p.stdout)["steps"]["verify"]
+    print(json.dumps({k: v[k] for k in ("first_sample", "chambers_failed",
+                                        "rms_position_error_mm")}))
     # a hold here is the machine's (the rig idled samples whose command came late, the
     # loop stalled past the plans or past the sample timeout), never the gains' or the
     # monitor's (non_finite, a bad frame)
