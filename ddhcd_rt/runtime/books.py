@@ -10,6 +10,7 @@ from collections import Counter, deque
 import can
 
 from ddhcd_rt.control.law import Sample
+from ddhcd_rt.core.rt import cpu_ticks, steal_share
 
 HISTORY = 1 << 20   # per-sample records kept for the summary (35 min at 2 ms)
 
@@ -43,6 +44,16 @@ class Books:
         self.pressure_errors: deque[float] = deque(maxlen=HISTORY)   # Pa
         self.decisions: deque[tuple[int, int, int]] = deque(maxlen=HISTORY)
         self.resume_u: list[float] = []   # max |u| of the first decision of each RUN
+        # the platform over the loop: the CPUs' clock ticks at its start (/proc/stat), and
+        # the share of their time the host stole (a VM's steal) by its end
+        self._ticks0: tuple[int, int] | None = None
+        self.steal_share: float | None = None
+
+    def loop_started(self) -> None:
+        self._ticks0 = cpu_ticks()
+
+    def loop_ended(self) -> None:
+        self.steal_share = steal_share(self._ticks0, cpu_ticks())
 
     def book_run(self, s: Sample, r: float, p_rod_ref: float) -> None:
         """Sample s stepped on in RUN, against the position reference r (m) and the rod

@@ -439,6 +439,7 @@ class ControllerNode(Node):
         self.ctl.reset()
 
     def on_ready(self) -> None:
+        self.books.loop_started()
         self.sup.ready()
         if self.service is not None:
             self.service.start(self.bus)
@@ -447,6 +448,7 @@ class ControllerNode(Node):
             self.notify(f"STATUS=READY, gains {self.ctl.g.id}")
 
     def on_stop(self) -> None:
+        self.books.loop_ended()
         if self.service is not None:
             self.service.stop()
         if self.notify is not None:
@@ -527,4 +529,5 @@ class ControllerNode(Node):
             health=self.health.mode if self.health is not None else "off",
             chamber_fractions=(self.health.health.fractions() if self.health is not None
                                else {}),
-            health_us=percentiles(b.health_us), health_skipped=b.health_skipped)
+            health_us=percentiles(b.health_us), health_skipped=b.health_skipped,
+            steal_share=b.steal_share)

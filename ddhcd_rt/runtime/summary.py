@@ -59,6 +59,9 @@ class ControllerSummary:
     chamber_fractions: dict[str, list[float]] = field(default_factory=dict)
     health_us: dict[str, float] = field(default_factory=dict)
     health_skipped: int = 0                   # samples it gave up: the loop was behind
+    # the share of the CPUs' time the host stole from READY to the loop's end (/proc/stat's
+    # steal: a VM's platform taking the machine away); None where there is no such figure
+    steal_share: float | None = None
     node: str = "controller"
 
     def to_dict(self) -> dict[str, Any]:

@@ -54,6 +54,9 @@ def test_virtual_loop_tracks_and_is_deterministic(params, gains):
     assert r1["samples"] == 750 and r1["missing_commands"] == 0 and r1["bad_commands"] == 0
     assert c1.rejected_frames == {} and r1["rejected_frames"] == {}
     assert c1.rms_position_error_m < 0.006
+    # the platform over the loop is in the summary: the share of the CPUs' time the host
+    # stole, from /proc/stat (which this Linux has)
+    assert c1.steal_share is not None and 0.0 <= c1.steal_share <= 1.0
     assert n1.books.decisions == n2.books.decisions  # lock-step: the same decisions, every sample
     # and the same as the offline loop with the wire's quantisation
     off = simulate(params, gains, None, 1.5, start_sample=c1.first_run_sample, wire=True)
