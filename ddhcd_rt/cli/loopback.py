@@ -34,7 +34,9 @@ def run(args: argparse.Namespace) -> int:
     from ddhcd_rt.ops.loopback import loopback, summary_lines, verdict
 
     on_tty = not args.json and sys.stderr.isatty()
-    with _stress(args.stress) as burner:
+    from ddhcd_rt.ops.harness import CpuBurner
+
+    with CpuBurner(args.stress) as burner:
         out = loopback(bus=args.bus, duration_s=args.duration or 10.0,
                        reference=args.reference, lockstep=args.lockstep,
                        gains_path=args.gains, config=args.config, offline=not args.no_offline,
@@ -135,47 +137,6 @@ class _Progress:
         finally:
             bar.close()
             bus.shutdown()
-
-
-class _stress:
-    """``--stress``: one CPU-bound process on the core the controller does not use (CPU 0,
-    where the emulator runs), at normal priority, for as long as the run. What CPU time it
-    got is reported (proof that the core was loaded)."""
-
-    def __init__(self, on: bool) -> None:
-        self.on = on
-        self.proc = None
-        self.info: dict | None = None
-
-    def __enter__(self) -> dict | None:
-        if not self.on:
-            return None
-        import subprocess
-        import sys
-        import time
-
-        self.proc = subprocess.Popen(
-            [sys.executable, "-c", "import os; os.sched_setaffinity(0, {0})\n"
-             "x = 0\nwhile True: x = (x * 1103515245 + 12345) & 0xFFFFFFFF"])
-        self.t0 = time.monotonic()
-        self.info = {"burner_pid": self.proc.pid, "burner_cpu": 0}
-        return self.info
-
-    def __exit__(self, *exc: object) -> None:
-        if self.proc is None or self.info is None:
-            return
-        import os
-        import time
-
-        with open(f"/proc/{self.proc.pid}/stat") as fh:
-            fields = fh.read().rsplit(")", 1)[1].split()
-        tick = os.sysconf("SC_CLK_TCK")
-        cpu_s = (int(fields[11]) + int(fields[12])) / tick  # utime + stime
-        wall = time.monotonic() - self.t0
-        self.proc.kill()
-        self.proc.wait()
-        self.info.update({"burner_cpu_s": cpu_s, "wall_s": wall,
-                          "burner_share_of_its_core": cpu_s / wall if wall else 0.0})
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:

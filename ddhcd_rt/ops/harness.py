@@ -236,3 +236,38 @@ def finish(proc: subprocess.Popen, timeout_s: float, *, terminate: bool = False)
     except subprocess.TimeoutExpired:
         proc.kill()
         return proc.wait()
+
+
+class CpuBurner:
+    """``--stress`` (``ddhcd loopback``, ``ddhcd bench --loop``): one CPU-bound process on
+    the core the controller does not use (CPU 0, where the emulator runs), at normal
+    priority, for as long as the block. What CPU time it got is reported (proof that the
+    core was loaded)."""
+
+    def __init__(self, on: bool) -> None:
+        self.on = on
+        self.proc: subprocess.Popen | None = None
+        self.info: dict | None = None
+
+    def __enter__(self) -> dict | None:
+        if not self.on:
+            return None
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", "import os; os.sched_setaffinity(0, {0})\n"
+             "x = 0\nwhile True: x = (x * 1103515245 + 12345) & 0xFFFFFFFF"])
+        self.t0 = time.monotonic()
+        self.info = {"burner_pid": self.proc.pid, "burner_cpu": 0}
+        return self.info
+
+    def __exit__(self, *exc: object) -> None:
+        if self.proc is None or self.info is None:
+            return
+        with open(f"/proc/{self.proc.pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        tick = os.sysconf("SC_CLK_TCK")
+        cpu_s = (int(fields[11]) + int(fields[12])) / tick  # utime + stime
+        wall = time.monotonic() - self.t0
+        self.proc.kill()
+        self.proc.wait()
+        self.info.update({"burner_cpu_s": cpu_s, "wall_s": wall,
+                          "burner_share_of_its_core": cpu_s / wall if wall else 0.0})

@@ -184,3 +184,26 @@ def test_a_40_chamber_drive_runs_now_that_commands_carry_modes(tmp_path):
     assert r["controller_state_at_stream_end"] == "RUN"
     assert r["rms_position_error_m"] == pytest.approx(r["offline_rms_position_error_m"],
                                                       rel=1e-9)
+
+
+def test_bench_loop_runs_the_law_and_the_floor_and_says_their_ratios(tmp_path):
+    """``ddhcd bench --loop --pairs 1``: one real-time run of the law and one of the floor
+    (no law: nothing tracked), each with its figures; the ratios are the law's figures
+    over the floor's, the steal is said, and the exit code is the verdict's."""
+    out = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "bench", "--loop",
+                          "--pairs", "1", "--duration", "1", "--json"],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode in (0, MISSED_TARGET_EXIT), out.stderr[-3000:]
+    res = json.loads(out.stdout)
+    (pair,) = res["pairs"]
+    law, floor = pair["law"], pair["floor"]
+    assert pair["order"] == ["law", "floor"] and res["worked"]
+    assert floor["timing_floor"] and not law["timing_floor"]
+    assert law["rms_position_error_m"] is not None and floor["rms_position_error_m"] is None
+    for run in (law, floor):
+        assert run["samples"] >= 400 and run["controller_compute_us"]["p99"] > 0
+        assert "steal_share" in run
+    want = law["controller_compute_us"]["p99"] / floor["controller_compute_us"]["p99"]
+    assert pair["ratios"]["controller_time_ratio_p99"] == pytest.approx(want)
+    assert res["ratios"] == pair["ratios"]    # the median of one pair is that pair
+    assert res["verdict"].startswith("OK" if out.returncode == 0 else "MISSED")
