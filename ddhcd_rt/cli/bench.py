@@ -95,7 +95,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="log a cProfile of the node path (docs/protocol.md, \"Profile\")")
     loop = p.add_argument_group(
         "the loop", "--loop: pairs of real-time loopback runs, the law and --timing-floor "
-                    "interleaved; their ratios law/floor (docs/protocol.md, \"Figures\")")
+                    "interleaved; their ratios law/floor (docs/protocol.md, \"The law "
+                    "against the floor\")")
     loop.add_argument("--loop", action="store_true",
                       help="measure the loop's ratios to this machine's floor instead")
     loop.add_argument("--pairs", type=positive_int, default=3, metavar="N",

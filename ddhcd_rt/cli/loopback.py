@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         print("\n".join(summary_lines(out)))
     # 0: worked and met its targets; MISSED_TARGET_EXIT: worked, missed one (the verdict
-    # says which, docs/protocol.md "Figures"); 1: did not work
+    # says which, docs/protocol.md, "What a loopback run is judged by"); 1: did not work
     return verdict(out)[1]
 
 

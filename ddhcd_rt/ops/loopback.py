@@ -107,7 +107,8 @@ TARGETS = {"idled_samples": 0, "command_latency_p99_us": 250.0,
            "false_detections": 0}
 #: which targets are the run's tracking (the exit code follows them) and which are
 #: absolute times of this machine (said, not judged: a VM's floor is above them for any
-#: law; the ratios to the floor are the product's measure, docs/protocol.md "Figures")
+#: law; the ratios to the floor are the product's measure: ``ddhcd bench --loop``,
+#: docs/protocol.md "The law against the floor")
 TIMING_TARGETS = ("command_latency_p99_us", "controller_time_p99_us")
 #: a share of stolen CPU time above which the verdict says the platform took the run
 STEAL_NOTE = 0.05

@@ -5,9 +5,9 @@ N pairs of real-time loopback runs: the law, and ``--timing-floor`` (the same co
 with its law left out: every sample commanded idle), interleaved, the order alternating
 from pair to pair so that a drift of the machine over the pairs falls on both kinds. Each
 pair gives its ratios law / floor; the result is their medians over the pairs, beside
-each run's own figures (docs/protocol.md, "Figures"). A floor run that idled samples
-says the platform could not hold even the loop without a law then: its ratios are said,
-and the verdict names the platform, not the law.
+each run's own figures (docs/protocol.md, "The law against the floor"). A floor run that
+idled samples says the platform could not hold even the loop without a law then: its
+ratios are said, and the verdict names the platform, not the law.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from collections.abc import Callable
 from typing import Any
 
 from ddhcd_rt.ops.loopback import MISSED_TARGET_EXIT, STEAL_NOTE, loopback
+from ddhcd_rt.runtime.summary import during_stream
 
 #: each ratio (law / floor) and the run figure it divides: (section, percentile)
 RATIOS: dict[str, tuple[str, str]] = {
@@ -50,11 +51,13 @@ def run_figures(out: dict[str, Any]) -> dict[str, Any]:
 
 
 def _holds(out: dict[str, Any]) -> dict[str, int]:
-    """HOLDs of the run by reason (the controller's transitions into HOLD)."""
+    """HOLDs of the run by reason while the rig's stream ran (``during_stream``: the
+    timeout at the stream's end and the shutdown are not the run's)."""
     counts: dict[str, int] = {}
-    for tr in (out.get("controller") or {}).get("transitions", []):
-        if len(tr) >= 3 and str(tr[1]).startswith("HOLD"):
-            counts[str(tr[2])] = counts.get(str(tr[2]), 0) + 1
+    rows = [tuple(tr) for tr in (out.get("controller") or {}).get("transitions", [])]
+    for state, why in during_stream(rows):
+        if state.startswith("HOLD"):
+            counts[why] = counts.get(why, 0) + 1
     return counts
 
 

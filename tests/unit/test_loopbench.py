@@ -33,8 +33,10 @@ class FakeRuns:
                 "command_latency_us": {"p50": 120.0 * f, "p99": 200.0 * f},
                 "rig_lateness_us": {"p99": 30.0}, "steal_share": self.steal,
                 "rms_position_error_m": None if timing_floor else 1e-4, "wall_s": 2.0,
-                "controller": {"transitions": [(0, "RUN", "stream_ok"),
-                                               (9, "HOLD", "late_sample")]}}
+                "controller": {"transitions": [
+                    (0, "RUN", "stream_ok"), (9, "HOLD", "late_sample"),
+                    (12, "RUN", "stream_ok"), (500, "HOLD", "sample_timeout"),
+                    (500, "HOLD", "shutdown")]}}
 
 
 def test_the_pairs_alternate_and_each_ratio_is_its_own_pairs():
@@ -50,6 +52,7 @@ def test_the_pairs_alternate_and_each_ratio_is_its_own_pairs():
     got = [r["ratios"]["controller_time_ratio_p50"] for r in res["pairs"]]
     assert got == pytest.approx(want)
     assert res["ratios"]["controller_time_ratio_p50"] == pytest.approx(sorted(want)[1])
+    # the HOLDs while the stream ran, not the timeout at its end nor the shutdown
     assert res["pairs"][0]["law"]["holds"] == {"late_sample": 1}
     assert res["worked"] and res["targets_missed"] == [
         "controller_time_ratio_p50", "controller_time_ratio_p99", "command_latency_ratio_p99"]
