@@ -14,7 +14,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import can
 import numpy as np
@@ -29,6 +29,7 @@ from ddhcd_rt.wire.bus import open_bus
 from ddhcd_rt.wire.protocol import State
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 TAIL_SAMPLES = 25   # idle samples after an experiment before the node lets go
 #: how long an experiment waits for the rig's first sample (s; ``--start-timeout``)
@@ -40,14 +41,40 @@ RETRIES = 2   # how often an experiment voided by a hold of the node is played a
 REALTIME: list[int | None] = [None, None]
 
 
-def _run_node(node: Any, out: dict[str, Any]) -> None:
-    """The node's loop in this thread, with the real-time settings asked for."""
+def _realtime_here() -> None:
+    """The real-time settings asked for (``REALTIME``), for the calling thread."""
     prio, cpu = REALTIME
     if prio is not None or cpu is not None:
         from ddhcd_rt.core.rt import realtime_setup
 
         log.info("real-time: %s", realtime_setup(prio, cpu, lock_memory=False))
+
+
+def _run_node(node: Any, out: dict[str, Any]) -> None:
+    """The node's loop in this thread, with the real-time settings asked for."""
+    _realtime_here()
     out["summary"] = node.run()
+
+
+def in_realtime_thread(fn: Callable[[], T]) -> T:
+    """``fn()`` in a thread of its own with the real-time settings asked for: a listener
+    that must keep up with the rig's stream (stalled, it loses frames from its socket's
+    buffer, and the recording is then not the rig's); its result or its exception."""
+    out: dict[str, Any] = {}
+
+    def body() -> None:
+        try:
+            _realtime_here()
+            out["result"] = fn()
+        except BaseException as exc:   # handed to the caller's thread
+            out["error"] = exc
+
+    th = threading.Thread(target=body, name="commission-listen", daemon=True)
+    th.start()
+    th.join()
+    if "error" in out:
+        raise out["error"]
+    return out["result"]
 
 
 def play_node(node: ControllerNode, limit_s: float) -> Any:

@@ -19,7 +19,12 @@ import numpy as np
 
 from ddhcd_rt.config.params import Params
 from ddhcd_rt.core.timing import IDLE
-from ddhcd_rt.ops.commission.experiment import RETRIES, read_recording, run_experiment
+from ddhcd_rt.ops.commission.experiment import (
+    RETRIES,
+    in_realtime_thread,
+    read_recording,
+    run_experiment,
+)
 from ddhcd_rt.ops.commission.law import Limits
 from ddhcd_rt.wire import protocol as proto
 from ddhcd_rt.wire.bus import open_bus
@@ -29,38 +34,48 @@ from ddhcd_rt.wire.bus import open_bus
 def listen(params: Params, bus_spec: str, seconds: float = 2.0,
            record: Path | None = None) -> dict[str, Any]:
     """Passive: what the rig sends, against the config. ``ok`` False names what differs.
-    ``record``: the frames also to this log (the conformance checks read it)."""
+    ``record``: the frames also to this log (the conformance checks read it). The
+    listener runs with the real-time settings of the experiments: one the machine stalls
+    loses frames from its socket's buffer, and a gap in the recording would be blamed on
+    the rig."""
     codec = proto.Codec()
     ts, rpm = params.ddm.sample_period_s, params.ddm.speed_rpm
     t_shaft: list[float] = []
     speeds: list[float] = []
     frames: dict[str, int] = {}
     rejected: dict[str, int] = {}
-    rig_status = 0
-    logger = can.Logger(str(record)) if record is not None else None
-    with open_bus(bus_spec) as bus:
-        end = time.monotonic() + seconds
-        while (left := end - time.monotonic()) > 0:
-            m = bus.recv(timeout=min(left, 0.1))
-            if m is None:
-                continue
+    status = [0]   # RIG_STATUS frames
+
+    def take() -> None:
+        logger = can.Logger(str(record)) if record is not None else None
+        try:
+            with open_bus(bus_spec) as bus:
+                end = time.monotonic() + seconds
+                while (left := end - time.monotonic()) > 0:
+                    m = bus.recv(timeout=min(left, 0.1))
+                    if m is None:
+                        continue
+                    if logger is not None:
+                        logger.on_message_received(m)
+                    if m.is_error_frame:
+                        continue
+                    try:
+                        d = codec.decode(m)
+                    except proto.FrameError as exc:
+                        rejected[exc.kind] = rejected.get(exc.kind, 0) + 1
+                        continue
+                    frames[d.name] = frames.get(d.name, 0) + 1
+                    if d.frame_id == proto.SHAFT:
+                        t_shaft.append(m.timestamp)
+                        speeds.append(float(d.signals["ShaftSpeed"]))
+                    elif d.frame_id == proto.RIG_STATUS:
+                        status[0] += 1
+        finally:
             if logger is not None:
-                logger.on_message_received(m)
-            if m.is_error_frame:
-                continue
-            try:
-                d = codec.decode(m)
-            except proto.FrameError as exc:
-                rejected[exc.kind] = rejected.get(exc.kind, 0) + 1
-                continue
-            frames[d.name] = frames.get(d.name, 0) + 1
-            if d.frame_id == proto.SHAFT:
-                t_shaft.append(m.timestamp)
-                speeds.append(float(d.signals["ShaftSpeed"]))
-            elif d.frame_id == proto.RIG_STATUS:
-                rig_status += 1
-    if logger is not None:
-        logger.stop()
+                logger.stop()
+
+    in_realtime_thread(take)
+    rig_status = status[0]
     problems = []
     period = float(np.median(np.diff(t_shaft))) if len(t_shaft) > 10 else math.nan
     speed_rpm = float(np.median(speeds)) if speeds else math.nan
