@@ -26,29 +26,40 @@ log = logging.getLogger(__name__)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.with_floor and (args.timing_floor or args.lockstep or args.fault):
+        raise UsageError("--with-floor judges a real-time run of the law against a floor "
+                         "run: not with --timing-floor, --lockstep or --fault")
     if args.fault and args.timing_floor:
         raise UsageError("--timing-floor times the loop without its law; a fault run needs "
                          "the law (its recovery is what it measures): drop one")
     if args.fault:
         return _faults(args)
+    from ddhcd_rt.ops.harness import CpuBurner
     from ddhcd_rt.ops.loopback import loopback, summary_lines, verdict
 
     on_tty = not args.json and sys.stderr.isatty()
-    from ddhcd_rt.ops.harness import CpuBurner
-
+    rig = {k: getattr(args, k) for k in ("sensors", "seed", "specimen", "chamber_fault")}
+    wire = ("--wire-time", str(args.bitrate)) if args.bitrate else ()
+    health = ("--no-health",) if args.no_health else ()
     with CpuBurner(args.stress) as burner:
         out = loopback(bus=args.bus, duration_s=args.duration or 10.0,
                        reference=args.reference, lockstep=args.lockstep,
                        gains_path=args.gains, config=args.config, offline=not args.no_offline,
-                       extra_rig_args=(("--wire-time", str(args.bitrate)) if args.bitrate
-                                       else ()),
-                       extra_ctl_args=((("--record", args.record) if args.record else ())
-                                       + (("--no-health",) if args.no_health else ())),
+                       extra_rig_args=wire,
+                       extra_ctl_args=(("--record", args.record) if args.record else ())
+                       + health,
                        shape=args.shape, timing_floor=args.timing_floor,
                        watch=(lambda bus: _Progress(bus, args.duration or 10.0))
-                       if on_tty else None,
-                       rig={k: getattr(args, k) for k in ("sensors", "seed", "specimen",
-                                                          "chamber_fault")})
+                       if on_tty else None, rig=rig)
+        if args.with_floor:   # the same run without the law, right after it
+            from ddhcd_rt.ops.loopbench import with_floor
+
+            floor = loopback(bus=args.bus, duration_s=args.duration or 10.0,
+                             reference=args.reference, gains_path=args.gains,
+                             config=args.config, offline=False, extra_rig_args=wire,
+                             extra_ctl_args=health, shape=args.shape, timing_floor=True,
+                             rig=rig)
+            out = with_floor(out, floor)
     if burner is not None:
         out["stress"] = burner
     if args.record:
@@ -178,6 +189,10 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="the controller leaves its law out and commands every sample idle: "
                         "the timing figures are then the floor this machine and bus give "
                         "any control law (no tracking, no offline run)")
+    p.add_argument("--with-floor", action="store_true",
+                   help="then the same run with --timing-floor: the timing targets become "
+                        "the ratios law/floor of ddhcd bench --loop, judged with the "
+                        "tracking ones")
     p.add_argument("--no-health", action="store_true",
                    help="the controller without its chamber health monitor (its time "
                         "compared)")

@@ -250,7 +250,11 @@ _TARGET_TEXT = {"idled_samples": ("idled samples", "", 0),
                 "command_latency_p99_us": ("command latency p99", " us", 0),
                 "controller_time_p99_us": ("controller time p99", " us", 0),
                 "rms_vs_offline": ("RMS against offline", " %", 1),
-                "false_detections": ("chambers declared failed that had no fault", "", 0)}
+                "false_detections": ("chambers declared failed that had no fault", "", 0),
+                # against a floor run (``--with-floor``, ``ops.loopbench.with_floor``)
+                "controller_time_ratio_p50": ("controller time p50 / floor", "", 2),
+                "controller_time_ratio_p99": ("controller time p99 / floor", "", 2),
+                "command_latency_ratio_p99": ("command latency p99 / floor", "", 2)}
 
 
 def verdict(out: dict[str, Any]) -> tuple[str, int]:

@@ -17,7 +17,7 @@ import statistics
 from collections.abc import Callable
 from typing import Any
 
-from ddhcd_rt.ops.loopback import MISSED_TARGET_EXIT, STEAL_NOTE, loopback
+from ddhcd_rt.ops.loopback import MISSED_TARGET_EXIT, STEAL_NOTE, TIMING_TARGETS, loopback
 from ddhcd_rt.runtime.summary import during_stream
 
 #: each ratio (law / floor) and the run figure it divides: (section, percentile)
@@ -137,3 +137,23 @@ def verdict(res: dict[str, Any]) -> tuple[str, int]:
     if missed:
         return "MISSED: " + "; ".join(missed) + tail, MISSED_TARGET_EXIT
     return "OK: " + ", ".join(f"{n} {v:.2f}" for n, v in res["ratios"].items()) + tail, 0
+
+
+def with_floor(out: dict[str, Any], floor: dict[str, Any]) -> dict[str, Any]:
+    """A real-time loopback's result (``loopback.judge``d) judged against a floor run of
+    the same sitting (``ddhcd loopback --with-floor``): the absolute timing targets give
+    way to the ratios' (``TARGETS``), which count towards the exit code with the tracking
+    ones; the floor run's figures are under ``floor``, the ratios under ``ratios``. A
+    floor that did not work gives no ratio (their targets then unjudged)."""
+    floor_f = run_figures(floor)
+    ratios = pair_ratios(run_figures(out), floor_f) if floor_f["worked"] else {
+        n: math.nan for n in RATIOS}
+    out["floor"], out["ratios"] = floor_f, ratios
+    targets = {n: t for n, t in out.get("targets", {}).items() if n not in TIMING_TARGETS}
+    for name, limit in TARGETS.items():
+        v = ratios[name]
+        targets[name] = {"value": v, "target": limit, "met": None if math.isnan(v) else v <= limit}
+    out["targets"] = targets
+    out["targets_missed"] = [n for n, t in targets.items() if t["met"] is False]
+    out["ok"] = out["worked"] and not out["targets_missed"]
+    return out

@@ -90,3 +90,42 @@ def test_a_floor_without_a_figure_gives_no_ratio_not_a_crash():
     r = loopbench.pair_ratios(law, floor)
     assert math.isnan(r["controller_time_ratio_p50"]) and r["controller_time_ratio_p99"] == 3.0
     assert math.isnan(r["command_latency_ratio_p99"])
+
+
+def _judged(law_x, floor_worked=True):
+    """A loopback's result as ``loopback.judge`` makes it, and a floor run beside it."""
+    from ddhcd_rt.ops.loopback import judge
+
+    runs = FakeRuns(law_x=law_x, drift=(1.0,))
+    out = runs(duration_s=1.0, timing_floor=False, offline=True)
+    out.update({"mode": "realtime", "offline_rms_position_error_m": 1e-4,
+                "false_detections": []})
+    floor = runs(duration_s=1.0, timing_floor=True, offline=False)
+    floor["worked"] = floor_worked
+    return judge(out), floor
+
+
+def test_with_a_floor_the_ratios_replace_the_absolute_timing_targets():
+    from ddhcd_rt.ops.loopback import TIMING_TARGETS, verdict
+
+    out, floor = _judged(law_x=2.0)
+    # alone: the absolute timing targets missed are this machine's, the exit code 0
+    assert set(out["targets_missed"]) == set(TIMING_TARGETS) and verdict(out)[1] == 0
+    res = loopbench.with_floor(out, floor)
+    assert not set(TIMING_TARGETS) & set(res["targets"])
+    assert res["ratios"]["controller_time_ratio_p99"] == pytest.approx(2.0)
+    assert res["floor"]["timing_floor"] and res["targets"]["idled_samples"]["met"]
+    text, code = verdict(res)
+    assert code == MISSED_TARGET_EXIT and not res["ok"]
+    assert "controller time p50 / floor 2.00 > 1.30" in text
+
+
+def test_with_a_floor_as_costly_as_the_law_the_run_is_ok_and_a_dead_floor_judges_nothing():
+    from ddhcd_rt.ops.loopback import verdict
+
+    out, floor = _judged(law_x=1.05)
+    assert verdict(loopbench.with_floor(out, floor)) == ("OK: worked and met its targets", 0)
+    out, floor = _judged(law_x=2.0, floor_worked=False)
+    res = loopbench.with_floor(out, floor)
+    assert all(math.isnan(v) for v in res["ratios"].values())
+    assert res["targets"]["controller_time_ratio_p50"]["met"] is None and res["ok"]
