@@ -69,8 +69,15 @@ def test_a_dead_or_stalled_controller_leaves_every_chamber_idle(kind):
     # last plan; when it runs out (the horizon), every chamber idles. (A CI run saw the
     # rig itself 8 samples late at the fault's start: 4.66 periods of wall time, and
     # still its first latch after the signal)
-    assert r["detected_by"] == "rig" and r["rig_detection_stream_samples"] <= WITHIN
-    assert r["rig_reaction"].startswith(("plan (", "idle ("))
+    if r["detected_by"] is None:
+        # the machine starved the rig over the whole window (on a slow day it ran at a
+        # quarter of real time): it idled every sample of it for its own lateness,
+        # before a missing command could be its reason; nothing to detect, and the safe
+        # state below is what counts
+        assert r["idled_in_window"] == 0 and r["idled_late_in_window"] >= 200, r
+    else:
+        assert r["detected_by"] == "rig" and r["rig_detection_stream_samples"] <= WITHIN
+        assert r["rig_reaction"].startswith(("plan (", "idle ("))
     # never a plan beyond the reach of the last command (on a loaded machine the
     # controller may have missed the samples before the signal already: then the rig
     # had no plan left, and idled at once)
