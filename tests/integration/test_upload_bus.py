@@ -28,6 +28,10 @@ from ddhcd_rt.runtime.swap import GainSwaps
 from ddhcd_rt.wire import gain_transfer as gp
 from ddhcd_rt.wire.bus import open_bus
 
+#: the node here has no rig: no samples and no deadlines, nothing in real time; what
+#: paces the uploads is the service's own transfer (it may run beside another test)
+pytestmark = pytest.mark.offline
+
 DEFAULT = json.loads(default_gains_path().read_text())
 DOWNLOAD = bytes([gp.SID_DOWNLOAD])
 
