@@ -223,7 +223,9 @@ def test_a_chamber_fault_is_declared_and_isolated_in_run():
     r = _run("chamber")
     assert r["start_sample"] >= 1500
     assert r["detected_by"] == "controller", r["timeline_ms"]
-    assert [(e["bank"], e["index"]) for e in r["chambers_failed"]] == [("piston", 3)]
+    assert [(e["bank"], e["index"]) for e in r["chambers_failed"]] == [("piston", 3)], {
+        k: r[k] for k in ("chambers_failed", "health_skipped", "holds", "applied",
+                          "steal_share", "wall_s")}
     # within its window (2 s): 3 strokes offline; in real time on a loaded machine the
     # monitor gives up samples the loop needs, each a stroke's length it does not judge
     # (a CI-like run: 214 samples; alone: 50)

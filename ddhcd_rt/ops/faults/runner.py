@@ -431,6 +431,9 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: ControllerS
         else round(cs.max_position_error_m * 1e3, 3),
         "recovered": recovered, "end_state": end_state,
         "chambers_failed": cs.chambers_failed,
+        # what the chamber health monitor had to judge from: the samples it gave up (the
+        # loop behind) and the controller's time then; a starved run's figures
+        "health_skipped": cs.health_skipped, "steal_share": cs.steal_share,
         "run_samples_after_window": after, "resyncs": cs.resyncs,
         "holds": cs.holds, "resumes": cs.resumes,
         # bumpless: the first command of each return to RUN (|u| of the fractions, 0..1)
