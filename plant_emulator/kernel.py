@@ -374,6 +374,13 @@ def advance(mech, chf, chi, chp, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, 
     for i in range(n):
         cos_off[i] = math.cos(TWO_PI * i / n)
         sin_off[i] = math.sin(TWO_PI * i / n)
+    # each valve's travel per step at its chamber's own travel time (chp is constant over
+    # a call: a fault starts between calls, Plant.advance_steps), divided once here
+    ds_valve = np.empty((2, n, 2))
+    for b in range(2):
+        for i in range(n):
+            ds_valve[b, i, 0] = dt / chp[b, i, CH_TSL]
+            ds_valve[b, i, 1] = dt / chp[b, i, CH_TSH]
     step = step0
     for it_step in range(n_steps):
         theta_prev = P[P_THETA0] + dtheta * step
@@ -390,7 +397,7 @@ def advance(mech, chf, chi, chp, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, 
                     d = LDIR if w == 0 else HDIR
                     # an active movement, and every movement in the paper model, takes the
                     # chamber's own travel time
-                    ds = dt / (chp[b, i, CH_TSL] if w == 0 else chp[b, i, CH_TSH])
+                    ds = ds_valve[b, i, w]
                     if chi[b, i, d] < 0:
                         chf[b, i, k] = max(0.0, chf[b, i, k] - ds)
                     elif not poppet or chi[b, i, d] == REOPENING:
