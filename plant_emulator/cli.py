@@ -23,6 +23,7 @@ from ddhcd_rt.config.args import (
     nonneg_int,
     out_file,
     positive_float,
+    positive_int,
 )
 from ddhcd_rt.config.params import load_params
 
@@ -115,7 +116,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     params = load_params(args.config)
     _print(bench(params, model_seconds=args.seconds, reference_seconds=args.reference_seconds,
-                 quiet=args.json),
+                 quiet=args.json, repeats=args.repeats),
            args.json)
     return 0
 
@@ -187,6 +188,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seconds", type=positive_float, default=3.0,
                    help="model seconds for the rate")
     b.add_argument("--reference-seconds", type=positive_float, default=0.2)
+    b.add_argument("--repeats", type=positive_int, default=5, metavar="N",
+                   help="runs of --seconds on fresh plants; the rate is their median "
+                        "(default 5)")
     b.add_argument("--json", action="store_true")
     _add_config(b)
     b.set_defaults(func=cmd_bench)

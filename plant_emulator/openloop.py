@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import statistics
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -169,21 +171,25 @@ def alternating_decisions(k: int, period_samples: int = 125) -> tuple[int, int]:
 
 
 def bench(params: Params, model_seconds: float = 3.0, reference_seconds: float = 0.2,
-          quiet: bool = False) -> dict[str, float]:
-    """Measure the fixed-step plant against wall time and against the reference solver
-    (a progress bar on a terminal for the reference's run, the long one; none with
-    ``quiet``)."""
+          quiet: bool = False, repeats: int = 5) -> dict[str, Any]:
+    """Measure the fixed-step plant against wall time (``repeats`` runs of
+    ``model_seconds`` on fresh plants: their median, and each) and against the reference
+    solver over ``reference_seconds`` (a progress bar on a terminal for the reference's
+    run, the long one; none with ``quiet``)."""
     from plant_emulator.stiff_reference import ReferenceSolver
 
-    pl = Plant(params)
-    pl.advance_samples(1)  # load the compiled kernel outside the timing
-    pl.reset()
-    n = round(model_seconds / pl.sample_period_s)
-    t0 = time.perf_counter()
-    for k in range(n):
-        pl.apply_sample_decisions(k + 1, *alternating_decisions(k + 1))
-        pl.advance_samples(1)
-    wall = time.perf_counter() - t0
+    Plant(params).advance_samples(1)  # load the compiled kernel outside the timing
+    factors, walls = [], []
+    for _ in range(repeats):
+        pl = Plant(params)
+        n = round(model_seconds / pl.sample_period_s)
+        t0 = time.perf_counter()
+        for k in range(n):
+            pl.apply_sample_decisions(k + 1, *alternating_decisions(k + 1))
+            pl.advance_samples(1)
+        walls.append(time.perf_counter() - t0)
+        factors.append(n * pl.sample_period_s / walls[-1])
+    wall = statistics.median(walls)
     strokes = pl.totals()["pump_strokes"] + pl.totals()["motor_strokes"]
     # the same short run through both integrators
     nr = round(reference_seconds / pl.sample_period_s)
@@ -213,7 +219,8 @@ def bench(params: Params, model_seconds: float = 3.0, reference_seconds: float =
         "model_seconds": n * pl.sample_period_s,
         "wall_seconds": wall,
         "strokes": strokes,
-        "realtime_factor": n * pl.sample_period_s / wall,
+        "realtime_factor": statistics.median(factors),
+        "realtime_factors": factors,
         "reference_model_seconds": model_ref,
         "reference_wall_seconds": ref_wall,
         "reference_realtime_factor": model_ref / ref_wall,

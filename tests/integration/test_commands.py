@@ -33,6 +33,26 @@ VCAN = Path(__file__).resolve().parents[1] / "vcan"
 
 
 
+def test_plant_bench_gives_the_median_of_its_runs_and_the_reference_beside():
+    """``plant-emulator bench --repeats 3 --json``: three fresh plants' rates and their
+    median, the stiff reference's run of the same decisions with its figures, and the
+    fixed-step stroke volumes within 5e-3 of the reference's."""
+    import statistics
+
+    r = subprocess.run([sys.executable, "-m", "plant_emulator.cli", "bench", "--seconds",
+                        "0.5", "--reference-seconds", "0.04", "--repeats", "3", "--json"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    b = json.loads(r.stdout)
+    assert len(b["realtime_factors"]) == 3 and min(b["realtime_factors"]) > 0
+    assert b["realtime_factor"] == statistics.median(b["realtime_factors"])
+    assert b["reference_segments"] > 0 and b["strokes"] > 100
+    # the reference is the slow one, by orders of magnitude, in the same run
+    assert b["speedup_vs_reference"] > 10
+    assert b["reference_realtime_factor"] < b["fixed_step_realtime_factor_same_run"]
+    assert 0 < b["stroke_volume_error"] < 5e-3
+
+
 def test_ddhcd_energy_cli_writes_the_report(tmp_path):
     """``ddhcd energy --json --out DIR`` in a fresh process: the table, the files."""
     out = tmp_path / "energy"
