@@ -10,7 +10,6 @@ import math
 import tempfile
 import threading
 import time
-from collections import Counter
 from collections.abc import Callable
 from contextlib import AbstractContextManager
 from pathlib import Path
@@ -21,7 +20,7 @@ from ddhcd_rt.control.gains import load
 from ddhcd_rt.control.guard import false_detections
 from ddhcd_rt.core.rt import cpu_ticks, steal_share
 from ddhcd_rt.ops.harness import Nodes, controller_cpu_polls, finish, resolve_gains
-from ddhcd_rt.runtime.summary import ControllerSummary, during_stream
+from ddhcd_rt.runtime.summary import ControllerSummary, holds_during_stream
 from ddhcd_rt.wire.bus import default_bus
 from ddhcd_rt.wire.protocol import Codec, bus_load
 
@@ -341,9 +340,7 @@ def summary_lines(out: dict[str, Any]) -> list[str]:
     add(f"{'latency':10s} command {_us(out.get('command_latency_us'))}; controller "
         f"{_us(out.get('controller_compute_us'))}"
         + (f"; health monitor after it {_us(health)}" if health.get("n") else ""))
-    holds = Counter(why for state, why in
-                    during_stream(out.get("controller", {}).get("transitions", []))
-                    if state == "HOLD")
+    holds = holds_during_stream(out.get("controller", {}).get("transitions", []))
     add(f"{'holds':10s} {_counts(holds)}")
     failed = out.get("chambers_failed") or []
     spec = out.get("specimen") or {}

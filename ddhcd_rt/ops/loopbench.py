@@ -18,7 +18,7 @@ from collections.abc import Callable
 from typing import Any
 
 from ddhcd_rt.ops.loopback import MISSED_TARGET_EXIT, STEAL_NOTE, TIMING_TARGETS, loopback
-from ddhcd_rt.runtime.summary import during_stream
+from ddhcd_rt.runtime.summary import holds_during_stream
 
 #: each ratio (law / floor) and the run figure it divides: (section, percentile)
 RATIOS: dict[str, tuple[str, str]] = {
@@ -45,20 +45,10 @@ def run_figures(out: dict[str, Any]) -> dict[str, Any]:
             "controller_compute_us": pct("controller_compute_us"),
             "command_latency_us": pct("command_latency_us"),
             "rig_lateness_p99_us": (out.get("rig_lateness_us") or {}).get("p99"),
-            "holds": _holds(out), "steal_share": out.get("steal_share"),
+            "holds": holds_during_stream((out.get("controller") or {}).get("transitions", [])),
+            "steal_share": out.get("steal_share"),
             "rms_position_error_m": out.get("rms_position_error_m"),
             "wall_s": out.get("wall_s")}
-
-
-def _holds(out: dict[str, Any]) -> dict[str, int]:
-    """HOLDs of the run by reason while the rig's stream ran (``during_stream``: the
-    timeout at the stream's end and the shutdown are not the run's)."""
-    counts: dict[str, int] = {}
-    rows = [tuple(tr) for tr in (out.get("controller") or {}).get("transitions", [])]
-    for state, why in during_stream(rows):
-        if state.startswith("HOLD"):
-            counts[why] = counts.get(why, 0) + 1
-    return counts
 
 
 def pair_ratios(law: dict[str, Any], floor: dict[str, Any]) -> dict[str, float]:

@@ -6,6 +6,7 @@ so a reader never silently misses a figure."""
 from __future__ import annotations
 
 import dataclasses
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -97,3 +98,8 @@ def during_stream(transitions: list[TransitionRow]) -> list[tuple[str, str]]:
     if during and during[-1][1] == "sample_timeout":
         during.pop()
     return during
+
+
+def holds_during_stream(transitions: list[TransitionRow]) -> dict[str, int]:
+    """A controller's HOLDs while the rig's stream ran (``during_stream``), by reason."""
+    return dict(Counter(why for st, why in during_stream(transitions) if st == "HOLD"))

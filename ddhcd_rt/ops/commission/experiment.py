@@ -56,10 +56,11 @@ def _run_node(node: Any, out: dict[str, Any]) -> None:
     out["summary"] = node.run()
 
 
-def in_realtime_thread(fn: Callable[[], T]) -> T:
+def in_realtime_thread(fn: Callable[[], T], name: str) -> T:
     """``fn()`` in a thread of its own with the real-time settings asked for: a listener
     that must keep up with the rig's stream (stalled, it loses frames from its socket's
-    buffer, and the recording is then not the rig's); its result or its exception."""
+    buffer, and the recording is then not the rig's); its result or its exception.
+    ``name``: the thread's."""
     out: dict[str, Any] = {}
 
     def body() -> None:
@@ -69,7 +70,7 @@ def in_realtime_thread(fn: Callable[[], T]) -> T:
         except BaseException as exc:   # handed to the caller's thread
             out["error"] = exc
 
-    th = threading.Thread(target=body, name="commission-listen", daemon=True)
+    th = threading.Thread(target=body, name=name, daemon=True)
     th.start()
     th.join()
     if "error" in out:

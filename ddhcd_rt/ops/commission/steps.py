@@ -74,7 +74,7 @@ def listen(params: Params, bus_spec: str, seconds: float = 2.0,
             if logger is not None:
                 logger.stop()
 
-    in_realtime_thread(take)
+    in_realtime_thread(take, "commission-listen")
     rig_status = status[0]
     problems = []
     period = float(np.median(np.diff(t_shaft))) if len(t_shaft) > 10 else math.nan
