@@ -522,8 +522,9 @@ class ReferenceSolver:
             ev.direction = 1.0  # type: ignore[attr-defined]
             g0 = ev(t, y)
             # a segment starts with the step the last one had reached (the step before
-            # its last, which the segment's end cut short): Radau's own first step, chosen
-            # from nothing, is far shorter and costs two evaluations more
+            # its last, which the segment's end cut short; of a segment of two steps, its
+            # last): Radau's own first step, chosen from nothing, is far shorter and costs
+            # two evaluations more
             first = min(h_last, t_next - t) if h_last else None
             sol = solve_ivp(self._rhs, (t, t_next), y, method="Radau", rtol=self.rtol,
                             atol=self.atol, jac=self._jac, events=ev if g0 > -np.inf else None,
