@@ -187,8 +187,10 @@ class RigNode(Node):
     def status_signals(self) -> dict[str, Any]:
         s = self.stats
         state = "RUN" if self._k - self._last_ok < self.status_every else "NO_COMMANDS"
-        return {"State": proto.RIG_STATE[state], "LateCommands": s.late,
-                "MissingCommands": s.missing, "BadCommands": s.bad}
+        # the counters held at their 16-bit fields (a starved or idle rig misses 500
+        # commands a second); the INFO groups and the summary keep the full counts
+        return {"State": proto.RIG_STATE[state], **self.codec.saturate(self.status_id, {
+            "LateCommands": s.late, "MissingCommands": s.missing, "BadCommands": s.bad})}
 
     def info_signals(self, mux: int) -> dict[str, Any]:
         s = self.stats

@@ -188,9 +188,13 @@ class ControllerNode(Node):
         self._cmd(k, idle, idle)
 
     def status_signals(self) -> dict[str, Any]:
+        # the counters held at their 16-bit fields (a flood of foreign frames outgrows
+        # one within minutes); the INFO groups and the summary keep the full counts
         return {"State": int(self.state), "Reason": int(self.reason),
-                "GainsId": int(self.ctl.g.id[:2], 16), "Rejected": self.rx.total_rejected,
-                "DeadlineMisses": self.sup.deadline_misses}
+                "GainsId": int(self.ctl.g.id[:2], 16),
+                **self.codec.saturate(self.status_id, {
+                    "Rejected": self.rx.total_rejected,
+                    "DeadlineMisses": self.sup.deadline_misses})}
 
     def info_signals(self, mux: int) -> dict[str, Any]:
         if mux == 0:

@@ -85,3 +85,33 @@ def test_both_nodes_send_their_rejections_by_class(params, gains, fake_bus):
         assert got == dict(want), who
     node.bus.shutdown()
     rig.bus.shutdown()
+
+
+def test_heartbeats_hold_counters_that_outgrew_their_field(params, gains, fake_bus):
+    """A flood of foreign frames (the controller) or an hour without commands (the rig)
+    outgrows a heartbeat's 16-bit counter: the frame reads the field's maximum, the INFO
+    groups the full count, and neither node stops on an encode error."""
+    from ddhcd_rt.runtime.node import ControllerNode
+    from ddhcd_rt.runtime.service import make_controller
+    from plant_emulator.rig import RigNode
+
+    node = ControllerNode(make_controller(params, gains, None), fake_bus(), hil=params.hil,
+                          sample_period_s=params.ddm.sample_period_s)
+    rig = RigNode(params, fake_bus(), realtime=False, duration_s=0.01)
+    node.rx.rejected["foreign_id"] = 70_000
+    node.sup.deadline_misses = 12
+    rig.stats.missing, rig.stats.late = 65_548, 3
+    node.heartbeat()
+    rig.heartbeat()
+    c = P.Codec()
+    hb = c.decode(node.bus.sent[-1]).signals
+    assert (hb["Rejected"], hb["DeadlineMisses"]) == (65535, 12)
+    rb = c.decode(rig.bus.sent[-1]).signals
+    assert (rb["MissingCommands"], rb["LateCommands"], rb["BadCommands"]) == (65535, 3, 0)
+    info = {}
+    for _ in range(rig.info_groups):
+        d = c.decode(rig.info_frame())
+        info.update(d.signals)
+    assert info["MissingCommands"] == 65_548
+    node.bus.shutdown()
+    rig.bus.shutdown()
