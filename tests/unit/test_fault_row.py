@@ -216,3 +216,27 @@ def test_the_gain_log_count_sees_every_module_of_the_gain_service():
         assert isinstance(mod.log, logging.Logger)
         assert GAIN_LOG.search(f"{name}: a line"), name
     assert not GAIN_LOG.search("ddhcd_rt.runtime.node: a line")
+
+
+@pytest.mark.parametrize("shafts_since_end, after, done", [
+    (100, None, False),     # the window just closed, the controller not yet in RUN
+    (100, 300, True),       # back in RUN for RECOVERY_S of samples: a normal end
+    (100, 200, False),      # back, not for long enough yet
+    (30_000, 200, True),    # back now and then only, GIVE_UP_S since the window: ends
+    (30_000, None, True),   # never back: ends as well
+])
+def test_a_run_after_its_window_ends_on_recovery_or_after_give_up(shafts_since_end, after,
+                                                                  done):
+    """The run's end rule (the rig is then stopped): a controller held again and again on
+    a starved machine, in RUN only now and then, must not keep the run going to the rig's
+    own limit (once 40 s, till a counter outgrew its field)."""
+    from types import SimpleNamespace
+
+    from ddhcd_rt.ops.faults.runner import GIVE_UP_S, RECOVERY_S, _enough
+
+    assert RECOVERY_S / TS == 250 and GIVE_UP_S / TS == 30_000
+    gw = SimpleNamespace(t_start=1.0, ended=True, shafts_at_end=1000,
+                         shafts=1000 + shafts_since_end, samples_after_recovery=after)
+    assert _enough(gw, 2.0, TS) is done
+    gw.ended = False       # the window still open: never
+    assert _enough(gw, 2.0, TS) is False

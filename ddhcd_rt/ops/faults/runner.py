@@ -198,16 +198,18 @@ GIVE_UP_S = 60.0   # s of samples after which a window that never opened, or a c
 
 def _enough(gw: Gateway, duration_s: float, ts: float) -> bool:
     """Whether the run may end: the rig's samples of ``duration_s`` seen, the window over
-    and the controller back in RUN for ``RECOVERY_S`` since; or ``GIVE_UP_S`` of samples
-    with the window never opened, or after it closed without the controller in RUN."""
+    and the controller back in RUN for ``RECOVERY_S`` of samples since; or ``GIVE_UP_S``
+    of samples with the window never opened, or since it closed without that much RUN
+    (a controller back now and then, held again each time, on a starved machine: the row
+    then says not recovered rather than the run going on to the rig's own limit)."""
     if gw.t_start is None:
         return gw.shafts * ts >= duration_s + GIVE_UP_S
     if not gw.ended:
         return False
+    if (gw.shafts - gw.shafts_at_end) * ts >= GIVE_UP_S:
+        return True
     after = gw.samples_after_recovery
-    if after is None:
-        return (gw.shafts - gw.shafts_at_end) * ts >= GIVE_UP_S
-    return gw.shafts * ts >= duration_s and after * ts >= RECOVERY_S
+    return after is not None and gw.shafts * ts >= duration_s and after * ts >= RECOVERY_S
 
 
 #: what each link of a sample's way may take (s), beyond the fault's own hold: the rig's
