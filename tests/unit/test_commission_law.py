@@ -310,6 +310,35 @@ def test_the_latch_verdict_needs_the_plans_ages_then_idle(params):
     assert _failed(latch_verdict(late, k0, runs, h, length)) == []
 
 
+def test_a_late_command_that_reaches_the_rig_during_a_run_gives_the_newest_plan(params):
+    """The tool's command before a run came late, after its own sample's cut but before
+    a later one's: the rig keeps it for its plan (the latch rule), so from then on the
+    newest plan is that command's, aged from its sample. Conforming (a slow day's
+    commissioning saw it); going back to an older plan, or idling while the newest plan
+    still covers the sample, is not."""
+    from ddhcd_rt.ops.commission.conformance import latch_verdict
+
+    h, runs, length, k0, good = _conforming_echo(params)
+    i0, n = runs[2]                    # h - 1 withheld
+    assert n >= 3
+    k = k0 + i0
+    on_time = dict(good)
+    on_time[k - 1] = ("planned", 1)    # the command of k - 1 missed its own sample ...
+    for j in range(n):                 # ... and reached the rig before the cut of k
+        on_time[k + j] = ("planned", 1 + j)
+    assert _failed(latch_verdict(on_time, k0, runs, h, length)) == []
+    mid = dict(on_time)                # ... or only before the cut of k + 1
+    mid[k] = ("planned", 2)
+    assert _failed(latch_verdict(mid, k0, runs, h, length)) == []
+    older = dict(on_time)              # back to the plan of k - 2: not the newest
+    older[k + 1] = ("planned", 3)
+    idles = dict(on_time)              # idle while the plan of k - 1 covers k + n - 1
+    idles[k + n - 1] = ("idled", 0)
+    for bad in (older, idles):
+        failed = _failed(latch_verdict(bad, k0, runs, h, length))
+        assert len(failed) == 1 and failed[0].startswith(f"{n} command(s) withheld")
+
+
 def test_a_command_not_applied_fresh_must_be_counted_by_the_rig(params):
     from ddhcd_rt.ops.commission.conformance import latch_verdict
 
@@ -384,3 +413,15 @@ def test_the_excitation_is_smooth_visits_each_point_and_stays_asked_for(params):
         assert mid.std() > 1e5 and np.abs(mid).max() <= 6e5 + 1e-6
     with pytest.raises(ValueError, match="fade in and out"):
         Excitation(0.1, (0.1,), 2 * RAMP_S)
+
+
+def test_a_failed_conformance_says_what_the_rig_did():
+    from ddhcd_rt.ops.commission.run import _stopped
+
+    res = {"ok": False, "failed": ["5 command(s) withheld"], "checks": [
+        {"check": "every frame decodes", "pass": True, "seen": "0 rejected"},
+        {"check": "5 command(s) withheld", "pass": False,
+         "seen": "planned 1, idled 0 (want planned 2, idled 0)"}]}
+    why = _stopped("conformance", res)
+    assert "5 command(s) withheld (seen: planned 1, idled 0 (want" in why
+    assert "every frame decodes" not in why

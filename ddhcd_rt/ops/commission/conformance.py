@@ -165,9 +165,10 @@ def latch_checks(params: Params, bus_spec: str, out: Path, limits: Limits,
 
 def _after(prev: tuple[str, int] | None, n: int, h: int) -> list[tuple[str, int]] | None:
     """What the latch rule applies at ``n`` samples without a command after one the rig
-    applied as ``prev``: the newest plan, one sample older each time, while one covers
-    the sample (ages under ``h``), then idle. A run after a sample that was itself on a
-    plan (a command of this tool that came late: the machine's) starts from that age."""
+    applied as ``prev`` when no late command arrives meanwhile: the newest plan, one
+    sample older each time, while one covers the sample (ages under ``h``), then idle. A
+    run after a sample that was itself on a plan (a command of this tool that came late:
+    the machine's) starts from that age."""
     if prev is None:
         return None
     src, age = prev
@@ -175,6 +176,35 @@ def _after(prev: tuple[str, int] | None, n: int, h: int) -> list[tuple[str, int]
         return [("idled", 0)] * n
     base = 0 if src == "fresh" else age
     return [("planned", base + j + 1) if base + j + 1 < h else ("idled", 0) for j in range(n)]
+
+
+def _run_conforms(prev: tuple[str, int] | None, seen: list[tuple[str, int] | None],
+                  k_first: int, h: int, sent: set[int]) -> bool:
+    """Whether the rig's echo ``seen`` of the withheld samples from ``k_first`` on keeps
+    the latch rule after it applied ``prev`` at the sample before: each sample from the
+    newest plan that had reached the rig, aged by its distance, while one covers it; idle
+    only when the plan it was on ran out. The newest plan is the last one applied unless
+    a command of this tool that came late (sent, in ``sent``, for a sample before the
+    run, and kept for its plan as the rule says) reached the rig meanwhile: its plan is
+    then the newest, never an older one. With the sample before the run applied fresh
+    this is exactly ``_after``."""
+    if prev is None:
+        return False
+    # the plan the rig was on (its command's sample), None if it was on none
+    src: int | None = {"fresh": k_first - 1, "planned": k_first - 1 - prev[1]}.get(prev[0])
+    for j, e in enumerate(seen):
+        k = k_first + j
+        if e is None:
+            return False
+        if e[0] == "planned":
+            c = k - e[1]
+            if not (1 <= e[1] < h and c < k_first and c in sent
+                    and (src is None or c >= src)):
+                return False
+            src = c
+        elif e[0] != "idled" or (src is not None and k - src < h):
+            return False
+    return True
 
 
 def latch_verdict(echo: dict[int, tuple[str, int]], k0: int, runs: list[tuple[int, int]],
@@ -186,14 +216,13 @@ def latch_verdict(echo: dict[int, tuple[str, int]], k0: int, runs: list[tuple[in
     times and the rig's RIG_STATUS counters (time, late, missing), the check that every
     sent command it did not apply fresh it counted as late or missing."""
     withhold = {i0 + j for i0, n in runs for j in range(n)}
+    sent_all = {k0 + i for i in range(length) if i not in withhold}
     res = []
     for i0, n in runs:
-        want = _after(echo.get(k0 + i0 - 1), n, h)
+        prev = echo.get(k0 + i0 - 1)
+        want = _after(prev, n, h)
         seen = [echo.get(k0 + i0 + j) for j in range(n)]
-        # an idled sample's age is not defined: only its source counts
-        ok = want is not None and all(
-            s is not None and s[0] == w[0] and (w[0] == "idled" or s[1] == w[1])
-            for s, w in zip(seen, want, strict=True))
+        ok = _run_conforms(prev, seen, k0 + i0, h, sent_all)
         res.append(_check(f"{n} command(s) withheld: the newest plan, aged by one a sample"
                           + (", then idle" if n >= h else ""),
                           ok, ", ".join(f"{s[0]} {s[1]}" if s else "nothing" for s in seen)

@@ -39,7 +39,8 @@ def _stopped(name: str, res: dict[str, Any]) -> str | None:
     if name == "listen" and not res["ok"]:
         return "the rig on the bus is not the config's: " + "; ".join(res["problems"])
     if name == "conformance" and not res["ok"]:
-        return "conformance: the rig's firmware fails " + "; ".join(res["failed"])
+        return "conformance: the rig's firmware fails " + "; ".join(
+            f"{c['check']} (seen: {c['seen']})" for c in res["checks"] if not c["pass"])
     if res.get("trip"):
         return (f"{name}: stopped at a limit: {res['trip']} (all chambers idle; the "
                 "recording is kept)")
