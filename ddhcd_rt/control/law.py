@@ -15,18 +15,45 @@ x_d.
 
 from __future__ import annotations
 
+import importlib
 import math
 from collections.abc import Callable
+from types import ModuleType
 from typing import NamedTuple
 
 import numpy as np
 
 from ddhcd_rt.control.gains import GainSet
 from ddhcd_rt.control.references import as_trajectory
+from ddhcd_rt.core.errors import ConfigError
 from ddhcd_rt.core.timing import IDLE, MOTOR, PUMP, decision_chamber, motor_slot
 
 #: the servo form's bumpless start/switch: its bias decays with this many samples (0.1 s)
 BUMP_SAMPLES = 50
+
+#: the compiled law's interface version (``_lawcore.c``'s LAWCORE_ABI); a module of
+#: another is not used
+LAWCORE_ABI = 1
+#: rows of the ring of per-sample values the compiled law reads (more than any plan)
+RING = 64
+LAWS = ("auto", "compiled", "python")
+
+
+def load_compiled(name: str = "ddhcd_rt.control._lawcore") -> tuple[ModuleType | None, str]:
+    """The compiled law's module and why it is (not) used: built by pip at install
+    (setup.py); absent (no compiler then), unloadable (another build's, corrupt) or of
+    another interface, the pure-Python law runs and the reason says so. Never raises."""
+    try:
+        mod = importlib.import_module(name)
+    except Exception as exc:   # ImportError, or what a broken module's init raised
+        return None, f"no compiled law ({type(exc).__name__}: {exc})"
+    abi = getattr(mod, "ABI", None)
+    if abi != LAWCORE_ABI or not hasattr(mod, "Core"):
+        return None, f"the compiled law {name} is of interface {abi}, not {LAWCORE_ABI}"
+    return mod, f"compiled ({getattr(mod, '__file__', name)})"
+
+
+_LAWCORE, LAWCORE_WHY = load_compiled()
 
 
 class Sample(NamedTuple):
@@ -100,8 +127,19 @@ class Controller:
 
     def __init__(self, gains: GainSet, n_chambers: int, reference, p_rod_ref_pa: float,
                  sample_period_s: float,
-                 rod_reference: Callable[[float], tuple[float, float]] | None = None
-                 ) -> None:
+                 rod_reference: Callable[[float], tuple[float, float]] | None = None,
+                 law: str = "auto", compiled: ModuleType | None = None) -> None:
+        if law not in LAWS:
+            raise ConfigError(f"law {law!r}: one of {', '.join(LAWS)}")
+        mod = compiled if compiled is not None else _LAWCORE
+        if law == "compiled" and mod is None:
+            raise ConfigError(f"law 'compiled': {LAWCORE_WHY} (law 'auto' runs the "
+                              "pure-Python law then)")
+        #: the compiled law's module (None: the pure-Python law runs), and which runs
+        self._lawcore = mod if law != "python" else None
+        self.law = "compiled" if self._lawcore is not None else "python"
+        self.law_why = ("the pure-Python law, asked for" if law == "python" else
+                        LAWCORE_WHY if compiled is None else "compiled (given)")
         self.n = n_chambers
         self.ref = as_trajectory(reference)
         self.p_rod_ref = p_rod_ref_pa
@@ -181,6 +219,32 @@ class Controller:
             self._Kt = self._K[:, :n_t].copy()
         self._io = n_p + 2                                     # w(k+1) in M's output
         self._bq = (gains.Bp[:, 0] * gains.taps_p[0], gains.Bp[:, 1] * gains.taps_r[0])
+        # the compiled law's ring of per-sample values (r, c0 + b0, c1 + b1, p_r*) by k
+        self._kt = np.full(RING, -1, dtype=np.int64)
+        self._kv = np.zeros((RING, 4))
+        self._build_core()
+
+    def _build_core(self) -> None:
+        """The compiled law's object for the loaded gain set, on this controller's ring."""
+        self._cc = None
+        if self._lawcore is not None:
+            self._cc = self._lawcore.Core(
+                np.ascontiguousarray(self._M), self._kt, self._kv, self._n_p, self._io,
+                self._iy, self._iv, self._ixi, self._iub, self._nm[0], self._nm[1],
+                self._nm[3], self.ff is not None)
+
+    def __getstate__(self) -> dict:
+        """A copy (``copy.deepcopy``, pickle) leaves the compiled law's module and object
+        out: ``__setstate__`` builds its own on the copy's ring."""
+        state = self.__dict__.copy()
+        state["_lawcore"] = state["_cc"] = None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        if self.law == "compiled":
+            self._lawcore = _LAWCORE
+            self._build_core()
 
     def isolate(self, bank: int, chamber: int, on: bool = True) -> None:
         """Never ask ``chamber`` of ``bank`` to stroke again (``on``), or again (not
@@ -282,6 +346,8 @@ class Controller:
         self.k = -1                        # the sample of the last step
         self.hist0 = (IDLE, IDLE)          # ubar latched at that sample, as assumed
         self._bump = (0, 0.0, 0.0)         # the servo form's decaying start bias
+        if self._cc is not None:
+            self._kt.fill(-1)
         if sample is not None:
             x = [sample.pressure_piston_pa, sample.pressure_rod_pa, 0.0, sample.position_m]
             # at rest the accumulators sit at their line pressures
@@ -310,6 +376,8 @@ class Controller:
         few N without its integral states holding the difference."""
         b = u_then - self._law_at(k)
         self._bump = (k, float(b[0]), float(b[1]))
+        if self._cc is not None:
+            self._kt.fill(-1)   # the compiled law's rows carry the bias: computed again
 
     def _integral_for(self, u: np.ndarray) -> np.ndarray:
         """The paper's law: integral states that make its fractions ``u`` at the present
@@ -378,13 +446,17 @@ class Controller:
             return self._refuse(s, "non_finite")
         ub0, ub1, u0, u1 = got
         k1 = s.k + 1
-        return Decisions(k1, decision_chamber(k1, self.n, ub0), ub0,
-                         decision_chamber(k1, self.n, ub1), ub1, u0, u1)
+        # decision_chamber, inline (the pump slot, or the motor slot for motor and idle)
+        n = self.n
+        return Decisions(k1, (-k1 - n // 2) % n if ub0 == PUMP else (-k1) % n, ub0,
+                         (-k1 - n // 2) % n if ub1 == PUMP else (-k1) % n, ub1, u0, u1)
 
     def _core(self, k: int, p_pa: float, pr_pa: float, x_m: float
               ) -> tuple[int, int, float, float] | None:
         """One step of the law on the measurement of sample k: (ubar(k+1) per bank, u(k)
         per bank), or None for a non-finite value (nothing changed then)."""
+        if self._cc is not None:
+            return self._core_compiled(k, p_pa, pr_pa, x_m)
         r = self.ref(k * self.ts)
         isfinite = math.isfinite
         if not (isfinite(p_pa) and isfinite(pr_pa) and isfinite(x_m) and isfinite(r)):
@@ -437,6 +509,50 @@ class Controller:
         self.k = k
         return ub0, ub1, u0, u1
 
+    def _row(self, k: int) -> None:
+        """The compiled law's row of sample k: what its step needs that depends on k
+        alone (the reference, the offset with the start bias, the rod's reference)."""
+        if self.ff is not None:
+            c = self.offset(k)
+            b0, b1 = self._bump_at(k)
+            c0, c1 = float(c[0]) + b0, float(c[1]) + b1
+        else:
+            c0 = c1 = 0.0
+        i = k % RING
+        self._kv[i] = (self.ref(k * self.ts), c0, c1, self.rod_reference_pa(k))
+        self._kt[i] = k
+
+    def _core_compiled(self, k: int, p_pa: float, pr_pa: float, x_m: float
+                       ) -> tuple[int, int, float, float] | None:
+        """``_core`` by the compiled law (the same arithmetic; ``_lawcore.c``)."""
+        xp = self.xp   # written in place (a plan of the Python path keeps a copy)
+        m0, m1 = self.limit
+        while True:
+            got = self._cc.step(self.w, xp, k, p_pa, pr_pa, x_m, m0, m1)
+            if got is None or type(got) is tuple:
+                break
+            self._row(got)   # a row not computed ahead: now
+        if got is None:
+            return None
+        ub0, ub1, u0, u1, sat, h0, h1, r = got
+        self.saturated += sat
+        if self.isolated[0] or self.isolated[1]:
+            # a decision on an isolated chamber's slot idles; v keeps it for the next slot
+            w, iub = self.w, self._iub
+            if ub0 != IDLE and self._blocked(0, k + 1, ub0):
+                ub0 = IDLE
+                w[iub] = IDLE
+                self.skipped += 1
+            if ub1 != IDLE and self._blocked(1, k + 1, ub1):
+                ub1 = IDLE
+                w[iub + 1] = IDLE
+                self.skipped += 1
+        self.hist0 = (h0, h1)
+        self.u = [u0, u1]
+        self.r = r
+        self.k = k
+        return ub0, ub1, u0, u1
+
     def prefetch(self, k_until: int) -> None:
         """Off the critical path (after the command is out): what the steps up to the one
         of sample ``k_until`` need that depends on k alone, the servo form's offsets
@@ -444,6 +560,12 @@ class Controller:
         the plan's time when the plan computes it: docs/protocol.md); the ones before the
         present sample are dropped. Nothing else changes: ``offset`` is a function of
         k."""
+        if self._cc is not None and self._started:
+            kt = self._kt
+            for j in range(self.k + 1, k_until + 1):
+                if kt[j % RING] != j:
+                    self._row(j)
+            return
         if self.ff is None or not self._started:
             return
         cache = self._ccache
@@ -471,7 +593,15 @@ class Controller:
         with the command, the rig falls back to it when a command comes late."""
         if horizon <= 1 or not self._started:
             return []
-        snap = (self.w.copy(), self.xp, self.u, self.r, self.saturated, self.k, self.hist0,
+        if self._cc is not None and not (self.isolated[0] or self.isolated[1]):
+            m0, m1 = self.limit
+            while True:
+                got = self._cc.plan(self.w, self.k, horizon - 1, m0, m1)
+                if type(got) is list:
+                    return got
+                self._row(got)
+        snap = (self.w.copy(), self.xp.copy(), self.u, self.r, self.saturated, self.k,
+                self.hist0,
                 self.skipped)
         out = []
         core, nm0, nm1, nm3 = self._core, self._nm[0], self._nm[1], self._nm[3]

@@ -31,17 +31,20 @@ LOCKSTEP_TIMEOUT_S = 2.0  # s: a lock-step rig integrates between samples, at it
 
 
 def make_controller(params: Params, gains: GainSet, reference: str | None,
-                    shape: bool = False) -> Controller:
+                    shape: bool = False, law: str = "auto") -> Controller:
     """The control law for ``reference`` (a name or CSV; None: the config's), which must
     ask no more flow than the banks deliver, or with ``shape`` is played slower until it
-    does (``feedforward.fit_reference``; a refusal is a ConfigError naming the limit)."""
+    does (``feedforward.fit_reference``; a refusal is a ConfigError naming the limit).
+    ``law``: "auto" (the compiled law where it was built, else the pure-Python one),
+    "compiled" or "python" (``control.law.Controller``)."""
     ref, fit = fit_reference(params, position_reference(params, reference), shape)
     if fit["time_scale"] != 1.0:
         log.warning("reference shaped: played %.3f times as fast (it asked %.2f of a bank's "
                     "flow)", fit["time_scale"], max(fit["demand"]["piston"],
                                                     fit["demand"]["rod"]))
     return Controller(gains, params.ddm.chambers_per_bank, ref,
-                      params.control.rod_pressure_reference_pa, params.ddm.sample_period_s)
+                      params.control.rod_pressure_reference_pa, params.ddm.sample_period_s,
+                      law=law)
 
 
 def startup_gains(params: Params, state_dir: str | Path | None, gains_file: str | None
