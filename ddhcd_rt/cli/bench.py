@@ -40,6 +40,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         # the law alone, step and plan, each timed once a sample
         out["law"] = nodebench.law_time(params, g, args.steps)
+        if out["law"]["law"] == "compiled":   # and the reference it stands in for
+            out["law_python"] = nodebench.law_time(params, g, args.steps, law="python")
+            p99 = out["law"]["step_plan_us"]["p99"]
+            out["targets"] = {"compiled_step_plan_p99_us": {
+                "value": p99, "target": nodebench.LAW_TARGET_US,
+                "met": p99 <= nodebench.LAW_TARGET_US}}
         # the node's own time, last frame in -> command out, in process (no sockets):
         # back to back, and with a sleep between samples as the real loop has
         out["node_us"] = {
@@ -67,6 +73,7 @@ def _loop(args: argparse.Namespace) -> int:
         res = loopbench.loop_bench(
             args.pairs, args.duration, bus=args.bus, config=args.config,
             gains_path=args.gains,
+            extra_ctl_args=("--law", args.law) if args.law else (),
             tick=(lambda what: bar.update(1)) if bar is not None else None)
     if bar is not None:
         bar.close()
@@ -109,5 +116,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                       help="default: as ddhcd loopback")
     loop.add_argument("--gains", default=None, metavar="GAINS.json",
                       help="default: the shipped gains for the default parameters")
+    loop.add_argument("--law", choices=("auto", "compiled", "python"), default=None,
+                      help="the controller's law in the law's runs (ddhcd run --law)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run)

@@ -40,14 +40,16 @@ def run(args: argparse.Namespace) -> int:
     on_tty = not args.json and sys.stderr.isatty()
     rig = {k: getattr(args, k) for k in ("sensors", "seed", "specimen", "chamber_fault")}
     wire = ("--wire-time", str(args.bitrate)) if args.bitrate else ()
-    health = ("--no-health",) if args.no_health else ()
+    ctl_args = ("--no-health",) if args.no_health else ()
+    if args.law:
+        ctl_args = (*ctl_args, "--law", args.law)
     with CpuBurner(args.stress) as burner:
         out = loopback(bus=args.bus, duration_s=args.duration or 10.0,
                        reference=args.reference, lockstep=args.lockstep,
                        gains_path=args.gains, config=args.config, offline=not args.no_offline,
                        extra_rig_args=wire,
                        extra_ctl_args=(("--record", args.record) if args.record else ())
-                       + health,
+                       + ctl_args,
                        shape=args.shape, timing_floor=args.timing_floor,
                        watch=(lambda bus: _Progress(bus, args.duration or 10.0))
                        if on_tty else None, rig=rig)
@@ -57,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
             floor = loopback(bus=args.bus, duration_s=args.duration or 10.0,
                              reference=args.reference, gains_path=args.gains,
                              config=args.config, offline=False, extra_rig_args=wire,
-                             extra_ctl_args=health, shape=args.shape, timing_floor=True,
+                             extra_ctl_args=ctl_args, shape=args.shape, timing_floor=True,
                              rig=rig)
             out = with_floor(out, floor)
     if burner is not None:
@@ -193,6 +195,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="then the same run with --timing-floor: the timing targets become "
                         "the ratios law/floor of ddhcd bench --loop, judged with the "
                         "tracking ones")
+    p.add_argument("--law", choices=("auto", "compiled", "python"), default=None,
+                   help="the controller's control law (ddhcd run --law; the JSON's 'law' "
+                        "says which ran)")
     p.add_argument("--no-health", action="store_true",
                    help="the controller without its chamber health monitor (its time "
                         "compared)")

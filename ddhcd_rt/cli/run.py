@@ -46,8 +46,10 @@ def run(args: argparse.Namespace) -> int:
     params = load_params(_pick(args.config, settings, "config"))
     gains, source, store = startup_gains(params, state_dir(args.state_dir, settings),
                                          _pick(args.gains, settings, "gains"))
+    law = _pick(args.law, settings, "law", "auto")
     ctl = make_controller(params, gains, _pick(args.reference, settings, "reference"),
-                          args.shape)
+                          args.shape, law=law)
+    log.info("law: %s", ctl.law_why)
     notify, wd_interval = notifier()
     prio, cpu = _pick(args.rt_priority, settings, "rt_priority", 0), _pick(args.cpu, settings,
                                                                           "cpu")
@@ -118,6 +120,10 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                         "but keeps asking them to stroke (for comparison)")
     p.add_argument("--no-health", action="store_true",
                    help="no chamber health monitor at all (the loop's time without it)")
+    p.add_argument("--law", choices=("auto", "compiled", "python"), default=None,
+                   help="the control law: compiled (built by pip at install), python (the "
+                        "reference), or auto (default: compiled where it was built); the "
+                        "log and the summary say which ran")
     p.add_argument("--timing-floor", action="store_true",
                    help="a diagnostic: leave the control law out and command every sample "
                         "idle (the load holds); the controller's time and the command "

@@ -157,6 +157,7 @@ def report(rs: dict[str, Any], cs: ControllerSummary, *, bus: str, why: str, loc
     }
     floor = cs.timing_floor
     out["timing_floor"] = floor
+    out["law"] = cs.law
     out["worked"] = (rig_exit == 0 and controller_exit == 0 and rs["samples"] > 0
                      and cs.samples_run > 0
                      and (floor or cs.rms_position_error_m is not None))
@@ -312,7 +313,8 @@ def summary_lines(out: dict[str, Any]) -> list[str]:
     first = out.get("first_run_sample")
     add(f"{'run':10s} {out['duration_s']:g} s {out['mode']}, {out['samples']} samples of "
         f"the rig" + (f", the law from sample {first}" if first is not None else
-                      ", the law never ran"))
+                      ", the law never ran")
+        + (f" ({out['law']})" if out.get("law") and not out.get("timing_floor") else ""))
     a = out.get("applied", {})
     served = [f"fresh {a.get('fresh', 0)}", f"planned {a.get('planned', 0)}",
               f"idled {a.get('idled', 0)}"]

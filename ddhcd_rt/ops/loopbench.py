@@ -40,7 +40,8 @@ def run_figures(out: dict[str, Any]) -> dict[str, Any]:
         d = out.get(section) or {}
         return {"p50": d.get("p50"), "p99": d.get("p99")}
 
-    return {"timing_floor": bool(out.get("timing_floor")), "worked": bool(out["worked"]),
+    return {"timing_floor": bool(out.get("timing_floor")), "law": out.get("law"),
+            "worked": bool(out["worked"]),
             "samples": out.get("samples", 0), "idled_samples": out.get("deadline_misses", 0),
             "controller_compute_us": pct("controller_compute_us"),
             "command_latency_us": pct("command_latency_us"),

@@ -112,11 +112,17 @@ def profile(params: Params, gains: GainSet, samples: int = 5000, top: int = 25) 
     return buf.getvalue()
 
 
-def law_time(params: Params, gains: GainSet, samples: int = 20000) -> dict[str, Any]:
-    """The law alone: step and plan (the horizon of the config), p50/p99 (us)."""
+#: the compiled law's step and plan together, p99 in process (us): issue #27's target
+LAW_TARGET_US = 10.0
+
+
+def law_time(params: Params, gains: GainSet, samples: int = 20000,
+             law: str = "auto") -> dict[str, Any]:
+    """The law alone (``law``: as ``ddhcd run --law``): step and plan (the horizon of the
+    config), and the two together, p50/p99 (us); which law it was."""
     from ddhcd_rt.control.law import Sample
 
-    ctl = make_controller(params, gains, None)
+    ctl = make_controller(params, gains, None, law=law)
     rng = np.random.default_rng(1)
     base = np.array([46.8e5, 30e5, 0.1])
     noise = rng.normal(0, 1, (samples, 3)) * np.array([0.2e5, 0.2e5, 1e-4])
@@ -132,5 +138,6 @@ def law_time(params: Params, gains: GainSet, samples: int = 20000) -> dict[str, 
         ctl.prefetch(k + 1 + h)  # after the command, as the node does: not the law's time
         step[k], plan[k] = (t1 - t0) / 1e3, (t2 - t1) / 1e3
     warm = min(500, samples // 10)  # the first steps warm the caches: not counted
-    return {"samples": samples - warm, "step_us": percentiles(step[warm:]),
-            "plan_us": percentiles(plan[warm:]), "horizon": h}
+    return {"law": ctl.law, "samples": samples - warm, "step_us": percentiles(step[warm:]),
+            "plan_us": percentiles(plan[warm:]),
+            "step_plan_us": percentiles(step[warm:] + plan[warm:]), "horizon": h}

@@ -528,7 +528,8 @@ class ControllerNode(Node):
             gain_switches=list(self.swaps.switches),
             gain_service=self.service.info() if self.service is not None else None,
             plan_horizon=self.hil.plan_horizon, spins=b.spins,
-            timing_floor=self.timing_floor, watchdog_pings=self.watchdog.pings,
+            timing_floor=self.timing_floor, law=self.ctl.law,
+            watchdog_pings=self.watchdog.pings,
             chambers_failed=self.health.failed if self.health is not None else [],
             health=self.health.mode if self.health is not None else "off",
             chamber_fractions=(self.health.health.fractions() if self.health is not None

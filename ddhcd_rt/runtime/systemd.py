@@ -32,6 +32,7 @@ SETTINGS: dict[str, tuple[type | tuple[type, ...], str]] = {
     "rt_priority": (int, "SCHED_FIFO priority of the loop (0: leave the scheduler alone)"),
     "cpu": (int, "CPU to pin the loop to"),
     "cpu_latency_us": (int, "CPU wake-up latency limit while the loop runs (PM QoS; 0: poll)"),
+    "law": (str, "the control law: auto, compiled or python"),
 }
 
 
@@ -57,6 +58,8 @@ def read_settings(etc: str | Path | None) -> dict[str, Any]:
             raise ConfigError(f"{path}: {k} must be {typ.__name__} ({what}), got {v!r}")
         if k in ("rt_priority", "cpu", "cpu_latency_us") and v < 0:
             raise ConfigError(f"{path}: {k} must be >= 0 ({what}), got {v!r}")
+        if k == "law" and v not in ("auto", "compiled", "python"):
+            raise ConfigError(f"{path}: law must be auto, compiled or python, got {v!r}")
         if k == "cpu" and v >= (os.cpu_count() or 1):
             raise ConfigError(f"{path}: cpu {v}: this machine has CPUs "
                               f"0..{(os.cpu_count() or 1) - 1}")

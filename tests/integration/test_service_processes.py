@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from ddhcd_rt.control import law as law_module
 from ddhcd_rt.control.gains import default_gains_path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -46,7 +47,11 @@ def test_sched_fifo_and_mlock_work_under_the_units_system_call_filter(tmp_path, 
                        timeout=300)
     assert p.returncode == 0, p.stderr
     assert grants in p.stderr, p.stderr
-    assert json.loads((tmp_path / "s.json").read_text())["node"] in ("controller", "rig")
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["node"] in ("controller", "rig")
+    if summary["node"] == "controller" and law_module._LAWCORE is not None:
+        # the compiled law loads under MemoryDenyWriteExecute=yes (no JIT), and says so
+        assert "law: compiled (" in p.stderr and summary["law"] == "compiled", p.stderr
     udp = subprocess.run([sys.executable, str(SANDBOX), unit, "--", sys.executable, "-c",
                           "import socket; socket.socket(socket.AF_INET, socket.SOCK_DGRAM)"],
                          capture_output=True, text=True, timeout=60)
