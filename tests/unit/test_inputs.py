@@ -116,6 +116,13 @@ def test_a_negative_latency_in_controller_toml_is_refused(tmp_path, capsys):
     assert rc == 2 and "cpu_latency_us must be >= 0" in err, err
 
 
+def test_an_unknown_law_in_controller_toml_is_refused(tmp_path, capsys):
+    (tmp_path / "controller.toml").write_text('law = "fast"\n')
+    rc, err = _cli(["run", "--bus", "virtual:x", "--gains", str(default_gains_path()),
+                    "--etc", str(tmp_path), "--duration", "0.1"], capsys)
+    assert rc == 2 and "law must be auto, compiled or python, got 'fast'" in err, err
+
+
 @pytest.mark.parametrize("suffix, head", [(".blf", b""), (".blf", b"LOGG"), (".mf4", b"")])
 def test_plot_of_a_corrupt_log_is_one_line(tmp_path, capsys, suffix, head):
     pytest.importorskip("matplotlib")
