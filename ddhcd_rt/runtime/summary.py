@@ -50,7 +50,7 @@ class ControllerSummary:
     plan_horizon: int = 0
     spins: int = 0                            # polls that found nothing (poll mode)
     timing_floor: bool = False                # the law left out (a diagnostic run)
-    law: str = "python"                       # which law ran: "compiled" or "python"
+    law: str = "python"                       # which law ran: compiled, python, scripted
     watchdog_pings: int = 0
     bus: str | None = None                    # the bus it ran on (``ddhcd run``)
     # the chamber health monitor: the chambers declared failed ({bank, index, sample,

@@ -131,6 +131,7 @@ class ScriptedLaw:
         self.ts = params.ddm.sample_period_s
         self.schedule, self.length, self.limits = schedule, length, limits
         self.g = _Stand()
+        self.law = "scripted"   # what the node's summary says ran (no control law)
         self.r = math.nan
         self.p_rod_ref = math.nan
         self.u = [0.0, 0.0]
