@@ -415,12 +415,14 @@ def test_gain_upload_over_socketcan(tmp_path):
 
 def test_commission_listens_and_measures_the_sensors_over_socketcan(tmp_path):
     """``ddhcd commission`` (listen, sensors) against the emulator on vcan0, both on a
-    config with a tenth of the shaft speed and a ten times coarser kernel step (20 ms
-    samples of 100 steps, a tenth of the default's work a second: the guest is some 14
+    config with a twentieth of the shaft speed and a ten times coarser kernel step (40 ms
+    samples of 200 steps, a tenth of the default's work a second: the guest is some 14
     times slower than real time, and these steps run in real time; a slower shaft alone
-    kept the work a second, and the guest's rig took 53 ms a sample)."""
+    kept the work a second, and the guest's rig took 53 ms a sample). At 20 ms samples
+    the plans' 120 ms did not bridge the guest's stalls on a slow day of the host (the
+    rig idled, the controller held on rig_idled in all three attempts); 40 ms give 240."""
     cfg = tmp_path / "slow.toml"
-    cfg.write_text("[ddm]\nspeed_rpm = 150\n\n[simulation]\nstep_s = 2.0e-4\n")
+    cfg.write_text("[ddm]\nspeed_rpm = 75\n\n[simulation]\nstep_s = 2.0e-4\n")
     rig, ready = spawn_ready([sys.executable, "-m", "plant_emulator.cli", "run", "--bus", BUS,
                               "--config", str(cfg), "--duration", "600"], timeout_s=900)
     try:
@@ -435,8 +437,8 @@ def test_commission_listens_and_measures_the_sensors_over_socketcan(tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     rep = json.loads(p.stdout)
     lis, sen = rep["steps"]["listen"], rep["steps"]["sensors"]
-    assert lis["ok"] and lis["shaft_rpm"] == pytest.approx(150, rel=0.02)
-    assert lis["sample_period_ms"] == pytest.approx(20.0, rel=0.1)
+    assert lis["ok"] and lis["shaft_rpm"] == pytest.approx(75, rel=0.02)
+    assert lis["sample_period_ms"] == pytest.approx(40.0, rel=0.1)
     assert sen["samples"] >= 100 and sen["trip"] is None
     for bank in ("piston", "rod"):   # the default sensors' 0.2 bar
         assert 0.1 < sen["pressure_noise_bar"][bank] < 0.3
