@@ -197,7 +197,10 @@ def judge(out: dict[str, Any]) -> dict[str, Any]:
     targets = {}
     for name, limit in TARGETS.items():
         v = figures[name]
-        met = v <= limit if not (isinstance(v, float) and math.isnan(v)) else None
+        # a figure the run could not give (no command timed on a starved run: None, a
+        # ratio without an offline run: NaN) is neither met nor missed
+        missing = v is None or (isinstance(v, float) and math.isnan(v))
+        met = None if missing else v <= limit
         targets[name] = {"value": v, "target": limit, "met": met}
     out["targets"] = targets
     out["targets_missed"] = [n for n, t in targets.items() if t["met"] is False]
@@ -295,7 +298,7 @@ def verdict(out: dict[str, Any]) -> tuple[str, int]:
 
 
 def _us(d: dict[str, float] | None) -> str:
-    if not d or d.get("p50") is None:
+    if not d or d.get("p50") is None or d.get("p99") is None:
         return "-"
     return f"p50 {d['p50']:.0f} us, p99 {d['p99']:.0f} us"
 

@@ -139,3 +139,15 @@ def test_a_healthy_chamber_declared_failed_misses_a_target_and_is_named():
     assert code == MISSED_TARGET_EXIT and "had no fault 1 > 0" in text
     body = "\n".join(summary_lines(out))
     assert "piston:4 failed at 4.20 s" in body and "specimen seed 3" in body
+
+
+def test_a_figure_the_run_could_not_give_is_neither_met_nor_missed():
+    """A starved slow-day run timed no command (its latency percentiles None): the judge
+    says so instead of stopping ``ddhcd loopback`` with a TypeError."""
+    out = _run(latency_p99=None)
+    t = out["targets"]["command_latency_p99_us"]
+    assert t["value"] is None and t["met"] is None
+    assert "command_latency_p99_us" not in out["targets_missed"]
+    text, code = verdict(out)
+    assert code in (0, MISSED_TARGET_EXIT)
+    assert summary_lines(out)[0].startswith("verdict")
