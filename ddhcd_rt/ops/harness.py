@@ -94,7 +94,10 @@ class Nodes:
         # each log line with its module (the fault runner counts the gain service's)
         self.env = dict(os.environ, PYTHONUNBUFFERED="1", **{LOG_NAMES_ENV: "1"})
         self.startup_timeout_s = startup_timeout_s
-        self.ctl_cmd = [sys.executable, "-m", "ddhcd_rt.cli", "run", "--bus", ctl_bus,
+        # -P: the working directory not first on sys.path, so that a node started from a
+        # source checkout runs the installed package (with its compiled law), not the
+        # checkout's tree beside it
+        self.ctl_cmd = [sys.executable, "-P", "-m", "ddhcd_rt.cli", "run", "--bus", ctl_bus,
                         "--gains", str(gains), "--summary", str(tmp / "ctl.json"),
                         "--end-after-silence", str(end_after_silence_s),
                         "--duration", str(ctl_limit_s), *common, *ref,
@@ -104,7 +107,7 @@ class Nodes:
                         # machine's /etc/ddhcd/gain.key (ddhcd run's default)
                         *([] if "--key" in extra_ctl_args else ["--key", NO_KEY]),
                         *extra_ctl_args]
-        self.rig_cmd = [sys.executable, "-m", "plant_emulator.cli", "run", "--bus", rig_bus,
+        self.rig_cmd = [sys.executable, "-P", "-m", "plant_emulator.cli", "run", "--bus", rig_bus,
                         "--lockstep" if lockstep else "--realtime",
                         "--summary", str(tmp / "rig.json"), *common,
                         *rt_args(lockstep, cpu=RIG_CPU), *extra_rig_args]

@@ -129,6 +129,11 @@ def test_foreign_frames_and_wrong_sample_are_rejected(params, gains, fake_bus):
 def test_two_processes_over_udp_multicast_lockstep(params):
     out = loopback(duration_s=2.0, lockstep=True)
     assert out["ok"], out.get("stderr")
+    # the controller process ran the law this installation has (the compiled one where
+    # pip built it: the process imports the installed package, not a checkout beside it)
+    from ddhcd_rt.control import law as law_module
+
+    assert out["law"] == ("compiled" if law_module._LAWCORE is not None else "python")
     assert out["bus"].startswith("udp_multicast:") or out["bus"].startswith("socketcan:")
     assert out["samples"] == 1000 and out["missing_commands"] == 0
     assert out["rejected_frames"] == {"controller": {}, "rig": {}}

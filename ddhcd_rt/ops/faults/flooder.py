@@ -20,7 +20,7 @@ from ddhcd_rt.wire.bus import open_bus
 
 def start_flooder(bus: str, frame_id: int, hz: float, seconds: float, random_data: bool,
                   seed: int) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "ddhcd_rt.ops.faults.flooder", bus,
+    return subprocess.Popen([sys.executable, "-P", "-m", "ddhcd_rt.ops.faults.flooder", bus,
                              str(frame_id), str(hz), str(seconds), "1" if random_data else "0",
                              str(seed)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             text=True)
