@@ -10,6 +10,7 @@ import logging
 import time
 
 from ddhcd_rt.config.args import (
+    LAWS,
     bus_spec,
     positive_float,
     positive_int,
@@ -116,7 +117,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                       help="default: as ddhcd loopback")
     loop.add_argument("--gains", default=None, metavar="GAINS.json",
                       help="default: the shipped gains for the default parameters")
-    loop.add_argument("--law", choices=("auto", "compiled", "python"), default=None,
+    loop.add_argument("--law", choices=LAWS, default=None,
                       help="the controller's law in the law's runs (ddhcd run --law)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run)

@@ -12,6 +12,7 @@ import threading
 import time
 
 from ddhcd_rt.config.args import (
+    LAWS,
     add_rig_options,
     add_wire_time,
     bus_spec,
@@ -195,7 +196,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="then the same run with --timing-floor: the timing targets become "
                         "the ratios law/floor of ddhcd bench --loop, judged with the "
                         "tracking ones")
-    p.add_argument("--law", choices=("auto", "compiled", "python"), default=None,
+    p.add_argument("--law", choices=LAWS, default=None,
                    help="the controller's control law (ddhcd run --law; the JSON's 'law' "
                         "says which ran)")
     p.add_argument("--no-health", action="store_true",

@@ -6,6 +6,7 @@ import argparse
 import logging
 
 from ddhcd_rt.config.args import (
+    LAWS,
     add_ready_fd,
     bus_spec,
     cpu_index,
@@ -120,7 +121,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                         "but keeps asking them to stroke (for comparison)")
     p.add_argument("--no-health", action="store_true",
                    help="no chamber health monitor at all (the loop's time without it)")
-    p.add_argument("--law", choices=("auto", "compiled", "python"), default=None,
+    p.add_argument("--law", choices=LAWS, default=None,
                    help="the control law: compiled (built by pip at install), python (the "
                         "reference), or auto (default: compiled where it was built); the "
                         "log and the summary say which ran")

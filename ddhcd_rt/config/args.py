@@ -18,6 +18,10 @@ from typing import Any
 
 from ddhcd_rt.core.errors import DdhcdError
 
+#: the control laws a controller can be asked for (``control.law.Controller``): numpy-
+#: free here, for the argument parsers and controller.toml
+LAWS = ("auto", "compiled", "python")
+
 # optional dependencies -> the extra that installs them
 OPTIONAL = {"control": "design", "matplotlib": "design", "foxglove": "live",
             "distributed": "sweep", "dask": "sweep", "asammdf": "mf4"}

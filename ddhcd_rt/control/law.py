@@ -23,6 +23,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ddhcd_rt.config.args import LAWS
 from ddhcd_rt.control.gains import GainSet
 from ddhcd_rt.control.references import as_trajectory
 from ddhcd_rt.core.errors import ConfigError
@@ -36,7 +37,6 @@ BUMP_SAMPLES = 50
 LAWCORE_ABI = 1
 #: rows of the ring of per-sample values the compiled law reads (more than any plan)
 RING = 64
-LAWS = ("auto", "compiled", "python")
 
 
 def load_compiled(name: str = "ddhcd_rt.control._lawcore") -> tuple[ModuleType | None, str]:

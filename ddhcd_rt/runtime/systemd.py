@@ -16,6 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from ddhcd_rt.config.args import LAWS
 from ddhcd_rt.config.params import ConfigError
 from ddhcd_rt.control.references import NAMES as REFERENCE_NAMES
 from ddhcd_rt.core.paths import DEFAULT_KEY, NO_KEY
@@ -58,8 +59,9 @@ def read_settings(etc: str | Path | None) -> dict[str, Any]:
             raise ConfigError(f"{path}: {k} must be {typ.__name__} ({what}), got {v!r}")
         if k in ("rt_priority", "cpu", "cpu_latency_us") and v < 0:
             raise ConfigError(f"{path}: {k} must be >= 0 ({what}), got {v!r}")
-        if k == "law" and v not in ("auto", "compiled", "python"):
-            raise ConfigError(f"{path}: law must be auto, compiled or python, got {v!r}")
+        if k == "law" and v not in LAWS:
+            raise ConfigError(f"{path}: law must be {', '.join(LAWS[:-1])} or {LAWS[-1]}, "
+                              f"got {v!r}")
         if k == "cpu" and v >= (os.cpu_count() or 1):
             raise ConfigError(f"{path}: cpu {v}: this machine has CPUs "
                               f"0..{(os.cpu_count() or 1) - 1}")
