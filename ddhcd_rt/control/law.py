@@ -446,10 +446,8 @@ class Controller:
             return self._refuse(s, "non_finite")
         ub0, ub1, u0, u1 = got
         k1 = s.k + 1
-        # decision_chamber, inline (the pump slot, or the motor slot for motor and idle)
-        n = self.n
-        return Decisions(k1, (-k1 - n // 2) % n if ub0 == PUMP else (-k1) % n, ub0,
-                         (-k1 - n // 2) % n if ub1 == PUMP else (-k1) % n, ub1, u0, u1)
+        return Decisions(k1, decision_chamber(k1, self.n, ub0), ub0,
+                         decision_chamber(k1, self.n, ub1), ub1, u0, u1)
 
     def _core(self, k: int, p_pa: float, pr_pa: float, x_m: float
               ) -> tuple[int, int, float, float] | None:
