@@ -9,7 +9,8 @@ socketcan:CHANNEL`` and ``--bus udp_multicast:GROUP`` (the syntax stays python-c
 - ``ddhcd_udp_multicast``: python-can's udp_multicast bus with what a CAN controller
   has and the plain bus lacks: a kernel acceptance filter by id (``wire.udpfilter``:
   a frame for another node is dropped before this socket queues it; python-can's check
-  by id stays behind it), a 4 MiB receive buffer, IP_MULTICAST_ALL off, and a datagram
+  by id stays behind it), a 4 MiB receive buffer, IP_MULTICAST_ALL off (and what the
+  socket queued before it was: other groups' frames, dropped), and a datagram
   that is not a frame raised as ``MalformedFrame`` (one rejected frame), not as the
   error a bus that is down raises.
 """
@@ -60,6 +61,21 @@ class FilteredUdpMulticastBus(UdpMulticastBus):
         # hear each other
         sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
         self._apply_filters(self._filters)  # BusABC set them before the socket existed
+        #: datagrams queued before the options above were set, dropped unread: between
+        #: python-can's bind and IP_MULTICAST_ALL off the socket took every group's
+        #: frames on its port (another bus's, stale by the time this one reads them)
+        self.dropped_at_open = self._drain()
+
+    def _drain(self) -> int:
+        """Drop what waits in the socket's receive queue now; how many datagrams."""
+        sock, n = self._socket, 0
+        while sock is not None:
+            try:
+                sock.recv(65536, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                break
+            n += 1
+        return n
 
     @property
     def _socket(self) -> socket.socket | None:

@@ -38,6 +38,43 @@ def test_udp_multicast_buses_on_two_groups_do_not_hear_each_other():
         assert other.recv(timeout=0) is None
 
 
+def test_a_frame_of_another_group_queued_while_the_bus_opened_is_dropped(monkeypatch):
+    """python-can binds and joins before ddhcd's backend turns IP_MULTICAST_ALL off and
+    attaches its filter: a frame of another group on the port that arrives in between
+    sits in the queue (a commissioning listener read another test's rig's POSITION of 100
+    samples before). The backend drops what the socket queued while it opened."""
+    import select
+
+    from can.interfaces.udp_multicast import UdpMulticastBus
+
+    from ddhcd_rt.wire.bus import open_bus
+
+    orig = UdpMulticastBus.__init__
+    other = open_bus("udp_multicast:239.255.204.2")
+    queued = []
+
+    def init(self, *a, **kw):
+        orig(self, *a, **kw)
+        # the window between python-can's bind and the backend's options: another
+        # group's frame, until the kernel has queued it on this socket
+        other.send(can.Message(arbitration_id=0x123, data=b"old", is_extended_id=False))
+        queued.append(bool(select.select([self._multicast._socket], [], [], 5.0)[0]))
+
+    monkeypatch.setattr(UdpMulticastBus, "__init__", init)
+    try:
+        bus = open_bus("udp_multicast:239.255.204.1")
+        monkeypatch.undo()
+        with bus, open_bus("udp_multicast:239.255.204.1") as tx:
+            assert queued == [True]          # the frame was there while the bus opened
+            tx.send(can.Message(arbitration_id=0x124, data=b"new", is_extended_id=False))
+            got = bus.recv(timeout=5.0)
+            assert got is not None and got.arbitration_id == 0x124, got
+            assert bus.recv(timeout=0) is None
+            assert bus.dropped_at_open == 1
+    finally:
+        other.shutdown()
+
+
 def test_udp_multicast_filters_by_id_in_the_kernel():
     """A socket opened with receive ids queues only frames with those ids (a CAN
     controller's acceptance filter): a flood for another node costs it no read. Ids in
