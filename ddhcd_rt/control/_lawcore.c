@@ -3,9 +3,11 @@
  * scalar part (saturation, integral action with anti-windup, the two-bit delta-sigma
  * modulators). The pure-Python law in law.py is the reference: this does the same
  * arithmetic in the same order, except that the products' sums run j = 0 .. n_w - 1
- * and leave out the zero terms (numpy's BLAS may sum in another order: the two agree to
- * rounding, and the decisions agree unless a modulator sits within rounding of a
- * quantiser threshold).
+ * over M's nonzero entries alone (numpy's BLAS may sum in another order: the two agree
+ * to rounding, and the decisions agree unless a modulator sits within rounding of a
+ * quantiser threshold). M is kept sparse, by rows: four fifths of it are zeros (the
+ * decision histories are delay lines, each row of them a single one), so a step
+ * multiplies ~310 entries, not ~1700.
  *
  * Plain C and the CPython API only (no JIT: loadable under systemd's
  * MemoryDenyWriteExecute=yes); built by pip at install (setup.py), optional: without a
@@ -25,13 +27,17 @@
 
 /* the interface's version: law.py refuses a module of another (another build) */
 #define LAWCORE_ABI 1
+/* the longest plan (samples); the wire carries 8 */
+#define PLAN_MAX 64
 
 typedef struct {
     PyObject_HEAD
     int rows, nw, np_, io, iy, iv, ixi, iub, has_ff;
     Py_ssize_t ring;
     double nm0, nm1, nm3;
-    double *M;      /* rows x nw, column major */
+    int *rp;        /* rows + 1: row i's entries are rp[i] .. rp[i + 1] - 1 */
+    int *cj;        /* each entry's column, ascending within a row */
+    double *cv;     /* each entry's value (nonzero) */
     double *out;    /* rows: the product */
     double *wp;     /* nw: the plan's own work vector */
     Py_buffer kt;   /* int64[ring]: the sample of each row */
@@ -40,7 +46,9 @@ typedef struct {
 } CoreObject;
 
 static void Core_dealloc(CoreObject *s) {
-    PyMem_Free(s->M);
+    PyMem_Free(s->rp);
+    PyMem_Free(s->cj);
+    PyMem_Free(s->cv);
     PyMem_Free(s->out);
     PyMem_Free(s->wp);
     if (s->have_kt) PyBuffer_Release(&s->kt);
@@ -73,18 +81,40 @@ static int Core_init(CoreObject *s, PyObject *args, PyObject *kw) {
         PyErr_SetString(PyExc_ValueError, "M: not the law's layout");
         return -1;
     }
-    s->M = PyMem_Malloc(sizeof(double) * (size_t)rows * (size_t)nw);
+    const double *src = (const double *)mb.buf;   /* row major in, its nonzeros kept */
+    size_t nnz = 0;
+    for (size_t e = 0; e < (size_t)rows * (size_t)nw; e++) nnz += src[e] != 0.0;
+    PyMem_Free(s->rp);   /* __init__ called again: the new matrix replaces the old */
+    PyMem_Free(s->cj);
+    PyMem_Free(s->cv);
+    PyMem_Free(s->out);
+    PyMem_Free(s->wp);
+    s->rp = PyMem_Malloc(sizeof(int) * (size_t)(rows + 1));
+    s->cj = PyMem_Malloc(sizeof(int) * (nnz ? nnz : 1));
+    s->cv = PyMem_Malloc(sizeof(double) * (nnz ? nnz : 1));
     s->out = PyMem_Malloc(sizeof(double) * (size_t)rows);
     s->wp = PyMem_Malloc(sizeof(double) * (size_t)nw);
-    if (!s->M || !s->out || !s->wp) {
+    if (!s->rp || !s->cj || !s->cv || !s->out || !s->wp) {
         PyBuffer_Release(&mb);
         PyErr_NoMemory();
         return -1;
     }
-    const double *src = (const double *)mb.buf;   /* row major in, column major kept */
-    for (int i = 0; i < rows; i++)
-        for (int j = 0; j < nw; j++) s->M[(size_t)j * rows + i] = src[(size_t)i * nw + j];
+    int e = 0;
+    for (int i = 0; i < rows; i++) {
+        s->rp[i] = e;
+        for (int j = 0; j < nw; j++) {
+            double v = src[(size_t)i * nw + j];
+            if (v != 0.0) {
+                s->cj[e] = j;
+                s->cv[e++] = v;
+            }
+        }
+    }
+    s->rp[rows] = e;
     PyBuffer_Release(&mb);
+    if (s->have_kt) PyBuffer_Release(&s->kt);
+    if (s->have_kv) PyBuffer_Release(&s->kv);
+    s->have_kt = s->have_kv = 0;
     if (PyObject_GetBuffer(kto, &s->kt, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_WRITABLE) < 0)
         return -1;
     s->have_kt = 1;
@@ -127,18 +157,16 @@ static int step1(CoreObject *s, double *w, double y0, double y1, double y2,
     w[iy] = y0 / s->nm0;
     w[iy + 1] = y1 / s->nm1;
     w[iy + 2] = y2 / s->nm3;
-    /* out = M w, by columns (M is kept column-major): each out[i] still sums its terms
-     * j = 0 .. n_w - 1 in order, but the rows' sums are independent of one another (no
-     * chain of dependent additions: several at once), and a zero w[j] (an idle decision
-     * in the histories) adds nothing */
+    /* out = M w over M's nonzeros: each out[i] sums its terms j = 0 .. n_w - 1 in
+     * order (a zero entry adds nothing) */
     double *out = s->out;
     const int rows = s->rows;
-    for (int i = 0; i < rows; i++) out[i] = 0.0;
-    const double *Mj = s->M;
-    for (int j = 0; j < nw; j++, Mj += rows) {
-        const double wj = w[j];
-        if (wj == 0.0) continue;
-        for (int i = 0; i < rows; i++) out[i] += Mj[i] * wj;
+    const int *rp = s->rp, *cj = s->cj;
+    const double *cv = s->cv;
+    for (int i = 0; i < rows; i++) {
+        double acc = 0.0;
+        for (int q = rp[i]; q < rp[i + 1]; q++) acc += cv[q] * w[cj[q]];
+        out[i] = acc;
     }
     const int np_ = s->np_;
     double r0 = out[np_], r1 = out[np_ + 1];
@@ -210,7 +238,29 @@ static PyObject *Core_step(CoreObject *s, PyObject *const *a, Py_ssize_t n) {
     PyBuffer_Release(&wb);
     PyBuffer_Release(&xb);
     if (bad) Py_RETURN_NONE;
-    return Py_BuildValue("(iiddiiid)", r.ub0, r.ub1, r.u0, r.u1, r.sat, r.h0, r.h1, r.r);
+    PyObject *t = PyTuple_New(8);   /* (not Py_BuildValue: no format to parse a sample) */
+    if (!t) return NULL;
+    PyObject *v[8] = {PyLong_FromLong(r.ub0), PyLong_FromLong(r.ub1), PyFloat_FromDouble(r.u0),
+                      PyFloat_FromDouble(r.u1), PyLong_FromLong(r.sat), PyLong_FromLong(r.h0),
+                      PyLong_FromLong(r.h1), PyFloat_FromDouble(r.r)};
+    for (int i = 0; i < 8; i++) {
+        if (!v[i]) {
+            for (int j = i + 1; j < 8; j++) Py_XDECREF(v[j]);
+            Py_DECREF(t);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(t, i, v[i]);
+    }
+    return t;
+}
+
+/* (ub0, ub1) as a new tuple; the modes are CPython's cached small ints */
+static PyObject *pair(int a, int b) {
+    PyObject *t = PyTuple_New(2);
+    if (!t) return NULL;
+    PyTuple_SET_ITEM(t, 0, PyLong_FromLong(a));
+    PyTuple_SET_ITEM(t, 1, PyLong_FromLong(b));
+    return t;
 }
 
 /* plan(w, k, n, m0, m1) -> [(ub0, ub1), ...]: after the step of sample k, the steps of
@@ -225,8 +275,8 @@ static PyObject *Core_plan(CoreObject *s, PyObject *const *a, Py_ssize_t n) {
     long steps = PyLong_AsLong(a[2]);
     double m0 = PyFloat_AsDouble(a[3]), m1 = PyFloat_AsDouble(a[4]);
     if (PyErr_Occurred()) return NULL;
-    if (steps < 0 || steps > s->ring) {
-        PyErr_SetString(PyExc_ValueError, "plan: n in 0 .. the ring's length");
+    if (steps < 0 || steps > s->ring || steps > PLAN_MAX) {
+        PyErr_SetString(PyExc_ValueError, "plan: n in 0 .. the ring's length (at most 64)");
         return NULL;
     }
     for (long j = 1; j <= steps; j++)
@@ -236,19 +286,23 @@ static PyObject *Core_plan(CoreObject *s, PyObject *const *a, Py_ssize_t n) {
     double *w = s->wp;
     memcpy(w, wb.buf, sizeof(double) * (size_t)s->nw);
     PyBuffer_Release(&wb);
-    PyObject *out = PyList_New(0);
-    if (!out) return NULL;
-    for (long j = 1; j <= steps; j++) {
+    int ub[2 * PLAN_MAX], got = 0;   /* the plan's modes, then one list of tuples */
+    for (long j = 1; j <= steps; j++, got++) {
         StepOut r;
         double y0 = w[0] * s->nm0, y1 = w[1] * s->nm1, y2 = w[3] * s->nm3;
         if (step1(s, w, y0, y1, y2, row_of(s, k + j), m0, m1, NULL, &r)) break;
-        PyObject *t = Py_BuildValue("(ii)", r.ub0, r.ub1);
-        if (!t || PyList_Append(out, t) < 0) {
-            Py_XDECREF(t);
+        ub[2 * got] = r.ub0;
+        ub[2 * got + 1] = r.ub1;
+    }
+    PyObject *out = PyList_New(got);
+    if (!out) return NULL;
+    for (int j = 0; j < got; j++) {
+        PyObject *t = pair(ub[2 * j], ub[2 * j + 1]);
+        if (!t) {
             Py_DECREF(out);
             return NULL;
         }
-        Py_DECREF(t);
+        PyList_SET_ITEM(out, j, t);
     }
     return out;
 }

@@ -147,6 +147,27 @@ def test_a_row_not_computed_ahead_is_computed_when_asked(params, gain_sets):
     assert a.plan(8) == b.plan(8)
 
 
+def test_the_sparse_core_takes_a_new_matrix_and_refuses_a_plan_past_its_limit(
+        params, gain_sets):
+    """The compiled object keeps M's nonzeros (built at ``__init__``): initialised again
+    with another gain set's matrix it decides as a controller of that set, and a plan
+    longer than the ring (or 64 samples) is refused, not cut short."""
+    a, b = _pair(params, gain_sets["servo"])
+    _, other = _pair(params, gain_sets["paper"])
+    s = Sample(0, 120e5, 40e5, 0.2)
+    for c in (a, b, other):
+        c.step(s)
+        c.prefetch(12)
+    twin = other._cc
+    args = (np.ascontiguousarray(b._M), b._kt, b._kv, b._n_p, b._io, b._iy, b._iv, b._ixi,
+            b._iub, b._nm[0], b._nm[1], b._nm[3], b.ff is not None)
+    twin.__init__(*args)     # other's object now computes b's law on b's ring
+    m0, m1 = b.limit
+    assert twin.plan(b.w, b.k, 7, m0, m1) == b.plan(8) == a.plan(8)
+    with pytest.raises(ValueError, match="at most 64"):
+        b._cc.plan(b.w, b.k, 65, m0, m1)
+
+
 # -- a module that cannot be used ------------------------------------------------------
 def test_a_corrupt_compiled_module_leaves_the_python_law_named(tmp_path, monkeypatch):
     pkg = tmp_path / "fakelaw"
