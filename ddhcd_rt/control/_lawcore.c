@@ -26,7 +26,7 @@
 #include <string.h>
 
 /* the interface's version: law.py refuses a module of another (another build) */
-#define LAWCORE_ABI 1
+#define LAWCORE_ABI 2
 /* the longest plan (samples); the wire carries 8 */
 #define PLAN_MAX 64
 
@@ -148,9 +148,12 @@ typedef struct { int ub0, ub1, sat, h0, h1; double u0, u1, r; } StepOut;
 
 /* one step of the law on w (n_w, in place) with the measurement (SI) of sample k;
  * 0: done (res filled, xp the estimate if not NULL), 1: a non-finite value (w's
- * measurement slots written, nothing else changed, as the Python law does) */
+ * measurement slots written, nothing else changed, as the Python law does). hold: the
+ * drive holds (Controller.track): u = 0 into the modulators, the integrators as they
+ * were, the decisions idle */
 static int step1(CoreObject *s, double *w, double y0, double y1, double y2,
-                 const double *row, double m0, double m1, double *xp, StepOut *res) {
+                 const double *row, double m0, double m1, int hold, double *xp,
+                 StepOut *res) {
     double r = row[0];
     if (!(isfinite(y0) && isfinite(y1) && isfinite(y2) && isfinite(r))) return 1;
     const int nw = s->nw, iy = s->iy;
@@ -180,15 +183,17 @@ static int step1(CoreObject *s, double *w, double y0, double y1, double y2,
     double *wn = out + s->io;
     const int iv = s->iv, ixi = s->ixi, iub = s->iub;
     int sat = 0;
-    if (u0 != r0 || u1 != r1) {
+    if (hold) {
+        u0 = u1 = 0.0;
+    } else if (u0 != r0 || u1 != r1) {
         sat = 1;   /* integral action frozen while a fraction saturates */
     } else {
         wn[ixi] += r / s->nm3 - out[3];
         wn[ixi + 1] += row[3] / s->nm1 - out[1];
     }
     double v0 = wn[iv] + u0, v1 = wn[iv + 1] + u1;
-    int ub0 = v0 >= 0.5 ? 1 : (v0 <= -0.5 ? -1 : 0);
-    int ub1 = v1 >= 0.5 ? 1 : (v1 <= -0.5 ? -1 : 0);
+    int ub0 = hold ? 0 : (v0 >= 0.5 ? 1 : (v0 <= -0.5 ? -1 : 0));
+    int ub1 = hold ? 0 : (v1 >= 0.5 ? 1 : (v1 <= -0.5 ? -1 : 0));
     res->h0 = (int)w[iub];
     res->h1 = (int)w[iub + 1];
     wn[iv] = v0;
@@ -213,13 +218,15 @@ static int get_vec(PyObject *o, Py_buffer *b, Py_ssize_t n, const char *what) {
     return 0;
 }
 
-/* step(w, xp, k, y0, y1, y2, m0, m1) -> (ub0, ub1, u0, u1, saturated, h0, h1, r), None
- * (a non-finite value) or k (its row is missing) */
+/* step(w, xp, k, y0, y1, y2, m0, m1, hold) -> (ub0, ub1, u0, u1, saturated, h0, h1,
+ * r), None (a non-finite value) or k (its row is missing) */
 static PyObject *Core_step(CoreObject *s, PyObject *const *a, Py_ssize_t n) {
-    if (n != 8) {
-        PyErr_SetString(PyExc_TypeError, "step(w, xp, k, y0, y1, y2, m0, m1)");
+    if (n != 9) {
+        PyErr_SetString(PyExc_TypeError, "step(w, xp, k, y0, y1, y2, m0, m1, hold)");
         return NULL;
     }
+    int hold = PyObject_IsTrue(a[8]);
+    if (hold < 0) return NULL;
     long long k = PyLong_AsLongLong(a[2]);
     double y0 = PyFloat_AsDouble(a[3]), y1 = PyFloat_AsDouble(a[4]),
            y2 = PyFloat_AsDouble(a[5]), m0 = PyFloat_AsDouble(a[6]),
@@ -234,7 +241,8 @@ static PyObject *Core_step(CoreObject *s, PyObject *const *a, Py_ssize_t n) {
         return NULL;
     }
     StepOut r;
-    int bad = step1(s, (double *)wb.buf, y0, y1, y2, row, m0, m1, (double *)xb.buf, &r);
+    int bad = step1(s, (double *)wb.buf, y0, y1, y2, row, m0, m1, hold, (double *)xb.buf,
+                    &r);
     PyBuffer_Release(&wb);
     PyBuffer_Release(&xb);
     if (bad) Py_RETURN_NONE;
@@ -290,7 +298,7 @@ static PyObject *Core_plan(CoreObject *s, PyObject *const *a, Py_ssize_t n) {
     for (long j = 1; j <= steps; j++, got++) {
         StepOut r;
         double y0 = w[0] * s->nm0, y1 = w[1] * s->nm1, y2 = w[3] * s->nm3;
-        if (step1(s, w, y0, y1, y2, row_of(s, k + j), m0, m1, NULL, &r)) break;
+        if (step1(s, w, y0, y1, y2, row_of(s, k + j), m0, m1, 0, NULL, &r)) break;
         ub[2 * got] = r.ub0;
         ub[2 * got + 1] = r.ub1;
     }
@@ -309,7 +317,7 @@ static PyObject *Core_plan(CoreObject *s, PyObject *const *a, Py_ssize_t n) {
 
 static PyMethodDef Core_methods[] = {
     {"step", (PyCFunction)(void (*)(void))Core_step, METH_FASTCALL,
-     "step(w, xp, k, y0, y1, y2, m0, m1): one step of the law (Controller._core)."},
+     "step(w, xp, k, y0, y1, y2, m0, m1, hold): one step of the law (Controller._core)."},
     {"plan", (PyCFunction)(void (*)(void))Core_plan, METH_FASTCALL,
      "plan(w, k, n, m0, m1): the plan's n steps after the step of sample k."},
     {NULL, NULL, 0, NULL}};

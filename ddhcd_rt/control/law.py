@@ -31,10 +31,14 @@ from ddhcd_rt.core.timing import IDLE, MOTOR, PUMP, decision_chamber, motor_slot
 
 #: the servo form's bumpless start/switch: its bias decays with this many samples (0.1 s)
 BUMP_SAMPLES = 50
+#: the bias of a resume from a tracked hold (``Controller.resume``) decays with this many
+#: samples: there the estimate and the integral states are valid, the error the hold let
+#: grow is real, and the shorter the decay the less it costs (docs/control.md, "Re-entry")
+RESUME_BUMP_SAMPLES = 1
 
 #: the compiled law's interface version (``_lawcore.c``'s LAWCORE_ABI); a module of
 #: another is not used
-LAWCORE_ABI = 1
+LAWCORE_ABI = 2
 #: rows of the ring of per-sample values the compiled law reads (more than any plan)
 RING = 64
 
@@ -345,7 +349,7 @@ class Controller:
         self._started = False
         self.k = -1                        # the sample of the last step
         self.hist0 = (IDLE, IDLE)          # ubar latched at that sample, as assumed
-        self._bump = (0, 0.0, 0.0)         # the servo form's decaying start bias
+        self._bump = (0, 0.0, 0.0, BUMP_SAMPLES)   # the servo form's decaying start bias
         if self._cc is not None:
             self._kt.fill(-1)
         if sample is not None:
@@ -375,7 +379,7 @@ class Controller:
         start, zero, or the old law's at a switch), and the servo form takes over within a
         few N without its integral states holding the difference."""
         b = u_then - self._law_at(k)
-        self._bump = (k, float(b[0]), float(b[1]))
+        self._bump = (k, float(b[0]), float(b[1]), BUMP_SAMPLES)
         if self._cc is not None:
             self._kt.fill(-1)   # the compiled law's rows carry the bias: computed again
 
@@ -392,10 +396,10 @@ class Controller:
         return np.linalg.solve(self._K[:, n_t:], -u - self._K[:, :n_t] @ self.xs[:n_t])
 
     def _bump_at(self, k: int) -> tuple[float, float]:
-        k0, b0, b1 = self._bump
+        k0, b0, b1, n = self._bump
         if k < k0 or (b0 == 0.0 and b1 == 0.0):
             return 0.0, 0.0
-        f = math.exp(-(k - k0) / BUMP_SAMPLES) if k - k0 < 40 * BUMP_SAMPLES else 0.0
+        f = math.exp(-(k - k0) / n) if k - k0 < 40 * n else 0.0
         return b0 * f, b1 * f
 
     def rod_reference_pa(self, k: int) -> float:
@@ -444,11 +448,11 @@ class Controller:
             k = s.k
             m0, m1 = self.limit
             got = cc.step(self.w, self.xp, k, s.pressure_piston_pa, s.pressure_rod_pa,
-                          s.position_m, m0, m1)
+                          s.position_m, m0, m1, False)
             while type(got) is int:
                 self._row(got)   # a row not computed ahead: now
                 got = cc.step(self.w, self.xp, k, s.pressure_piston_pa, s.pressure_rod_pa,
-                              s.position_m, m0, m1)
+                              s.position_m, m0, m1, False)
             if got is None:
                 return self._refuse(s, "non_finite")
             ub0, ub1, u0, u1, sat, h0, h1, r = got
@@ -477,12 +481,56 @@ class Controller:
         return Decisions(k1, decision_chamber(k1, self.n, ub0), ub0,
                          decision_chamber(k1, self.n, ub1), ub1, u0, u1)
 
-    def _core(self, k: int, p_pa: float, pr_pa: float, x_m: float
+    def track(self, s: Sample | None = None) -> bool:
+        """A sample while the drive holds (every chamber idle): the law's estimate follows
+        the measurement of sample s.k (or, with None, of the sample after the last step
+        as the model predicts it: a sample given up), the integral action and the
+        modulators keep their values, and the decision for s.k + 1 is idle, as the rig
+        applies it. After a hold tracked sample by sample the law resumes where it is,
+        without ``reset`` (docs/control.md, "Re-entry"). False, and nothing changed, for
+        a law not started or a value it refuses."""
+        if not self._started:
+            return False
+        if s is None:
+            s = self.predicted_sample()
+        got = self._core(s.k, s.pressure_piston_pa, s.pressure_rod_pa, s.position_m,
+                         hold=True)
+        if got is None:
+            self.faults += 1
+            return False
+        return True
+
+    def resume(self, s: Sample) -> bool:
+        """Re-entry at sample s.k after a hold the law tracked (``track`` on every sample
+        up to s.k - 1): the estimate, the integral states and the modulators stay as they
+        are, and a bias decaying with ``RESUME_BUMP_SAMPLES`` from s.k on makes the step
+        of s ask for no displacement, as a start does. False, and nothing changed, where that
+        state is not one to go on from: the law did not track up to s.k - 1, a value of s
+        is not finite, or the paper's law (its integral states carry the operating point:
+        the caller ``reset``s)."""
+        if not self._started or self.k != s.k - 1 or self.ff is None:
+            return False
+        y = (s.pressure_piston_pa, s.pressure_rod_pa, s.position_m)
+        if not all(math.isfinite(v) for v in y):
+            return False
+        w, nm, iy, n_p = self.w.copy(), self._nm, self._iy, self._n_p
+        w[iy], w[iy + 1], w[iy + 2] = y[0] / nm[0], y[1] / nm[1], y[2] / nm[3]
+        out = self._M[n_p:n_p + 2] @ w    # -K x_s(k|k), as the step computes it
+        c = self.offset(s.k)
+        self._bump = (s.k, -(float(out[0]) + float(c[0])), -(float(out[1]) + float(c[1])),
+                      RESUME_BUMP_SAMPLES)
+        if self._cc is not None:
+            self._kt.fill(-1)   # the compiled law's rows carry the bias: computed again
+        return True
+
+    def _core(self, k: int, p_pa: float, pr_pa: float, x_m: float, hold: bool = False
               ) -> tuple[int, int, float, float] | None:
         """One step of the law on the measurement of sample k: (ubar(k+1) per bank, u(k)
-        per bank), or None for a non-finite value (nothing changed then)."""
+        per bank), or None for a non-finite value (nothing changed then). ``hold``: the
+        drive holds (``track``): the estimate steps, the integral action and the
+        modulators keep their values, ubar(k+1) is idle and u(k) zero."""
         if self._cc is not None:
-            return self._core_compiled(k, p_pa, pr_pa, x_m)
+            return self._core_compiled(k, p_pa, pr_pa, x_m, hold)
         r = self.ref(k * self.ts)
         isfinite = math.isfinite
         if not (isfinite(p_pa) and isfinite(pr_pa) and isfinite(x_m) and isfinite(r)):
@@ -506,8 +554,11 @@ class Controller:
         u1 = m1 if r1 > m1 else (-m1 if r1 < -m1 else r1)
         wn = out[self._io:]
         iv, ixi, iub = self._iv, self._ixi, self._iub
+        if hold:
+            u0 = u1 = 0.0
+            ub0 = ub1 = IDLE   # u(k) = 0 into the modulators; the integrators as they were
         # integral action, with anti-windup: frozen while a fraction saturates
-        if u0 != r0 or u1 != r1:
+        elif u0 != r0 or u1 != r1:
             self.saturated += 1
         else:
             wn[ixi] += r / nm[3] - float(out[3])
@@ -515,8 +566,9 @@ class Controller:
         # the modulators (DeltaSigma): v(k+1) = v(k) + u(k) - ubar(k), ubar(k+1) = Q(v)
         v0 = float(wn[iv]) + u0
         v1 = float(wn[iv + 1]) + u1
-        ub0 = PUMP if v0 >= 0.5 else (MOTOR if v0 <= -0.5 else IDLE)
-        ub1 = PUMP if v1 >= 0.5 else (MOTOR if v1 <= -0.5 else IDLE)
+        if not hold:
+            ub0 = PUMP if v0 >= 0.5 else (MOTOR if v0 <= -0.5 else IDLE)
+            ub1 = PUMP if v1 >= 0.5 else (MOTOR if v1 <= -0.5 else IDLE)
         if self.isolated[0] or self.isolated[1]:
             # a decision on an isolated chamber's slot idles; v keeps it for the next slot
             if ub0 != IDLE and self._blocked(0, k + 1, ub0):
@@ -548,13 +600,13 @@ class Controller:
         self._kv[i] = (self.ref(k * self.ts), c0, c1, self.rod_reference_pa(k))
         self._kt[i] = k
 
-    def _core_compiled(self, k: int, p_pa: float, pr_pa: float, x_m: float
-                       ) -> tuple[int, int, float, float] | None:
+    def _core_compiled(self, k: int, p_pa: float, pr_pa: float, x_m: float,
+                       hold: bool = False) -> tuple[int, int, float, float] | None:
         """``_core`` by the compiled law (the same arithmetic; ``_lawcore.c``)."""
         xp = self.xp   # written in place (a plan of the Python path keeps a copy)
         m0, m1 = self.limit
         while True:
-            got = self._cc.step(self.w, xp, k, p_pa, pr_pa, x_m, m0, m1)
+            got = self._cc.step(self.w, xp, k, p_pa, pr_pa, x_m, m0, m1, hold)
             if got is None or type(got) is tuple:
                 break
             self._row(got)   # a row not computed ahead: now

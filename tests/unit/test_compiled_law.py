@@ -168,6 +168,51 @@ def test_the_sparse_core_takes_a_new_matrix_and_refuses_a_plan_past_its_limit(
         b._cc.plan(b.w, b.k, 65, m0, m1)
 
 
+def test_a_tracked_hold_keeps_the_integrators_and_resumes_without_a_bump(
+        params, gain_sets):
+    """``track``: each law (Python and compiled, alike) steps its estimate on the held
+    samples (and on a given-up one's prediction), keeps its integral states and its
+    modulators (v takes in u = 0; only the decision made before the hold leaves it),
+    decides idle; ``resume`` goes on from there, its first fractions zero, and the step
+    after that is the law again (the bias decays in RESUME_BUMP_SAMPLES)."""
+    a, b = _pair(params, gain_sets["servo"])
+    rng = np.random.default_rng(3)
+    ms = [Sample(k, 46.8e5 + 2e5 * np.sin(k / 40), 30e5 + rng.normal(0, 2e4),
+                 0.1 + 0.01 * np.sin(k / 60)) for k in range(200)]
+    for c in (a, b):
+        for s in ms[:120]:
+            c.step(s)
+            c.plan(6)
+            c.prefetch(s.k + 6)
+    ixi, iv = a._ixi, a._iv
+    xi0, v0 = a.w[ixi:ixi + 2].copy(), a.w[iv:iv + 2] - np.array(a.ub, float)
+    for c in (a, b):
+        assert c.track()                      # sample 120 given up: its prediction
+        for s in ms[121:126]:
+            assert c.track(s)
+    _same_state(a, b)
+    assert a.k == 125 and a.ub == (0, 0) and a.u == [0.0, 0.0]
+    np.testing.assert_array_equal(a.w[ixi:ixi + 2], xi0)
+    np.testing.assert_allclose(a.w[iv:iv + 2], v0, atol=1e-12)
+    assert not a.resume(ms[127])              # not the sample after the last tracked
+    for c in (a, b):
+        assert c.resume(ms[126])
+        d = c.step(ms[126])
+        assert (d.u_piston, d.u_rod) == pytest.approx((0.0, 0.0), abs=1e-12)
+    # the resume's step went on from the kept integral states (a reset zeroes them): xi0
+    # and the step's own integral action on the tracking errors it measured
+    nm = a._nm
+    step_xi = [a.r / nm[3] - a.xp[3], a.rod_reference_pa(126) / nm[1] - a.xp[1]]
+    np.testing.assert_allclose(a.w[ixi:ixi + 2], xi0 + step_xi, atol=1e-12)
+    for s in ms[127:140]:
+        assert a.step(s)[:5] == b.step(s)[:5]
+        assert a.plan(6) == b.plan(6)
+    # the paper's law resumes by a reset (its integral states carry the operating point)
+    p, _ = _pair(params, gain_sets["paper"])
+    p.step(ms[0])
+    assert p.track(ms[1]) and not p.resume(ms[2])
+
+
 # -- a module that cannot be used ------------------------------------------------------
 def test_a_corrupt_compiled_module_leaves_the_python_law_named(tmp_path, monkeypatch):
     pkg = tmp_path / "fakelaw"
@@ -184,10 +229,12 @@ def test_a_compiled_module_of_another_interface_is_not_used(tmp_path, monkeypatc
     pkg = tmp_path / "otherlaw"
     pkg.mkdir()
     (pkg / "__init__.py").write_text("")
-    (pkg / "_lawcore.py").write_text("ABI = 99\nclass Core: pass\n")
+    # the build before this interface (a checkout pulled and not installed again)
+    old = L.LAWCORE_ABI - 1
+    (pkg / "_lawcore.py").write_text(f"ABI = {old}\nclass Core: pass\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     mod, why = L.load_compiled("otherlaw._lawcore")
-    assert mod is None and "interface 99, not 1" in why
+    assert mod is None and f"interface {old}, not {L.LAWCORE_ABI}" in why
     sys.modules.pop("otherlaw._lawcore", None)
 
 

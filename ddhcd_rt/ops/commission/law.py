@@ -203,5 +203,13 @@ class ScriptedLaw:
     def applied(self, k: int, modes: tuple[int, int]) -> None:
         self.applied_modes[k] = modes
 
+    def track(self, s: Sample | None = None) -> bool:
+        """A schedule has no state to keep through a hold: nothing tracked."""
+        return False
+
+    def resume(self, s: Sample) -> bool:
+        """A hold ends the experiment (``reset``): never resumed where it was."""
+        return False
+
     def adopt(self, gains: Any) -> tuple[Any, Any]:
         raise RuntimeError("a scripted experiment takes no gain set")
