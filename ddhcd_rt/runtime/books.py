@@ -31,6 +31,8 @@ class Books:
     def __init__(self) -> None:
         self.samples_run = 0      # samples the law stepped on in RUN
         self.caught_up = 0
+        self.tracked = 0          # samples the law tracked while the drive held
+        self.resumes_warm = 0     # resumes from the tracked state (no reset)
         self.compute_overruns = 0
         self.spins = 0            # polls that found nothing (the cost of poll mode)
         self.applied_sources: Counter[str] = Counter()   # the rig's reports, by source

@@ -301,7 +301,7 @@ class ControllerNode(Node):
                  proto.WIRE_MODE[int(pos["AppliedRod"])])
         self._applied_at = (k, modes)
         if self.sup.rig_applied(k, source, consecutive):
-            self.ctl.applied(k, modes)
+            self.ctl.applied(k, modes)   # (in a hold too: the law tracks it, ``_track``)
 
     def _decide(self, s: Sample, t_in: float | None = None) -> None:
         """Run the law on sample s, send the command for s.k + 1, book the tracking (and
@@ -389,6 +389,27 @@ class ControllerNode(Node):
             return
         self.books.book_run(s, self.ctl.r, self.ctl.rod_reference_pa(s.k))
 
+    def _track(self, s: Sample) -> None:
+        """A sample while the drive holds (after the idle command is out): the law
+        tracks it (``Controller.track``: the estimate follows, the integral states and the
+        modulators stay) if it has stepped on the sample before, so that the resume goes
+        on from there instead of a reset."""
+        if not self.timing_floor and self.ctl.k == s.k - 1 and self.ctl.track(s):
+            self.books.tracked += 1
+
+    def _bridge(self, k: int) -> None:
+        """Samples missing before sample k (given up, lost) fewer than the plans
+        reach: the law tracks each on its model's prediction, so that its state stays
+        one to resume from. A longer gap is beyond the plans: the resume resets."""
+        ctl = self.ctl
+        gap = k - ctl.k - 1
+        if ctl.k < 0 or not 0 < gap < self.hil.plan_horizon:
+            return
+        for _ in range(gap):
+            if not ctl.track():
+                return
+            self.books.tracked += 1
+
     def on_sample(self, k: int, f: dict[int, proto.Decoded], consecutive: bool = True,
                   age_s: float = 0.0, t_in: float | None = None) -> None:
         """Sample k complete (its last frame received ``age_s`` ago, taken in at
@@ -404,6 +425,8 @@ class ControllerNode(Node):
         p = f[proto.PRESSURE].signals
         pos = f[proto.POSITION].signals
         s = Sample(k, p["PressurePiston"] * 1e5, p["PressureRod"] * 1e5, pos["Position"] * 1e-3)
+        if not self.timing_floor:
+            self._bridge(k)
         self._rig_applied(k - 1, pos, consecutive)
         if self.swaps.pending:  # the sample boundary: the decision for k+1 on is new
             self._apply_swap(k + 1)
@@ -413,12 +436,18 @@ class ControllerNode(Node):
         elif action is Action.CATCH_UP:
             self._catch_up(s)
         elif action is Action.RESUME:
-            self.ctl.reset(s)  # estimate from this sample, bumpless integral states
+            if self.ctl.resume(s):   # from the state the law tracked through the hold
+                self.books.resumes_warm += 1
+            else:
+                self.ctl.reset(s)  # estimate from this sample, bumpless integral states
             self._decide(s, t_in)
             if len(self.books.resume_u) < 1000:  # the first command of each resume: ~0
                 self.books.resume_u.append(max(abs(self.ctl.u[0]), abs(self.ctl.u[1])))
         elif action is Action.IDLE:
             self._idle(k + 1)
+            self._track(s)
+        elif action is Action.NONE:
+            self._track(s)
         if not clk.t_out:
             return  # caught up on, or given up: no command from this sample
         dt = (clk.t_out - t_in) * 1e6
@@ -514,7 +543,7 @@ class ControllerNode(Node):
             resume_u_max=max(b.resume_u, default=0.0), sample_timeouts=sup.sample_timeouts,
             transitions=[(t.sample, t.state.name, t.reason.name) for t in sup.transitions],
             transition_t=list(self.transition_t), resyncs=self.asm.resyncs,
-            caught_up=b.caught_up,
+            caught_up=b.caught_up, tracked=b.tracked, resumes_warm=b.resumes_warm,
             rms_position_error_m=float(np.sqrt(np.mean(e ** 2))) if e.size else None,
             max_position_error_m=float(np.abs(e).max()) if e.size else None,
             max_pressure_error_bar=float(np.abs(pe).max() / 1e5) if pe.size else None,

@@ -34,6 +34,8 @@ class ControllerSummary:
     transition_t: list[float] = field(default_factory=list)
     resyncs: int = 0                          # the stream began again (a restarted rig)
     caught_up: int = 0                        # samples stepped on without a command
+    tracked: int = 0                          # samples the law tracked while holding
+    resumes_warm: int = 0                     # resumes from the tracked state, no reset
     rms_position_error_m: float | None = None     # over the samples run; None: none run
     max_position_error_m: float | None = None
     max_pressure_error_bar: float | None = None

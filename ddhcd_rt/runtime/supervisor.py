@@ -122,13 +122,14 @@ class Supervisor:
 
     def rig_applied(self, k: int, source: str, consecutive: bool) -> bool:
         """The rig's report of sample k (``source``: fresh, planned, idled, late, none);
-        whether the law follows it (RUN, and k follows the last sample). An idled sample
+        whether the law follows it (k follows the last sample: in RUN, and in a hold, which
+        the law tracks). An idled sample
         that this run commanded is a deadline miss; ``idled_hold`` of them in the last
         ``IDLED_WINDOW`` samples hold (``rig_idled``). Idled samples of a hold, or before
         this run's first command, are not misses."""
         if source == "none":
             return False
-        follow = consecutive and self.running
+        follow = consecutive
         if source == "idled" and self.running and k >= self.run_from:
             self.deadline_misses += 1
             self._idled.append(k)

@@ -103,6 +103,39 @@ def test_bad_crc_is_counted_never_used_and_the_loop_recovers(params, gains, fake
     assert r["missing_commands"] == 0  # the rig got a command for every sample
 
 
+def _corrupt_pressure_of(samples):
+    """A fault injector: the PRESSURE frame of each sample in ``samples`` fails its CRC."""
+    codec, at = P.Codec(), [-1]
+
+    def edit(msg, n):
+        if msg.arbitration_id == P.SHAFT:
+            at[0] = int(codec.decode(msg).signals["Sample"])
+        if msg.arbitration_id == P.PRESSURE and at[0] in samples:
+            data = bytearray(msg.data)
+            data[3] ^= 0x04
+            return [can.Message(arbitration_id=msg.arbitration_id, data=bytes(data),
+                                is_extended_id=False)]
+        return [msg]
+    return edit
+
+
+@pytest.mark.offline   # lock-step: no node in real time
+def test_a_hold_the_law_tracked_resumes_where_it_was(params, gains, fake_bus):
+    """Two samples given up (E2E), two holds: the law tracks the given-up sample on its
+    prediction and each held sample on its measurement, and resumes from that state (its
+    integral states kept, the first command asking for no displacement): the run tracks
+    within 30 % of the same run without the faults. A reset at each resume (the law's
+    state thrown away) cost 4.8 times the RMS."""
+    _, clean, _ = run_pair(params, gains, 4.0)
+    _, c, _ = run_pair(params, gains, 4.0, edit=_corrupt_pressure_of({800, 1500}),
+                       fake_bus=fake_bus)
+    assert c.rejected_frames.get("bad_crc") == 2
+    assert c.holds == 2 and c.resumes_warm == 2 and c.resumes == 3   # the start is cold
+    assert c.tracked >= 2 * (1 + params.hil.resume_samples)
+    assert c.resume_u_max < 1e-9
+    assert c.rms_position_error_m < 1.3 * clean.rms_position_error_m
+
+
 @pytest.mark.offline   # lock-step: no node in real time
 def test_foreign_frames_and_wrong_sample_are_rejected(params, gains, fake_bus):
     codec = P.Codec()

@@ -72,7 +72,8 @@ def test_idled_samples_of_the_run_are_misses_and_enough_of_them_hold():
     sup.rig_applied(202, "idled", True)   # 3 of the last 50
     assert (sup.state, sup.reason) == (State.HOLD, Reason.rig_idled)
     assert sup.transitions[-1].sample == 203   # the report of 202 came with sample 203
-    sup.rig_applied(203, "idled", True)   # idled in a hold: not a miss
+    assert sup.rig_applied(203, "idled", True)   # idled in a hold: not a miss, and the
+    #                                                 law follows it (it tracks the hold)
     assert sup.deadline_misses == 6 and sup.miss_samples == [10, 60, 110, 200, 201, 202]
     assert not sup.rig_applied(204, "none", True)
 
