@@ -138,6 +138,8 @@ def report(rs: dict[str, Any], cs: ControllerSummary, *, bus: str, why: str, loc
         "controller_health_us": cs.health_us,
         "controller_compute_overruns": cs.compute_overruns,
         "caught_up": cs.caught_up,
+        # holds the law tracked, and the resumes that went on from its state (no reset)
+        "tracked": cs.tracked, "resumes_warm": cs.resumes_warm,
         # the modelled CAN bus (--bitrate): its load and each id's wait for the wire
         "wire": rs.get("wire"),
         "bus_load": {k: float(v) for k, v in bl["load"].items()},
@@ -346,7 +348,9 @@ def summary_lines(out: dict[str, Any]) -> list[str]:
         f"{_us(out.get('controller_compute_us'))}"
         + (f"; health monitor after it {_us(health)}" if health.get("n") else ""))
     holds = holds_during_stream(out.get("controller", {}).get("transitions", []))
-    add(f"{'holds':10s} {_counts(holds)}")
+    add(f"{'holds':10s} {_counts(holds)}"
+        + (f" (resumed from the tracked law: {out['resumes_warm']})"
+           if holds and out.get("resumes_warm") is not None else ""))
     failed = out.get("chambers_failed") or []
     spec = out.get("specimen") or {}
     add(f"{'chambers':10s} " + (", ".join(f"{e['bank']}:{e['index']} failed at {e['t_s']:.2f} s"

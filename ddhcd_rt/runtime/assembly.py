@@ -20,12 +20,14 @@ from ddhcd_rt.wire import protocol as proto
 class Complete:
     """Sample ``k`` is complete; ``consecutive``: it follows the last one directly;
     ``age_s``: how long ago its last frame was received (s; > 0 when frames queued while
-    the loop was away)."""
+    the loop was away); ``stale``: a frame of it was older than the plans reach (never
+    decided on; the law may track it, as it tracks a hold)."""
 
     k: int
     frames: dict[int, proto.Decoded]
     consecutive: bool
     age_s: float = 0.0
+    stale: bool = False
 
 
 @dataclass(frozen=True)
@@ -61,14 +63,23 @@ class Resync:
 Event = Complete | GiveUp | Reject | Hold | Resync
 
 
+#: frames queued longer than this (s) are dropped unread: a stall that long leaves no
+#: state worth tracking through (a second of samples is 500 law steps to catch up on)
+DROP_S = 1.0
+
+
 class SampleAssembler:
     """Frames -> samples for one stream. ``stale_s``: a frame received longer ago than
-    this (the loop was stalled for longer than the command plans reach) is never used;
-    a younger one is, and the sample says its age (the node catches up on it)."""
+    this (the loop was stalled for longer than the command plans reach) is never decided
+    on: it is rejected (``stale``, with a hold) and its sample, complete, says so
+    (``Complete.stale``: the law tracks it); older than ``drop_s`` it is dropped. A
+    younger one is used, and the sample says its age (the node catches up on it)."""
 
-    def __init__(self, stale_s: float) -> None:
+    def __init__(self, stale_s: float, drop_s: float = DROP_S) -> None:
         self.stale_s = stale_s
+        self.drop_s = max(drop_s, stale_s)
         self.parts: dict[int, dict[int, proto.Decoded]] = {}
+        self._stale: set[int] = set()   # samples in progress with a stale frame
         self.k_last = -1        # the last sample completed or given up (full index)
         self.poison = False     # an E2E failure came between samples: give up the next
         self.silent = False     # no sample for the timeout: a stream may begin again
@@ -115,14 +126,19 @@ class SampleAssembler:
             out.append(Resync(self.k_last, tag))
             self.resyncs += 1
             self.parts.clear()
+            self._stale.clear()
             k, self.k_last, self.k_shaft = tag, tag - 1, tag
         if age_s > self.stale_s:
             # received longer ago than the plans reach (frames queued while the loop
-            # stalled): the rig has idled since, the law's state is gone
-            self.parts.pop(k, None)
-            self.k_last = max(self.k_last, k)
-            return [*out, Reject("stale", f"{d.name} for sample {k} received "
-                                          f"{age_s * 1e3:.1f} ms ago"), Hold("late_sample")]
+            # stalled): the rig has idled since; never decided on, a hold
+            out += [Reject("stale", f"{d.name} for sample {k} received "
+                                    f"{age_s * 1e3:.1f} ms ago"), Hold("late_sample")]
+            if age_s > self.drop_s or k <= self.k_last:
+                self.parts.pop(k, None)
+                self._stale.discard(k)
+                self.k_last = max(self.k_last, k)
+                return out
+            self._stale.add(k)
         if self.poison and k > self.k_last:
             self.poison = False
             out.append(self._give_up(k))
@@ -147,7 +163,9 @@ class SampleAssembler:
             consecutive = k == self.k_last + 1
             self.k_last = k
             self.silent = False
-            out.append(Complete(k, got, consecutive, age_s))
+            stale = k in self._stale
+            self._stale.discard(k)
+            out.append(Complete(k, got, consecutive, age_s, stale))
         return out
 
     def _give_up_older(self, k: int, when: str) -> list[Event]:
@@ -155,11 +173,13 @@ class SampleAssembler:
         out: list[Event] = []
         for older in sorted(s for s in self.parts if s < k):
             del self.parts[older]
+            self._stale.discard(older)
             out += [Reject("wrong_sample", f"sample {older} incomplete {when}"),
                     Hold("incomplete_sample")]
         return out
 
     def _give_up(self, k: int) -> GiveUp:
         self.parts.pop(k, None)
+        self._stale.discard(k)
         self.k_last = max(self.k_last, k)
         return GiveUp(k)

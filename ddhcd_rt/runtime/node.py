@@ -273,7 +273,11 @@ class ControllerNode(Node):
         """What the assembler found, as actions."""
         for e in events:
             if isinstance(e, A.Complete):
-                self.on_sample(e.k, e.frames, e.consecutive, e.age_s, self._clock.t_frame)
+                if e.stale:
+                    self._on_stale(e.k, e.frames, e.consecutive)
+                else:
+                    self.on_sample(e.k, e.frames, e.consecutive, e.age_s,
+                                   self._clock.t_frame)
             elif isinstance(e, A.GiveUp):
                 self._idle(e.k + 1)
             elif isinstance(e, A.Reject):
@@ -410,6 +414,24 @@ class ControllerNode(Node):
                 return
             self.books.tracked += 1
 
+    def _on_stale(self, k: int, f: dict[int, proto.Decoded], consecutive: bool) -> None:
+        """Sample k complete, but of frames older than the plans reach (the loop was away
+        longer; the node holds, ``late_sample``): never decided on, and no ground to
+        resume on, but a measurement of the rig all the same: the law tracks it (and
+        what the rig applied), so that the hold's resume finds its state whole."""
+        s = self._sample(k, f)
+        if not self.timing_floor:
+            self._bridge(k)
+        self._rig_applied(k - 1, f[proto.POSITION].signals, consecutive)
+        self._track(s)
+
+    @staticmethod
+    def _sample(k: int, f: dict[int, proto.Decoded]) -> Sample:
+        """The law's measurement of sample k from its frames (SI units)."""
+        p = f[proto.PRESSURE].signals
+        return Sample(k, p["PressurePiston"] * 1e5, p["PressureRod"] * 1e5,
+                      f[proto.POSITION].signals["Position"] * 1e-3)
+
     def on_sample(self, k: int, f: dict[int, proto.Decoded], consecutive: bool = True,
                   age_s: float = 0.0, t_in: float | None = None) -> None:
         """Sample k complete (its last frame received ``age_s`` ago, taken in at
@@ -422,9 +444,8 @@ class ControllerNode(Node):
         clk = self._clock
         clk.t_out = 0.0
         clk.last_sample_t = time.monotonic() - age_s
-        p = f[proto.PRESSURE].signals
         pos = f[proto.POSITION].signals
-        s = Sample(k, p["PressurePiston"] * 1e5, p["PressureRod"] * 1e5, pos["Position"] * 1e-3)
+        s = self._sample(k, f)
         if not self.timing_floor:
             self._bridge(k)
         self._rig_applied(k - 1, pos, consecutive)

@@ -92,13 +92,22 @@ def test_the_last_frame_of_a_sample_may_come_after_the_first_of_the_next():
     assert not [e for e in out if isinstance(e, (A.Reject, A.Hold))]
 
 
-def test_frames_older_than_the_plans_reach_are_never_used_younger_ones_say_their_age():
-    asm = A.SampleAssembler(stale_s=0.012)
+def test_frames_older_than_the_plans_reach_are_never_decided_on_younger_ones_say_their_age():
+    """Older than the plans reach: rejected (stale) with a hold, and the sample, complete,
+    says it is stale (the law tracks it, never decides on it); older than ``drop_s``:
+    dropped, no sample; younger: a sample with its age (caught up on)."""
+    asm = A.SampleAssembler(stale_s=0.012, drop_s=0.5)
     out = feed(asm, frames(0), age=0.013)
-    assert all(not isinstance(e, A.Complete) for e in out)
-    assert A.Hold("late_sample") in out and [e.kind for e in out if isinstance(e, A.Reject)]
-    out = feed(asm, frames(1), age=0.005)  # queued while the loop was away: caught up on
+    assert A.Hold("late_sample") in out
+    assert [e.kind for e in out if isinstance(e, A.Reject)] == ["stale"] * 3
+    done = [e for e in out if isinstance(e, A.Complete)]
+    assert len(done) == 1 and done[0].k == 0 and done[0].stale
+    out = feed(asm, frames(1), age=0.6)   # older than drop_s: nothing of it is kept
+    assert not [e for e in out if isinstance(e, A.Complete)] and asm.k_last == 1
+    assert A.Hold("late_sample") in out
+    out = feed(asm, frames(2), age=0.005)  # queued while the loop was away: caught up on
     assert isinstance(out[-1], A.Complete) and out[-1].age_s == 0.005
+    assert not out[-1].stale and out[-1].consecutive
 
 
 def test_an_e2e_failure_gives_up_the_sample_in_progress_or_the_next_one():

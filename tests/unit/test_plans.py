@@ -466,6 +466,38 @@ def test_frames_older_than_the_plans_reach_hold_the_controller(params, gains, fa
     assert node.rx.rejected["stale"] >= 1
 
 
+def test_a_stall_past_the_plans_reach_is_tracked_and_resumed_from(params, gains, fake_bus,
+                                                                 receive_clock):
+    """The loop was away longer than the plans reach: the samples it finds queued that
+    are older than the reach are stale (rejected for deciding, a hold: nothing decided
+    on them), but the law tracks each (the estimate on its measurement, the rig's idle,
+    the integral states kept), and the younger ones after them; a fresh sample resumes
+    from that state, not from a reset."""
+    node, st = _node(params, gains, fake_bus), _Stream()
+    ts = params.ddm.sample_period_s
+    for k in range(30):
+        for m in st.frames(k):
+            node.on_frame(m)
+    run = node.books.samples_run
+    xi = node.ctl.w[node.ctl._ixi:node.ctl._ixi + 2].copy()
+    now = receive_clock["now"]
+    for j, k in enumerate(range(30, 44)):   # queued: received 27, 25, ... 1 ms ago
+        for m in st.frames(k, applied=(IDLE, IDLE, "idled", 0),
+                           rx_time=now - (13.5 - j) * ts):
+            node.on_frame(m)
+    # 30 ... 37 are older than the plans reach: more of them than the plans cover
+    assert node.asm.stale_s == pytest.approx(H * ts)
+    assert node.rx.rejected["stale"] == 8 * 3
+    assert node.sup.holds == 1 and node.state == P.State.HOLD
+    assert node.books.samples_run == run                # nothing decided on them
+    assert node.books.tracked == 14 and node.ctl.k == 43
+    np.testing.assert_array_equal(node.ctl.w[node.ctl._ixi:node.ctl._ixi + 2], xi)
+    for k in range(44, 46):   # 43 (1 ms old) was the first good sample; 45 the third
+        for m in st.frames(k, applied=(IDLE, IDLE, "fresh", 0)):
+            node.on_frame(m)
+    assert node.state == P.State.RUN and node.books.resumes_warm == 1
+
+
 def test_the_bus_opens_after_the_warm_up(params, gains, fake_bus):
     order = []
     node = ControllerNode(make_controller(params, gains, None),

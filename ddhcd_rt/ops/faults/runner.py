@@ -437,7 +437,8 @@ def row(kind: FaultKind, gw: dict[str, Any], rs: dict[str, Any], cs: ControllerS
         # loop behind) and the controller's time then; a starved run's figures
         "health_skipped": cs.health_skipped, "steal_share": cs.steal_share,
         "run_samples_after_window": after, "resyncs": cs.resyncs,
-        "holds": cs.holds, "resumes": cs.resumes,
+        "holds": cs.holds, "resumes": cs.resumes, "resumes_warm": cs.resumes_warm,
+        "tracked": cs.tracked,
         # bumpless: the first command of each return to RUN (|u| of the fractions, 0..1)
         "resume_u_max": cs.resume_u_max,
         "missing_commands": rs["missing_commands"],
