@@ -381,6 +381,10 @@ def advance(mech, chf, chi, chp, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, 
         for i in range(n):
             ds_valve[b, i, 0] = dt / chp[b, i, CH_TSL]
             ds_valve[b, i, 1] = dt / chp[b, i, CH_TSH]
+    # each pressure's change over the step before (Pa): the Newton solve of a step starts
+    # from the pressures extrapolated by it (the first step of a call from the old ones)
+    dp_prev = np.zeros((2, n))
+    dpm_prev = np.zeros(2)
     step = step0
     for it_step in range(n_steps):
         theta_prev = P[P_THETA0] + dtheta * step
@@ -469,7 +473,9 @@ def advance(mech, chf, chi, chp, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, 
                 gh[i] = _opening(chf[b, i, HS]) / kf
                 gl[i] = _opening(chf[b, i, LS]) / kfl
                 held[i] = chi[b, i, HDIR] < 0 and chi[b, i, HHOLD] != 0
-            pm = pm_old
+            pm = max(pm_old + dpm_prev[b], pmin)
+            for i in range(n):
+                chf[b, i, CP] = max(p_old[i] + dp_prev[b, i], pmin)
             for _newton in range(8):
                 sum_q = 0.0
                 sum_gr = 0.0
@@ -521,6 +527,9 @@ def advance(mech, chf, chi, chp, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, 
                 if worst < NEWTON_TOL_PA:
                     break
             mech[man] = pm
+            dpm_prev[b] = pm - pm_old
+            for i in range(n):
+                dp_prev[b, i] = chf[b, i, CP] - p_old[i]
             # 5. accounting with the flows of the last Newton iteration (their pressures are
             # within NEWTON_TOL_PA of the converged ones); passive valves
             qbank = 0.0
