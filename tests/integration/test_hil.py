@@ -74,35 +74,6 @@ def test_offline_quantisation_bound(params, gains):
     assert abs(ra - rb) / rb < 0.05
 
 
-def _flip_pressure_of_sample(target):
-    def edit(msg, n):
-        if msg.arbitration_id == P.PRESSURE and msg.data[2] == target & 0xFF and n > 500:
-            data = bytearray(msg.data)
-            data[3] ^= 0x04
-            return [can.Message(arbitration_id=msg.arbitration_id, data=bytes(data),
-                                is_extended_id=False)]
-        return [msg]
-    return edit
-
-
-@pytest.mark.offline   # lock-step: no node in real time
-def test_bad_crc_is_counted_never_used_and_the_loop_recovers(params, gains, fake_bus):
-    r, c, node = run_pair(params, gains, 1.0, edit=_flip_pressure_of_sample(300),
-                          fake_bus=fake_bus)
-    assert c.rejected_frames.get("bad_crc") == 1
-    states = [(k, s, why) for k, s, why in c.transitions]
-    hold = [t for t in states if t[1] == "HOLD"]
-    assert hold and hold[0][2] in ("e2e_error", "incomplete_sample")
-    assert 299 <= hold[0][0] <= 301
-    resumed = [t for t in states if t[1] == "RUN" and t[0] > hold[0][0]]
-    assert resumed and resumed[0][0] - hold[0][0] <= 5
-    # the corrupted sample was never decided on: its command was the idle fallback
-    decided = {k for k, _, _ in node.books.decisions}
-    corrupted = 300
-    assert corrupted in decided - {corrupted + 1} and corrupted + 1 not in decided
-    assert r["missing_commands"] == 0  # the rig got a command for every sample
-
-
 def _corrupt_pressure_of(samples):
     """A fault injector: the PRESSURE frame of each sample in ``samples`` fails its CRC."""
     codec, at = P.Codec(), [-1]
@@ -117,6 +88,24 @@ def _corrupt_pressure_of(samples):
                                 is_extended_id=False)]
         return [msg]
     return edit
+
+
+@pytest.mark.offline   # lock-step: no node in real time
+def test_bad_crc_is_counted_never_used_and_the_loop_recovers(params, gains, fake_bus):
+    r, c, node = run_pair(params, gains, 1.0, edit=_corrupt_pressure_of({300}),
+                          fake_bus=fake_bus)
+    assert c.rejected_frames.get("bad_crc") == 1
+    states = [(k, s, why) for k, s, why in c.transitions]
+    hold = [t for t in states if t[1] == "HOLD"]
+    assert hold and hold[0][2] in ("e2e_error", "incomplete_sample")
+    assert 299 <= hold[0][0] <= 301
+    resumed = [t for t in states if t[1] == "RUN" and t[0] > hold[0][0]]
+    assert resumed and resumed[0][0] - hold[0][0] <= 5
+    # the corrupted sample was never decided on: its command was the idle fallback
+    decided = {k for k, _, _ in node.books.decisions}
+    corrupted = 300
+    assert corrupted in decided - {corrupted + 1} and corrupted + 1 not in decided
+    assert r["missing_commands"] == 0  # the rig got a command for every sample
 
 
 @pytest.mark.offline   # lock-step: no node in real time
