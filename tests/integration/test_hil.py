@@ -113,8 +113,8 @@ def test_a_hold_the_law_tracked_resumes_where_it_was(params, gains, fake_bus):
     """Two samples given up (E2E), two holds: the law tracks the given-up sample on its
     prediction and each held sample on its measurement, and resumes from that state (its
     integral states kept, the first command asking for no displacement): the run tracks
-    within 30 % of the same run without the faults. A reset at each resume (the law's
-    state thrown away) cost 4.8 times the RMS."""
+    within 30 % of the same run without the faults, which a reset at each resume (the
+    law's state thrown away) does not (docs/control.md, "Re-entry after a hold")."""
     _, clean, _ = run_pair(params, gains, 4.0)
     _, c, _ = run_pair(params, gains, 4.0, edit=_corrupt_pressure_of({800, 1500}),
                        fake_bus=fake_bus)

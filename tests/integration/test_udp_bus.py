@@ -41,8 +41,8 @@ def test_udp_multicast_buses_on_two_groups_do_not_hear_each_other():
 def test_a_frame_of_another_group_queued_while_the_bus_opened_is_dropped(monkeypatch):
     """python-can binds and joins before ddhcd's backend turns IP_MULTICAST_ALL off and
     attaches its filter: a frame of another group on the port that arrives in between
-    sits in the queue (a commissioning listener read another test's rig's POSITION of 100
-    samples before). The backend drops what the socket queued while it opened."""
+    would sit in the queue and be read as this bus's first frame (another bus's, long
+    stale). The backend drops what the socket queued while it opened."""
     import select
 
     from can.interfaces.udp_multicast import UdpMulticastBus
