@@ -441,34 +441,6 @@ class Controller:
         """
         if not self._started:
             self.reset(s)
-        cc = self._cc
-        if cc is not None and x_true is None:
-            # the compiled law's path, its Python kept to what the step must do (the same
-            # as ``_core_compiled`` inlined: a call and a dispatch less on every sample)
-            k = s.k
-            m0, m1 = self.limit
-            got = cc.step(self.w, self.xp, k, s.pressure_piston_pa, s.pressure_rod_pa,
-                          s.position_m, m0, m1, False)
-            while type(got) is int:
-                self._row(got)   # a row not computed ahead: now
-                got = cc.step(self.w, self.xp, k, s.pressure_piston_pa, s.pressure_rod_pa,
-                              s.position_m, m0, m1, False)
-            if got is None:
-                return self._refuse(s, "non_finite")
-            ub0, ub1, u0, u1, sat, h0, h1, r = got
-            if sat:
-                self.saturated += sat
-            iso = self.isolated
-            if iso[0] or iso[1]:
-                ub0, ub1 = self._skip_isolated(k, ub0, ub1)
-            self.hist0 = (h0, h1)
-            self.u = [u0, u1]
-            self.r = r
-            self.k = k
-            k1 = k + 1
-            n = self.n
-            return Decisions(k1, decision_chamber(k1, n, ub0), ub0,
-                             decision_chamber(k1, n, ub1), ub1, u0, u1)
         if x_true is not None:  # the estimate replaced: prior and measurement the true state
             nm = self._nm
             self.w[:self._n_p] = x_true
