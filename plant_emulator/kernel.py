@@ -473,9 +473,8 @@ def advance(mech, chf, chi, chp, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, 
                 gh[i] = _opening(chf[b, i, HS]) / kf
                 gl[i] = _opening(chf[b, i, LS]) / kfl
                 held[i] = chi[b, i, HDIR] < 0 and chi[b, i, HHOLD] != 0
+                chf[b, i, CP] = max(p_old[i] + dp_prev[b, i], pmin)   # Newton's start
             pm = max(pm_old + dpm_prev[b], pmin)
-            for i in range(n):
-                chf[b, i, CP] = max(p_old[i] + dp_prev[b, i], pmin)
             for _newton in range(8):
                 sum_q = 0.0
                 sum_gr = 0.0
@@ -528,14 +527,13 @@ def advance(mech, chf, chi, chp, acc, P, sched, ptr, beta_ch, beta_cyl, tab_u0, 
                     break
             mech[man] = pm
             dpm_prev[b] = pm - pm_old
-            for i in range(n):
-                dp_prev[b, i] = chf[b, i, CP] - p_old[i]
             # 5. accounting with the flows of the last Newton iteration (their pressures are
             # within NEWTON_TOL_PA of the converged ones); passive valves
             qbank = 0.0
             acc[A_OIL_CYL] += pm * cman * (pm - pm_old)
             for i in range(n):
                 pc = chf[b, i, CP]
+                dp_prev[b, i] = pc - p_old[i]
                 qh = qh_i[i]
                 ql = ql_i[i]
                 qbank -= qh
