@@ -379,7 +379,11 @@ class Controller:
         start, zero, or the old law's at a switch), and the servo form takes over within a
         few N without its integral states holding the difference."""
         b = u_then - self._law_at(k)
-        self._bump = (k, float(b[0]), float(b[1]), BUMP_SAMPLES)
+        self._set_bump(k, float(b[0]), float(b[1]), BUMP_SAMPLES)
+
+    def _set_bump(self, k: int, b0: float, b1: float, n: float) -> None:
+        """The servo form's bias b(j) = (b0, b1) e^{-(j - k)/n} from the step of sample k."""
+        self._bump = (k, b0, b1, n)
         if self._cc is not None:
             self._kt.fill(-1)   # the compiled law's rows carry the bias: computed again
 
@@ -489,10 +493,8 @@ class Controller:
         w[iy], w[iy + 1], w[iy + 2] = y[0] / nm[0], y[1] / nm[1], y[2] / nm[3]
         out = self._M[n_p:n_p + 2] @ w    # -K x_s(k|k), as the step computes it
         c = self.offset(s.k)
-        self._bump = (s.k, -(float(out[0]) + float(c[0])), -(float(out[1]) + float(c[1])),
-                      RESUME_BUMP_SAMPLES)
-        if self._cc is not None:
-            self._kt.fill(-1)   # the compiled law's rows carry the bias: computed again
+        self._set_bump(s.k, -(float(out[0]) + float(c[0])), -(float(out[1]) + float(c[1])),
+                       RESUME_BUMP_SAMPLES)
         return True
 
     def _core(self, k: int, p_pa: float, pr_pa: float, x_m: float, hold: bool = False

@@ -407,7 +407,7 @@ class ControllerNode(Node):
         one to resume from. A longer gap is beyond the plans: the resume resets."""
         ctl = self.ctl
         gap = k - ctl.k - 1
-        if ctl.k < 0 or not 0 < gap < self.hil.plan_horizon:
+        if self.timing_floor or ctl.k < 0 or not 0 < gap < self.hil.plan_horizon:
             return
         for _ in range(gap):
             if not ctl.track():
@@ -420,8 +420,7 @@ class ControllerNode(Node):
         resume on, but a measurement of the rig all the same: the law tracks it (and
         what the rig applied), so that the hold's resume finds its state whole."""
         s = self._sample(k, f)
-        if not self.timing_floor:
-            self._bridge(k)
+        self._bridge(k)
         self._rig_applied(k - 1, f[proto.POSITION].signals, consecutive)
         self._track(s)
 
@@ -446,8 +445,7 @@ class ControllerNode(Node):
         clk.last_sample_t = time.monotonic() - age_s
         pos = f[proto.POSITION].signals
         s = self._sample(k, f)
-        if not self.timing_floor:
-            self._bridge(k)
+        self._bridge(k)
         self._rig_applied(k - 1, pos, consecutive)
         if self.swaps.pending:  # the sample boundary: the decision for k+1 on is new
             self._apply_swap(k + 1)
