@@ -358,8 +358,9 @@ def test_a_command_not_applied_fresh_must_be_counted_by_the_rig(params):
 def test_the_excitation_is_smooth_visits_each_point_and_stays_asked_for(params):
     """The excitation's jet is its own derivatives (checked by central differences over
     the whole of it, across every segment's joints), it stands at each operating point
-    between its multisine's fades, its range and velocity are what it says, and the
-    banks can give what it asks (the check ddhcd run makes)."""
+    between its multisine's fades, it ends standing where it began (the next step's
+    reference starts there), its range and velocity are what it says, and the banks can
+    give what it asks (the check ddhcd run makes)."""
     import numpy as np
 
     from ddhcd_rt.control.feedforward import fit_reference
@@ -375,10 +376,15 @@ def test_the_excitation_is_smooth_visits_each_point_and_stays_asked_for(params):
     ex = excitation(params, seconds=3.0)
     pts = operating_points(params)
     assert [s.x for s in ex.segments] == list(pts) and len(pts) == 3
-    assert ex.span_s == pytest.approx(3 * (MOVE_S + SETTLE_S + 3.0))
+    assert ex.span_s == pytest.approx(3 * (MOVE_S + SETTLE_S + 3.0) + MOVE_S + SETTLE_S)
     h = 1e-5
     joints = [j for s in ex.segments for j in (s.t0, s.t0 + MOVE_S, s.t_ms, s.t_ms + RAMP_S,
                                                s.t_end - RAMP_S, s.t_end)]
+    joints += [ex.t_return + MOVE_S]
+    # back where it began, standing, from the return's end on
+    assert ex.segments[-1].x != ex.x_start
+    for t in (ex.t_return + MOVE_S, ex.span_s, ex.span_s + 5.0):
+        assert ex.jet(t) == pytest.approx((ex.x_start, 0.0, 0.0, 0.0), abs=1e-12)
     for t in np.linspace(0.0, ex.span_s, 2001):
         j0 = ex.jet(t)
         jm, jp = ex.jet(t - h), ex.jet(t + h)

@@ -68,7 +68,9 @@ class Segment:
 class Excitation(Trajectory):
     """Moves to each of ``points`` (m) in turn, stands, then a multisine of
     ``seconds`` (s) there: the components of ``FREQUENCIES_HZ``, ``COMPONENT_M`` each,
-    with Schroeder's phases (a low crest factor), faded in and out over ``RAMP_S``."""
+    with Schroeder's phases (a low crest factor), faded in and out over ``RAMP_S``; then
+    back to ``x_start`` (a move and ``SETTLE_S`` standing), so that the step leaves the
+    cylinder where it found it (the next step's reference starts there)."""
 
     name = "excitation"
 
@@ -95,7 +97,8 @@ class Excitation(Trajectory):
         self.lo = min(x_start, *points) - reach
         self.hi = max(x_start, *points) + reach
         self.period = None
-        self.span_s = t
+        self.t_return = t   # the move back to x_start begins here (s)
+        self.span_s = t + MOVE_S + SETTLE_S
 
     @property
     def velocity_peak_m_s(self) -> float:
@@ -119,6 +122,11 @@ class Excitation(Trajectory):
         return r, v, acc, j
 
     def jet(self, t: float) -> Jet:
+        if t >= self.t_return:   # the move back, then standing at x_start
+            h = smoothstep(t - self.t_return, MOVE_S)
+            x0 = self.segments[-1].x
+            d = self.x_start - x0
+            return x0 + d * h[0], d * h[1], d * h[2], d * h[3]
         seg = self.segments[-1]
         for s in self.segments:
             if t < s.t_end:
