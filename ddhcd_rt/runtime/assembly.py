@@ -90,14 +90,18 @@ class SampleAssembler:
         """Full sample index of a frame: SHAFT carries 16 bits, unwrapped against the
         sample expected next; the others 8, unwrapped against the newest SHAFT's sample if
         that is ahead (a node that joins a running stream: its first SHAFT says where the
-        stream is, long before a sample completes)."""
+        stream is, long before a sample completes). Never negative: before any sample the
+        reference is 0, and a tag in the upper half of its range (a rig that has run for
+        over 65 s, half of the time) would otherwise unwrap to below it, every frame then
+        "already past" until the counter wrapped."""
         ref = self.k_last + 1
         if "Sample" in d.signals:
             tag, mod = int(d.signals["Sample"]), 0x10000
         else:
             tag, mod = int(d.signals["SampleLow"]), 0x100
             ref = max(ref, self.k_shaft)
-        return ref + ((tag - ref + mod // 2) % mod) - mod // 2
+        k = ref + ((tag - ref + mod // 2) % mod) - mod // 2
+        return k + mod if k < 0 else k
 
     def e2e_failure(self) -> list[Event]:
         """A frame failed E2E: the sample it belonged to can no longer be trusted. Give up

@@ -51,6 +51,19 @@ def test_a_node_that_joins_a_running_stream_follows_it_from_its_first_shaft():
     assert done == [751, 752] and asm.k_last == 752
 
 
+def test_a_node_that_joins_in_the_upper_half_of_the_16_bit_count_follows_it():
+    """A controller started while the rig's 16-bit sample count is above 32 768 (a rig
+    that has run over 65 s, half of the time): the first SHAFT's sample is taken as it
+    is, not unwrapped to below zero (every frame was then "already past" until the count
+    wrapped, up to 65 s later: a controller that never left READY)."""
+    for k in (32_769, 40_000, 65_535, 65_536 + 40_000):
+        asm = A.SampleAssembler(stale_s=1.0)
+        out = feed(asm, frames(k)) + feed(asm, frames(k + 1))
+        done = [e.k for e in out if isinstance(e, A.Complete)]
+        assert done == [k % 65_536, k % 65_536 + 1], k   # and on, unwrapped
+        assert not [e for e in out if isinstance(e, A.Reject)], k
+
+
 def test_a_second_frame_of_a_kind_and_an_old_sample_are_rejected():
     asm = A.SampleAssembler(stale_s=1.0)
     f = frames(5)
