@@ -71,6 +71,12 @@ class Specimen:
             u = float(rng.uniform(lo, hi))
             over.setdefault(sec, {})[key] = (base * u if kind == "scale"
                                              else base + u if kind == "offset" else u)
+        # the two frictions are drawn apart, and the design's are 3 % apart: a breakaway
+        # (Stribeck) friction below the sliding (Coulomb) one is no cylinder's, so it is
+        # at least that (8 of the first 20 seeds drew it below)
+        cyl = over["cylinder"]
+        cyl["stribeck_friction_n"] = max(cyl["stribeck_friction_n"],
+                                         cyl["coulomb_friction_n"])
         design = design_chambers(params)
         ch = {}
         for key, (kind, lo, hi) in CHAMBER_BANDS.items():
