@@ -365,7 +365,7 @@ def test_the_excitation_is_smooth_visits_each_point_and_stays_asked_for(params):
 
     from ddhcd_rt.control.feedforward import fit_reference
     from ddhcd_rt.ops.commission.excitation import (
-        MOVE_S,
+        MOVE_PEAK_M_S,
         RAMP_S,
         SETTLE_S,
         Excitation,
@@ -376,15 +376,16 @@ def test_the_excitation_is_smooth_visits_each_point_and_stays_asked_for(params):
     ex = excitation(params, seconds=3.0)
     pts = operating_points(params)
     assert [s.x for s in ex.segments] == list(pts) and len(pts) == 3
-    assert ex.span_s == pytest.approx(3 * (MOVE_S + SETTLE_S + 3.0) + MOVE_S + SETTLE_S)
+    moves = [s.move_s for s in ex.segments] + [ex.return_s]
+    assert ex.span_s == pytest.approx(sum(moves) + 4 * SETTLE_S + 3 * 3.0)
     h = 1e-5
-    joints = [j for s in ex.segments for j in (s.t0, s.t0 + MOVE_S, s.t_ms, s.t_ms + RAMP_S,
+    joints = [j for s in ex.segments for j in (s.t0, s.t0 + s.move_s, s.t_ms, s.t_ms + RAMP_S,
                                                s.t_end - RAMP_S, s.t_end)]
-    joints += [ex.t_return + MOVE_S]
+    joints += [ex.t_return + ex.return_s]
     # back where it began, standing, from the return's end on
     assert ex.segments[-1].x != ex.x_start
-    for t in (ex.t_return + MOVE_S, ex.span_s, ex.span_s + 5.0):
-        assert ex.jet(t) == pytest.approx((ex.x_start, 0.0, 0.0, 0.0), abs=1e-12)
+    for t in (ex.t_return + ex.return_s + 1e-6, ex.span_s, ex.span_s + 5.0):
+        assert ex.jet(t) == pytest.approx((ex.x_start, 0.0, 0.0, 0.0), abs=1e-9)
     for t in np.linspace(0.0, ex.span_s, 2001):
         j0 = ex.jet(t)
         jm, jp = ex.jet(t - h), ex.jet(t + h)
@@ -405,6 +406,8 @@ def test_the_excitation_is_smooth_visits_each_point_and_stays_asked_for(params):
     vs = np.array([ex.jet(t)[1] for t in ts])
     assert ex.lo <= xs.min() and xs.max() <= ex.hi
     assert 0.5 * ex.velocity_peak_m_s < np.abs(vs).max() <= ex.velocity_peak_m_s + 1e-9
+    # every move peaks at the moves' speed (the fit's viscous friction stands on them)
+    assert np.abs(vs).max() == pytest.approx(MOVE_PEAK_M_S, rel=1e-3)
     fit_reference(params, ex)   # raises if a bank cannot deliver it
     # the rod pressure's reference: its rate is its derivative, held at the config's
     # value but for each point's multisine, within 6 bar of it

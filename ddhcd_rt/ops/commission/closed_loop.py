@@ -122,7 +122,10 @@ def _closed_loop(params: Params, bus_spec: str, record: Path, limits: Limits,
     if node.k_first is None:
         raise no_rig()
     res: dict[str, Any] = {"gains_id": gains.id, "seconds": seconds,
-                           "trip": node.trip and node.trip[1], "first_sample": node.k_first}
+                           "trip": node.trip and node.trip[1], "first_sample": node.k_first,
+                           # the samples the loop was to run from first_sample: a
+                           # recording that ends before them is truncated (identify)
+                           "samples": n}
     if summary is not None:
         rms, mx = summary.rms_position_error_m, summary.max_position_error_m
         res["rms_position_error_mm"] = None if rms is None else round(rms * 1e3, 4)

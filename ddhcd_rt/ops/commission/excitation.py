@@ -25,7 +25,11 @@ COMPONENT_M = 0.8e-3     # each component's amplitude (m): the sum stays within 
 #: reference, so without it the rod side's parameters are barely excited
 ROD_FREQUENCIES_HZ = (0.35, 0.7, 1.4, 2.5)
 ROD_COMPONENT_PA = 1.5e5  # each component's amplitude (Pa): the sum within 6 bar
-MOVE_S = 1.5             # a move between operating points (s)
+#: a move between operating points peaks at this speed (m/s), and lasts at least
+#: MOVE_MIN_S: the fit needs motion faster than the multisine's (its viscous friction
+#: shows above the Stribeck range) and the banks give it with a margin
+MOVE_PEAK_M_S = 0.05
+MOVE_MIN_S = 0.4
 SETTLE_S = 0.5           # standing before the multisine fades in (s)
 RAMP_S = 0.5             # the multisine's fade in and out (s)
 
@@ -64,6 +68,16 @@ class Segment:
     def t_end(self) -> float:
         return self.t_ms + self.seconds
 
+    @property
+    def move_s(self) -> float:
+        return move_time(self.x - self.x_from)
+
+
+def move_time(d: float) -> float:
+    """How long a quintic move of ``d`` (m) takes to peak at MOVE_PEAK_M_S (its peak
+    speed is 15/8 of its mean), MOVE_MIN_S at least (s)."""
+    return max(MOVE_MIN_S, 1.875 * abs(d) / MOVE_PEAK_M_S)
+
 
 class Excitation(Trajectory):
     """Moves to each of ``points`` (m) in turn, stands, then a multisine of
@@ -81,7 +95,7 @@ class Excitation(Trajectory):
                              f"than {2 * RAMP_S:g} s (its fade in and out)")
         segs, t, x = [], 0.0, x_start
         for p in points:
-            segs.append(Segment(t, x, p, t + MOVE_S + SETTLE_S, seconds))
+            segs.append(Segment(t, x, p, t + move_time(p - x) + SETTLE_S, seconds))
             t, x = segs[-1].t_end, p
         self.segments = tuple(segs)
         self.x_start = x_start
@@ -98,14 +112,17 @@ class Excitation(Trajectory):
         self.hi = max(x_start, *points) + reach
         self.period = None
         self.t_return = t   # the move back to x_start begins here (s)
-        self.span_s = t + MOVE_S + SETTLE_S
+        self.return_s = move_time(x_start - x)
+        self.span_s = t + self.return_s + SETTLE_S
 
     @property
     def velocity_peak_m_s(self) -> float:
         """A bound on the reference's speed (m/s): a move's peak (15/8 of its mean
         speed), or the multisine's sum of a_k w_k with its fade's share (the fade's
         slope, 15/8 per ramp, times the sum of a_k)."""
-        moves = max(abs(s.x - s.x_from) for s in self.segments) * 1.875 / MOVE_S
+        moves = max(abs(d) * 1.875 / move_time(d) for d in
+                    [s.x - s.x_from for s in self.segments]
+                    + [self.x_start - self.segments[-1].x])
         amp = sum(a for a, _, _ in self.components)
         ms = sum(a * w for a, w, _ in self.components) + 1.875 / RAMP_S * amp
         return max(moves, ms)
@@ -123,7 +140,7 @@ class Excitation(Trajectory):
 
     def jet(self, t: float) -> Jet:
         if t >= self.t_return:   # the move back, then standing at x_start
-            h = smoothstep(t - self.t_return, MOVE_S)
+            h = smoothstep(t - self.t_return, self.return_s)
             x0 = self.segments[-1].x
             d = self.x_start - x0
             return x0 + d * h[0], d * h[1], d * h[2], d * h[3]
@@ -133,7 +150,7 @@ class Excitation(Trajectory):
                 seg = s
                 break
         if t < seg.t_ms:   # the move, then standing
-            h = smoothstep(t - seg.t0, MOVE_S)
+            h = smoothstep(t - seg.t0, seg.move_s)
             d = seg.x - seg.x_from
             return seg.x_from + d * h[0], d * h[1], d * h[2], d * h[3]
         if t >= seg.t_end:

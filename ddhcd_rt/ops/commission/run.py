@@ -61,7 +61,10 @@ def commission(params: Params, bus_spec: str, out: Path, limits: Limits,
         raise UsageError(f"--out {out}: not empty (a commissioning writes its recordings "
                          "there and overwrites none)")
     report: dict[str, Any] = {"bus": bus_spec, "steps": {}, "limits": vars(limits).copy(),
-                              "ok": False}
+                              "ok": False,
+                              # what the rig was checked against: ``ddhcd identify``
+                              # refuses the recordings under another config
+                              "config_fingerprint": params.fingerprint()}
 
     def save() -> None:
         (out / "commission.json").write_text(json.dumps(report, indent=2, sort_keys=True))
