@@ -15,7 +15,8 @@ import sys
 from ddhcd_rt.config.args import add_verbosity, dispatch, finish_parser
 
 MODULES = ("config", "design", "simulate", "reproduce", "bench", "run", "loopback", "protocol",
-           "gains", "chambers", "commission", "status", "live", "plot", "robustness", "energy")
+           "gains", "chambers", "commission", "identify", "status", "live", "plot", "robustness",
+           "energy")
 
 
 def build_parser() -> argparse.ArgumentParser:

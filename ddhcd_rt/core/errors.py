@@ -14,6 +14,7 @@ ClusterError        1     a dask cluster unreachable, or a worker's result refus
 MissingExtra        4     an optional dependency of this subcommand is not installed
 DesignError         5     the control design has no usable (stable) solution
 CommissionError     7     a commissioning step refused the rig or ended early
+IdentifyError       2     ``ddhcd identify``: the recordings cannot be fitted (named)
 ==================  ====  =====================================================
 
 ``FrameError`` (a received frame is rejected) never reaches a CLI: the nodes count it.
@@ -108,3 +109,12 @@ class FrameError(DdhcdError, ValueError):
     def __init__(self, kind: str, detail: str) -> None:
         super().__init__(f"{kind}: {detail}")
         self.kind = kind
+
+
+class IdentifyError(DdhcdError):
+    """``ddhcd identify`` cannot use a commissioning's recordings: not a commissioning's
+    directory, another rig's or config's, truncated, an experiment that hit a limit,
+    nothing to fit (the message names what is missing)."""
+
+    exit_code = 2
+    what = "identify"

@@ -19,6 +19,7 @@ from ddhcd_rt.ops.commission import experiment
 from ddhcd_rt.ops.commission.experiment import read_recording, run_experiment
 from ddhcd_rt.ops.commission.law import Limits
 from ddhcd_rt.ops.harness import CTL_CPU, RIG_CPU, node_cpu, spawn_ready
+from plant_emulator.specimen import Specimen
 
 #: each node at SCHED_FIFO 50 on its own CPU, as the loopback runs them (taken where
 #: permitted): on a loaded machine the tool's commands came late without, the rig idled
@@ -165,14 +166,20 @@ def test_verify_runs_the_gains_and_names_a_dead_chamber(rig, tmp_path):
     assert v["bank_seen"]["piston"] is True
 
 
-def test_excite_leads_the_rig_to_each_point_and_moves_it_there(rig, tmp_path):
-    """excite: the closed loop at the three operating points with the multisine on its
-    reference; at each the cylinder stands at its point on the mean and the multisine
-    moves it and both pressures well beyond the sensors' noise (what the fit needs);
-    the recording is kept."""
-    bus = rig()
-    p = _commission(bus, tmp_path / "c", "--steps", "excite", "--yes",
-                    "--excite-seconds", "2")
+def test_excite_identify_design_and_upload_for_the_rig_that_is_there(rig, tmp_path,
+                                                                   wait_for_command):
+    """The bring-up end to end on the bus, as for iron: excite leads the rig (specimen 8)
+    to each operating point and its multisine moves the cylinder and both pressures well
+    beyond the sensors' noise there; verify runs; identify fits the recordings and
+    writes RIG.toml (validated on verify); design makes gains from it; a controller
+    with RIG.toml runs the rig with them and takes an upload of another set designed
+    from it (the fingerprint is RIG.toml's: the shipped gains would be refused)."""
+    from ddhcd_rt.wire import gain_transfer as gp
+
+    bus = rig("--duration", "600")
+    c = tmp_path / "c"
+    p = _commission(bus, c, "--steps", "excite,verify", "--yes", "--excite-seconds", "2",
+                    "--verify-seconds", "4")
     assert p.returncode == 0, p.stderr[-2000:]
     e = json.loads(p.stdout)["steps"]["excite"]
     assert e["trip"] is None and len(e["points"]) == 3
@@ -188,4 +195,50 @@ def test_excite_leads_the_rig_to_each_point_and_moves_it_there(rig, tmp_path):
             assert pt["pressure_spread_bar"][side] > 3 * s.pressure_noise_pa / 1e5, pt
     means = [pt["position_mean_mm"] for pt in e["points"]]
     assert means[1] < means[0] < means[2]        # below the mean, then above it
-    assert (tmp_path / "c" / "excite.blf").stat().st_size > 0
+    # identify (a short fit: its iterations bounded), its config, the design
+    rig_toml = tmp_path / "rig.toml"
+    p = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "identify", str(c), "--out",
+                        str(rig_toml), "--json", "--max-iterations", "8"],
+                       capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr[-2000:]
+    ident = json.loads(p.stdout)
+    assert ident["validation"]["experiment"] == "verify" and ident["validation"]["ok"]
+    truth = Specimen.draw(load_params(), 8).rig_params(load_params())
+    fitted = load_params(rig_toml)
+    for sec, key in (("cylinder", "coulomb_friction_n"),
+                     ("accumulator", "line_coefficient_m3_per_s_sqrt_pa")):
+        assert getattr(getattr(fitted, sec), key) == pytest.approx(
+            getattr(getattr(truth, sec), key), rel=0.15), key
+    gains = []
+    for name, extra in (("g1.json", []), ("g2.json", ["--model", "reduced"])):
+        p = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "design", "--config",
+                            str(rig_toml), "-o", str(tmp_path / name), "--json", *extra],
+                           capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr[-2000:]
+        gains.append(json.loads(p.stdout)["id"])
+    key, state = tmp_path / "key", tmp_path / "state"
+    gp.write_key(key)
+    cli = [sys.executable, "-m", "ddhcd_rt.cli"]
+    log = tmp_path / "run.err"
+    with open(log, "w") as err:
+        ctl = subprocess.Popen([*cli, "run", "--config", str(rig_toml), "--bus", bus,
+                                "--gains", str(tmp_path / "g1.json"), "--state-dir",
+                                str(state), "--key", str(key), "--duration", "8",
+                                "--summary", str(tmp_path / "run.json"), *CTL_RT],
+                               stdout=subprocess.DEVNULL, stderr=err)
+    try:
+        wait_for_command(bus, 0, timeout_s=60)   # the loop runs
+        up = subprocess.run([*cli, "gains", "upload", str(tmp_path / "g2.json"), "--bus",
+                             bus, "--key", str(key), "--json"], capture_output=True,
+                            text=True, timeout=120)
+        assert up.returncode == 0, up.stderr
+        ctl.wait(timeout=120)
+    finally:
+        if ctl.poll() is None:
+            ctl.kill()
+            ctl.wait()
+        print(log.read_text()[-3000:])
+    assert ctl.returncode == 0, log.read_text()[-2000:]
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert run["gains_id"] == gains[1]
+    assert [sw["id"] for sw in run["gain_switches"]] == [gains[1]]
