@@ -173,7 +173,8 @@ def test_excite_identify_design_and_upload_for_the_rig_that_is_there(rig, tmp_pa
     beyond the sensors' noise there; verify runs; identify fits the recordings and
     writes RIG.toml (validated on verify); design makes gains from it; a controller
     with RIG.toml runs the rig with them and takes an upload of another set designed
-    from it (the fingerprint is RIG.toml's: the shipped gains would be refused)."""
+    from it (the paper's law: the same structure; the fingerprint is RIG.toml's, the
+    shipped gains would be refused)."""
     from ddhcd_rt.wire import gain_transfer as gp
 
     bus = rig("--duration", "600")
@@ -210,7 +211,7 @@ def test_excite_identify_design_and_upload_for_the_rig_that_is_there(rig, tmp_pa
         assert getattr(getattr(fitted, sec), key) == pytest.approx(
             getattr(getattr(truth, sec), key), rel=0.15), key
     gains = []
-    for name, extra in (("g1.json", []), ("g2.json", ["--model", "reduced"])):
+    for name, extra in (("g1.json", []), ("g2.json", ["--tracking", "paper"])):
         p = subprocess.run([sys.executable, "-m", "ddhcd_rt.cli", "design", "--config",
                             str(rig_toml), "-o", str(tmp_path / name), "--json", *extra],
                            capture_output=True, text=True, timeout=300)
