@@ -16,6 +16,7 @@ from ddhcd_rt.config.params import Params
 from ddhcd_rt.control.gains import default_gains_path, load
 from ddhcd_rt.control.law import Controller, Sample
 from ddhcd_rt.control.references import delayed
+from ddhcd_rt.ops.commission.closed_loop import rod_following
 from ddhcd_rt.ops.commission.excitation import excitation
 from ddhcd_rt.ops.identify.experiments import Experiment
 from ddhcd_rt.wire import protocol as proto
@@ -36,14 +37,9 @@ def offline_excite(params: Params, rig: Params, seconds: float = 2.0, seed: int 
     gains = load(default_gains_path(), params.fingerprint(), params.ddm.sample_period_s)
     ex = excitation(params, seconds)
     ref = delayed(ex, (k0 + 1) * params.ddm.sample_period_s)
-    p0 = ex.p_rod
-
-    def rod(t: float) -> tuple[float, float]:
-        return ex.rod(t - ref.t0) if t >= ref.t0 else (p0, 0.0)
-
     ctl = Controller(gains, params.ddm.chambers_per_bank, ref,
                      params.control.rod_pressure_reference_pa, params.ddm.sample_period_s,
-                     rod_reference=rod)
+                     rod_reference=rod_following(ex, ref))
     plant = Plant(rig, step_s=step_s)
     sens = Sensors(rig, seed, ideal=not sensors)
     plant.advance_samples(k0)   # at rest until the experiment's first sample

@@ -82,6 +82,20 @@ class VerifyNode(ControllerNode):
             self.stop()
 
 
+def rod_following(reference: Any, ref: Any) -> Any:
+    """The rod pressure's reference of ``reference`` (one with ``p_rod`` and ``rod(t)``:
+    the excitation), moving with the position's from the same start (``ref``, the
+    position's ``delayed``: its ``t0``); None for a reference without one."""
+    if getattr(reference, "p_rod", None) is None:
+        return None
+    p0 = reference.p_rod
+
+    def rod(t: float) -> tuple[float, float]:
+        return reference.rod(t - ref.t0) if t >= ref.t0 else (p0, 0.0)
+
+    return rod
+
+
 def _closed_loop(params: Params, bus_spec: str, record: Path, limits: Limits,
                  gains_path: str | None, reference: Any, seconds: float, health: bool
                  ) -> tuple[dict[str, Any], VerifyNode, Any]:
@@ -102,14 +116,7 @@ def _closed_loop(params: Params, bus_spec: str, record: Path, limits: Limits,
     # sine's fade-in, not mid-way: ``VerifyNode`` sets the start when that sample comes)
     ref = delayed(reference, 0.0)
     fit_reference(params, ref)   # what it asks of the banks, checked as for ddhcd run
-    rod = None
-    if getattr(reference, "p_rod", None) is not None:
-        # the rod pressure's reference moves with the position's, from the same start
-        p0 = reference.p_rod
-
-        def rod(t: float) -> tuple[float, float]:
-            return reference.rod(t - ref.t0) if t >= ref.t0 else (p0, 0.0)
-
+    rod = rod_following(reference, ref)
     ctl = Controller(gains, params.ddm.chambers_per_bank, ref,
                      params.control.rod_pressure_reference_pa, params.ddm.sample_period_s,
                      rod_reference=rod)

@@ -222,12 +222,13 @@ class Recording:
     acc: dict[int, tuple[float, float]] = field(default_factory=dict)
 
 
-def read_recording(path: Path) -> Recording:
-    """A commissioning step's .blf, decoded with the DBC (E2E checked): the samples
-    complete in it (SHAFT, PRESSURE, POSITION of one sample)."""
+def rig_samples(path: Path) -> dict[int, dict[str, Any]]:
+    """Every rig sample of a recording (E2E-checked with the DBC), by full sample index:
+    ``p`` its pressures (Pa), ``x`` the position (m), ``a`` the echo it carries (modes
+    applied at the sample before), ``acc`` the accumulators' reading (Pa) where one came,
+    ``rpm`` the shaft speed. Frames that fail the DBC or E2E are left out."""
     codec = proto.Codec()
     rows: dict[int, dict[str, Any]] = {}
-    acc_low: dict[int, tuple[float, float]] = {}
     k_full = None
     with can.LogReader(str(path)) as reader:
         for m in reader:
@@ -241,7 +242,7 @@ def read_recording(path: Path) -> Recording:
             if d.frame_id == proto.SHAFT:
                 k16 = int(s["Sample"])
                 k_full = k16 if k_full is None else proto.unwrap_sample(k16, k_full + 1)
-                rows.setdefault(k_full, {})
+                rows.setdefault(k_full, {})["rpm"] = float(s["ShaftSpeed"])
             elif k_full is None:
                 continue
             elif d.frame_id == proto.PRESSURE:
@@ -251,7 +252,16 @@ def read_recording(path: Path) -> Recording:
                 rows[k_full]["a"] = (proto.WIRE_MODE[int(s["AppliedPiston"])],
                                      proto.WIRE_MODE[int(s["AppliedRod"])])
             elif d.frame_id == proto.ACCUMULATOR:
-                acc_low[k_full] = (s["AccPressurePiston"] * 1e5, s["AccPressureRod"] * 1e5)
+                rows[k_full]["acc"] = (s["AccPressurePiston"] * 1e5,
+                                       s["AccPressureRod"] * 1e5)
+    return rows
+
+
+def read_recording(path: Path) -> Recording:
+    """A commissioning step's .blf, decoded with the DBC (E2E checked): the samples
+    complete in it (SHAFT, PRESSURE, POSITION of one sample)."""
+    rows = rig_samples(path)
+    acc_low = {k: r["acc"] for k, r in rows.items() if "acc" in r}
     ks = sorted(k for k, r in rows.items() if "p" in r and "x" in r)
     if not ks:
         raise StepFailed(f"{path}: no complete rig sample in the recording")

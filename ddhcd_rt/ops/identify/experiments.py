@@ -12,12 +12,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import can
 import numpy as np
 
 from ddhcd_rt.config.params import Params
 from ddhcd_rt.core.errors import IdentifyError
-from ddhcd_rt.wire import protocol as proto
+from ddhcd_rt.ops.commission.experiment import rig_samples
 
 #: the steps whose recordings are fitted or validated on, in the order they are tried
 STEPS = ("excite", "verify")
@@ -55,44 +54,13 @@ class Experiment:
 
 
 def _decode(path: Path) -> dict[int, dict[str, Any]]:
-    """Every rig sample of a recording (E2E-checked with the DBC), by full sample index:
-    its pressures, position, the echo it carries, the accumulators' reading, the shaft
-    speed."""
-    codec = proto.Codec()
-    rows: dict[int, dict[str, Any]] = {}
-    k_full: int | None = None
+    """Every rig sample of a recording (``commission.experiment.rig_samples``); a file
+    python-can cannot read, or a damaged one, is an IdentifyError naming it."""
     try:
-        reader = can.LogReader(str(path))
+        return rig_samples(path)
     except Exception as exc:   # python-can raises what its format's reader meets
-        raise IdentifyError(f"{path}: cannot read the recording: {exc}") from None
-    try:
-        with reader:
-            for m in reader:
-                if m.is_error_frame or m.arbitration_id not in proto.RIG_TO_CTRL:
-                    continue
-                try:
-                    d = codec.decode(m)
-                except proto.FrameError:
-                    continue
-                s = d.signals
-                if d.frame_id == proto.SHAFT:
-                    k16 = int(s["Sample"])
-                    k_full = k16 if k_full is None else proto.unwrap_sample(k16, k_full + 1)
-                    rows.setdefault(k_full, {})["rpm"] = float(s["ShaftSpeed"])
-                elif k_full is None:
-                    continue
-                elif d.frame_id == proto.PRESSURE:
-                    rows[k_full]["p"] = (s["PressurePiston"] * 1e5, s["PressureRod"] * 1e5)
-                elif d.frame_id == proto.POSITION:
-                    rows[k_full]["x"] = s["Position"] * 1e-3
-                    rows[k_full]["a"] = (proto.WIRE_MODE[int(s["AppliedPiston"])],
-                                         proto.WIRE_MODE[int(s["AppliedRod"])])
-                elif d.frame_id == proto.ACCUMULATOR:
-                    rows[k_full]["acc"] = (s["AccPressurePiston"] * 1e5,
-                                           s["AccPressureRod"] * 1e5)
-    except Exception as exc:   # a damaged container, a bad object header
-        raise IdentifyError(f"{path}: the recording is damaged: {exc}") from None
-    return rows
+        raise IdentifyError(f"{path}: cannot read the recording (damaged, or no log): "
+                            f"{exc}") from None
 
 
 def read_experiment(path: Path, name: str, first: int | None = None,
