@@ -141,16 +141,15 @@ def test_the_rig_file_is_a_config_with_the_fit_and_the_sensors(params, tmp_path)
     assert json.dumps(extra)  # plain numbers
 
 
-def test_a_held_out_part_begins_where_the_cylinder_stood(params, ideal):
-    """Without a verify step, validation holds out excite's part from where the
-    cylinder stands stillest after half of it (a replay starts at rest): the settle
-    before the last operating point, not a sample mid-move."""
-    from ddhcd_rt.ops.identify.run import STILL_SAMPLES, split, still_start
+def test_without_verify_the_excite_s_last_third_is_held_out(params, ideal):
+    """Without a verify step, the fit has excite's first two thirds and validation its
+    last, replayed from excite's start (its accumulators and chambers from the model's
+    own run) and scored on the last third alone."""
+    from ddhcd_rt.ops.identify.fit import predict
+    from ddhcd_rt.ops.identify.run import split
 
-    j = still_start(ideal, ideal.n // 2, (5 * ideal.n) // 6)
-    assert np.ptp(ideal.x[j:j + STILL_SAMPLES]) < 5e-6
-    moving = np.abs(np.diff(ideal.x)) > 1e-6
-    assert moving[ideal.n // 2:j].any()      # it moved before
-    fit_on, held = split({"excite": ideal})
-    assert (fit_on.n, held.k0, held.n) == (j, ideal.k0 + j, ideal.n - j)
-    assert held.modes.shape == (held.n - 1, 2) and (held.acc[:, 0] >= 0).all()
+    fit_on, held, cut = split({"excite": ideal})
+    assert fit_on.n == cut == (2 * ideal.n) // 3 and held.n == ideal.n
+    pred, m = predict(params, held, cut)
+    assert not pred.scored[:cut].any() and pred.scored[cut:].all()
+    assert m.pressure_piston_pa < 0.1e5 and m.position_m < 30e-6   # the true parameters

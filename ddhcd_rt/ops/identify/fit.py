@@ -44,6 +44,11 @@ DIFF_STEP = 0.02         # forward-difference step, relative (the kernel's event
 #: (p + p_atm)^(-1/k - 1) / k: the data determine V_A p_0^(1/k), not the two apart, and
 #: the pre-charge stands on the volume (docs/operations.md, "What the fit can tell")
 VOLUME_PRIOR_REL = 0.03
+#: the Stribeck velocity is the seal type's (a few mm/s): a prior of this relative
+#: standard deviation about the config's. The experiments' speeds sweep through the
+#: Stribeck range without dwelling at any one, and a free one traded a wide range (2x the
+#: specimen's) against the viscous friction (+18 % on one of five specimens)
+STRIBECK_VELOCITY_PRIOR_REL = 0.3
 VOLUME_HINT = ("an experiment that takes the side's pressure below the pre-charge (the "
                "accumulator empties: its gas volume then shows)")
 #: the solver's data rows are over the sensors' scales, one a sample; the intervals
@@ -66,6 +71,9 @@ class Parameter:
     hint: str
     prior_rel: float | None = None
     additive: float = 0.0     # > 0: theta is (value - base) / additive
+    #: another parameter's name: theta is this one's value over that one's (its bounds a
+    #: ratio: the breakaway friction at least the sliding one)
+    over: str | None = None
 
     @property
     def name(self) -> str:
@@ -75,12 +83,13 @@ class Parameter:
 PARAMETERS: tuple[Parameter, ...] = (
     Parameter("cylinder", "coulomb_friction_n", 0.2, 4.0,
               "a motion that reverses at several speeds"),
-    Parameter("cylinder", "stribeck_friction_n", 0.2, 4.0,
-              "starts from standstill (stick to slip)"),
+    Parameter("cylinder", "stribeck_friction_n", 1.0, 2.0,
+              "starts from standstill (stick to slip)", over="cylinder.coulomb_friction_n"),
     Parameter("cylinder", "viscous_friction_ns_per_m", 0.2, 4.0,
               "motion at higher speeds (a faster multisine or moves)"),
     Parameter("cylinder", "stribeck_velocity_m_per_s", 0.2, 5.0,
-              "slow motion through the friction's minimum (a slow ramp)"),
+              "motion at several constant speeds through the friction's minimum (slow "
+              "ramps)", prior_rel=STRIBECK_VELOCITY_PRIOR_REL),
     Parameter("cylinder", "bulk_modulus_max_pa", 0.2, 5.0,
               "operating points at higher pressure (the oil's stiffness above the air's)"),
     Parameter("oil", "air_fraction", 0.05, 10.0,
@@ -106,40 +115,45 @@ PARAMETERS: tuple[Parameter, ...] = (
 )
 
 
+def values(base: Params, theta: np.ndarray,
+           parameters: tuple[Parameter, ...] = PARAMETERS) -> dict[str, float]:
+    """Each parameter's config value at ``theta``, by name (its unit)."""
+    def base_value(name: str) -> float:
+        sec, key = name.split(".")
+        return float(getattr(getattr(base, sec), key))
+
+    out: dict[str, float] = {}
+    # the ratios after the values they are over (the base's where that is not fitted)
+    for p, t in sorted(zip(parameters, theta, strict=True),
+                       key=lambda pt: pt[0].over is not None):
+        v = base_value(p.name)
+        if p.over is not None:
+            out[p.name] = float(t) * out.get(p.over, base_value(p.over))
+        else:
+            out[p.name] = float(v + t * p.additive if p.additive else v * t)
+    return out
+
+
 def params_for(base: Params, theta: np.ndarray,
                parameters: tuple[Parameter, ...] = PARAMETERS) -> Params:
     """``base`` with each parameter set from ``theta`` (ConfigError if that is no valid
     config)."""
     raw = base.to_dict()
-    over: dict[str, dict[str, Any]] = {}
-    for p, t in zip(parameters, theta, strict=True):
-        v = raw[p.section][p.key]
-        over.setdefault(p.section, {})[p.key] = (v + t * p.additive if p.additive
-                                                 else v * float(t))
-    return load_params(overrides=_merged(raw, over))
-
-
-def _merged(raw: dict[str, Any], over: dict[str, dict[str, Any]]) -> dict[str, Any]:
     out = {s: dict(v) for s, v in raw.items()}
-    for s, kv in over.items():
-        out[s].update(kv)
-    return out
+    for name, v in values(base, theta, parameters).items():
+        sec, key = name.split(".")
+        out[sec][key] = v
+    return load_params(overrides=out)
 
 
-def value_of(base: Params, p: Parameter, t: float) -> float:
-    """The config value of ``p`` at ``t`` (its unit)."""
-    v = float(getattr(getattr(base, p.section), p.key))
-    return float(v + t * p.additive if p.additive else v * t)
+def theta0(base: Params, parameters: tuple[Parameter, ...] = PARAMETERS) -> np.ndarray:
+    """The start: every parameter at ``base``'s value."""
+    def v(name: str) -> float:
+        sec, key = name.split(".")
+        return float(getattr(getattr(base, sec), key))
 
-
-def theta_of(base: Params, p: Parameter, value: float) -> float:
-    """``value`` of ``p`` as the fit's theta."""
-    v = float(getattr(getattr(base, p.section), p.key))
-    return (value - v) / p.additive if p.additive else value / v
-
-
-def theta0(parameters: tuple[Parameter, ...] = PARAMETERS) -> np.ndarray:
-    return np.array([0.0 if p.additive else 1.0 for p in parameters])
+    return np.array([0.0 if p.additive else v(p.name) / v(p.over) if p.over is not None
+                     else 1.0 for p in parameters])
 
 
 @dataclass
@@ -243,7 +257,7 @@ class Problem:
         self.pool = ThreadPoolExecutor(max(1, workers), thread_name_prefix="identify")
         self.evaluations = 0
         self._prior = [(i, p.prior_rel) for i, p in enumerate(parameters) if p.prior_rel]
-        self.theta_prior = theta0(parameters)
+        self.theta_prior = theta0(base, parameters)
 
     def data_residuals(self, theta: np.ndarray) -> tuple[np.ndarray, dict[str, Misfit],
                                                           list[int]]:
@@ -322,7 +336,8 @@ def fit(base: Params, experiments: list[Experiment], *, workers: int = 2,
         return J
 
     try:
-        sol = least_squares(fun, theta0(parameters), jac=jac, bounds=(lo, hi),
+        start = np.clip(theta0(base, parameters), lo, hi)
+        sol = least_squares(fun, start, jac=jac, bounds=(lo, hi),
                             method="trf", x_scale=1.0, max_nfev=max_evaluations,
                             xtol=1e-3, ftol=1e-4)
         theta = sol.x
@@ -337,9 +352,13 @@ def fit(base: Params, experiments: list[Experiment], *, workers: int = 2,
     priors = {i: p.prior_rel for i, p in enumerate(parameters) if p.prior_rel}
     cov = _covariance(J, w, nd, priors)
     params = params_for(base, theta, parameters)
+    vals = values(base, theta, parameters)
     for i, p in enumerate(parameters):
-        value = value_of(base, p, theta[i])
-        unit = p.additive or float(getattr(getattr(base, p.section), p.key))
+        value = vals[p.name]
+        # theta's unit in the value's (a ratio's: the other's value, its own spread left
+        # out of the interval)
+        unit = (p.additive or (vals[p.over] if p.over is not None
+                               else float(getattr(getattr(base, p.section), p.key))))
         half = Z95 * math.sqrt(max(cov[i, i], 0.0)) * abs(unit)
         # what the data say of it: the others keep their priors, it loses its own
         own = cov if not p.prior_rel else _covariance(
@@ -380,8 +399,12 @@ def effective_bulk_modulus(params: Params, p_gauge: float) -> float:
                               o.air_reference_pressure_pa, o.air_polytropic_exponent))
 
 
-def predict(params: Params, ex: Experiment) -> tuple[Prediction, Misfit]:
-    """``ex`` predicted with ``params`` (anchored as in the fit) and its misfit."""
+def predict(params: Params, ex: Experiment, score_from: int = 0
+            ) -> tuple[Prediction, Misfit]:
+    """``ex`` predicted with ``params`` (anchored as in the fit) and its misfit over
+    its samples from ``score_from`` on (the replay runs from its start all the same: the
+    accumulators' oil and the chambers come from the model's own run up to there)."""
     an = Anchors(ex, params.ddm.sample_period_s, params.ddm.chambers_per_bank)
     pred = replay(params, ex, an)
+    pred.scored[:score_from] = False
     return pred, residual(ex, pred)[1]

@@ -24,26 +24,19 @@ VALIDATION_PRESSURE_BAR = 2.0
 VALIDATION_POSITION_MM = 0.5
 
 
-STILL_SAMPLES = 100   # a held-out part begins where the cylinder stood this long
-
-
-def still_start(ex: Experiment, lo: int, hi: int, span: int = STILL_SAMPLES) -> int:
-    """Where in ``lo..hi`` the cylinder stands stillest for ``span`` samples (the least
-    spread of its position): a replay starts at rest (its accumulators at the cylinder
-    sides' pressures), so a part cut from a run must begin where the rig stood (excite
-    stands before each multisine)."""
-    starts = range(lo, max(lo + 1, hi - span), 5)
-    return min(starts, key=lambda j: float(np.ptp(ex.x[j:j + span])))
-
-
-def split(experiments: dict[str, Experiment]) -> tuple[Experiment, Experiment]:
-    """The experiment to fit and the one to validate on: verify, else excite's part
-    from where it stands still after half of it (its last operating point)."""
+def split(experiments: dict[str, Experiment]) -> tuple[Experiment, Experiment, int]:
+    """The experiment to fit, the one to validate on, and the sample of it validation
+    scores from: verify (all of it); else the excite's last third, fitted on the first
+    two (the validation's replay runs the whole excite, so that its accumulators and
+    chambers come into the held-out part from the model's own run: a replay begins at
+    rest, and a part cut from a running experiment does not)."""
     ex = experiments["excite"]
     if "verify" in experiments:
-        return ex, experiments["verify"]
-    cut = still_start(ex, ex.n // 2, (5 * ex.n) // 6)
-    return ex.part(0, cut, "excite[before]"), ex.part(cut, ex.n, "excite[after]")
+        return ex, experiments["verify"], 0
+    cut = (2 * ex.n) // 3
+    held = Experiment("excite[2/3:]", ex.k0, ex.x, ex.p_piston, ex.p_rod, ex.modes, ex.acc,
+                      ex.shaft_rpm)
+    return ex.part(0, cut, "excite[:2/3]"), held, cut
 
 
 def identify(directory: Path, base: Params, out: Path | None, *, workers: int = 2,
@@ -59,18 +52,18 @@ def identify(directory: Path, base: Params, out: Path | None, *, workers: int = 
     skipped: dict[str, str] = {}
     experiments = load_experiments(directory, base, skipped)
     ahead_s = WINDOW_SAMPLES * base.ddm.sample_period_s   # how far the replay predicts
-    fit_ex, val_ex = split(experiments)
+    fit_ex, val_ex, score_from = split(experiments)
     res = F.fit(base, [fit_ex], workers=workers, max_evaluations=max_iterations,
                 progress=progress)
-    pred, val = F.predict(res.params, val_ex)
-    _, val_base = F.predict(base, val_ex)
+    pred, val = F.predict(res.params, val_ex, score_from)
+    _, val_base = F.predict(base, val_ex, score_from)
     p_mean = (float(fit_ex.p_piston.mean()), float(fit_ex.p_rod.mean()))
     bulk = []
     for side, p in zip(("piston", "rod"), p_mean, strict=True):
         bulk.append({"side": side, "pressure_bar": round(p / 1e5, 2),
                      "value_pa": F.effective_bulk_modulus(res.params, p)})
     validation = {
-        "experiment": val_ex.name, "samples": val_ex.n,
+        "experiment": val_ex.name, "samples": val_ex.n - score_from,
         "misfit": val.as_dict(), "misfit_base_config": val_base.as_dict(),
         "ahead_s": ahead_s,
         "targets": {"pressure_rms_bar": VALIDATION_PRESSURE_BAR,
