@@ -75,11 +75,7 @@ def write_recording(path: Path, ex: Experiment, speed_rpm: float | None = None) 
     codec = proto.Codec()
     rpm = ex.shaft_rpm if speed_rpm is None else speed_rpm
     acc = {int(j): (a, b) for j, a, b in ex.acc}
-    counters: dict[int, int] = {}
-
-    def nxt(fid: int) -> int:
-        counters[fid] = (counters.get(fid, -1) + 1) % 15
-        return counters[fid]
+    alive = proto.AliveCounters()   # each message's E2E counter, as the rig's
 
     writer = can.Logger(str(path))
     try:
@@ -88,11 +84,11 @@ def write_recording(path: Path, ex: Experiment, speed_rpm: float | None = None) 
             t = k * 2e-3
             applied = ((int(ex.modes[j - 1, 0]), int(ex.modes[j - 1, 1]), "fresh", 0)
                        if j > 0 else (0, 0, "none", 0))
-            frames = [codec.shaft(k, 0.0, rpm * np.pi / 30.0, nxt(proto.SHAFT)),
-                      codec.pressure(k, ex.p_piston[j], ex.p_rod[j], nxt(proto.PRESSURE)),
-                      codec.position(k, ex.x[j], nxt(proto.POSITION), applied)]
+            frames = [codec.shaft(k, 0.0, rpm * np.pi / 30.0, alive.next(proto.SHAFT)),
+                      codec.pressure(k, ex.p_piston[j], ex.p_rod[j], alive.next(proto.PRESSURE)),
+                      codec.position(k, ex.x[j], alive.next(proto.POSITION), applied)]
             if j in acc:
-                frames.append(codec.accumulator(k, *acc[j], nxt(proto.ACCUMULATOR)))
+                frames.append(codec.accumulator(k, *acc[j], alive.next(proto.ACCUMULATOR)))
             for m in frames:
                 m.timestamp = t
                 writer.on_message_received(m)

@@ -25,7 +25,7 @@ def test_the_fit_recovers_the_rig_s_parameters_and_names_what_it_cannot_tell():
     over: dict = {}
     for name, f in CHANGED.items():
         sec, key = name.split(".")
-        over.setdefault(sec, {})[key] = getattr(getattr(base, sec), key) * f
+        over.setdefault(sec, {})[key] = F.config_value(base, name) * f
     truth = load_params(overrides=over)
     ex = offline_excite(base, truth, seconds=2.0, seed=3)
     subset = tuple(p for p in F.PARAMETERS
@@ -33,8 +33,7 @@ def test_the_fit_recovers_the_rig_s_parameters_and_names_what_it_cannot_tell():
     res = F.fit(base, [ex], parameters=subset, workers=2, max_evaluations=15)
     rows = {r["name"]: r for r in res.table}
     for name in CHANGED:
-        sec, key = name.split(".")
-        true = getattr(getattr(truth, sec), key)
+        true = F.config_value(truth, name)
         assert rows[name]["value"] == pytest.approx(true, rel=0.04), name
         # its interval within the 10 % (the interval assumes the model's structure: the
         # replay's step, twice the rig's, is already a difference, so it need not hold

@@ -12,7 +12,7 @@ from __future__ import annotations
 from typing import Any
 
 from ddhcd_rt.config.params import Params
-from ddhcd_rt.ops.identify.fit import FitResult, effective_bulk_modulus
+from ddhcd_rt.ops.identify.fit import FitResult, config_value, effective_bulk_modulus
 
 #: the parameters with a tolerance target, and it (relative)
 PARAMETER_TOLERANCE = {
@@ -54,8 +54,7 @@ def check(base: Params, result: FitResult, specimen: Any,
     rows = []
     ok = True
     for r in result.table:
-        sec, key = r["name"].split(".")
-        true = float(getattr(getattr(truth, sec), key))
+        true = config_value(truth, r["name"])
         err = (r["value"] - true) / abs(true) if true else None
         tol = PARAMETER_TOLERANCE.get(r["name"])
         row = {"name": r["name"], "fitted": r["value"], "true": true,

@@ -115,20 +115,22 @@ PARAMETERS: tuple[Parameter, ...] = (
 )
 
 
+def config_value(params: Params, name: str) -> float:
+    """The value of the config key ``name`` ("section.key") in ``params``."""
+    sec, key = name.split(".")
+    return float(getattr(getattr(params, sec), key))
+
+
 def values(base: Params, theta: np.ndarray,
            parameters: tuple[Parameter, ...] = PARAMETERS) -> dict[str, float]:
     """Each parameter's config value at ``theta``, by name (its unit)."""
-    def base_value(name: str) -> float:
-        sec, key = name.split(".")
-        return float(getattr(getattr(base, sec), key))
-
     out: dict[str, float] = {}
     # the ratios after the values they are over (the base's where that is not fitted)
     for p, t in sorted(zip(parameters, theta, strict=True),
                        key=lambda pt: pt[0].over is not None):
-        v = base_value(p.name)
+        v = config_value(base, p.name)
         if p.over is not None:
-            out[p.name] = float(t) * out.get(p.over, base_value(p.over))
+            out[p.name] = float(t) * out.get(p.over, config_value(base, p.over))
         else:
             out[p.name] = float(v + t * p.additive if p.additive else v * t)
     return out
@@ -148,12 +150,9 @@ def params_for(base: Params, theta: np.ndarray,
 
 def theta0(base: Params, parameters: tuple[Parameter, ...] = PARAMETERS) -> np.ndarray:
     """The start: every parameter at ``base``'s value."""
-    def v(name: str) -> float:
-        sec, key = name.split(".")
-        return float(getattr(getattr(base, sec), key))
-
-    return np.array([0.0 if p.additive else v(p.name) / v(p.over) if p.over is not None
-                     else 1.0 for p in parameters])
+    return np.array([0.0 if p.additive else
+                     config_value(base, p.name) / config_value(base, p.over)
+                     if p.over is not None else 1.0 for p in parameters])
 
 
 @dataclass
@@ -265,8 +264,9 @@ class Problem:
         self.evaluations += 1
         rs, mis, parts = [], {}, []
         for ex, an in zip(self.experiments, self.anchors, strict=True):
-            r, m = residual(ex, replay(params, ex, an))
-            s = int(replay_scored(ex, an))
+            pred = replay(params, ex, an)
+            r, m = residual(ex, pred)
+            s = int(pred.scored.sum())   # each of the three full-rate channels' rows
             parts += [s, s, s, r.size - 3 * s]
             rs.append(r)
             mis[ex.name] = m
@@ -296,11 +296,6 @@ class Problem:
 
     def close(self) -> None:
         self.pool.shutdown(wait=True)
-
-
-def replay_scored(ex: Experiment, an: Anchors) -> int:
-    """How many samples of ``ex`` its replay scores (from the first anchor on)."""
-    return max(0, ex.n - an.first - 1)
 
 
 def fit(base: Params, experiments: list[Experiment], *, workers: int = 2,
@@ -341,8 +336,10 @@ def fit(base: Params, experiments: list[Experiment], *, workers: int = 2,
                             method="trf", x_scale=1.0, max_nfev=max_evaluations,
                             xtol=1e-3, ftol=1e-4)
         theta = sol.x
+        # the solver's last Jacobian is ours at its solution (it takes one at every
+        # point it accepts): the intervals' J, not replayed again
+        J = sol.jac
         r, mis, parts = prob.data_residuals(theta)
-        J = prob.jacobian(theta, prob.residuals(theta), lo, hi)
     finally:
         prob.close()
     nd = r.size
@@ -358,7 +355,7 @@ def fit(base: Params, experiments: list[Experiment], *, workers: int = 2,
         # theta's unit in the value's (a ratio's: the other's value, its own spread left
         # out of the interval)
         unit = (p.additive or (vals[p.over] if p.over is not None
-                               else float(getattr(getattr(base, p.section), p.key))))
+                               else config_value(base, p.name)))
         half = Z95 * math.sqrt(max(cov[i, i], 0.0)) * abs(unit)
         # what the data say of it: the others keep their priors, it loses its own
         own = cov if not p.prior_rel else _covariance(
@@ -367,7 +364,7 @@ def fit(base: Params, experiments: list[Experiment], *, workers: int = 2,
         ref = abs(value) if not p.additive else max(abs(value), 1.0 * p.additive)
         determined = half_data <= DETERMINED_REL * ref
         row = {"name": p.name, "value": value,
-               "base": float(getattr(getattr(base, p.section), p.key)),
+               "base": config_value(base, p.name),
                "ci95": half, "ci95_data": half_data, "determined": bool(determined),
                "at_bound": bool(np.isclose(theta[i], lo[i]) or np.isclose(theta[i], hi[i]))}
         if not determined:
