@@ -124,7 +124,7 @@ def test_the_rig_file_is_a_config_with_the_fit_and_the_sensors(params, tmp_path)
              "would_determine": "x", "note": "the data leave it at its prior"}]
     extra = {"sensors": sensor_figures({"pressure_noise_bar": {"piston": 0.2, "rod": 0.3},
                                         "position_noise_um": 2.5})}
-    text = rig_document(params, fitted, rows, extra, ["a header"])
+    text = rig_document(fitted, rows, extra, ["a header"])
     got = write_rig(tmp_path / "rig.toml", text)
     assert got.cylinder.coulomb_friction_n == 1500.0
     assert got.accumulator.volume_rod_m3 == 3.1e-3

@@ -48,11 +48,11 @@ def sensor_figures(sensors: dict[str, Any] | None) -> dict[str, float]:
     return out
 
 
-def rig_document(base: Params, fitted: Params, rows: list[dict[str, Any]],
+def rig_document(fitted: Params, rows: list[dict[str, Any]],
                  extra: dict[str, dict[str, float]], header: list[str]) -> str:
     """The text of RIG.toml: ``fitted``'s keys that differ from the shipped defaults or
     that were fitted (``rows``: the fit's table) or set (``extra``: section -> key ->
-    value), with the fit's figures as comments; checked to load as a config."""
+    value), with the fit's figures as comments (``write_rig`` checks it loads)."""
     defaults = default_params().to_dict()
     fit = fitted.to_dict()
     for sec, kv in extra.items():
@@ -76,8 +76,7 @@ def rig_document(base: Params, fitted: Params, rows: list[dict[str, Any]],
                 line += "  # measured by the sensors step"
             lines.append(line)
         lines.append("")
-    text = "\n".join(lines)
-    return text
+    return "\n".join(lines)
 
 
 def write_rig(path: Path, text: str) -> Params:

@@ -98,7 +98,7 @@ def identify(directory: Path, base: Params, out: Path | None, *, workers: int = 
                   f"position {val.position_m * 1e3:.3f} mm RMS "
                   f"({ahead_s:g} s ahead)",
                   "use: ddhcd design --config THIS -o G.json; ddhcd run --config THIS"]
-        write_rig(out, rig_document(base, res.params, res.table, extra, header))
+        write_rig(out, rig_document(res.params, res.table, extra, header))
         summary["output"] = str(out)
     if plot:
         plot_validation(plot, val_ex, pred, base.ddm.sample_period_s, ahead_s)
